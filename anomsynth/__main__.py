@@ -1,0 +1,3 @@
+from anomsynth.cli import main
+
+raise SystemExit(main())

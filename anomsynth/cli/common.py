@@ -1,0 +1,90 @@
+"""Arguments shared by several commands: the model, the edit settings, the device."""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+from anomsynth.diffusion.edit import EditConfig
+from anomsynth.diffusion.guidance import GUIDANCE_MODES
+from anomsynth.diffusion.models import DDPMPytorchSettings, load_model
+from anomsynth.diffusion.sampler import EVALUATION_POINTS, SAMPLERS
+from anomsynth.errors import AnomsynthError
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """'HxW' -> (H, W)."""
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise AnomsynthError(f"size must look like HxW (e.g. 152x240), got {text!r}") from None
+    if h < 1 or w < 1:
+        raise AnomsynthError(f"size must be positive, got {text!r}")
+    return h, w
+
+
+def add_model_args(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("model")
+    group.add_argument("--model", default="default",
+                       help="'default' (built-in), a model folder (anomsynth or diffusers), a denoising-diffusion-pytorch "
+                            "model-N.pt, or a hub id when online")
+    group.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1, ...")
+    group.add_argument("--autocast", action="store_true", help="bfloat16 autocast of the network on CUDA")
+    group.add_argument("--ddpm-dim", type=int, default=64, help="denoising-diffusion-pytorch Unet dim (authors: 64)")
+    group.add_argument("--ddpm-dim-mults", default="1,2,4,8", help="Unet dim_mults (authors: 1,2,4,8)")
+    group.add_argument("--ddpm-objective", default="pred_v", choices=["pred_v", "pred_noise", "pred_x0"])
+    group.add_argument("--ddpm-schedule", default="sigmoid", choices=["sigmoid", "cosine", "linear"])
+    group.add_argument("--ddpm-timesteps", type=int, default=1000)
+    group.add_argument("--ddpm-image-size", default="152x240", help="HxW the checkpoint was trained at")
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise AnomsynthError(f"unknown device {name!r}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise AnomsynthError("CUDA was asked for but no GPU is available; use --device cpu")
+    return device
+
+
+def model_from_args(args: argparse.Namespace):
+    try:
+        mults = tuple(int(v) for v in args.ddpm_dim_mults.split(","))
+    except ValueError:
+        raise AnomsynthError(f"--ddpm-dim-mults must be comma-separated integers, got {args.ddpm_dim_mults!r}") from None
+    settings = DDPMPytorchSettings(
+        dim=args.ddpm_dim, dim_mults=mults, objective=args.ddpm_objective, beta_schedule=args.ddpm_schedule,
+        timesteps=args.ddpm_timesteps, image_size=parse_size(args.ddpm_image_size),
+    )
+    denoiser = load_model(args.model, resolve_device(args.device), settings)
+    denoiser.autocast = bool(args.autocast)
+    return denoiser
+
+
+def add_edit_args(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("synthesis")
+    defaults = EditConfig()
+    group.add_argument("--guidance", default=defaults.guidance, choices=[m for m in GUIDANCE_MODES if m != "ideal"])
+    group.add_argument("--strength", type=float, default=defaults.strength,
+                       help="authors' scale: objective = -strength * mean squared difference in [-1, 1] (default %(default)g)")
+    group.add_argument("--sampler", default=defaults.sampler, choices=SAMPLERS)
+    group.add_argument("--steps", type=int, default=None,
+                       help="reverse steps (default: 50 for DDIM, every timestep for DDPM)")
+    group.add_argument("--t-start", type=int, default=defaults.t_start,
+                       help="start from the input noised to this t (1..T) instead of pure noise at T")
+    group.add_argument("--eta", type=float, default=defaults.eta, help="DDIM eta (0 deterministic, 1 DDPM-like)")
+    group.add_argument("--evaluate-at", default=defaults.evaluate_at, choices=EVALUATION_POINTS,
+                       help="guidance at the step's predicted mean (authors) or at x_t (cheaper)")
+    group.add_argument("--seed", type=int, default=defaults.seed)
+
+
+def edit_config_from_args(args: argparse.Namespace) -> EditConfig:
+    steps = args.steps if args.steps is not None else (50 if args.sampler == "ddim" else None)
+    return EditConfig(
+        guidance=args.guidance, strength=args.strength, sampler=args.sampler, steps=steps, t_start=args.t_start,
+        eta=args.eta, evaluate_at=args.evaluate_at, seed=args.seed,
+    )

@@ -1,0 +1,75 @@
+"""``python -m anomsynth edit INPUT [INPUT ...] -o OUTDIR``: similarity-guided editing."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+from tqdm.auto import tqdm
+
+from anomsynth.cli.common import add_edit_args, add_model_args, edit_config_from_args, model_from_args
+from anomsynth.diffusion.edit import edit_images
+from anomsynth.errors import AnomsynthError
+from anomsynth.imageio import load_image, save_image
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser("edit", help="edit images toward the model's distribution",
+                                   description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("inputs", nargs="+", metavar="INPUT", help="image files")
+    parser.add_argument("-o", "--out", required=True, help="output folder")
+    parser.add_argument("--samples", type=int, default=1, help="edits per image, with seeds seed, seed+1, ...")
+    parser.add_argument("--rerun", default=None, metavar="FILE.rrd", help="record every reverse step to a Rerun file")
+    add_model_args(parser)
+    add_edit_args(parser)
+    parser.set_defaults(func=run)
+
+
+def output_paths(out: Path, inputs: list[Path], samples: int) -> list[list[Path]]:
+    """edited.png for one input and one sample; otherwise <stem>/edited[-seedK].png."""
+    if len(inputs) == 1 and samples == 1:
+        return [[out / "edited.png"]]
+    return [[out / path.stem / ("edited.png" if samples == 1 else f"edited-{k}.png") for k in range(samples)]
+            for path in inputs]
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.samples < 1:
+        raise AnomsynthError("--samples must be at least 1")
+    inputs = [Path(p) for p in args.inputs]
+    images = [load_image(p) for p in inputs]
+    config = edit_config_from_args(args)
+    denoiser = model_from_args(args)
+    batch = [image for image in images for _ in range(args.samples)]
+    seeds = [config.seed + k for _ in images for k in range(args.samples)]
+    recorder = None
+    if args.rerun:
+        from anomsynth.recording import StepRecorder
+
+        recorder = StepRecorder(args.rerun, application="anomsynth-edit")
+    started = time.perf_counter()
+    with tqdm(desc=f"{config.sampler} {config.guidance}", unit="step", dynamic_ncols=True) as bar:
+        def on_step(record):
+            bar.total = record.total_steps
+            bar.update(1)
+            bar.set_postfix(t=record.t, grad=f"{float(record.grad_norm.mean()):.3g}")
+            if recorder is not None:
+                recorder.log_step(record)
+
+        result = edit_images(denoiser, batch, config, seeds, callback=on_step)
+    elapsed = time.perf_counter() - started
+    out = Path(args.out)
+    paths = [p for group in output_paths(out, inputs, args.samples) for p in group]
+    for path, edited in zip(paths, result.edited):
+        save_image(edited, path)
+    if recorder is not None:
+        recorder.log_images(inputs=result.inputs_model, edited=result.edited_model)
+        recorder.close()
+    summary = {"inputs": [str(p) for p in inputs], "outputs": [str(p) for p in paths], "model": str(args.model),
+               "settings": asdict(config), "seconds": round(elapsed, 3), "device": str(denoiser.device)}
+    (out / "edit.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"wrote {len(paths)} edited image(s) to {out} in {elapsed:.1f} s")
+    return 0

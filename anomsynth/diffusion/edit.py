@@ -1,0 +1,90 @@
+"""Editing images of any size with a denoiser: resize in, guided sampling, resize out.
+
+This is the synthesis half of the method behind one call; the CLI's ``edit`` command, the
+detector pipeline and the app all use :func:`edit_images`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import torch
+
+from anomsynth.diffusion.guidance import lam_from_strength
+from anomsynth.diffusion.models import Denoiser
+from anomsynth.diffusion.sampler import SamplerConfig, StepRecord, run_sampler
+from anomsynth.errors import AnomsynthError
+from anomsynth.imageio import from_model_range, resize, to_model_range
+
+MAX_STRENGTH = 1e9
+
+
+@dataclass
+class EditConfig:
+    """Settings of an edit. ``strength`` is the authors' scale: the guidance objective is
+    -strength * mean((x - x_input)^2) over pixels in [-1, 1] (1e4 to 3e4 in their figures);
+    ``t_start`` is in paper units 1..T (None: from pure noise at T)."""
+
+    guidance: str = "reverse"
+    strength: float = 1e4
+    sampler: str = "ddim"
+    steps: int | None = 50
+    t_start: int | None = None
+    eta: float = 0.0
+    evaluate_at: str = "mean"
+    seed: int = 0
+
+    def sampler_config(self, values_per_sample: int) -> SamplerConfig:
+        if not (0 <= float(self.strength) <= MAX_STRENGTH):
+            raise AnomsynthError(f"strength must be between 0 and {MAX_STRENGTH:g}, got {self.strength}")
+        return SamplerConfig(
+            guidance=self.guidance,
+            lam=lam_from_strength(self.strength, values_per_sample),
+            sampler=self.sampler,
+            steps=self.steps,
+            t_start=self.t_start,
+            eta=self.eta,
+            evaluate_at=self.evaluate_at,
+        )
+
+
+@dataclass
+class EditResult:
+    edited: list[torch.Tensor]  # each (3, H, W) in [0, 1] at its input's size
+    edited_model: torch.Tensor  # (B, 3, h, w) in [0, 1] at the model's resolution
+    inputs_model: torch.Tensor  # (B, 3, h, w) the inputs as the model saw them
+    steps_done: int
+    stopped: bool = False
+    records: list = field(default_factory=list)
+
+
+def edit_images(
+    denoiser: Denoiser,
+    images: Sequence[torch.Tensor] | torch.Tensor,
+    config: EditConfig,
+    seeds: Sequence[int] | None = None,
+    callback: Callable[[StepRecord], bool | None] | None = None,
+    keep_records: bool = False,
+) -> EditResult:
+    """Edit images ((3, H, W) each, any sizes, in [0, 1]) toward the model's distribution.
+
+    Each image is resized to the model's resolution, edited, and resized back. ``seeds``
+    defaults to ``config.seed + k`` for image k, so one image's result does not depend on the
+    others in the batch. ``callback(record)`` sees every step; returning True stops the run.
+    """
+    images = list(images)
+    if not images:
+        raise AnomsynthError("no images to edit")
+    for image in images:
+        if image.ndim != 3 or image.shape[0] != 3:
+            raise AnomsynthError(f"images must be (3, H, W), got {tuple(image.shape)}")
+    size = denoiser.image_size or tuple(images[0].shape[-2:])
+    device = denoiser.device
+    batch = torch.stack([resize(image.float(), size) for image in images]).to(device)
+    seeds = [config.seed + k for k in range(len(images))] if seeds is None else list(seeds)
+    sampler_config = config.sampler_config(batch[0].numel())
+    result = run_sampler(denoiser, to_model_range(batch), sampler_config, seeds, callback, keep_records)
+    edited_model = from_model_range(result.images.detach().float())
+    edited = [resize(edited_model[k].cpu(), tuple(image.shape[-2:])) for k, image in enumerate(images)]
+    return EditResult(edited, edited_model.cpu(), batch.cpu(), result.steps_done, result.stopped, result.records)

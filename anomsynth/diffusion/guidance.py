@@ -1,0 +1,132 @@
+"""Similarity guidance: g = grad_x log r_sim(A, B), r_sim(a, b) = exp(-lam ||a - b||^2).
+
+All images here are in the model's [-1, 1] space, and ``||.||^2`` sums over every value of one
+sample (D = C*H*W values). The authors' strength convention is an objective
+``-strength * mean((A - B)^2)``, i.e. ``lam = strength / D`` in [-1, 1] units, or
+``lam01 = 4 * strength / D`` for images in [0, 1] (:func:`lam_from_strength`).
+
+A guidance mode is data: a name, a function, and whether it needs a differentiable denoiser
+call. Each function gets the point ``x`` where the gradient is evaluated, the code index ``i``
+of its noise level (-1 = clean), the denoiser, the input ``y`` and ``lam`` (B,), and returns g.
+
+| mode             | A          | B                    | needs d mu0 / d x |
+|------------------|------------|----------------------|-------------------|
+| reverse (paper)  | mu0(x)     | y                    | yes               |
+| reverse-approx   | mu0(x)     | y (grad w.r.t. mu0)  | no                |
+| forward          | x          | sqrt(alpha_bar_i) y  | no                |
+| mismatched       | x          | y                    | no                |
+| ideal (Gaussian) | E over q(x0 | x) of r, closed form | analytic only     |
+| none             | -          | -                    | -                 |
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+
+from anomsynth.diffusion.models import Denoiser, Prediction
+from anomsynth.diffusion.schedule import alpha_bar_at, broadcast
+from anomsynth.errors import AnomsynthError
+
+
+def lam_from_strength(strength: float, values_per_sample: int) -> float:
+    """The authors' scale (objective = -strength * mean squared difference in [-1, 1]) -> lam."""
+    return float(strength) / float(values_per_sample)
+
+
+def strength_from_lam(lam: float, values_per_sample: int) -> float:
+    return float(lam) * float(values_per_sample)
+
+
+def l2_gradient(a: torch.Tensor, b: torch.Tensor, lam: torch.Tensor) -> torch.Tensor:
+    """grad_a of -lam ||a - b||^2 = -2 lam (a - b); lam (B,)."""
+    return -2.0 * broadcast(lam, a) * (a - b)
+
+
+def clean_prediction(denoiser: Denoiser, x: torch.Tensor, index: int) -> torch.Tensor:
+    """mu0(x) at code index ``index``; at -1 (t = 0) x is already clean."""
+    return x if index < 0 else denoiser.predict(x, index).x0
+
+
+def guide_none(x, index, denoiser, y, lam, prediction=None):
+    return torch.zeros_like(x)
+
+
+def guide_mismatched(x, index, denoiser, y, lam, prediction=None):
+    return l2_gradient(x, y, lam)
+
+
+def guide_forward(x, index, denoiser, y, lam, prediction=None):
+    scale = alpha_bar_at(denoiser.schedule, index).sqrt().to(x)
+    return l2_gradient(x, scale * y, lam)
+
+
+def guide_reverse_approx(x, index, denoiser, y, lam, prediction=None):
+    """The authors' released code: the gradient of the objective w.r.t. mu0, used for x."""
+    x0 = prediction.x0 if prediction is not None else clean_prediction(denoiser, x, index)
+    return l2_gradient(x0.detach(), y, lam)
+
+
+def guide_reverse(x, index, denoiser, y, lam, prediction=None):
+    """The paper: grad_x of -lam ||mu0(x) - y||^2, back-propagated through the denoiser.
+
+    ``prediction`` may carry a mu0 computed from ``x`` with the graph kept (the sampler's own
+    forward, when evaluating at x_t); otherwise the denoiser runs here.
+    """
+    with torch.enable_grad():
+        if prediction is not None and prediction.x0.requires_grad:
+            x0, source = prediction.x0, x
+        else:
+            source = x.detach().requires_grad_(True)
+            x0 = clean_prediction(denoiser, source, index)
+        if not x0.requires_grad:  # index -1: mu0 is the identity
+            return l2_gradient(x, y, lam)
+        log_r = -(broadcast(lam, x0) * (x0 - y) ** 2).sum()
+        (grad,) = torch.autograd.grad(log_r, source)
+    return grad
+
+
+def guide_ideal(x, index, denoiser, y, lam, prediction=None):
+    """Eq. (3) exactly: only the analytic Gaussian denoiser can compute it."""
+    ideal = getattr(denoiser.network, "ideal_guidance", None)
+    if ideal is None:
+        raise AnomsynthError("guidance 'ideal' needs the analytic Gaussian model (only it has a closed form)")
+    return ideal(x, index, y, lam)
+
+
+@dataclass(frozen=True)
+class GuidanceMode:
+    name: str
+    gradient: Callable[..., torch.Tensor]
+    needs_graph: bool  # True: the gradient back-propagates through the denoiser
+    uses_prediction: bool  # True: it needs mu0 at the evaluation point
+    summary: str
+
+
+GUIDANCE_MODES: dict[str, GuidanceMode] = {
+    mode.name: mode
+    for mode in (
+        GuidanceMode("reverse", guide_reverse, True, True, "reverse timestep matching (the paper): grad through mu0(x_t)"),
+        GuidanceMode("reverse-approx", guide_reverse_approx, False, True, "reverse matching, gradient w.r.t. mu0 only (authors' code)"),
+        GuidanceMode("forward", guide_forward, False, False, "forward timestep matching: x_t vs sqrt(alpha_bar_t) x_input"),
+        GuidanceMode("mismatched", guide_mismatched, False, False, "no timestep matching: x_t vs x_input"),
+        GuidanceMode("none", guide_none, False, False, "unguided sampling"),
+        GuidanceMode("ideal", guide_ideal, False, False, "exact Eq. (3), analytic Gaussian model only"),
+    )
+}
+
+
+def get_guidance(name: str) -> GuidanceMode:
+    if name not in GUIDANCE_MODES:
+        raise AnomsynthError(f"unknown guidance mode {name!r}; choose one of {', '.join(GUIDANCE_MODES)}")
+    return GUIDANCE_MODES[name]
+
+
+def evaluate_guidance(
+    mode: GuidanceMode, denoiser: Denoiser, x: torch.Tensor, index: int, y: torch.Tensor, lam: torch.Tensor,
+    prediction: Prediction | None = None,
+) -> torch.Tensor:
+    """g (same shape as x) of ``mode`` at (x, index)."""
+    return mode.gradient(x, index, denoiser, y, lam, prediction)

@@ -1,0 +1,206 @@
+"""The samplers against diffusers' schedulers, the guidance modes, determinism, and failures."""
+
+import pytest
+import torch
+from diffusers import DDIMScheduler, DDPMScheduler
+
+from anomsynth.diffusion.analytic import gaussian_denoiser
+from anomsynth.diffusion.guidance import GUIDANCE_MODES, get_guidance, lam_from_strength
+from anomsynth.diffusion.models import load_model
+from anomsynth.diffusion.sampler import (
+    SamplerConfig, guided_steps, run_sampler, step_coefficients, timestep_indices,
+)
+from anomsynth.diffusion.schedule import NoiseSchedule, alpha_bar_at
+from anomsynth.diffusion.toy import ToyExperiment, run_toy
+from anomsynth.errors import AnomsynthError
+
+
+def test_ddpm_step_matches_diffusers():
+    scheduler = DDPMScheduler(num_train_timesteps=1000, beta_schedule="linear", clip_sample=False)
+    schedule = NoiseSchedule(scheduler.betas.double())
+    torch.manual_seed(0)
+    x_t, eps = torch.randn(2, 3, 4, 4), torch.randn(2, 3, 4, 4)
+    for i in (999, 500, 10):
+        reference = scheduler.step(eps, i, x_t, generator=torch.Generator().manual_seed(7)).prev_sample
+        a_i, a_j = float(alpha_bar_at(schedule, i)), float(alpha_bar_at(schedule, i - 1))
+        c = step_coefficients("ddpm", a_i, a_j, 0.0)
+        x0 = (x_t - (1 - a_i) ** 0.5 * eps) / a_i**0.5
+        ours = c["x0"] * x0 + c["x_t"] * x_t + c["sigma"] * torch.randn(x_t.shape, generator=torch.Generator().manual_seed(7))
+        torch.testing.assert_close(ours, reference, atol=2e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("eta", [0.0, 1.0])
+def test_ddim_step_matches_diffusers(eta):
+    scheduler = DDIMScheduler(num_train_timesteps=1000, beta_schedule="linear", clip_sample=False, set_alpha_to_one=True)
+    scheduler.set_timesteps(50)
+    schedule = NoiseSchedule(scheduler.betas.double())
+    torch.manual_seed(0)
+    x_t, eps = torch.randn(2, 3, 4, 4), torch.randn(2, 3, 4, 4)
+    for k in (0, 25, 49):
+        i = int(scheduler.timesteps[k])
+        j = i - 1000 // 50
+        reference = scheduler.step(eps, i, x_t, eta=eta, generator=torch.Generator().manual_seed(3)).prev_sample
+        a_i, a_j = float(alpha_bar_at(schedule, i)), float(alpha_bar_at(schedule, max(j, -1)))
+        c = step_coefficients("ddim", a_i, a_j, eta)
+        x0 = (x_t - (1 - a_i) ** 0.5 * eps) / a_i**0.5
+        ours = c["x0"] * x0 + c["eps"] * eps + c["sigma"] * torch.randn(x_t.shape, generator=torch.Generator().manual_seed(3))
+        torch.testing.assert_close(ours, reference, atol=2e-5, rtol=1e-5)
+
+
+def test_ddim_shift_equals_score_correction():
+    """c * g added to the DDIM update equals the DDIM update with eps' = eps - sqrt(1 - a_i) g."""
+    a_i, a_j, eta = 0.3, 0.5, 0.5
+    c = step_coefficients("ddim", a_i, a_j, eta)
+    torch.manual_seed(0)
+    x_t, eps, g = torch.randn(3, 5), torch.randn(3, 5), torch.randn(3, 5)
+
+    def update(e):
+        x0 = (x_t - (1 - a_i) ** 0.5 * e) / a_i**0.5
+        return c["x0"] * x0 + c["eps"] * e
+
+    torch.testing.assert_close(update(eps) + c["shift"] * g, update(eps - (1 - a_i) ** 0.5 * g), atol=1e-5, rtol=1e-5)
+
+
+def test_timestep_indices():
+    assert timestep_indices(9, None) == list(range(9, -1, -1))
+    indices = timestep_indices(999, 50)
+    assert len(indices) == 50 and indices[0] == 999 and indices[-1] == 0
+    assert indices == sorted(indices, reverse=True)
+    assert timestep_indices(3, 50) == [3, 2, 1, 0]
+
+
+# --- the analytic Gaussian model ----------------------------------------------------------------
+
+def toy(guidance, **kw):
+    defaults = dict(prior_mean=[0.5], prior_std=[0.3], input=[-0.5], lam=2.0, guidance=guidance, samples=4000, seed=0)
+    return run_toy(ToyExperiment(**{**defaults, **kw}))
+
+
+def within(report, sigmas=3.0):
+    return (abs(report["sample_mean"] - report["target_mean"]) < sigmas * report["mean_standard_error"]
+            and abs(report["sample_var"] - report["target_var"]) < sigmas * report["var_standard_error"])
+
+
+def test_unguided_reproduces_the_prior():
+    report = toy("none")
+    assert abs(report["sample_mean"] - 0.5) < 3 * report["mean_standard_error"]
+    assert abs(report["sample_var"] - 0.09) < 3 * report["var_standard_error"]
+
+
+@pytest.mark.parametrize("sampler, steps, evaluate_at", [("ddpm", None, "mean"), ("ddpm", None, "x_t"), ("ddim", 1000, "x_t")])
+def test_ideal_guidance_reproduces_the_posterior(sampler, steps, evaluate_at):
+    report = toy("ideal", sampler=sampler, steps=steps, eta=1.0 if sampler == "ddim" else 0.0,
+                 evaluate_at=evaluate_at, timesteps=2000)
+    assert within(report), report
+    assert abs(report["target_mean"] - 0.5) > 0.2  # the guidance really had to move it
+
+
+def test_baselines_miss_the_posterior():
+    """A check that the toy can tell modes apart: the baselines land clearly off target."""
+    for mode in ("mismatched", "forward", "reverse-approx"):
+        report = toy(mode, lam=10.0)
+        assert not within(report, sigmas=5.0), (mode, report)
+
+
+def test_reverse_gradient_vanishes_at_T_while_baselines_do_not():
+    denoiser = gaussian_denoiser([0.5], [0.3])
+    x_T = torch.randn(256, 1, generator=torch.Generator().manual_seed(0))
+    y = torch.full_like(x_T, -0.5)
+    lam = torch.full((256,), 2.0)
+    T = denoiser.schedule.timesteps - 1
+    norms = {m: float(get_guidance(m).gradient(x_T, T, denoiser, y, lam).abs().mean())
+             for m in ("reverse", "reverse-approx", "mismatched", "forward", "ideal")}
+    assert norms["reverse"] < 0.05 * norms["mismatched"]
+    assert norms["reverse"] < 0.05 * norms["forward"]
+    assert norms["ideal"] < 0.05 * norms["mismatched"]
+    assert norms["mismatched"] > 1.0
+
+
+def test_reverse_gradient_is_the_jacobian_product():
+    """reverse = J^T (-2 lam (mu0 - y)) on a real network; reverse-approx drops J."""
+    denoiser = gaussian_denoiser([0.2, -0.1], [0.5, 0.7])
+    x = torch.randn(4, 2, generator=torch.Generator().manual_seed(1))
+    y, lam, i = torch.zeros(4, 2), torch.full((4,), 3.0), 400
+    g = get_guidance("reverse").gradient(x, i, denoiser, y, lam)
+    mu0, _, k = denoiser.network.posterior(x, i)
+    torch.testing.assert_close(g, -2 * 3.0 * k * (mu0 - y), atol=1e-5, rtol=1e-4)
+    approx = get_guidance("reverse-approx").gradient(x, i, denoiser, y, lam)
+    torch.testing.assert_close(approx, -2 * 3.0 * (mu0 - y), atol=1e-5, rtol=1e-4)
+
+
+def test_ideal_mode_needs_the_analytic_model(tiny_model_dir):
+    denoiser = load_model(tiny_model_dir)
+    x = torch.zeros(1, 3, 16, 20)
+    with pytest.raises(AnomsynthError, match="analytic Gaussian"):
+        list(guided_steps(denoiser, x, SamplerConfig(guidance="ideal", lam=1.0, steps=2), [0]))
+
+
+# --- on a real (tiny) UNet ----------------------------------------------------------------------
+
+@pytest.mark.parametrize("mode", [m for m in GUIDANCE_MODES if m != "ideal"])
+@pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
+@pytest.mark.parametrize("evaluate_at", ["mean", "x_t"])
+def test_every_mode_runs_and_records_steps(tiny_model_dir, mode, sampler, evaluate_at):
+    denoiser = load_model(tiny_model_dir)
+    x_in = torch.rand(2, 3, 16, 20) * 2 - 1
+    config = SamplerConfig(guidance=mode, lam=lam_from_strength(1e4, 3 * 16 * 20), sampler=sampler, steps=5,
+                           t_start=600, evaluate_at=evaluate_at)
+    records = list(guided_steps(denoiser, x_in, config, [0, 1]))
+    assert len(records) == 5 and records[0].t == 600 and records[-1].next_index == -1
+    for r in records:
+        assert r.x_t.shape == r.x0_hat.shape == r.grad.shape == (2, 3, 16, 20)
+        assert r.grad_norm.shape == (2,)
+    if mode == "none":
+        assert all(float(r.grad_norm.max()) == 0 for r in records)
+    else:
+        assert float(records[1].grad_norm.min()) > 0
+
+
+def test_guidance_pulls_toward_the_input(tiny_model_dir):
+    denoiser = load_model(tiny_model_dir)
+    x_in = torch.rand(1, 3, 16, 20) * 2 - 1
+    def distance(strength):
+        config = SamplerConfig(guidance="mismatched", lam=lam_from_strength(strength, 960), steps=20)
+        out = run_sampler(denoiser, x_in, config, [0]).images
+        return float((out - x_in).pow(2).mean())
+    assert distance(3e3) < 0.5 * distance(0.0)
+
+
+def test_same_seed_same_bits_and_batch_independence(tiny_model_dir):
+    denoiser = load_model(tiny_model_dir)
+    x_in = torch.rand(3, 3, 16, 20) * 2 - 1
+    config = SamplerConfig(guidance="reverse", lam=2.0, steps=4, sampler="ddpm", t_start=300)
+    a = run_sampler(denoiser, x_in, config, [5, 6, 7]).images
+    b = run_sampler(denoiser, x_in, config, [5, 6, 7]).images
+    assert torch.equal(a, b)
+    c = run_sampler(denoiser, x_in, config, [5, 9, 7]).images
+    assert torch.equal(a[0], c[0]) or torch.allclose(a[0], c[0], atol=1e-5)
+    assert not torch.allclose(a[1], c[1], atol=1e-3)
+    alone = run_sampler(denoiser, x_in[2:], config, [7]).images
+    torch.testing.assert_close(alone[0], a[2], atol=1e-4, rtol=0)
+
+
+def test_callback_stops_between_steps(tiny_model_dir):
+    denoiser = load_model(tiny_model_dir)
+    seen = []
+    result = run_sampler(denoiser, torch.zeros(1, 3, 16, 20), SamplerConfig(guidance="none", steps=10), [0],
+                         callback=lambda r: seen.append(r.step) or r.step == 2)
+    assert seen == [0, 1, 2] and result.stopped and result.steps_done == 3
+
+
+def test_exploding_guidance_names_the_step_and_the_fix(tiny_model_dir):
+    denoiser = load_model(tiny_model_dir)
+    config = SamplerConfig(guidance="mismatched", lam=1e38, steps=10, sampler="ddim")
+    with pytest.raises(AnomsynthError, match=r"NaN/inf at step \d+ of 10 .*lower the strength"):
+        run_sampler(denoiser, torch.rand(1, 3, 16, 20), config, [0])
+
+
+@pytest.mark.parametrize("bad, message", [
+    (dict(sampler="euler"), "unknown sampler"), (dict(guidance="magic"), "unknown guidance"),
+    (dict(t_start=0), "t_start must be between"), (dict(steps=0), "steps must be"),
+    (dict(eta=2.0), "eta must be"), (dict(lam=float("nan")), "finite"), (dict(evaluate_at="x0"), "evaluate_at"),
+])
+def test_bad_settings(tiny_model_dir, bad, message):
+    denoiser = load_model(tiny_model_dir)
+    with pytest.raises(AnomsynthError, match=message):
+        list(guided_steps(denoiser, torch.zeros(1, 3, 16, 20), SamplerConfig(**bad), [0]))
