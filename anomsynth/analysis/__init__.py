@@ -1,0 +1,18 @@
+"""Analysis: where did the edit change the image?
+
+features (registry of dense extractors) -> upsample (bilinear / joint bilateral) -> score
+(1 - cosine) -> segments (SAM / superpixels, disjoint, segment mean) -> anomaly map; embed gives a
+t-SNE/PCA colour picture of the features. :class:`Analyzer` runs the whole chain.
+"""
+
+from anomsynth.analysis.analyze import AnalysisResult, Analyzer, AnalyzerConfig
+from anomsynth.analysis.features import FeatureExtractor, available_features, load_features, register_features
+from anomsynth.analysis.score import cosine_distance_map, rgb_difference, ssim_map
+from anomsynth.analysis.segments import disjoint_masks, segment_mean
+from anomsynth.analysis.upsample import JBUStack, upsample
+
+__all__ = [
+    "Analyzer", "AnalyzerConfig", "AnalysisResult", "FeatureExtractor", "available_features",
+    "load_features", "register_features", "cosine_distance_map", "rgb_difference", "ssim_map",
+    "disjoint_masks", "segment_mean", "JBUStack", "upsample",
+]

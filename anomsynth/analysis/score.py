@@ -1,0 +1,60 @@
+"""Per-pixel anomaly scores from two aligned images or feature maps (pure functions).
+
+Higher = more changed by the edit = more anomalous.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+
+def cosine_distance_map(feat_a: torch.Tensor, feat_b: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
+    """``1 - cos`` of L2-normalised features: ``(B, C, H, W)`` x2 -> ``(B, H, W)`` in [0, 2]."""
+    if feat_a.shape != feat_b.shape:
+        raise ValueError(f"feature shapes differ: {tuple(feat_a.shape)} vs {tuple(feat_b.shape)}")
+    a = F.normalize(feat_a.float(), dim=1, eps=eps)
+    b = F.normalize(feat_b.float(), dim=1, eps=eps)
+    return (1.0 - (a * b).sum(1)).clamp(0.0, 2.0)
+
+
+def rgb_difference(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Euclidean RGB distance ``||a - b||_2 / sqrt(3)``: ``(B, 3, H, W)`` x2 in [0, 1] -> ``(B, H, W)`` in [0, 1]."""
+    if a.shape != b.shape:
+        raise ValueError(f"image shapes differ: {tuple(a.shape)} vs {tuple(b.shape)}")
+    return (a.float() - b.float()).square().sum(1).sqrt() / np.sqrt(3.0)
+
+
+def ssim_map(a: torch.Tensor, b: torch.Tensor, win_size: int = 7) -> torch.Tensor:
+    """``1 - SSIM`` full map (scikit-image, colour channels averaged): ``(B, 3, H, W)`` x2 -> ``(B, H, W)``.
+
+    The window shrinks (odd, >= 3) for images smaller than ``win_size``.
+    """
+    from skimage.metrics import structural_similarity
+
+    if a.shape != b.shape:
+        raise ValueError(f"image shapes differ: {tuple(a.shape)} vs {tuple(b.shape)}")
+    win = min(win_size, *a.shape[-2:])
+    win = max(3, win - (1 - win % 2))
+    out = []
+    for x, y in zip(a.detach().float().cpu().numpy(), b.detach().float().cpu().numpy()):
+        _, full = structural_similarity(x, y, data_range=1.0, channel_axis=0, win_size=win, full=True)
+        out.append(1.0 - full.mean(0))
+    return torch.from_numpy(np.stack(out).astype(np.float32))
+
+
+DISTANCES = {"cosine": cosine_distance_map, "ssim": ssim_map}
+
+
+def feature_distance(feat_a: torch.Tensor, feat_b: torch.Tensor, kind: str = "cosine") -> torch.Tensor:
+    """Dispatch on an extractor's ``distance`` name: ``(B, C, H, W)`` x2 -> ``(B, H, W)``."""
+    return DISTANCES[kind](feat_a, feat_b)
+
+
+def cosine_from_sums(dot: torch.Tensor, norm_a_sq: torch.Tensor, norm_b_sq: torch.Tensor,
+                     eps: float = 1e-8) -> torch.Tensor:
+    """``1 - cos`` from per-pixel sums accumulated over channel chunks: ``sum a*b``, ``sum a^2``,
+    ``sum b^2`` (each ``(..., H, W)``) -> ``(..., H, W)``; equals :func:`cosine_distance_map`."""
+    denom = norm_a_sq.sqrt().clamp_min(eps) * norm_b_sq.sqrt().clamp_min(eps)
+    return (1.0 - dot / denom).clamp(0.0, 2.0)

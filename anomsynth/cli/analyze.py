@@ -1,0 +1,96 @@
+"""``python -m anomsynth analyze INPUT EDITED -o OUTDIR``: anomaly map from an image and its edit.
+
+Writes ``anomaly.npy`` (float32, the input's H x W), ``anomaly.png`` (heatmap), ``overlay.png``
+(heatmap on the input), ``tsne.png`` (input and edited feature embeddings side by side),
+``segments.png`` (segment boundaries on the input) and ``rgbdiff.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from anomsynth.analysis.analyze import SEGMENTERS, Analyzer, AnalyzerConfig
+from anomsynth.analysis.segments import SAM_KINDS, SamSettings
+from anomsynth.errors import AnomsynthError
+from anomsynth.imageio import load_image
+
+DEFAULT_FEATURES = "unet"
+
+
+def add_analysis_args(p: argparse.ArgumentParser) -> None:
+    """Options of the analysis half (shared with ``detect``)."""
+    g = p.add_argument_group("analysis")
+    g.add_argument("--features", default=DEFAULT_FEATURES,
+                   help="feature space: unet, rgb, ssim, maskclip, clip, dinov2, dino, vit, resnet "
+                        f"(default {DEFAULT_FEATURES}: the diffusion model's own features, offline)")
+    g.add_argument("--weights", help="weights for the feature network (for unet: a model spec, default the built-in)")
+    g.add_argument("--upsample", choices=("jbu", "bilinear"), default="jbu")
+    g.add_argument("--jbu-checkpoint", help="FeatUp JBU-stack state dict (default: parameter-free JBU)")
+    g.add_argument("--upsample-rank", type=int, default=None,
+                   help="upsample only the top-R feature directions (approximate; ~C/R x faster JBU)")
+    g.add_argument("--segments", choices=SEGMENTERS, default="superpixel")
+    g.add_argument("--sam-checkpoint", help="SAM checkpoint file (for --segments sam)")
+    g.add_argument("--sam-kind", choices=SAM_KINDS, default="vit_b")
+    g.add_argument("--sam-points", type=int, default=16, help="SAM points per side (default 16)")
+    g.add_argument("--min-segment-area", type=int, default=32)
+    g.add_argument("--embedding", choices=("tsne", "pca", "none"), default="tsne")
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("analyze", help="anomaly map from an input image and its edit",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("input", help="input image file")
+    p.add_argument("edited", help="edited image file (any size; resized to the input)")
+    p.add_argument("-o", "--outdir", required=True, help="output folder")
+    add_analysis_args(p)
+    p.add_argument("--device", default="cpu")
+    p.set_defaults(func=run)
+
+
+def analyzer_config_from_args(args: argparse.Namespace, device: str) -> AnalyzerConfig:
+    return AnalyzerConfig(
+        features=args.features, weights=args.weights, upsample=args.upsample,
+        jbu_checkpoint=args.jbu_checkpoint, segments=args.segments,
+        sam_checkpoint=args.sam_checkpoint, sam_kind=args.sam_kind,
+        sam_settings=SamSettings(points_per_side=args.sam_points),
+        min_segment_area=args.min_segment_area, upsample_rank=args.upsample_rank, embedding=args.embedding,
+        device=device)
+
+
+def write_outputs(out: Path, image, result) -> None:
+    """anomaly.npy/png, overlay.png, segments.png, rgbdiff.png, tsne.png, timings.json."""
+    from anomsynth import viz
+
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise AnomsynthError(f"cannot create output folder {out} ({error.strerror})") from None
+    np.save(out / "anomaly.npy", result.anomaly.astype(np.float32))
+    heat = viz.heatmap(result.anomaly)
+    viz.save_png(heat, out / "anomaly.png")
+    viz.save_png(viz.overlay(image, heat), out / "overlay.png")
+    viz.save_png(viz.segment_boundaries(image, result.segment_ids), out / "segments.png")
+    viz.save_png(viz.heatmap(result.rgb_difference, vmin=0.0), out / "rgbdiff.png")
+    if result.embedding_input is not None:
+        h, w = image.shape[-2:]
+        scale = max(1, round(min(h, w) / min(result.embedding_input.shape[:2])))
+        size = (result.embedding_input.shape[0] * scale, result.embedding_input.shape[1] * scale)
+        panels = [viz.resize_nearest(e, size) for e in (result.embedding_input, result.embedding_edited)]
+        viz.save_png(viz.side_by_side(*panels), out / "tsne.png")
+    (out / "timings.json").write_text(json.dumps(result.timings, indent=1))
+
+
+def run(args: argparse.Namespace) -> int:
+    image = load_image(args.input)
+    edited = load_image(args.edited)
+    result = Analyzer(analyzer_config_from_args(args, args.device))(image, edited)
+    out = Path(args.outdir)
+    write_outputs(out, image, result)
+    total = sum(result.timings.values())
+    print(f"anomaly map {result.anomaly.shape[1]}x{result.anomaly.shape[0]} "
+          f"(max {result.anomaly.max():.3f}) in {total:.1f} s -> {out}")
+    return 0

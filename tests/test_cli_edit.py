@@ -1,0 +1,60 @@
+"""The edit command end to end on a real (tiny, random) model loaded by path."""
+
+import json
+
+import numpy as np
+from PIL import Image
+
+from anomsynth.cli import main
+
+
+def write_image(path, size=(37, 29), mode="RGB"):
+    rng = np.random.default_rng(0)
+    array = rng.integers(0, 256, (size[1], size[0], 3), dtype=np.uint8)
+    image = Image.fromarray(array)
+    if mode != "RGB":
+        image = image.convert(mode)
+    image.save(path)
+    return path
+
+
+def test_edit_writes_the_image_at_the_input_size(tiny_model_dir, tmp_path):
+    source = write_image(tmp_path / "in.png", size=(37, 29))
+    code = main(["edit", str(source), "-o", str(tmp_path / "out"), "--model", str(tiny_model_dir), "--steps", "3",
+                 "--guidance", "reverse", "--strength", "1e4", "--seed", "3"])
+    assert code == 0
+    edited = Image.open(tmp_path / "out" / "edited.png")
+    assert edited.size == (37, 29) and edited.mode == "RGB"
+    summary = json.loads((tmp_path / "out" / "edit.json").read_text())
+    assert summary["settings"]["guidance"] == "reverse" and summary["settings"]["steps"] == 3
+    # same seed, same bits
+    main(["edit", str(source), "-o", str(tmp_path / "again"), "--model", str(tiny_model_dir), "--steps", "3",
+          "--strength", "1e4", "--seed", "3"])
+    assert np.array_equal(np.asarray(edited), np.asarray(Image.open(tmp_path / "again" / "edited.png")))
+
+
+def test_edit_several_inputs_and_samples(tiny_model_dir, tmp_path):
+    a = write_image(tmp_path / "a.png", mode="L")
+    b = write_image(tmp_path / "b.png", mode="RGBA", size=(50, 40))
+    code = main(["edit", str(a), str(b), "-o", str(tmp_path / "out"), "--model", str(tiny_model_dir), "--steps", "2",
+                 "--samples", "2", "--sampler", "ddim", "--t-start", "500", "--evaluate-at", "x_t"])
+    assert code == 0
+    for stem, size in (("a", (37, 29)), ("b", (50, 40))):
+        first, second = (np.asarray(Image.open(tmp_path / "out" / stem / f"edited-{k}.png")) for k in (0, 1))
+        assert first.shape == (size[1], size[0], 3)
+        assert not np.array_equal(first, second)  # two seeds, two edits
+
+
+def test_edit_errors_are_one_line(tiny_model_dir, tmp_path, capsys):
+    bad = tmp_path / "bad.png"
+    bad.write_text("hello")
+    assert main(["edit", str(bad), "-o", str(tmp_path / "o"), "--model", str(tiny_model_dir)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "not an image file" in err and "\n" not in err
+    good = write_image(tmp_path / "in.png")
+    assert main(["edit", str(good), "-o", str(tmp_path / "o"), "--model", str(tiny_model_dir), "--steps", "10",
+                 "--guidance", "mismatched", "--strength", "1e9"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "NaN/inf" in err and "lower the strength" in err
+    assert main(["edit", str(good), "-o", str(tmp_path / "o"), "--model", str(tmp_path / "nowhere.pt")]) == 2
+    assert "no such checkpoint" in capsys.readouterr().err
