@@ -247,8 +247,11 @@ class Trainer:
         if not weights.is_file() or not meta.is_file():
             return False
         info = json.loads(meta.read_text())
-        if TrainConfig(**info["config"]) != self.config:
-            raise AnomsynthError(f"{meta} was made with other settings; use a new run folder or the same settings")
+        stored, wanted = asdict(TrainConfig(**info["config"])), asdict(self.config)
+        stored.pop("steps"), wanted.pop("steps")  # a run may be extended to more steps
+        if stored != wanted:
+            changed = ", ".join(k for k in wanted if stored.get(k) != wanted[k])
+            raise AnomsynthError(f"{meta} was made with other settings ({changed}); use a new run folder or the same settings")
         tensors = load_file(str(weights))
         self.model.network.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
         self.ema.network.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("ema.")})

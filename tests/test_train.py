@@ -1,0 +1,62 @@
+"""Training: a few steps of a tiny model, exact resume, export, and the train command."""
+
+import json
+
+import torch
+from safetensors.torch import load_file
+
+from anomsynth.cli import main
+from anomsynth.diffusion.models import load_model
+from anomsynth.diffusion.sampler import sample_unguided
+from anomsynth.diffusion.train import Trainer, find_images
+from anomsynth.world.dataset import write_world_dataset
+
+from conftest import TINY
+
+
+def images(n=12):
+    g = torch.Generator().manual_seed(0)
+    return torch.randint(0, 256, (n, 3, *TINY.image_size), generator=g, dtype=torch.uint8)
+
+
+def test_resume_gives_exactly_the_uninterrupted_result(tmp_path):
+    data = images()
+    straight = Trainer(TINY, data, tmp_path / "straight")
+    straight.run(save_every=0, progress=False)
+
+    config_half = TINY.__class__(**{**TINY.__dict__, "steps": 2})
+    first = Trainer(config_half, data, tmp_path / "resumed")
+    first.run(save_every=0, progress=False)
+    # as a new process would: a fresh Trainer with the full number of steps resumes from the checkpoint
+    second = Trainer(TINY, data, tmp_path / "resumed")
+    assert second.load_checkpoint() and second.step == 2
+    second.run(save_every=0, progress=False)
+
+    assert second.step == straight.step == TINY.steps
+    for (name, a), (_, b) in zip(straight.ema.network.state_dict().items(), second.ema.network.state_dict().items()):
+        assert torch.equal(a, b), name
+    assert second.last_loss == straight.last_loss
+    stored = load_file(str(tmp_path / "straight" / "checkpoint.safetensors"))
+    assert any(k.startswith("opt.") for k in stored) and "rng" in stored
+
+
+def test_train_command_on_a_world_dataset_exports_a_loadable_model(tmp_path):
+    root = tmp_path / "world"
+    write_world_dataset(root, n_train=6, n_test=1, size=(32, 40), seed=0, workers=1, progress=False)
+    files = find_images(root)
+    assert len(files) == 6 and all("world-train" in str(f) for f in files)
+    run_dir = tmp_path / "run"
+    code = main(["train", str(root), "-o", str(run_dir), "--size", "16x20", "--channels", "16,32", "--attention", "0,1",
+                 "--steps", "3", "--batch-size", "2", "--save-every", "2"])
+    assert code == 0
+    model = load_model(run_dir / "model")
+    assert model.image_size == (16, 20) and model.prediction == "v"
+    samples = sample_unguided(model, 2, steps=3)
+    assert samples.shape == (2, 3, 16, 20) and 0 <= float(samples.min()) and float(samples.max()) <= 1
+    assert (run_dir / "samples-final.png").is_file()
+    # running the same command again resumes (already at the last step) instead of starting over
+    assert main(["train", str(root), "-o", str(run_dir), "--size", "16x20", "--channels", "16,32", "--attention", "0,1",
+                 "--steps", "3", "--batch-size", "2"]) == 0
+    assert json.loads((run_dir / "checkpoint.json").read_text())["step"] == 3
+    assert main(["train", str(root), "-o", str(run_dir), "--size", "16x20", "--channels", "16,32", "--attention", "0,1",
+                 "--steps", "3", "--batch-size", "4"]) == 2  # other settings: refused, nothing overwritten
