@@ -53,7 +53,7 @@ def test_edit_errors_are_one_line(tiny_model_dir, tmp_path, capsys):
     assert err.startswith("error:") and "not an image file" in err and "\n" not in err
     good = write_image(tmp_path / "in.png")
     assert main(["edit", str(good), "-o", str(tmp_path / "o"), "--model", str(tiny_model_dir), "--steps", "10",
-                 "--guidance", "mismatched", "--strength", "1e9"]) == 2
+                 "--guidance", "mismatched", "--strength", "1e9", "--sampler", "ddpm"]) == 2
     err = capsys.readouterr().err.strip()
     assert "NaN/inf" in err and "lower the strength" in err
     assert main(["edit", str(good), "-o", str(tmp_path / "o"), "--model", str(tmp_path / "nowhere.pt")]) == 2

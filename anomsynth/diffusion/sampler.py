@@ -9,9 +9,10 @@ One step goes from code index i (noise level t = i + 1) to j (the next index, -1
 * DDPM (ancestral; over a subsequence of timesteps the respaced betas 1 - a_i / a_j are used):
   x_j = mean(x_i) + Sigma * g + sqrt(Sigma) z, Sigma the posterior variance (Ho et al.).
 * DDIM (eta in [0, 1]): the guidance enters as a score correction, eps' = eps - sqrt(1 - a_i) g
-  (Dhariwal & Nichol, Sec. 4.2). Substituted in the DDIM update this adds c * g to x_j with
-  c = sqrt(a_j) (1 - a_i) / sqrt(a_i) - sqrt(1 - a_j - sigma^2) sqrt(1 - a_i) (exact when mu0 is
-  not clipped), so both samplers share ``x_j = update + c * g``.
+  (Dhariwal & Nichol, Sec. 4.2): mu0 and eps are re-derived from eps', mu0 is clipped as in the
+  unguided step, and the DDIM update proceeds. Without clipping this adds c * g to x_j with
+  c = sqrt(a_j) (1 - a_i) / sqrt(a_i) - sqrt(1 - a_j - sigma^2) sqrt(1 - a_i) (the record's
+  ``shift_scale``); c grows like 1 / sqrt(a_i) at high noise, which the clipping keeps in bounds.
 
 Where g is evaluated (``evaluate_at``):
 * ``mean`` (the authors): at the step's deterministic update x' (noise level j), with index j;
@@ -29,7 +30,7 @@ import torch
 
 from anomsynth.diffusion.guidance import GuidanceMode, evaluate_guidance, get_guidance
 from anomsynth.diffusion.models import Denoiser, Prediction
-from anomsynth.diffusion.schedule import alpha_bar_at, eps_from_x0, q_sample
+from anomsynth.diffusion.schedule import alpha_bar_at, eps_from_x0, q_sample, x0_from_eps
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import from_model_range
 
@@ -116,6 +117,18 @@ def step_coefficients(sampler: str, a_i: float, a_j: float, eta: float) -> dict:
     return {"x0": np.sqrt(a_j), "x_t": 0.0, "eps": direction, "sigma": sigma, "shift": shift}
 
 
+def clip_if(denoiser: Denoiser, x0: torch.Tensor) -> torch.Tensor:
+    return x0.clamp(-1.0, 1.0) if denoiser.clip_x0 else x0
+
+
+def apply_update(coef: dict, x_t: torch.Tensor, x0: torch.Tensor, a_i: float) -> torch.Tensor:
+    """The deterministic part of a step from x_t and its (clipped) mu0: DDPM's posterior mean or
+    DDIM's sqrt(a_j) x0 + sqrt(1 - a_j - sigma^2) eps, eps re-derived from the clipped x0."""
+    if coef["eps"]:
+        return coef["x0"] * x0 + coef["eps"] * eps_from_x0(x_t, x0, a_i)
+    return coef["x0"] * x0 + coef["x_t"] * x_t
+
+
 def _noise(shape: Sequence[int], generators: list[torch.Generator], like: torch.Tensor) -> torch.Tensor:
     """(B, ...) standard normal noise: sample k from generator k (so a sample does not depend on
     the batch it is in), or the whole batch from one generator when there is one."""
@@ -164,11 +177,8 @@ def guided_steps(
         with torch.set_grad_enabled(keep_graph):
             source = x.detach().requires_grad_(keep_graph)
             prediction = denoiser.predict(source, i)
-        x0 = prediction.x0.detach()
-        if denoiser.clip_x0:
-            x0 = x0.clamp(-1.0, 1.0)
-        eps = eps_from_x0(x, x0, a_i) if coef["eps"] else None
-        update = coef["x0"] * x0 + coef["x_t"] * x + (coef["eps"] * eps if eps is not None else 0.0)
+        x0 = clip_if(denoiser, prediction.x0.detach())
+        update = apply_update(coef, x, x0, a_i)
         if not guided:
             grad = torch.zeros_like(x)
         elif config.evaluate_at == "x_t":
@@ -180,10 +190,16 @@ def guided_steps(
                     point_prediction = denoiser.predict(update, j)
             grad = evaluate_guidance(mode, denoiser, update, j, x_input, lam, point_prediction)
         grad = grad.detach()
-        x_next = update + coef["shift"] * grad
+        if not guided:
+            x_next = update
+        elif config.sampler == "ddpm":
+            x_next = update + coef["shift"] * grad
+        else:  # DDIM: score correction eps' = eps - sqrt(1 - a_i) g, then mu0 clipped as usual
+            eps_guided = eps_from_x0(x, prediction.x0.detach(), a_i) - np.sqrt(1.0 - a_i) * grad
+            x_next = apply_update(coef, x, clip_if(denoiser, x0_from_eps(x, eps_guided, a_i)), a_i)
         if j >= 0 and coef["sigma"] > 0:
             x_next = x_next + coef["sigma"] * _noise(x.shape, generators, x)
-        if not torch.isfinite(x_next).all():
+        if not (torch.isfinite(x_next).all() and torch.isfinite(grad).all()):
             raise AnomsynthError(
                 f"guidance produced NaN/inf at step {step + 1} of {len(indices)} (t = {i + 1}); "
                 f"lower the strength (lam = {config.lam:.3g})"
