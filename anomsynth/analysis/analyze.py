@@ -42,8 +42,9 @@ class AnalyzerConfig:
     sam_checkpoint: str | None = None
     sam_kind: str | SamArch = "vit_b"
     sam_settings: SamSettings = field(default_factory=SamSettings)
-    superpixels: int = 150
-    min_segment_area: int = 32  # pixels; smaller segments are dropped (their pixels keep raw scores)
+    superpixels: int | None = None  # None: about one per 120 pixels, 24 to 300 (see superpixel_count)
+    min_segment_area: int | None = None  # pixels; smaller segments are dropped (their pixels keep raw
+    # scores); None: H*W / 2500, at least 4
     embedding: str = "tsne"  # "tsne" | "pca" | "none"
     channel_chunk: int = 64
     upsample_rank: int | None = None  # keep the top-r feature directions before upsampling (faster JBU)
@@ -79,6 +80,11 @@ def orthonormal_span(feats: torch.Tensor, rank: int | None = None) -> torch.Tens
     r = max(1, min(r, rank)) if rank else r
     y = (x @ evecs[:, :r]).float()
     return y.reshape(b, h, w, r).permute(0, 3, 1, 2).contiguous()
+
+
+def superpixel_count(height: int, width: int) -> int:
+    """Default number of superpixels for an image: about one per 120 pixels, 24 to 300."""
+    return int(min(300, max(24, height * width // 120)))
 
 
 class Analyzer:
@@ -124,8 +130,9 @@ class Analyzer:
         if c.segments == "sam":
             masks = sam_masks(image, self.sam, c.sam_settings)
         else:
-            masks = superpixel_masks(image, n_segments=c.superpixels)
-        return disjoint_masks(masks, c.min_segment_area)
+            masks = superpixel_masks(image, n_segments=c.superpixels or superpixel_count(h, w))
+        min_area = c.min_segment_area if c.min_segment_area is not None else max(4, h * w // 2500)
+        return disjoint_masks(masks, min_area)
 
     def score(self, feats: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:
         """Features of both images ``(2, C, h, w)``, guide ``(3, H, W)`` -> raw score ``(H, W)``."""

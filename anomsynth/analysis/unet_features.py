@@ -10,6 +10,8 @@ Works offline with the built-in model; any diffusers-UNet-based denoiser qualifi
 
 from __future__ import annotations
 
+import threading
+
 import torch
 import torch.nn.functional as F
 
@@ -52,7 +54,13 @@ class UNetFeatures(FeatureExtractor):
     def _block_outputs(self, x_t: torch.Tensor, index: int = 0) -> list[torch.Tensor]:
         captured: dict[int, torch.Tensor] = {}
         up_blocks = self.denoiser.network.unet.up_blocks
-        hooks = [up_blocks[b].register_forward_hook(lambda m, i, o, b=b: captured.__setitem__(b, o)) for b in self.blocks]
+        caller = threading.get_ident()  # a network shared by threads: keep only this call's activations
+
+        def keep(block: int, output: torch.Tensor) -> None:
+            if threading.get_ident() == caller:
+                captured[block] = output
+
+        hooks = [up_blocks[b].register_forward_hook(lambda m, i, o, b=b: keep(b, o)) for b in self.blocks]
         try:
             self.denoiser(x_t, torch.full((x_t.shape[0],), index, device=x_t.device))
         finally:

@@ -36,7 +36,8 @@ def add_analysis_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--sam-checkpoint", help="SAM checkpoint file (for --segments sam)")
     g.add_argument("--sam-kind", choices=SAM_KINDS, default="vit_b")
     g.add_argument("--sam-points", type=int, default=16, help="SAM points per side (default 16)")
-    g.add_argument("--min-segment-area", type=int, default=32)
+    g.add_argument("--superpixels", type=int, default=None, help="number of superpixels (default: by image size)")
+    g.add_argument("--min-segment-area", type=int, default=None, help="drop smaller segments (default: by image size)")
     g.add_argument("--embedding", choices=("tsne", "pca", "none"), default="tsne")
 
 
@@ -57,7 +58,7 @@ def analyzer_config_from_args(args: argparse.Namespace, device: str) -> Analyzer
         jbu_checkpoint=args.jbu_checkpoint, segments=args.segments,
         sam_checkpoint=args.sam_checkpoint, sam_kind=args.sam_kind,
         sam_settings=SamSettings(points_per_side=args.sam_points),
-        min_segment_area=args.min_segment_area, upsample_rank=args.upsample_rank, embedding=args.embedding,
+        superpixels=args.superpixels, min_segment_area=args.min_segment_area, upsample_rank=args.upsample_rank, embedding=args.embedding,
         device=device)
 
 

@@ -1,0 +1,92 @@
+"""``python -m anomsynth eval --dataset world|rugd|rellis --root DIR -o OUTDIR``: Table I on a dataset.
+
+Computes each method's anomaly map for N evaluation images (cached per image: run it again to
+resume), then the class-frequency-weighted pixel AUC-PR (average precision and trapezoid), best
+pixel F1 and SegmentMeIfYouCan's F1*; writes OUTDIR/table.md, results.json and pr_curves.png.
+Without --methods: the paper's method and every baseline / ablation that runs offline.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from anomsynth.errors import AnomsynthError
+
+
+def add_parser(subparsers) -> None:
+    from anomsynth.eval.methods import BUILTIN, DEFAULT_METHODS
+    from anomsynth.eval.metrics import DEFAULT_BINS
+
+    p = subparsers.add_parser("eval", help="evaluate methods and baselines (Table I)", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--dataset", required=True, choices=("world", "rugd", "rellis"))
+    p.add_argument("--root", required=True, help="dataset folder")
+    p.add_argument("-o", "--out", required=True, metavar="OUTDIR", help="output (and cache) folder")
+    p.add_argument("--methods", default=None,
+                   help=f"comma-separated, NAME or NAME[key=value,...]; known: {', '.join(BUILTIN)} "
+                        f"(default: {','.join(DEFAULT_METHODS)})")
+    p.add_argument("--n", type=int, default=None, help="evaluate N images spread evenly over the list (default all)")
+    p.add_argument("--subset", choices=("ood", "all"), default="ood",
+                   help="ood: images with anomalies (default); all: also the ID test images")
+    p.add_argument("--split", default=None,
+                   help="RUGD: all (default), train, val or test scenes; RELLIS-3D: test (default), val, train")
+    p.add_argument("--include-water", action="store_true", help="RUGD: count water as OOD (paper's appendix)")
+    p.add_argument("--model", default="default", help="diffusion model: 'default' or a model folder / checkpoint")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, auto")
+    g = p.add_argument_group("synthesis (base settings of 'ours'; methods override what they change)")
+    g.add_argument("--strength", type=float, default=1e4)
+    g.add_argument("--sampler", default="ddim", choices=("ddim", "ddpm"))
+    g.add_argument("--steps", type=int, default=None, help="reverse steps (default 50 for DDIM)")
+    g.add_argument("--t-start", type=int, default=None)
+    g.add_argument("--eta", type=float, default=0.0)
+    g.add_argument("--seed", type=int, default=0, help="image i of the list is edited with seed + i")
+    m = p.add_argument_group("metrics")
+    m.add_argument("--bins", type=int, default=DEFAULT_BINS, help="score bins of the streaming histograms")
+    m.add_argument("--min-pred-size", type=int, default=None,
+                   help="F1*: discard predicted components below this many pixels (default: SMIYC's 500 px "
+                        "scaled to the image area)")
+    m.add_argument("--min-gt-size", type=int, default=None,
+                   help="F1*: ignore GT components below this many pixels (default: SMIYC's 100 px scaled)")
+    m.add_argument("--weight-frames", type=int, default=2000,
+                   help="training frames read for the class frequencies (evenly spaced; 0 = all)")
+    b = p.add_argument_group("baselines")
+    b.add_argument("--fit-images", type=int, default=200, help="training images whose features fit the baselines")
+    b.add_argument("--fit-samples", type=int, default=50_000, help="training feature vectors kept (NN: 50,000)")
+    s = p.add_argument_group("scale-out")
+    s.add_argument("--workers", type=int, default=1, help="Ray workers (1: in this process, no Ray)")
+    s.add_argument("--ray-address", default=None, help="join a running Ray cluster (e.g. auto or HOST:PORT)")
+    s.add_argument("--gpus-per-worker", type=float, default=0.0)
+    s.add_argument("--threads-per-worker", type=int, default=None, help="torch threads per Ray worker")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads of this process")
+    p.add_argument("--no-plots", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from anomsynth.cli.common import resolve_device
+    from anomsynth.diffusion.edit import EditConfig
+    from anomsynth.eval.runner import EvalConfig
+    from anomsynth.eval.runner import run as run_eval
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.n is not None and args.n < 1:
+        raise AnomsynthError("--n must be at least 1")
+    steps = args.steps if args.steps is not None else (50 if args.sampler == "ddim" else None)
+    config = EvalConfig(
+        dataset=args.dataset, root=args.root, out=args.out, methods=args.methods, n=args.n, subset=args.subset,
+        split=args.split, include_water=args.include_water, model=args.model, device=str(resolve_device(args.device)),
+        edit=EditConfig(strength=args.strength, sampler=args.sampler, steps=steps, t_start=args.t_start, eta=args.eta,
+                        seed=args.seed),
+        seed=args.seed, bins=args.bins, min_pred_size=args.min_pred_size, min_gt_size=args.min_gt_size,
+        weight_frames=args.weight_frames or None, fit_images=args.fit_images, fit_samples=args.fit_samples,
+        workers=args.workers, ray_address=args.ray_address, gpus_per_worker=args.gpus_per_worker,
+        threads_per_worker=args.threads_per_worker, plots=not args.no_plots)
+    results = run_eval(config)
+    from anomsynth.eval.report import markdown_table
+
+    print(markdown_table(results))
+    print(f"{results['images_computed']} images computed in {results['wall_seconds']:.1f} s -> {args.out}")
+    return 0

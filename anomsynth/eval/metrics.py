@@ -1,0 +1,406 @@
+"""Metrics of anomaly maps against OOD ground truth: pixel AUC-PR, best pixel F1, and SMIYC's F1*.
+
+Conventions (every function here):
+
+- ``scores`` ``(H, W)`` float, higher = more anomalous; ``ood`` ``(H, W)`` bool ground truth;
+  ``weight`` ``(H, W)`` float per-pixel weight, 0 = ignored (void). Pixels of weight 0 leave every
+  metric (as in scikit-learn, whose curves drop zero-weight samples).
+- **Class-frequency weights** (paper Sec. VI-B, "we weight the classes in C_ID by their frequency
+  in the training dataset"): let ``f_c`` be the fraction of the training set's non-void ID pixels
+  that belong to ID class ``c`` (so ``sum_c f_c = 1``). An ID pixel of class ``c`` gets weight
+
+      w_c = f_c / sum_{c' in ID} f_{c'}^2
+
+  i.e. proportional to its class's training frequency, normalised so that the mean weight of an
+  ID pixel *drawn from the training distribution* is ``sum_c f_c w_c = 1``. With equally frequent
+  classes every weight is 1 (the unweighted metric); a false alarm on a common class (grass)
+  costs more than one on a rare class (rock-bed). OOD pixels weigh 1; void pixels 0; an ID class
+  never seen in training weighs 0 (it is ignored). :func:`class_weights` builds the table.
+- **AUC-PR** two ways: ``ap`` is average precision exactly as scikit-learn defines it
+  (``sum_n (R_n - R_{n-1}) P_n`` over the thresholds, no interpolation); ``auc_trapz`` is the
+  trapezoid area under the same (recall, precision) points plus (0, 1) — the convention of
+  SegmentMeIfYouCan's code and anomalib. Tables lead with ``ap``.
+- **Best pixel F1**: ``max over thresholds of 2PR / (P + R)`` (weighted like AUC-PR). Reported
+  separately from F1*, never under its name.
+- **F1\\*** (SegmentMeIfYouCan, Chan et al. 2021, component level): the map is thresholded at the
+  best-pixel-F1 threshold of the whole dataset (as the benchmark does); predicted pixels on void
+  are dropped; 8-connected components of the prediction and of the OOD ground truth; predicted
+  components smaller than ``min_pred_size`` pixels are discarded; ground-truth components
+  smaller than ``min_gt_size`` pixels become void (ignored). Per ground-truth component ``k``,
+  with ``P(k)`` the predicted components that touch it::
+
+      sIoU(k) = |k ∩ P(k)| / |(k ∪ P(k)) \\ A(k)|,  A(k) = pixels of other GT components
+
+  and per predicted component ``p``: ``PPV(p) = |p ∩ GT| / |p|``. At each sIoU threshold
+  ``tau`` in 0.25, 0.30, ..., 0.75 (11 values): TP = #GT components with sIoU >= tau,
+  FN = the others, FP = #predicted components with PPV < tau, summed over all frames;
+  ``F1(tau) = 2 TP / (2 TP + FN + FP)``; F1* is the mean over tau. Weighted F1* replaces every
+  pixel count ``|.|`` by the sum of the pixels' weights (GT pixels weigh 1, so only predicted
+  pixels on ID classes are re-weighted); with unit weights it is exactly SMIYC's number.
+
+Streaming: :class:`PixelHistogram` accumulates weighted positive/negative counts in fixed bins
+image by image (memory flat in the number of images); its AP / trapezoid / best F1 equal the
+exact scikit-learn figures whenever no bin mixes different scores (tested), and differ by the bin
+width otherwise. :class:`ComponentCounts` accumulates F1* frame by frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+SIOU_THRESHOLDS = np.linspace(0.25, 0.75, 11)
+DEFAULT_BINS = 1 << 16
+SMIYC_FRAME_PIXELS = 2048 * 1024  # Cityscapes-size frames the SMIYC size rules were set for
+SMIYC_MIN_PRED_SIZE = 500  # anomaly track: predicted components smaller than this are discarded
+SMIYC_MIN_GT_SIZE = 100  # anomaly track: ground-truth components smaller than this are ignored
+EIGHT_CONNECTED = np.ones((3, 3), dtype=bool)
+
+
+# ------------------------------------------------------------------------------------------
+# Class-frequency weights
+
+
+def class_weights(pixel_counts: np.ndarray, ood_ids, void_ids=(0,)) -> np.ndarray:
+    """Per-class weight table from training pixel counts ``(n_classes,)`` (see module docstring).
+
+    Returns ``(n_classes,)`` float64: ID class c -> ``f_c / sum f^2``; OOD ids -> 1; void -> 0.
+    """
+    counts = np.asarray(pixel_counts, dtype=np.float64).copy()
+    n = len(counts)
+    is_ood = np.zeros(n, bool)
+    is_ood[[i for i in ood_ids if i < n]] = True
+    is_void = np.zeros(n, bool)
+    is_void[[i for i in void_ids if i < n]] = True
+    is_id = ~is_ood & ~is_void
+    total = counts[is_id].sum()
+    weights = np.zeros(n, np.float64)
+    if total > 0:
+        f = np.where(is_id, counts / total, 0.0)
+        weights = f / np.square(f).sum()
+    weights[is_ood] = 1.0
+    weights[is_void] = 0.0
+    return weights
+
+
+def pixel_weights(label: np.ndarray, table: np.ndarray | None, ood: np.ndarray, void: np.ndarray) -> np.ndarray:
+    """``(H, W)`` weights: ``table[label]`` (or 1 everywhere when ``table`` is None), OOD 1, void 0."""
+    if table is None:
+        w = np.ones(label.shape, np.float64)
+    else:
+        w = np.asarray(table, np.float64)[label]
+    w = np.where(ood, 1.0, w)
+    return np.where(void, 0.0, w)
+
+
+# ------------------------------------------------------------------------------------------
+# Exact pixel metrics (scikit-learn), for small inputs and as the reference of the binned ones
+
+
+def _flat(scores, ood, weight):
+    s = np.asarray(scores, np.float64).ravel()
+    y = np.asarray(ood, bool).ravel()
+    w = np.ones_like(s) if weight is None else np.asarray(weight, np.float64).ravel()
+    keep = w > 0
+    return s[keep], y[keep], w[keep]
+
+
+def average_precision(scores, ood, weight=None) -> float:
+    """scikit-learn's average precision of ``scores`` against ``ood`` (nan without OOD pixels)."""
+    from sklearn.metrics import average_precision_score
+
+    s, y, w = _flat(scores, ood, weight)
+    if not y.any():
+        return float("nan")
+    return float(average_precision_score(y, s, sample_weight=w))
+
+
+def pr_curve(scores, ood, weight=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """scikit-learn's precision_recall_curve: (precision, recall, thresholds)."""
+    from sklearn.metrics import precision_recall_curve
+
+    s, y, w = _flat(scores, ood, weight)
+    return precision_recall_curve(y, s, sample_weight=w)
+
+
+def pr_auc_trapezoid(scores, ood, weight=None) -> float:
+    """Trapezoid area under scikit-learn's PR points (SMIYC / anomalib convention)."""
+    from sklearn.metrics import auc
+
+    s, y, w = _flat(scores, ood, weight)
+    if not y.any():
+        return float("nan")
+    precision, recall, _ = pr_curve(s, y, w)
+    return float(auc(recall, precision))
+
+
+def best_f1(scores, ood, weight=None) -> tuple[float, float]:
+    """(best pixel F1 over thresholds, its threshold: predict OOD where score >= threshold)."""
+    s, y, w = _flat(scores, ood, weight)
+    if not y.any():
+        return float("nan"), float("nan")
+    precision, recall, thresholds = pr_curve(s, y, w)
+    p, r = precision[:-1], recall[:-1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        f1 = np.where(p + r > 0, 2 * p * r / (p + r), 0.0)
+    k = int(np.argmax(f1))
+    return float(f1[k]), float(thresholds[k])
+
+
+# ------------------------------------------------------------------------------------------
+# Streaming pixel metrics: fixed bins
+
+
+@dataclass
+class PixelHistogram:
+    """Weighted OOD (``pos``) and ID (``neg``) mass per score bin; bins are ``bins`` equal
+    intervals of ``[lo, hi]`` (scores outside are clipped into the end bins).
+
+    Bin ``k`` is predicted OOD at threshold bin ``t`` when ``k >= t``; the threshold value is the
+    bin's lower edge ``lo + t * (hi - lo) / bins``. Histograms with equal (lo, hi, bins) merge by
+    addition, so shards can be combined in any order.
+    """
+
+    lo: float
+    hi: float
+    bins: int = DEFAULT_BINS
+    pos: np.ndarray = field(default=None, repr=False)
+    neg: np.ndarray = field(default=None, repr=False)
+
+    def __post_init__(self):
+        self.lo, self.hi, self.bins = float(self.lo), float(self.hi), int(self.bins)
+        if not np.isfinite(self.lo) or not np.isfinite(self.hi) or self.hi < self.lo:
+            raise ValueError(f"bad histogram range [{self.lo}, {self.hi}]")
+        if self.bins < 1:
+            raise ValueError("bins must be >= 1")
+        if self.pos is None:
+            self.pos = np.zeros(self.bins, np.float64)
+        if self.neg is None:
+            self.neg = np.zeros(self.bins, np.float64)
+
+    def bin_index(self, scores: np.ndarray) -> np.ndarray:
+        """Bin of each score (same shape, int64), monotone non-decreasing in the score."""
+        s = np.asarray(scores, np.float64)
+        if self.hi == self.lo:
+            return np.zeros(s.shape, np.int64)
+        k = np.floor((s - self.lo) * (self.bins / (self.hi - self.lo)))
+        return np.clip(np.nan_to_num(k, nan=0.0), 0, self.bins - 1).astype(np.int64)
+
+    def threshold(self, k: int) -> float:
+        """Score value of threshold bin ``k`` (its lower edge)."""
+        return self.lo + k * (self.hi - self.lo) / self.bins
+
+    def update(self, scores: np.ndarray, ood: np.ndarray, weight: np.ndarray | None = None) -> None:
+        """Add one image: ``(H, W)`` scores, ``(H, W)`` bool OOD, ``(H, W)`` weights (None = 1)."""
+        k = self.bin_index(scores).ravel()
+        y = np.asarray(ood, bool).ravel()
+        w = np.ones(k.shape, np.float64) if weight is None else np.asarray(weight, np.float64).ravel()
+        self.pos += np.bincount(k[y], weights=w[y], minlength=self.bins)
+        self.neg += np.bincount(k[~y], weights=w[~y], minlength=self.bins)
+
+    def merge(self, other: "PixelHistogram") -> "PixelHistogram":
+        if (other.lo, other.hi, other.bins) != (self.lo, self.hi, self.bins):
+            raise ValueError("histograms with different bins cannot be merged")
+        self.pos += other.pos
+        self.neg += other.neg
+        return self
+
+    def curve(self) -> dict[str, np.ndarray]:
+        """PR points from the highest occupied bin down: ``precision``, ``recall``, ``bin`` and
+        ``threshold`` per point (thresholds descending), as scikit-learn's but without (0, 1)."""
+        occupied = np.nonzero((self.pos + self.neg) > 0)[0][::-1]
+        tp = np.cumsum(self.pos[occupied])
+        fp = np.cumsum(self.neg[occupied])
+        total = self.pos.sum()
+        with np.errstate(invalid="ignore", divide="ignore"):
+            precision = np.where(tp + fp > 0, tp / (tp + fp), 0.0)
+            recall = tp / total if total > 0 else np.ones_like(tp)
+        thresholds = np.array([self.threshold(int(k)) for k in occupied]) if len(occupied) else np.zeros(0)
+        return {"precision": precision, "recall": recall, "bin": occupied, "threshold": thresholds}
+
+    @property
+    def n_positive(self) -> float:
+        return float(self.pos.sum())
+
+    def average_precision(self) -> float:
+        if self.n_positive <= 0:
+            return float("nan")
+        c = self.curve()
+        recall_prev = np.concatenate([[0.0], c["recall"][:-1]])
+        return float(np.sum((c["recall"] - recall_prev) * c["precision"]))
+
+    def auc_trapezoid(self) -> float:
+        if self.n_positive <= 0:
+            return float("nan")
+        c = self.curve()
+        recall = np.concatenate([[0.0], c["recall"]])
+        precision = np.concatenate([[1.0], c["precision"]])
+        return float(np.sum(np.diff(recall) * (precision[1:] + precision[:-1]) / 2))
+
+    def best_f1(self) -> tuple[float, int, float]:
+        """(best pixel F1, its threshold bin, its threshold value)."""
+        if self.n_positive <= 0:
+            return float("nan"), 0, float("nan")
+        c = self.curve()
+        p, r = c["precision"], c["recall"]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            f1 = np.where(p + r > 0, 2 * p * r / (p + r), 0.0)
+        i = len(f1) - 1 - int(np.argmax(f1[::-1]))  # ties: the lowest threshold, as argmax over sklearn's order
+        return float(f1[i]), int(c["bin"][i]), float(c["threshold"][i])
+
+    def summary(self) -> dict[str, float]:
+        f1, k, t = self.best_f1()
+        return {"ap": self.average_precision(), "auc_trapz": self.auc_trapezoid(), "best_pixel_f1": f1,
+                "best_f1_threshold": t, "best_f1_bin": k, "ood_mass": self.n_positive,
+                "id_mass": float(self.neg.sum())}
+
+
+# ------------------------------------------------------------------------------------------
+# SMIYC component-level F1*
+
+
+@dataclass(frozen=True)
+class SizeRules:
+    """SMIYC's minimum sizes in pixels: predicted components below ``min_pred_size`` are
+    discarded, ground-truth components below ``min_gt_size`` are ignored (made void)."""
+
+    min_pred_size: int = SMIYC_MIN_PRED_SIZE
+    min_gt_size: int = SMIYC_MIN_GT_SIZE
+
+    @classmethod
+    def scaled(cls, height: int, width: int) -> "SizeRules":
+        """The anomaly track's rules (500 / 100 px on 2048x1024 frames) scaled by image area."""
+        area = height * width / SMIYC_FRAME_PIXELS
+        return cls(max(1, round(SMIYC_MIN_PRED_SIZE * area)), max(0, round(SMIYC_MIN_GT_SIZE * area)))
+
+
+@dataclass
+class FrameComponents:
+    """One frame's components: sIoU per kept GT component, PPV per kept predicted component."""
+
+    siou: np.ndarray  # (n_gt,)
+    ppv: np.ndarray  # (n_pred,)
+    gt_sizes: np.ndarray  # (n_gt,) pixels
+    pred_sizes: np.ndarray  # (n_pred,) pixels
+
+
+def frame_components(pred: np.ndarray, ood: np.ndarray, void: np.ndarray, weight: np.ndarray | None = None,
+                     rules: SizeRules = SizeRules()) -> FrameComponents:
+    """sIoU / PPV of one frame: ``pred`` ``(H, W)`` bool thresholded map, ``ood`` bool GT,
+    ``void`` bool ignored pixels, ``weight`` per-pixel weights (None = 1; see module docstring)."""
+    from scipy.ndimage import label as connected
+
+    pred = np.asarray(pred, bool) & ~np.asarray(void, bool)
+    gt = np.asarray(ood, bool) & ~np.asarray(void, bool)
+    w = np.ones(gt.shape, np.float64) if weight is None else np.asarray(weight, np.float64)
+    gt_ids, n_gt = connected(gt, structure=EIGHT_CONNECTED)
+    pred_ids, n_pred = connected(pred, structure=EIGHT_CONNECTED)
+    # minimum sizes (pixel counts in the whole frame, as SMIYC counts them)
+    pred_px = np.bincount(pred_ids.ravel(), minlength=n_pred + 1)
+    small_pred = pred_px < rules.min_pred_size
+    small_pred[0] = True
+    pred_ids = np.where(small_pred[pred_ids], 0, pred_ids)
+    gt_px = np.bincount(gt_ids.ravel(), minlength=n_gt + 1)
+    small_gt = gt_px < rules.min_gt_size
+    small_gt[0] = False
+    roi = ~np.asarray(void, bool) & ~small_gt[gt_ids]
+    g, p, wr = gt_ids[roi], pred_ids[roi], w[roi]
+    w_gt = np.bincount(g, weights=wr, minlength=n_gt + 1)
+    w_pred = np.bincount(p, weights=wr, minlength=n_pred + 1)
+    both = (g > 0) & (p > 0)
+    pair_w = np.zeros((n_gt + 1, n_pred + 1))  # dense is fine: components per frame are few
+    np.add.at(pair_w, (g[both], p[both]), wr[both])
+    pair_n = np.zeros((n_gt + 1, n_pred + 1), np.int64)
+    np.add.at(pair_n, (g[both], p[both]), 1)
+    w_pred_on_gt = pair_w.sum(0)
+    kept_gt = [i for i in range(1, n_gt + 1) if not small_gt[i] and gt_px[i] > 0]
+    kept_pred = [k for k in range(1, n_pred + 1) if not small_pred[k]]
+    siou = []
+    for i in kept_gt:
+        touching = pair_n[i] > 0
+        inter = pair_w[i, touching].sum()
+        elsewhere = (w_pred_on_gt[touching] - pair_w[i, touching]).sum()
+        union = w_pred[touching].sum() + w_gt[i] - inter - elsewhere
+        siou.append(inter / union if union > 0 else 0.0)
+    ppv, pred_sizes = [], []
+    for k in kept_pred:
+        if w_pred[k] <= 0:  # only zero-weight (ignored) pixels left: neither TP nor FP
+            continue
+        ppv.append(w_pred_on_gt[k] / w_pred[k])
+        pred_sizes.append(int(pred_px[k]))
+    return FrameComponents(np.array(siou, np.float64), np.array(ppv, np.float64),
+                           np.array([int(gt_px[i]) for i in kept_gt], np.int64), np.array(pred_sizes, np.int64))
+
+
+@dataclass
+class ComponentCounts:
+    """TP / FN / FP per sIoU threshold summed over frames, plus sums for mean sIoU and PPV."""
+
+    thresholds: np.ndarray = field(default_factory=lambda: SIOU_THRESHOLDS.copy())
+    tp: np.ndarray = None
+    fn: np.ndarray = None
+    fp: np.ndarray = None
+    siou_sum: float = 0.0
+    n_gt: int = 0
+    ppv_sum: float = 0.0
+    n_pred: int = 0
+
+    def __post_init__(self):
+        n = len(self.thresholds)
+        for name in ("tp", "fn", "fp"):
+            if getattr(self, name) is None:
+                setattr(self, name, np.zeros(n, np.int64))
+
+    def update(self, frame: FrameComponents) -> None:
+        t = self.thresholds[:, None]
+        self.tp += (frame.siou[None] >= t).sum(1)
+        self.fn += (frame.siou[None] < t).sum(1)
+        self.fp += (frame.ppv[None] < t).sum(1)
+        self.siou_sum += float(frame.siou.sum())
+        self.n_gt += len(frame.siou)
+        self.ppv_sum += float(frame.ppv.sum())
+        self.n_pred += len(frame.ppv)
+
+    def merge(self, other: "ComponentCounts") -> "ComponentCounts":
+        self.tp += other.tp
+        self.fn += other.fn
+        self.fp += other.fp
+        self.siou_sum += other.siou_sum
+        self.n_gt += other.n_gt
+        self.ppv_sum += other.ppv_sum
+        self.n_pred += other.n_pred
+        return self
+
+    def f1_per_threshold(self) -> np.ndarray:
+        denom = 2 * self.tp + self.fn + self.fp
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(denom > 0, 2 * self.tp / np.maximum(denom, 1), np.nan)
+
+    def f1_star(self) -> float:
+        f1 = self.f1_per_threshold()
+        return float(np.mean(f1)) if np.all(np.isfinite(f1)) else float("nan")
+
+    def summary(self) -> dict[str, float]:
+        f1 = self.f1_per_threshold()
+        return {"f1_star": self.f1_star(), "f1_25": float(f1[0]), "f1_50": float(f1[len(f1) // 2]),
+                "f1_75": float(f1[-1]),
+                "mean_siou": self.siou_sum / self.n_gt if self.n_gt else float("nan"),
+                "mean_ppv": self.ppv_sum / self.n_pred if self.n_pred else float("nan"),
+                "n_gt_components": self.n_gt, "n_pred_components": self.n_pred,
+                "tp_mean": float(self.tp.mean()), "fn_mean": float(self.fn.mean()), "fp_mean": float(self.fp.mean())}
+
+
+def f1_star(frames, rules: SizeRules = SizeRules()) -> float:
+    """F1* of ``frames``: iterable of ``(pred, ood, void, weight)`` per frame (weight may be None)."""
+    counts = ComponentCounts()
+    for pred, ood, void, weight in frames:
+        counts.update(frame_components(pred, ood, void, weight, rules))
+    return counts.f1_star()
+
+
+__all__ = [
+    "SIOU_THRESHOLDS", "DEFAULT_BINS", "SizeRules", "PixelHistogram", "ComponentCounts", "FrameComponents",
+    "class_weights", "pixel_weights", "average_precision", "pr_auc_trapezoid", "pr_curve", "best_f1",
+    "frame_components", "f1_star",
+]

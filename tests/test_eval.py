@@ -1,0 +1,207 @@
+"""Evaluation harness end to end on tiny world datasets with a tiny real model; readers; baselines."""
+
+import json
+import pickle
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from anomsynth.diffusion.edit import EditConfig
+from anomsynth.errors import AnomsynthError
+from anomsynth.eval.baselines import (FeatureMapBaseline, FlowBaseline, GMMBaseline, NearestNeighbourBaseline,
+                                      collect_training_features)
+from anomsynth.eval.methods import resolve, resolve_all
+from anomsynth.eval.runner import Cache, EvalConfig, run
+from anomsynth.world.dataset import write_world_dataset
+
+METHODS = "ours,no-segments,ssim,forward,gmm[n_components=4],flow[steps=30]"
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("world")
+    write_world_dataset(root, n_train=8, n_test=4, size=(32, 40), seed=0, workers=1, progress=False,
+                        min_anomaly_pixels=20)
+    return root
+
+
+def _config(world, model, out, **kw):
+    base = dict(dataset="world", root=str(world), out=str(out), methods=METHODS, n=4, model=str(model),
+                edit=EditConfig(steps=3), fit_images=8, fit_samples=2000, progress=False, plots=False)
+    base.update(kw)
+    return EvalConfig(**base)
+
+
+def _figures(results):
+    return [{k: v for k, v in r.items() if k != "seconds_per_image"} for r in results["methods"]]
+
+
+@pytest.fixture(scope="module")
+def single(world, tiny_model_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval1")
+    return out, run(_config(world, tiny_model_dir, out, plots=True))
+
+
+def test_end_to_end_on_four_world_images(single):
+    out, results = single
+    assert results["n_images"] == 4 and results["images_computed"] == 4
+    names = [r["method"] for r in results["methods"]]
+    assert names == ["ours", "no-segments", "ssim", "forward", "gmm[n_components=4]", "flow[steps=30]"]
+    for r in results["methods"]:
+        w = r["weighted"]
+        assert 0.0 < w["ap"] <= 1.0 and 0.0 < w["auc_trapz"] <= 1.0 and 0.0 < w["best_pixel_f1"] <= 1.0
+        assert 0.0 <= w["f1_star"] <= 1.0 and w["n_gt_components"] >= 4
+        assert r["unweighted"]["ap"] > 0 and len(w["curve"]["recall"]) > 1
+    table = (out / "table.md").read_text()
+    assert "| AUC-PR |" in table and "`ours`" in table and "0.709 / 0.599" in table
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["methods"][0]["weighted"]["ap"] == results["methods"][0]["weighted"]["ap"]
+    assert (out / "pr_curves.png").stat().st_size > 1000
+    # the cached maps reproduce the reported AP exactly (exact sklearn vs binned)
+    from anomsynth.eval.metrics import average_precision, pixel_weights, class_weights
+    from anomsynth.eval.datasets import Source
+
+    cache, source = Cache(out), Source("world", saved["root"])
+    table_w = class_weights(json.loads((out / "class_frequencies.json").read_text())["counts"], source.ood_ids)
+    maps, oods, weights = [], [], []
+    for name in saved["images"]:
+        anomaly, _ = cache.load_map(resolve("ours"), name)
+        label = cache.load_label(name)
+        ood, void = source.masks(label)
+        maps.append(anomaly), oods.append(ood), weights.append(pixel_weights(label, table_w, ood, void))
+    exact = average_precision(np.stack(maps), np.stack(oods), np.stack(weights))
+    assert results["methods"][0]["weighted"]["ap"] == pytest.approx(exact, abs=2e-3)
+
+
+def test_resume_computes_nothing_and_settings_are_checked(single, world, tiny_model_dir):
+    out, first = single
+    again = run(_config(world, tiny_model_dir, out))
+    assert again["images_computed"] == 0 and _figures(again) == _figures(first)
+    with pytest.raises(AnomsynthError, match="other settings"):
+        run(_config(world, tiny_model_dir, out, edit=EditConfig(steps=4)))
+
+
+def test_ray_two_workers_give_the_numbers_of_one(single, world, tiny_model_dir, tmp_path):
+    out1, first = single
+    results = run(_config(world, tiny_model_dir, tmp_path / "ray", workers=2))
+    assert results["workers"] == 2 and results["images_computed"] == 4
+    assert _figures(results) == _figures(first)
+    for name in first["images"]:
+        a, _ = Cache(out1).load_map(resolve("ours"), name)
+        b, _ = Cache(tmp_path / "ray").load_map(resolve("ours"), name)
+        assert np.array_equal(a, b)
+
+
+def test_baselines_fit_on_training_data_and_flag_outliers():
+    rng = np.random.default_rng(0)
+    train = rng.normal(size=(600, 6))
+    inliers, outliers = rng.normal(size=(50, 6)), rng.normal(size=(50, 6)) + 4.0
+    for estimator in (GMMBaseline(n_components=3, pca=4), NearestNeighbourBaseline(n_samples=300),
+                      FlowBaseline(steps=150, components=2, hidden_features=(32, 32), pca=None)):
+        estimator.fit(train)
+        assert estimator.anomaly_score(outliers).mean() > estimator.anomaly_score(inliers).mean() + 1.0
+        clone = pickle.loads(pickle.dumps(estimator))
+        assert np.allclose(clone.anomaly_score(outliers), estimator.anomaly_score(outliers))
+        assert np.isfinite(estimator.score(inliers))
+    assert NearestNeighbourBaseline(n_samples=300).fit(train).n_stored_ == 300
+    with pytest.raises(AnomsynthError, match="not fitted"):
+        GMMBaseline().anomaly_score(train)
+
+
+def test_feature_map_baseline_on_rgb_features():
+    import torch
+
+    from anomsynth.analysis.features import load_features
+
+    rgb = load_features("rgb")
+    green = torch.zeros(3, 12, 16)
+    green[1] = 0.8
+    features = collect_training_features(rgb, [green + 0.02 * torch.rand(3, 12, 16) for _ in range(4)], max_samples=500)
+    assert features.shape == (500, 3)
+    model = FeatureMapBaseline(NearestNeighbourBaseline().fit(features), rgb, segments="none")
+    test = green.clone()
+    test[:, 4:8, 6:10] = torch.tensor([0.9, 0.1, 0.1])[:, None, None]  # a red square
+    anomaly = model.anomaly_map(test)
+    assert anomaly.shape == (12, 16)
+    assert anomaly[5:7, 7:9].min() > 5 * anomaly[0:2, 0:3].max()
+
+
+def test_method_names_and_overrides():
+    m = resolve("ours[features=rgb,segments=none]")
+    assert m.analysis == {"features": "rgb", "segments": "none"} and m.group == "ours"
+    assert resolve("forward[strength=2e4]").edit == {"guidance": "forward", "strength": 20000.0}
+    assert resolve("gmm[pca=8]").baseline_options == {"pca": 8}
+    assert [x.name for x in resolve_all(None)][-1] == "ours"
+    with pytest.raises(AnomsynthError, match="unknown method"):
+        resolve("nope")
+    with pytest.raises(AnomsynthError, match="unknown setting"):
+        resolve("ours[colour=red]")
+
+
+def test_world_reader_and_clean_twins(world):
+    from anomsynth.data.world import WorldDataset
+
+    data = WorldDataset(world, "ood")
+    assert len(data) == 4
+    sample = data[0]
+    twin = data.clean_twin(sample.name)
+    assert twin.image.shape == sample.image.shape and twin.label.shape == sample.label.shape
+    from anomsynth.data.classes import ood_mask
+
+    assert ood_mask(sample.label).sum() > 0 and ood_mask(twin.label).sum() == 0
+    assert data.objects(sample.name) and len(WorldDataset(world, "all")) == 8
+
+
+def _fake_rellis(root, frames):
+    """RELLIS-3D layout with tiny frames: {name: label array}."""
+    (root / "00000" / "pylon_camera_node").mkdir(parents=True)
+    (root / "00000" / "pylon_camera_node_label_id").mkdir(parents=True)
+    lines = []
+    for name, label in frames.items():
+        Image.fromarray(np.full((*label.shape, 3), 90, np.uint8)).save(root / "00000" / "pylon_camera_node" / f"{name}.jpg")
+        Image.fromarray(label.astype(np.uint8)).save(root / "00000" / "pylon_camera_node_label_id" / f"{name}.png")
+        lines.append(f"00000/pylon_camera_node/{name}.jpg 00000/pylon_camera_node_label_id/{name}.png")
+    for split in ("train", "val", "test"):
+        (root / f"{split}.lst").write_text("\n".join(lines) + "\n")
+
+
+def test_rellis_reader_and_prepare(tmp_path):
+    from anomsynth.cli import main
+    from anomsynth.data.rellis import RellisDataset, is_ood_image, load_label
+
+    clean = np.full((40, 50), 3)  # grass
+    with_person = clean.copy()
+    with_person[10:12, 10:12] = 17  # 4 px = 0.2 % >= 0.025 %
+    bad = clean.copy()
+    bad[0, 0] = 2  # not a RELLIS id
+    _fake_rellis(tmp_path / "rellis", {"frame0": clean, "frame1": with_person})
+    data = RellisDataset(tmp_path / "rellis", "train")
+    assert len(data) == 2 and data[1].label[10, 10] == 17 and data[1].image.shape == (3, 40, 50)
+    assert not is_ood_image(data[0].label) and is_ood_image(data[1].label)
+    Image.fromarray(bad.astype(np.uint8)).save(tmp_path / "bad.png")
+    with pytest.raises(AnomsynthError, match="label id 2"):
+        load_label(tmp_path / "bad.png")
+    assert main(["prepare", "rellis", str(tmp_path / "rellis"), "-o", str(tmp_path / "id")]) == 0
+    kept = sorted(p.name for p in (tmp_path / "id").glob("*.jpg"))
+    assert kept == ["00000_frame0.jpg"]
+    assert json.loads((tmp_path / "id" / "prepare.json").read_text())["dropped_ood"] == 1
+
+
+def test_prepare_rugd_keeps_id_frames_of_training_scenes(tmp_path):
+    from anomsynth.cli import main
+    from anomsynth.data.classes import labels_to_colors
+    from anomsynth.data.rugd import write_colormap
+
+    root = tmp_path / "rugd"
+    for scene, labels in (("trail", {"trail_00001": 3, "trail_00002": 8}), ("creek", {"creek_00001": 3})):
+        (root / "RUGD_frames-with-annotations" / scene).mkdir(parents=True)
+        (root / "RUGD_annotations" / scene).mkdir(parents=True)
+        for name, cls in labels.items():
+            label = np.full((20, 20), 3)
+            label[:, :10] = cls  # 200 px of class cls
+            Image.fromarray(np.zeros((20, 20, 3), np.uint8)).save(root / "RUGD_frames-with-annotations" / scene / f"{name}.png")
+            Image.fromarray(labels_to_colors(label)).save(root / "RUGD_annotations" / scene / f"{name}.png")
+    write_colormap(root / "RUGD_annotations" / "RUGD_annotation-colormap.txt")
+    assert main(["prepare", "rugd", str(root), "-o", str(tmp_path / "id")]) == 0
+    assert sorted(p.name for p in (tmp_path / "id").glob("*.png")) == ["trail_00001.png"]  # vehicle frame and test scene out
