@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+from contextlib import contextmanager
 
 import torch
+from tqdm.auto import tqdm
 
 from anomsynth.diffusion.edit import EditConfig
 from anomsynth.diffusion.guidance import GUIDANCE_MODES
@@ -88,3 +90,26 @@ def edit_config_from_args(args: argparse.Namespace) -> EditConfig:
         guidance=args.guidance, strength=args.strength, sampler=args.sampler, steps=steps, t_start=args.t_start,
         eta=args.eta, evaluate_at=args.evaluate_at, seed=args.seed,
     )
+
+
+@contextmanager
+def step_observer(config: EditConfig, rerun_path: str | None, application: str):
+    """A per-step callback for the sampler: a tqdm bar, plus a Rerun recording when asked.
+
+    Yields ``(on_step, recorder)``; the recording (if any) is closed by the caller after it logs
+    its final images.
+    """
+    recorder = None
+    if rerun_path:
+        from anomsynth.recording import StepRecorder
+
+        recorder = StepRecorder(rerun_path, application=application)
+    with tqdm(desc=f"{config.sampler} {config.guidance}", unit="step", dynamic_ncols=True) as bar:
+        def on_step(record):
+            bar.total = record.total_steps
+            bar.update(1)
+            bar.set_postfix(t=record.t, grad=f"{float(record.grad_norm.mean()):.3g}")
+            if recorder is not None:
+                recorder.log_step(record)
+
+        yield on_step, recorder

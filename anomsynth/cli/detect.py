@@ -12,10 +12,8 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from tqdm.auto import tqdm
-
 from anomsynth.cli.analyze import add_analysis_args, analyzer_config_from_args, write_outputs
-from anomsynth.cli.common import add_edit_args, add_model_args, edit_config_from_args, model_from_args
+from anomsynth.cli.common import add_edit_args, add_model_args, edit_config_from_args, model_from_args, step_observer
 from anomsynth.imageio import load_image, save_image
 from anomsynth.pipeline import Detector, DetectorConfig
 
@@ -38,19 +36,8 @@ def run(args: argparse.Namespace) -> int:
     config = DetectorConfig(model=args.model, edit=edit_config_from_args(args),
                             analysis=analyzer_config_from_args(args, str(denoiser.device)), device=str(denoiser.device))
     detector = Detector(config, denoiser=denoiser)
-    recorder = None
-    if args.rerun:
-        from anomsynth.recording import StepRecorder
-
-        recorder = StepRecorder(args.rerun, application="anomsynth-detect")
     started = time.perf_counter()
-    with tqdm(desc=f"{config.edit.sampler} {config.edit.guidance}", unit="step", dynamic_ncols=True) as bar:
-        def on_step(record):
-            bar.total = record.total_steps
-            bar.update(1)
-            if recorder is not None:
-                recorder.log_step(record)
-
+    with step_observer(config.edit, args.rerun, "anomsynth-detect") as (on_step, recorder):
         detection = detector.detect(image, callback=on_step)
     elapsed = time.perf_counter() - started
     out = Path(args.out)
@@ -58,6 +45,8 @@ def run(args: argparse.Namespace) -> int:
     save_image(detection.edited, out / "edited.png")
     if recorder is not None:
         recorder.log_images(inputs=detection.input[None], edited=detection.edited[None])
+        recorder.log_maps(anomaly=detection.anomaly, rgbdiff=detection.analysis.rgb_difference,
+                          segments=detection.analysis.segment_ids)
         recorder.close()
     (out / "detect.json").write_text(json.dumps({
         "input": str(args.input), "model": str(args.model), "edit": asdict(config.edit),

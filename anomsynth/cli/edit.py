@@ -8,9 +8,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from tqdm.auto import tqdm
-
-from anomsynth.cli.common import add_edit_args, add_model_args, edit_config_from_args, model_from_args
+from anomsynth.cli.common import add_edit_args, add_model_args, edit_config_from_args, model_from_args, step_observer
 from anomsynth.diffusion.edit import edit_images
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import load_image, save_image
@@ -45,20 +43,8 @@ def run(args: argparse.Namespace) -> int:
     denoiser = model_from_args(args)
     batch = [image for image in images for _ in range(args.samples)]
     seeds = [config.seed + k for _ in images for k in range(args.samples)]
-    recorder = None
-    if args.rerun:
-        from anomsynth.recording import StepRecorder
-
-        recorder = StepRecorder(args.rerun, application="anomsynth-edit")
     started = time.perf_counter()
-    with tqdm(desc=f"{config.sampler} {config.guidance}", unit="step", dynamic_ncols=True) as bar:
-        def on_step(record):
-            bar.total = record.total_steps
-            bar.update(1)
-            bar.set_postfix(t=record.t, grad=f"{float(record.grad_norm.mean()):.3g}")
-            if recorder is not None:
-                recorder.log_step(record)
-
+    with step_observer(config, args.rerun, "anomsynth-edit") as (on_step, recorder):
         result = edit_images(denoiser, batch, config, seeds, callback=on_step)
     elapsed = time.perf_counter() - started
     out = Path(args.out)
