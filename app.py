@@ -115,7 +115,7 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
                     with gr.Accordion("more settings", open=False):
                         with gr.Row():
                             eta = gr.Slider(0.0, 1.0, value=0.0, step=0.05, label="DDIM eta")
-                            evaluate_at = gr.Dropdown(list(EVALUATION_POINTS), value="mean",
+                            evaluate_at = gr.Dropdown(list(EVALUATION_POINTS), value="x_t",
                                                       label="guidance evaluated at")
                         embedding = gr.Dropdown(["tsne", "pca", "none"], value="tsne", label="feature view")
                     with gr.Accordion("model", open=False):

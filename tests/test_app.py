@@ -25,7 +25,7 @@ NAMES = ["status", "x_t", "mu0", "input", "edited", "tsne", "anomaly", "overlay"
 
 def arguments(image, steps=4, seed=0, record=False, source="built-in default", path="", **overrides):
     values = dict(strength=4.0, steps=steps, guidance="reverse", sampler="ddim", t_start=0, seed=seed,
-                  features="unet", upsample="jbu", segments=True, record=record, eta=0.0, evaluate_at="mean",
+                  features="unet", upsample="jbu", segments=True, record=record, eta=0.0, evaluate_at="x_t",
                   embedding="pca", source=source, model_path=path, ddpm_dim=64, ddpm_mults="1,2,4,8",
                   ddpm_objective="pred_v", ddpm_schedule="sigmoid", ddpm_timesteps=1000, ddpm_size="152x240")
     values.update(overrides)

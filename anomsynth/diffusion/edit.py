@@ -32,7 +32,7 @@ class EditConfig:
     steps: int | None = 50
     t_start: int | None = None
     eta: float = 0.0
-    evaluate_at: str = "mean"
+    evaluate_at: str = "x_t"  # as good as "mean" on the world (README), and cheaper
     seed: int = 0
 
     def sampler_config(self, values_per_sample: int) -> SamplerConfig:

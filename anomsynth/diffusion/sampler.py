@@ -68,7 +68,7 @@ class SamplerConfig:
     steps: int | None = 50  # None: every timestep from t_start down (DDPM's default)
     t_start: int | None = None  # paper units 1..T; None: start from pure noise at T
     eta: float = 0.0  # DDIM only
-    evaluate_at: str = "mean"
+    evaluate_at: str = "x_t"  # as good as "mean" on the world (README), and cheaper
 
     def validate(self, timesteps: int) -> None:
         get_guidance(self.guidance)

@@ -168,7 +168,7 @@ class RunSettings:
     t_start: int = 0  # 0: from pure noise at T
     seed: int = 0
     eta: float = 0.0
-    evaluate_at: str = "mean"
+    evaluate_at: str = "x_t"
     features: str = "unet"
     upsample: str = "jbu"
     segments: bool = True
