@@ -22,13 +22,13 @@ def _scale_joint(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def joint_embedding(feat_a: torch.Tensor, feat_b: torch.Tensor, method: str = "pca",
-                    max_points: int = 500, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                    max_points: int = 300, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Two feature maps ``(C, h, w)`` -> two ``(h, w, 3)`` float32 images in [0, 1].
 
     ``method="pca"``: all pixels, 3 principal components of both maps (fast).
-    ``method="tsne"``: sklearn TSNE (3 components, exact, 250 iterations; ~1 s for 500 points
-    on 2 CPU cores) on at most ``max_points`` pixels drawn from both
-    maps; every pixel then takes the embedding of its nearest sampled pixel (in feature space).
+    ``method="tsne"``: sklearn TSNE (3 components, exact, cosine distance as in the score, 500
+    iterations: sklearn spends the first 250 in early exaggeration) on at most ``max_points``
+    pixels drawn from both maps; every pixel then takes the embedding of its nearest sampled pixel.
     """
     if feat_a.shape != feat_b.shape or feat_a.ndim != 3:
         raise ValueError(f"expected two (C, h, w) maps of one shape, got {tuple(feat_a.shape)}, {tuple(feat_b.shape)}")
@@ -49,8 +49,8 @@ def joint_embedding(feat_a: torch.Tensor, feat_b: torch.Tensor, method: str = "p
         sample = x[idx]
         perplexity = float(min(30.0, max(2.0, (len(sample) - 1) / 3.0)))
         # exact t-SNE: for a few hundred points it is ~10x faster than 3-D Barnes-Hut (octree)
-        emb = TSNE(n_components=3, perplexity=perplexity, init="pca", random_state=seed,
-                   max_iter=250, method="exact").fit_transform(sample)
+        emb = TSNE(n_components=3, perplexity=perplexity, init="pca", random_state=seed, metric="cosine",
+                   max_iter=500, method="exact").fit_transform(sample)
         if len(idx) < n:
             nearest = NearestNeighbors(n_neighbors=1).fit(sample).kneighbors(x, return_distance=False)[:, 0]
             y = emb[nearest]
