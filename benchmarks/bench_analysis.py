@@ -62,6 +62,7 @@ def main() -> None:
     maskclip = load_features("maskclip", weights=tmp / "clip.pt")
     load_s = time.perf_counter() - t
     rgb = load_features("rgb")
+    unet = load_features("unet")  # the built-in model's own features (the offline default)
     tiny = build_sam(TINY)
     vit_b = build_sam("vit_b") if args.sam_vit_b else None
     rows = [("load maskclip weights (600 MB file)", f"{load_s:.2f}", "")]
@@ -72,14 +73,18 @@ def main() -> None:
         r = results.setdefault((h, w), {})
         r["features rgb"] = timed(lambda: rgb(pair), args.repeat)
         r["features maskclip (2 images, 224^2)"] = timed(lambda: maskclip(pair), args.repeat)
+        r["features unet (built-in model, 2 images)"] = timed(lambda: unet(pair), args.repeat)
+        unet_feats = unet(pair)
+        an = Analyzer(AnalyzerConfig(upsample="jbu"), extractor=unet)
+        r["upsample jbu + cosine (unet, 256 ch)"] = timed(lambda: an.score(unet_feats, image), args.repeat)
         feats = maskclip(pair)
         for method in ("bilinear", "jbu"):
             an = Analyzer(AnalyzerConfig(upsample=method), extractor=maskclip)
             r[f"upsample {method} + cosine (512 ch, exact)"] = timed(lambda: an.score(feats, image), args.repeat)
         an = Analyzer(AnalyzerConfig(upsample="jbu", upsample_rank=64), extractor=maskclip)
         r["upsample jbu + cosine (top 64 directions)"] = timed(lambda: an.score(feats, image), args.repeat)
-        r["segments superpixel (SLIC 150) + disjoint"] = timed(
-            lambda: disjoint_masks(superpixel_masks(image), 32), args.repeat)
+        r["segments superpixel (SLIC, size-aware default) + disjoint"] = timed(
+            lambda: Analyzer(AnalyzerConfig(segments="superpixel")).segments(image), args.repeat)
         tiny_settings = SamSettings(points_per_side=8, pred_iou_thresh=0, stability_score_thresh=0)
         r["segments SAM-tiny (8x8 points)"] = timed(lambda: sam_masks(image, tiny, tiny_settings), args.repeat)
         if vit_b is not None:
@@ -88,7 +93,7 @@ def main() -> None:
         r["embedding PCA (maskclip grid)"] = timed(lambda: joint_embedding(feats[0], feats[1], "pca"), args.repeat)
         r["embedding t-SNE (maskclip grid, 392 px)"] = timed(
             lambda: joint_embedding(feats[0], feats[1], "tsne"), args.repeat)
-        r["embedding t-SNE (rgb, 500 sampled + NN)"] = timed(
+        r["embedding t-SNE (rgb, 300 sampled + NN)"] = timed(
             lambda: joint_embedding(pair[0], pair[1], "tsne"), args.repeat)
     stages = list(results[SIZES[0]])
     print(f"| stage (seconds, CPU, {torch.get_num_threads()} threads) | " + " | ".join(f"{h}x{w}" for h, w in SIZES) + " |")
