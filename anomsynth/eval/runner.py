@@ -5,7 +5,6 @@ Output folder ``OUT``::
     run.json                      settings the cached results depend on (checked on resume)
     items.json                    the evaluation list (all candidates; ``--n`` picks evenly spaced)
     class_frequencies.json        training-set pixel counts per class -> weights (metrics.py)
-    baselines/<method>.pkl        fitted estimators (training split only)
     cache/labels/<image>.npy      uint8 class ids
     cache/edits/<key>/<image>.npy edited image at the model's size, float32 (3, h, w)
     cache/maps/<method>/<image>.npz  anomaly map (float32 (H, W)) + min/max + timings
@@ -28,7 +27,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import pickle
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -105,7 +103,7 @@ class Engine:
 
     Loads the denoiser once; builds one :class:`~anomsynth.pipeline.Detector` per distinct edit
     setting (all sharing the denoiser) and one Analyzer per analysis setting (all sharing the
-    ``unet`` extractor); baselines are loaded from their pickles.
+    ``unet`` extractor); baselines come fitted in ``spec['baselines']``.
     """
 
     def __init__(self, spec: dict):
@@ -165,9 +163,7 @@ class Engine:
         if method.name not in self._baselines:
             from anomsynth.eval.baselines import FeatureMapBaseline
 
-            path = Path(self.spec["baselines"][method.name])
-            with open(path, "rb") as f:
-                estimator = pickle.load(f)
+            estimator = self.spec["baselines"][method.name]
             o = method.baseline_options
             self._baselines[method.name] = FeatureMapBaseline(
                 estimator, self.extractor(o.get("features", "unet"), o.get("weights")),
@@ -334,22 +330,22 @@ def load_class_frequencies(config: EvalConfig, out: Path) -> dict:
     return data
 
 
-def fit_baselines(config: EvalConfig, methods: list[Method], out: Path, engine: Engine) -> dict[str, str]:
-    """Fit every baseline method on ID training images (once; pickled under ``out/baselines``)."""
+def fit_baselines(config: EvalConfig, methods: list[Method], engine: Engine) -> dict[str, object]:
+    """Fit every baseline method on ID training images -> {method name: fitted estimator}.
+
+    The estimators stay in memory (Ray hands them to its workers); nothing is pickled to disk. A
+    resumed run fits them again, to the same result (fixed seeds), and reuses its cached maps.
+    """
     from tqdm.auto import tqdm
 
     from anomsynth.eval.baselines import collect_training_features, make_estimator
 
-    paths = {}
+    fitted = {}
     source = config.source()
     train_items = None
     features_cache: dict[tuple, np.ndarray] = {}
     for method in methods:
         if not method.is_baseline:
-            continue
-        path = out / "baselines" / f"{method.folder}.pkl"
-        paths[method.name] = str(path)
-        if path.is_file():
             continue
         o = dict(method.baseline_options)
         feature_key = (o.get("features", "unet"), o.get("weights"))
@@ -375,21 +371,21 @@ def fit_baselines(config: EvalConfig, methods: list[Method], out: Path, engine: 
             tqdm.write(f"fitting {method.name} on {len(features_cache[feature_key])} training features")
         estimator = make_estimator(method.baseline, random_state=config.seed, **params).fit(features_cache[feature_key])
         estimator.fit_seconds_ = time.perf_counter() - started
-        Cache._atomic_save(path, lambda f: pickle.dump(estimator, f))
-    return paths
+        fitted[method.name] = estimator
+    return fitted
 
 
 # ------------------------------------------------------------------------------------------
 # Running
 
 
-def _engine_spec(config: EvalConfig, method_names: list[str], baseline_paths: dict) -> dict:
+def _engine_spec(config: EvalConfig, method_names: list[str], baselines: dict) -> dict:
     return {"source": {"kind": config.dataset, "root": config.root, "subset": config.subset, "split": config.split,
                        "include_water": config.include_water},
             "methods": method_names, "edit": dataclasses.asdict(config.edit),
             "analysis": {k: v for k, v in dataclasses.asdict(config.analysis).items() if k != "sam_settings"}
             | {"sam_settings": config.analysis.sam_settings},
-            "model": config.model, "device": config.device, "seed": config.seed, "baselines": baseline_paths}
+            "model": config.model, "device": config.device, "seed": config.seed, "baselines": baselines}
 
 
 def _ray_results(config: EvalConfig, spec: dict, tasks: list[tuple]):
@@ -439,8 +435,8 @@ def run(config: EvalConfig) -> dict:
     frequencies = load_class_frequencies(config, out)
     names = [m.name for m in methods]
     local = Engine(_engine_spec(config, names, {}))
-    baseline_paths = fit_baselines(config, methods, out, local)
-    spec = _engine_spec(config, names, baseline_paths)
+    baselines = fit_baselines(config, methods, local)
+    spec = _engine_spec(config, names, baselines)
     by_name = {m.name: m for m in methods}
     cache = Cache(out)
     edit_keys = sorted({config_key(m.edit_config(config.edit)) for m in methods if not m.is_baseline})
