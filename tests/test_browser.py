@@ -107,3 +107,6 @@ def test_teaching_tab_draws_the_plot(page):
     page.wait_for_selector("#toy-plot img, #toy-plot svg, #toy-plot canvas", timeout=60_000)
     page.wait_for_selector("text=standard errors", timeout=60_000)
     page.screenshot(path=str(ARTIFACTS / "app-teaching.png"), full_page=True)
+    boxes = [e.bounding_box() for e in page.locator("#toy-plot img, #toy-plot svg, #toy-plot canvas").all()]
+    largest = max((b for b in boxes if b), key=lambda b: b["width"] * b["height"])
+    assert largest["width"] > 200 and largest["height"] > 100  # a real plot, not an empty frame or an icon
