@@ -59,7 +59,7 @@ def _run_dir() -> Path:
 
 def build_app(model: str | Path | None = None, device: str | None = None, concurrency: int | None = None,
               examples_dir: str | Path | None = EXAMPLES_DIR, allow_model_paths: bool | None = None,
-              stream_every: float = 0.5, preload: bool = True) -> gr.Blocks:
+              stream_every: float = 1.0, preload: bool = True) -> gr.Blocks:
     """The app as a ``gr.Blocks`` with its queue configured (launch it yourself).
 
     ``model``: what "built-in default" loads (default ``$ANOMSYNTH_MODEL`` or ``"default"``);
