@@ -195,7 +195,7 @@ def guided_steps(
         elif config.sampler == "ddpm":
             x_next = update + coef["shift"] * grad
         else:  # DDIM: score correction eps' = eps - sqrt(1 - a_i) g, then mu0 clipped as usual
-            eps_guided = eps_from_x0(x, prediction.x0.detach(), a_i) - np.sqrt(1.0 - a_i) * grad
+            eps_guided = prediction.eps.detach() - np.sqrt(1.0 - a_i) * grad
             x_next = apply_update(coef, x, clip_if(denoiser, x0_from_eps(x, eps_guided, a_i)), a_i)
         if j >= 0 and coef["sigma"] > 0:
             x_next = x_next + coef["sigma"] * _noise(x.shape, generators, x)
