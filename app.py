@@ -83,6 +83,7 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
             startup_note = f"⚠ {error}"
             log.warning("built-in model not loaded: %s", error)
 
+    defaults = RunSettings()  # the library's defaults
     with gr.Blocks(title="anomsynth — anomalies by synthesis") as demo:
         state = gr.State({})
         gr.Markdown(INTRO)
@@ -96,28 +97,28 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
                     with gr.Row():
                         run_button = gr.Button("Run", variant="primary", elem_id="run-button")
                         stop_button = gr.Button("Stop", variant="stop", elem_id="stop-button")
-                    strength = gr.Slider(2.0, 6.0, value=4.0, step=0.1, elem_id="strength",
+                    strength = gr.Slider(2.0, 6.0, value=defaults.strength_log10, step=0.1, elem_id="strength",
                                          label="guidance strength, log10 (authors' scale: 4 = 1e4, 4.5 ≈ 3e4)")
-                    steps = gr.Slider(1, 1000, value=50, step=1, label="reverse steps", elem_id="steps")
+                    steps = gr.Slider(1, 1000, value=defaults.steps, step=1, label="reverse steps", elem_id="steps")
                     with gr.Row():
-                        guidance = gr.Dropdown(GUIDANCE_CHOICES, value="reverse", label="guidance mode")
-                        sampler = gr.Dropdown(list(SAMPLERS), value="ddim", label="sampler")
+                        guidance = gr.Dropdown(GUIDANCE_CHOICES, value=defaults.guidance, label="guidance mode")
+                        sampler = gr.Dropdown(list(SAMPLERS), value=defaults.sampler, label="sampler")
                     with gr.Row():
-                        t_start = gr.Number(0, precision=0, minimum=0, label="t_start (0 = pure noise at T)")
-                        seed = gr.Number(0, precision=0, minimum=0, label="seed")
+                        t_start = gr.Number(defaults.t_start, precision=0, minimum=0, label="t_start (0 = pure noise at T)")
+                        seed = gr.Number(defaults.seed, precision=0, minimum=0, label="seed")
                     with gr.Row():
-                        features = gr.Dropdown(FEATURE_CHOICES, value="unet", label="feature space",
+                        features = gr.Dropdown(FEATURE_CHOICES, value=defaults.features, label="feature space",
                                                info="unet works offline; CLIP/DINO need cached weights")
-                        upsample = gr.Dropdown(["jbu", "bilinear"], value="jbu", label="upsampler")
+                        upsample = gr.Dropdown(["jbu", "bilinear"], value=defaults.upsample, label="upsampler")
                     with gr.Row():
-                        segments = gr.Checkbox(True, label="segments (superpixel mean)")
+                        segments = gr.Checkbox(defaults.segments, label="segments (superpixel mean)")
                         record = gr.Checkbox(False, label="Rerun recording", elem_id="record")
                     with gr.Accordion("more settings", open=False):
                         with gr.Row():
-                            eta = gr.Slider(0.0, 1.0, value=0.0, step=0.05, label="DDIM eta")
-                            evaluate_at = gr.Dropdown(list(EVALUATION_POINTS), value="x_t",
+                            eta = gr.Slider(0.0, 1.0, value=defaults.eta, step=0.05, label="DDIM eta")
+                            evaluate_at = gr.Dropdown(list(EVALUATION_POINTS), value=defaults.evaluate_at,
                                                       label="guidance evaluated at")
-                        embedding = gr.Dropdown(["tsne", "pca", "none"], value="tsne", label="feature view")
+                        embedding = gr.Dropdown(["tsne", "pca", "none"], value=defaults.embedding, label="feature view")
                     with gr.Accordion("model", open=False):
                         source = gr.Radio(list(SOURCES), value="built-in default", label="model")
                         model_path = gr.Textbox("", label="path (diffusers/anomsynth folder or model-N.pt)",

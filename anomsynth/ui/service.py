@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import base64
 import copy
+import math
 import os
 import queue
 import threading
@@ -34,7 +35,7 @@ from anomsynth.diffusion.models import DDPMPytorchSettings, Denoiser, load_model
 from anomsynth.diffusion.sampler import StepRecord
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import from_model_range, load_image, resize
-from anomsynth.pipeline import Detection, Detector, DetectorConfig
+from anomsynth.pipeline import Detection, Detector, DetectorConfig, default_analysis
 from anomsynth.viz import heatmap, overlay, resize_nearest, segment_boundaries, side_by_side, to_uint8
 
 MAX_SIDE = 512  # larger inputs are downscaled (keeping the aspect) before the edit and the analysis
@@ -157,22 +158,27 @@ class ModelPool:
 # --- settings and input ------------------------------------------------------------------------
 
 
+_EDIT_DEFAULTS = EditConfig()
+_ANALYSIS_DEFAULTS = default_analysis()
+
+
 @dataclass
 class RunSettings:
-    """The app's controls, as plain values (what the Gradio event passes)."""
+    """The app's controls, as plain values (what the Gradio event passes); the defaults are the
+    library's (EditConfig and the Detector's default analysis), so the app and the CLI agree."""
 
-    strength_log10: float = 4.0
-    steps: int = 50
-    guidance: str = "reverse"
-    sampler: str = "ddim"
-    t_start: int = 0  # 0: from pure noise at T
-    seed: int = 0
-    eta: float = 0.0
-    evaluate_at: str = "x_t"
-    features: str = "unet"
-    upsample: str = "jbu"
-    segments: bool = True
-    embedding: str = "tsne"
+    strength_log10: float = math.log10(_EDIT_DEFAULTS.strength)
+    steps: int = _EDIT_DEFAULTS.steps
+    guidance: str = _EDIT_DEFAULTS.guidance
+    sampler: str = _EDIT_DEFAULTS.sampler
+    t_start: int = _EDIT_DEFAULTS.t_start or 0  # 0: from pure noise at T
+    seed: int = _EDIT_DEFAULTS.seed
+    eta: float = _EDIT_DEFAULTS.eta
+    evaluate_at: str = _EDIT_DEFAULTS.evaluate_at
+    features: str = _ANALYSIS_DEFAULTS.features
+    upsample: str = _ANALYSIS_DEFAULTS.upsample
+    segments: bool = _ANALYSIS_DEFAULTS.segments != "none"
+    embedding: str = _ANALYSIS_DEFAULTS.embedding
 
     @property
     def strength(self) -> float:
