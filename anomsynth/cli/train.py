@@ -42,6 +42,12 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--warmup-steps", type=int, default=d.warmup_steps)
     parser.add_argument("--ema-decay", type=float, default=d.ema_decay)
     parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument("--loss-weighting", default=d.loss_weighting, choices=["uniform", "min-snr"])
+    parser.add_argument("--min-snr-gamma", type=float, default=d.min_snr_gamma)
+    parser.add_argument("--lr-schedule", default=d.lr_schedule, choices=["constant", "cosine"])
+    parser.add_argument("--lr-min", type=float, default=d.lr_min, help="end of the cosine decay")
+    parser.add_argument("--init-from", default=None, metavar="MODEL",
+                        help="warm start from an exported model (its weights; its architecture must match)")
     parser.add_argument("--no-hflip", action="store_true", help="no horizontal-flip augmentation")
     parser.add_argument("--save-every", type=int, default=1000, help="checkpoint every N steps")
     parser.add_argument("--sample-every", type=int, default=0, help="sample grid every N steps (0: only at the end)")
@@ -64,6 +70,8 @@ def run(args: argparse.Namespace) -> int:
         layers_per_block=args.layers_per_block, prediction=args.prediction, schedule=args.schedule,
         timesteps=args.timesteps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
         ema_decay=args.ema_decay, steps=args.steps, seed=args.seed, hflip=not args.no_hflip,
+        loss_weighting=args.loss_weighting, min_snr_gamma=args.min_snr_gamma, lr_schedule=args.lr_schedule,
+        lr_min=args.lr_min, init_from=args.init_from,
     )
     summary = train(args.data_dir, args.out, config, str(resolve_device(args.device)), args.save_every,
                     args.sample_every, args.max_minutes)

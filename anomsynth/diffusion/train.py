@@ -18,12 +18,14 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
-from anomsynth.diffusion.models import Denoiser, build_network, save_model
+from anomsynth.diffusion.models import Denoiser, build_network, load_model, save_model
 from anomsynth.diffusion.schedule import NoiseSchedule, alpha_bar_at, q_sample, v_from_eps_x0
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import load_image, resize, to_model_range
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+LOSS_WEIGHTINGS = ("uniform", "min-snr")
+LR_SCHEDULES = ("constant", "cosine")
 
 
 @dataclass
@@ -44,11 +46,20 @@ class TrainConfig:
     steps: int = 10_000
     seed: int = 0
     hflip: bool = True
+    loss_weighting: str = "uniform"  # "uniform" or "min-snr" (Hang et al. 2023, min(SNR, gamma))
+    min_snr_gamma: float = 5.0
+    lr_schedule: str = "constant"  # after warm-up: "constant" or "cosine" (down to lr_min)
+    lr_min: float = 1e-5
+    init_from: str | None = None  # warm start: an exported model folder (weights only)
 
     def __post_init__(self):
         self.image_size = tuple(self.image_size)
         self.channels = tuple(self.channels)
         self.attention_levels = tuple(self.attention_levels)
+        if self.loss_weighting not in LOSS_WEIGHTINGS:
+            raise AnomsynthError(f"loss_weighting must be one of {', '.join(LOSS_WEIGHTINGS)}, got {self.loss_weighting!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise AnomsynthError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
         if len(self.attention_levels) != len(self.channels):
             raise AnomsynthError("attention_levels needs one entry per channel level")
         factor = 2 ** (len(self.channels) - 1)
@@ -123,8 +134,23 @@ def training_target(prediction: str, x0: torch.Tensor, eps: torch.Tensor, alpha_
 
 
 def learning_rate(config: TrainConfig, step: int) -> float:
-    """Linear warm-up, then constant."""
-    return config.lr * min(1.0, (step + 1) / max(1, config.warmup_steps))
+    """Linear warm-up, then constant, or a cosine decay to ``lr_min`` at ``config.steps``."""
+    warm = min(1.0, (step + 1) / max(1, config.warmup_steps))
+    if config.lr_schedule == "constant" or step < config.warmup_steps:
+        return config.lr * warm
+    progress = min(1.0, (step - config.warmup_steps) / max(1, config.steps - config.warmup_steps))
+    return config.lr_min + 0.5 * (config.lr - config.lr_min) * (1.0 + math.cos(math.pi * progress))
+
+
+def loss_weights(config: TrainConfig, alpha_bar: torch.Tensor) -> torch.Tensor:
+    """(B,) per-sample loss weights. min-SNR-gamma: min(SNR, gamma) / w0, with w0 = SNR + 1 for
+    v, SNR for epsilon and 1 for x0 targets (the weight that turns each loss into the x0 loss)."""
+    if config.loss_weighting == "uniform":
+        return torch.ones_like(alpha_bar)
+    snr = alpha_bar / (1.0 - alpha_bar)
+    clipped = snr.clamp(max=config.min_snr_gamma)
+    base = {"v": snr + 1.0, "epsilon": snr, "x0": torch.ones_like(snr)}[config.prediction]
+    return clipped / base
 
 
 class Trainer:
@@ -137,6 +163,8 @@ class Trainer:
         self.device = torch.device(device)
         self.model = new_denoiser(config).to(self.device).train()
         self.ema = new_denoiser(config).to(self.device).eval().requires_grad_(False)
+        if config.init_from:
+            self.model.network.load_state_dict(load_model(config.init_from).network.state_dict())
         self.ema.load_state_dict(self.model.state_dict())
         self.optimizer = torch.optim.AdamW(self.model.network.parameters(), lr=config.lr, weight_decay=0.0)
         self.generator = torch.Generator().manual_seed(config.seed)
@@ -162,7 +190,8 @@ class Trainer:
         alpha_bar = alpha_bar_at(self.model.schedule, index.cpu()).to(self.device)
         x_t = q_sample(x0, eps, alpha_bar)
         target = training_target(self.config.prediction, x0, eps, alpha_bar)
-        loss = F.mse_loss(self.model(x_t, index), target)
+        per_sample = F.mse_loss(self.model(x_t, index), target, reduction="none").flatten(1).mean(1)
+        loss = (loss_weights(self.config, alpha_bar.flatten().float()) * per_sample).mean()
         for group in self.optimizer.param_groups:
             group["lr"] = learning_rate(self.config, self.step)
         self.optimizer.zero_grad(set_to_none=True)
