@@ -7,6 +7,7 @@ per Detector, and are reused across calls.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,12 +20,15 @@ from anomsynth.analysis.analyze import AnalysisResult, Analyzer, AnalyzerConfig
 from anomsynth.diffusion.edit import EditConfig, edit_images
 from anomsynth.diffusion.models import Denoiser, load_model
 from anomsynth.diffusion.sampler import StepRecord
+from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import load_image
 
 
 def default_analysis() -> AnalyzerConfig:
-    """Offline defaults: the diffusion model's own features, JBU, superpixel segments."""
-    return AnalyzerConfig(features="unet", upsample="jbu", segments="superpixel")
+    """Offline defaults (chosen on validation scenes, README): CIELAB colour, texture and the
+    diffusion model's own features, each calibrated against its null and averaged; parameter-free
+    bilateral upsampling; superpixel segments. The same as ``AnalyzerConfig()``."""
+    return AnalyzerConfig()
 
 
 @dataclass
@@ -65,17 +69,28 @@ class Detector:
             self._denoiser = load_model(self.config.model, self.config.device)
         return self._denoiser
 
+    def analysis_config(self) -> AnalyzerConfig:
+        """The analysis settings with the device and, when none is given, the calibration file
+        beside the model (a copy: the caller's config is never changed)."""
+        from anomsynth.analysis.fusion import calibration_path
+
+        analysis = dataclasses.replace(self.config.analysis, device=str(self.config.device))
+        if analysis.calibration is None and analysis.features == "fused":
+            found = calibration_path(self.config.model)
+            analysis = dataclasses.replace(analysis, calibration=None if found is None else str(found))
+        return analysis
+
     @property
     def analyzer(self) -> Analyzer:
         if self._analyzer is None:
-            analysis = self.config.analysis
-            analysis.device = str(self.config.device)
-            extractor = None
-            if analysis.features == "unet" and analysis.weights is None:
+            analysis = self.analysis_config()
+            extractors = {}
+            uses_unet = "unet" in (analysis.fusion if analysis.features == "fused" else (analysis.features,))
+            if uses_unet and (analysis.weights is None or analysis.features == "fused"):
                 from anomsynth.analysis.unet_features import UNetFeatures
 
-                extractor = UNetFeatures(self.denoiser)  # the same model as the edit, loaded once
-            self._analyzer = Analyzer(analysis, extractor=extractor)
+                extractors["unet"] = UNetFeatures(self.denoiser)  # the same model as the edit, loaded once
+            self._analyzer = Analyzer(analysis, extractors=extractors)
         return self._analyzer
 
     def detect(self, image: torch.Tensor | str | Path, seed: int | None = None,
@@ -100,3 +115,28 @@ class Detector:
                        **analysis.timings, "analysis": time.perf_counter() - analysis_started}
             detections.append(Detection(image, result.edited[k], result.edited_model[k], analysis, timings, result.stopped))
         return detections
+
+
+def calibrate(detector: Detector, images: Sequence[torch.Tensor | str | Path], seeds: Sequence[int] | None = None,
+              source: dict | None = None, callback: Callable[[int, int], None] | None = None):
+    """Null statistics of every space the detector fuses, from *in-distribution* images and
+    their edits (nothing to find there): a :class:`~anomsynth.analysis.fusion.Calibration`.
+
+    The images are edited one by one with the detector's settings (seed k for image k by
+    default); ``callback(done, total)`` reports progress.
+    """
+    from anomsynth.analysis.fusion import Calibration, null_stats
+
+    images = list(images)
+    if not images:
+        raise AnomsynthError("calibration needs at least one in-distribution image")
+    maps: dict[str, list[np.ndarray]] = {}
+    for k, image in enumerate(images):
+        detection = detector.detect(image, seed=k if seeds is None else seeds[k])
+        for space, raw in detection.analysis.space_scores.items():
+            maps.setdefault(space, []).append(raw)
+        if callback is not None:
+            callback(k + 1, len(images))
+    edit = detector.config.edit
+    info = {"images": len(images), "edit": dataclasses.asdict(edit), **(source or {})}
+    return Calibration({space: null_stats(raw) for space, raw in maps.items()}, info)

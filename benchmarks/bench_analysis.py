@@ -22,7 +22,7 @@ import torch  # noqa: E402
 
 from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig  # noqa: E402
 from anomsynth.analysis.embed import joint_embedding  # noqa: E402
-from anomsynth.analysis.features import load_features  # noqa: E402
+from anomsynth.analysis.registry import load_features  # noqa: E402
 from anomsynth.analysis.segments import (SamArch, SamSettings, build_sam, disjoint_masks, sam_masks,  # noqa: E402
                                          superpixel_masks)
 

@@ -11,9 +11,10 @@ from PIL import Image
 
 from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig
 from anomsynth.analysis.embed import joint_embedding
-from anomsynth.analysis.features import load_features
+from anomsynth.analysis.registry import load_features
 from anomsynth.analysis.score import cosine_distance_map, rgb_difference, ssim_map
 from anomsynth.analysis.segments import disjoint_masks, segment_mean, superpixel_masks
+from anomsynth.analysis.analyze import orthonormal_span
 from anomsynth.analysis.upsample import JBUStack, bilinear, jbu_from_featup_state_dict, stage_sizes, upsample
 from anomsynth.cli import main
 from anomsynth import viz
@@ -110,7 +111,7 @@ def test_jbu_keeps_constant_features_constant():
     torch.manual_seed(0)
     feats = torch.full((2, 5, 7, 9), 0.7) * torch.arange(1, 6).view(1, 5, 1, 1)
     guide = torch.rand(2, 3, 50, 61)
-    out = upsample(feats, guide, "jbu")
+    out = upsample(feats, guide, "bilateral")
     assert out.shape == (2, 5, 50, 61)
     assert (out - feats[:, :, :1, :1]).abs().max() < 1e-5
 
@@ -124,7 +125,7 @@ def _edge_case():
 
 def test_jbu_keeps_guide_edge_sharp_where_bilinear_blurs():
     feats, guide, ideal = _edge_case()
-    jbu = upsample(feats, guide, "jbu")
+    jbu = upsample(feats, guide, "bilateral")
     lin = upsample(feats, guide, "bilinear")
     row_j, row_l = jbu[0, 0, 32], lin[0, 0, 32]
     width_j = ((row_j > 0.1) & (row_j < 0.9)).sum().item()
@@ -184,10 +185,12 @@ def test_jbu_loads_featup_state_dict_strictly_and_uses_it(tmp_path):
 
 
 def test_chunked_score_equals_full_cosine():
+    """150 channels > 2*h*w = 96: the score goes through the orthonormal span (exact) and chunks."""
     torch.manual_seed(1)
-    feats, guide = torch.randn(2, 70, 6, 8), torch.rand(3, 30, 40)
-    for method in ("bilinear", "jbu"):
-        analyzer = Analyzer(AnalyzerConfig(upsample=method, channel_chunk=16), extractor=load_features("rgb"))
+    feats, guide = torch.randn(2, 150, 6, 8), torch.rand(3, 30, 40)
+    assert orthonormal_span(feats).shape[1] == 96
+    for method in ("bilinear", "bilateral"):
+        analyzer = Analyzer(AnalyzerConfig(features="rgb", upsample=method, channel_chunk=16), extractor=load_features("rgb"))
         got = analyzer.score(feats, guide)
         up = upsample(feats, guide[None].expand(2, -1, -1, -1), method)
         assert torch.allclose(got, cosine_distance_map(up[:1], up[1:])[0], atol=1e-5)
@@ -283,8 +286,8 @@ def test_upsample_rank_truncation_is_close_to_exact_for_low_rank_features():
     feats = (coeff @ basis).permute(0, 3, 1, 2) + 1e-4 * torch.randn(2, 40, 6, 8)
     guide = torch.rand(3, 24, 32)
     rgb = load_features("rgb")
-    exact = Analyzer(AnalyzerConfig(upsample="jbu"), extractor=rgb).score(feats, guide)
-    approx = Analyzer(AnalyzerConfig(upsample="jbu", upsample_rank=3), extractor=rgb).score(feats, guide)
+    exact = Analyzer(AnalyzerConfig(features="rgb", upsample="bilateral"), extractor=rgb).score(feats, guide)
+    approx = Analyzer(AnalyzerConfig(features="rgb", upsample="bilateral", upsample_rank=3), extractor=rgb).score(feats, guide)
     assert (exact - approx).abs().max() < 1e-3
-    assert (Analyzer(AnalyzerConfig(upsample="jbu", upsample_rank=1), extractor=rgb).score(feats, guide)
+    assert (Analyzer(AnalyzerConfig(features="rgb", upsample="bilateral", upsample_rank=1), extractor=rgb).score(feats, guide)
             - exact).abs().max() > 1e-2

@@ -13,7 +13,8 @@ import torch
 import torch.nn.functional as F
 
 from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig
-from anomsynth.analysis.features import CLIP_MEAN, CLIP_STD, ClipFeatures, load_features
+from anomsynth.analysis.features import CLIP_MEAN, CLIP_STD, ClipFeatures
+from anomsynth.analysis.registry import load_features
 from anomsynth.analysis.segments import SamArch, SamSettings, load_sam, sam_masks
 from anomsynth.errors import AnomsynthError
 
@@ -132,7 +133,7 @@ def test_tiny_sam_by_path_gives_masks_of_image_size(tiny_sam_file):
     assert masks.dtype == bool and masks.ndim == 3 and masks.shape[1:] == (60, 76)
     assert len(masks) >= 1 and masks.any()
     # and through the analyzer
-    config = AnalyzerConfig(segments="sam", sam_settings=settings, embedding="none", min_segment_area=1)
+    config = AnalyzerConfig(features="rgb", segments="sam", sam_settings=settings, embedding="none", min_segment_area=1)
     result = Analyzer(config, sam=sam)(image, image.flip(-1))
     assert result.segment_ids.shape == (60, 76) and result.segment_ids.max() >= 0
 

@@ -112,7 +112,7 @@ def test_baselines_fit_on_training_data_and_flag_outliers():
 def test_feature_map_baseline_on_rgb_features():
     import torch
 
-    from anomsynth.analysis.features import load_features
+    from anomsynth.analysis.registry import load_features
 
     rgb = load_features("rgb")
     green = torch.zeros(3, 12, 16)

@@ -8,7 +8,7 @@ import torch
 from PIL import Image
 
 from anomsynth.analysis.analyze import AnalyzerConfig
-from anomsynth.analysis.features import load_features
+from anomsynth.analysis.registry import load_features
 from anomsynth.analysis.unet_features import UNetFeatures
 from anomsynth.cli import main
 from anomsynth.diffusion.edit import EditConfig

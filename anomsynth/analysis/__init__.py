@@ -6,7 +6,8 @@ t-SNE/PCA colour picture of the features. :class:`Analyzer` runs the whole chain
 """
 
 from anomsynth.analysis.analyze import AnalysisResult, Analyzer, AnalyzerConfig
-from anomsynth.analysis.features import FeatureExtractor, available_features, load_features, register_features
+from anomsynth.analysis.extractor import FeatureExtractor
+from anomsynth.analysis.registry import available_features, load_features, register_features
 from anomsynth.analysis.score import cosine_distance_map, rgb_difference, ssim_map
 from anomsynth.analysis.segments import disjoint_masks, segment_mean
 from anomsynth.analysis.upsample import JBUStack, upsample

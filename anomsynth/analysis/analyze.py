@@ -1,10 +1,12 @@
 """Where did the edit change the image? input + edited -> per-pixel anomaly map.
 
-Stages (each timed): align (edited resized to the input's size) -> features of both images at the
-network's input size -> upsample to the input's size, guided by the input -> score (1 - cosine,
-or 1 - SSIM for ``ssim``) -> segments of the input (SAM / superpixels / none), made disjoint ->
-segment mean -> anomaly map. Also returned: the RGB difference and a joint t-SNE/PCA picture of
-both feature maps.
+Stages (each timed): align (both images at the edit's resolution, ``compare_at="edit"``, or the
+edit resized to the input's, ``"input"``) -> features of both images in each feature space ->
+upsample to the input's size, guided by the input -> score (1 - cosine; Euclidean for ``lab`` and
+``texture``; 1 - SSIM for ``ssim``) -> with several spaces (``features="fused"``), each space's
+map calibrated against its null and fused (:mod:`anomsynth.analysis.fusion`) -> segments of the
+input (SAM / superpixels / none), made disjoint -> segment mean -> anomaly map. Also returned:
+the RGB difference and a joint t-SNE/PCA picture of both images' features.
 
 Memory: for channel-separable upsamplers (bilinear, parameter-free JBU) the cosine distance is
 accumulated over chunks of channels, so full-resolution features are never held for all channels.
@@ -17,27 +19,38 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from anomsynth.analysis.embed import joint_embedding
-from anomsynth.analysis.features import FeatureExtractor, load_features
+from anomsynth.analysis.fusion import FUSION_RULES, Calibration, calibrate, fuse
+from anomsynth.analysis.extractor import FeatureExtractor
+from anomsynth.analysis.registry import load_features
 from anomsynth.analysis.score import cosine_from_sums, feature_distance, rgb_difference
 from anomsynth.analysis.segments import (SamArch, SamSettings, disjoint_masks, load_sam, sam_masks,
                                          segment_mean, superpixel_masks)
-from anomsynth.analysis.upsample import JBUStack, load_featup_jbu, upsample
+from anomsynth.analysis.upsample import UPSAMPLERS, JBUStack, load_featup_jbu, upsample
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import resize
 
 SEGMENTERS = ("sam", "superpixel", "none")
+COMPARE_AT = ("edit", "input")
+FUSED = "fused"
 
 
 @dataclass
 class AnalyzerConfig:
-    """Settings of the analysis. ``features`` is a registry name (see ``available_features()``)."""
+    """Settings of the analysis. ``features`` is a registry name (see ``available_features()``) or
+    ``"fused"``: the spaces in ``fusion``, each calibrated (``calibration``: a file, else each image
+    by itself), combined by ``fusion_rule``."""
 
-    features: str = "rgb"
+    features: str = FUSED
+    fusion: tuple[str, ...] = ("lab", "texture")  # chosen on validation scenes (README)
+    fusion_rule: str = "mean"
+    calibration: str | None = None  # calibration JSON (see fusion.py)
+    compare_at: str = "edit"  # "edit": both images at the edit's resolution; "input": the edit upscaled
     weights: str | None = None  # local weights file for the feature network
-    upsample: str = "jbu"  # "jbu" | "bilinear"
-    jbu_checkpoint: str | None = None  # FeatUp JBU-stack state dict (else parameter-free JBU)
+    upsample: str = "bilateral"  # "bilateral" (parameter-free) | "bilinear" | "jbu" (FeatUp weights)
+    jbu_checkpoint: str | None = None  # FeatUp JBU-stack state dict (needed by "jbu")
     segments: str = "superpixel"  # "sam" | "superpixel" | "none"
     sam_checkpoint: str | None = None
     sam_kind: str | SamArch = "vit_b"
@@ -56,13 +69,14 @@ class AnalysisResult:
     """Everything at the input's size ``(H, W)`` unless said otherwise (numpy arrays)."""
 
     anomaly: np.ndarray  # (H, W) float32, after the segment mean
-    raw_score: np.ndarray  # (H, W) float32, before segments
+    raw_score: np.ndarray  # (H, W) float32, before segments (fused: the calibrated, fused map)
     segment_ids: np.ndarray  # (H, W) int64, -1 = not in any segment
     rgb_difference: np.ndarray  # (H, W) float32 in [0, 1]
-    embedding_input: np.ndarray | None  # (h, w, 3) float32 in [0, 1], feature-grid size
+    embedding_input: np.ndarray | None  # (h, w, 3) float32 in [0, 1], feature-grid size (fused: of all its spaces)
     embedding_edited: np.ndarray | None  # (h, w, 3), same colour scale as embedding_input
     edited_aligned: torch.Tensor  # (3, H, W) the edit resized to the input
     timings: dict[str, float]  # seconds per stage
+    space_scores: dict[str, np.ndarray] = field(default_factory=dict)  # (H, W) raw score per space (before calibration)
 
 
 def orthonormal_span(feats: torch.Tensor, rank: int | None = None) -> torch.Tensor:
@@ -82,29 +96,71 @@ def orthonormal_span(feats: torch.Tensor, rank: int | None = None) -> torch.Tens
     return y.reshape(b, h, w, r).permute(0, 3, 1, 2).contiguous()
 
 
+def joint_features(feats: dict[str, torch.Tensor], size: tuple[int, int]) -> torch.Tensor:
+    """What the feature view embeds: each space's ``(2, C, h, w)`` features at the grid ``size``
+    (one space: its own grid), every channel standardised over both images, each space scaled
+    by 1 / sqrt(C) so that spaces weigh alike, concatenated -> ``(2, sum C, h', w')``."""
+    if len(feats) == 1:
+        return next(iter(feats.values()))
+    parts = []
+    for f in feats.values():
+        f = F.interpolate(f.float(), size=size, mode="bilinear", align_corners=False) if tuple(f.shape[-2:]) != size else f.float()
+        mean, std = f.mean(dim=(0, 2, 3), keepdim=True), f.std(dim=(0, 2, 3), keepdim=True).clamp_min(1e-6)
+        parts.append((f - mean) / std / np.sqrt(f.shape[1]))
+    return torch.cat(parts, dim=1)
+
+
 def superpixel_count(height: int, width: int) -> int:
     """Default number of superpixels for an image: about one per 120 pixels, 24 to 300."""
     return int(min(300, max(24, height * width // 120)))
 
 
 class Analyzer:
-    """``Analyzer(config)(input (3, H, W), edited (3, h, w)) -> AnalysisResult``; models load lazily."""
+    """``Analyzer(config)(input (3, H, W), edited (3, h, w)) -> AnalysisResult``; models load lazily.
+
+    ``extractors`` (name -> FeatureExtractor) supplies ready extractors, e.g. the detector's
+    ``unet`` features on the model it already loaded; ``extractor`` is the one of a single space.
+    """
 
     def __init__(self, config: AnalyzerConfig | None = None, extractor: FeatureExtractor | None = None,
-                 sam=None, jbu: JBUStack | None = None):
+                 sam=None, jbu: JBUStack | None = None, extractors: dict[str, FeatureExtractor] | None = None):
         self.config = config or AnalyzerConfig()
-        if self.config.segments not in SEGMENTERS:
-            raise AnomsynthError(f"unknown segments {self.config.segments!r}; choose one of {', '.join(SEGMENTERS)}")
-        if self.config.upsample not in ("jbu", "bilinear"):
-            raise AnomsynthError(f"unknown upsample {self.config.upsample!r}; choose jbu or bilinear")
-        self._extractor, self._sam, self._jbu = extractor, sam, jbu
+        c = self.config
+        if c.segments not in SEGMENTERS:
+            raise AnomsynthError(f"unknown segments {c.segments!r}; choose one of {', '.join(SEGMENTERS)}")
+        if c.upsample not in UPSAMPLERS:
+            raise AnomsynthError(f"unknown upsample {c.upsample!r}; choose one of {', '.join(UPSAMPLERS)}")
+        if c.upsample == "jbu" and not c.jbu_checkpoint and jbu is None:
+            raise AnomsynthError("upsample 'jbu' is FeatUp's learned JBU: give its weights (--jbu-checkpoint FILE); "
+                                 "the parameter-free filter is 'bilateral'")
+        if c.compare_at not in COMPARE_AT:
+            raise AnomsynthError(f"compare_at must be one of {', '.join(COMPARE_AT)}, got {c.compare_at!r}")
+        if c.fusion_rule not in FUSION_RULES:
+            raise AnomsynthError(f"unknown fusion rule {c.fusion_rule!r}; choose one of {', '.join(FUSION_RULES)}")
+        if c.features == FUSED and (not c.fusion or FUSED in c.fusion):
+            raise AnomsynthError("fused features need a list of feature spaces (e.g. lab,texture,unet)")
+        self._extractors = dict(extractors or {})
+        if extractor is not None:
+            self._extractors[extractor.name if c.features == FUSED else c.features] = extractor
+        self._sam, self._jbu = sam, jbu
+        self._calibration = Calibration.load(c.calibration) if c.calibration else None
+
+    @property
+    def spaces(self) -> tuple[str, ...]:
+        c = self.config
+        return tuple(c.fusion) if c.features == FUSED else (c.features,)
+
+    def extractor_for(self, space: str) -> FeatureExtractor:
+        if space not in self._extractors:
+            c = self.config
+            weights = c.weights if c.features != FUSED else None
+            self._extractors[space] = load_features(space, weights, c.device)
+        return self._extractors[space]
 
     @property
     def extractor(self) -> FeatureExtractor:
-        if self._extractor is None:
-            c = self.config
-            self._extractor = load_features(c.features, c.weights, c.device)
-        return self._extractor
+        """The extractor of the first space."""
+        return self.extractor_for(self.spaces[0])
 
     @property
     def jbu(self) -> JBUStack | None:
@@ -134,31 +190,52 @@ class Analyzer:
         min_area = c.min_segment_area if c.min_segment_area is not None else max(4, h * w // 2500)
         return disjoint_masks(masks, min_area)
 
-    def score(self, feats: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:
+    def score(self, feats: torch.Tensor, guide: torch.Tensor, extractor: FeatureExtractor | None = None) -> torch.Tensor:
         """Features of both images ``(2, C, h, w)``, guide ``(3, H, W)`` -> raw score ``(H, W)``."""
-        c, ex = self.config, self.extractor
+        c, ex = self.config, extractor or self.extractor
         size = tuple(guide.shape[-2:])
         guide2 = guide[None].to(feats).expand(2, -1, -1, -1)
-        if ex.distance != "cosine":
+        if ex.distance == "ssim":
             up = upsample(feats, guide2, "bilinear")
             return feature_distance(up[:1], up[1:], ex.distance)[0]
         if self.jbu is not None and c.upsample == "jbu":  # learned: channels mix, no chunks
             up = upsample(feats, guide2, "jbu", upsampler=self.jbu.to(feats.device))
-            return feature_distance(up[:1], up[1:])[0]
-        dot = torch.zeros(size, device=feats.device)
-        na, nb = torch.zeros_like(dot), torch.zeros_like(dot)
-        feats = orthonormal_span(feats, c.upsample_rank)  # exact unless upsample_rank is set
+            return feature_distance(up[:1], up[1:], ex.distance)[0]
+        if ex.distance == "cosine":
+            feats = orthonormal_span(feats, c.upsample_rank)  # exact unless upsample_rank is set
         stages = None
-        if c.upsample == "jbu" and tuple(feats.shape[-2:]) != size:
-            jbu = JBUStack().to(feats.device)
-            stages = jbu.stages(tuple(feats.shape[-2:]), guide[None].to(feats))  # shared by all chunks
+        if c.upsample == "bilateral" and tuple(feats.shape[-2:]) != size:
+            bilateral = JBUStack().to(feats.device)
+            stages = bilateral.stages(tuple(feats.shape[-2:]), guide[None].to(feats))  # shared by all chunks
+        sums = [torch.zeros(size, device=feats.device) for _ in range(3)]
         for start in range(0, feats.shape[1], c.channel_chunk):
             chunk = feats[:, start:start + c.channel_chunk]
-            up = jbu(chunk, guide[None], stages) if stages else upsample(chunk, guide2, c.upsample)
-            dot += (up[0] * up[1]).sum(0)
-            na += up[0].square().sum(0)
-            nb += up[1].square().sum(0)
-        return cosine_from_sums(dot, na, nb)
+            up = bilateral(chunk, guide[None], stages) if stages else upsample(chunk, guide2, "bilinear")
+            if ex.distance == "euclidean":
+                sums[0] += (up[0] - up[1]).square().sum(0)
+            else:
+                sums[0] += (up[0] * up[1]).sum(0)
+                sums[1] += up[0].square().sum(0)
+                sums[2] += up[1].square().sum(0)
+        if ex.distance == "euclidean":
+            return sums[0].sqrt()
+        return cosine_from_sums(*sums)
+
+    def to_input_size(self, scores: torch.Tensor, image: torch.Tensor) -> np.ndarray:
+        """Score maps ``(S, h, w)`` at the pair's resolution -> ``(S, H, W)`` float32 at the
+        input's, by the bilateral filter guided by the input (one kernel for all maps; bilinear
+        when ``upsample="bilinear"``)."""
+        size = tuple(image.shape[-2:])
+        if tuple(scores.shape[-2:]) != size:
+            method = "bilinear" if self.config.upsample == "bilinear" else "bilateral"
+            scores = upsample(scores[None].float(), image[None].float(), method)[0]
+        return scores.numpy().astype(np.float32)
+
+    def _pair(self, image: torch.Tensor, edited: torch.Tensor) -> torch.Tensor:
+        """The two images the spaces compare, ``(2, 3, h, w)``: at the edit's size or the input's."""
+        if self.config.compare_at == "edit":
+            return torch.stack([resize(image, tuple(edited.shape[-2:])), edited])
+        return torch.stack([image, resize(edited, tuple(image.shape[-2:]))])
 
     def __call__(self, image: torch.Tensor, edited: torch.Tensor) -> AnalysisResult:
         for name, t in (("input", image), ("edited", edited)):
@@ -170,30 +247,45 @@ class Analyzer:
         def lap(stage):
             nonlocal clock
             now = time.perf_counter()
-            times[stage] = now - clock
+            times[stage] = times.get(stage, 0.0) + now - clock
             clock = now
 
         image = image.float().clamp(0, 1)
-        size = tuple(image.shape[-2:])
-        edited = resize(edited.float().clamp(0, 1), size)
+        edited = edited.float().clamp(0, 1)
+        pair = self._pair(image, edited)
+        edited_aligned = resize(edited, tuple(image.shape[-2:]))
         lap("align")
-        extractor = self.extractor  # loading counts as its own stage
-        lap("load")
-        feats = extractor(torch.stack([image, edited]))  # (2, C, h, w)
-        lap("features")
-        with torch.inference_mode():
-            raw = self.score(feats, image.to(feats.device)).float().cpu()
-        lap("upsample+score")
+        raw_maps, shown = {}, {}
+        guide = pair[0]  # spaces are scored at the pair's resolution, then the map is upsampled
+        for space in self.spaces:
+            extractor = self.extractor_for(space)  # loading counts as its own stage
+            lap("load")
+            feats = extractor(pair)  # (2, C, h, w)
+            lap(f"features {space}")
+            with torch.inference_mode():
+                raw_maps[space] = self.score(feats, guide.to(feats.device), extractor).float().cpu()
+            lap(f"upsample+score {space}")
+            shown[space] = feats
+        raw_maps = dict(zip(raw_maps, self.to_input_size(torch.stack(list(raw_maps.values())), image)))
+        lap("upsample maps")
+        if c.features == FUSED:
+            calibration = self._calibration
+            calibrated = [calibrate(v, calibration.stats(k) if calibration else None) for k, v in raw_maps.items()]
+            raw = fuse(calibrated, c.fusion_rule)
+            lap("calibrate+fuse")
+        else:
+            raw = raw_maps[c.features]
         ids = self.segments(image)
         lap("segments")
-        anomaly = segment_mean(raw.numpy(), ids).astype(np.float32)
+        anomaly = segment_mean(raw, ids).astype(np.float32)
         lap("segment_mean")
-        rgb = rgb_difference(image[None], edited[None])[0].numpy().astype(np.float32)
+        rgb = rgb_difference(image[None], edited_aligned[None])[0].numpy().astype(np.float32)
         lap("rgb_difference")
         emb_a = emb_b = None
         if c.embedding != "none":
-            emb_a, emb_b = joint_embedding(feats[0], feats[1], method=c.embedding)
+            both = joint_features(shown, tuple(pair.shape[-2:]))
+            emb_a, emb_b = joint_embedding(both[0], both[1], method=c.embedding)
         lap("embedding")
-        return AnalysisResult(anomaly=anomaly, raw_score=raw.numpy().astype(np.float32), segment_ids=ids,
+        return AnalysisResult(anomaly=anomaly, raw_score=raw.astype(np.float32), segment_ids=ids,
                               rgb_difference=rgb, embedding_input=emb_a, embedding_edited=emb_b,
-                              edited_aligned=edited, timings=times)
+                              edited_aligned=edited_aligned, timings=times, space_scores=raw_maps)

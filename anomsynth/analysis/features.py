@@ -6,9 +6,9 @@ A :class:`FeatureExtractor` maps images ``(B, 3, H, W)`` float32 in [0, 1] to de
 score the analysis uses to compare two feature maps (see :mod:`anomsynth.analysis.score`):
 ``"cosine"`` for everything except ``ssim``, which compares the images themselves.
 
-Registered names: ``maskclip`` (the paper's choice), ``clip``, ``dinov2``, ``dino``, ``vit``,
-``resnet``, ``rgb``, ``ssim``. Add more with :func:`register_features` (the diffusion U-Net's
-features register themselves as ``unet``).
+This module builds ``maskclip`` (the paper's choice), ``clip``, ``dinov2``, ``dino``, ``vit``,
+``resnet``, ``rgb`` and ``ssim``; :mod:`anomsynth.analysis.registry` lists them with the
+pixel spaces (``lab``, ``texture``) and the diffusion model's ``unet`` features.
 
 Weights (:func:`load_features`): an explicit local file first; then the local cache (Hugging Face
 hub cache, open_clip's ``~/.cache/clip``); then a download, unless ``HF_HUB_OFFLINE=1``. Offline
@@ -26,77 +26,12 @@ from typing import Callable
 import torch
 import torch.nn.functional as F
 
+from anomsynth.analysis.extractor import FeatureExtractor
 from anomsynth.errors import AnomsynthError
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 OFFLINE_ALTERNATIVES = "unet, rgb, ssim"
-
-
-class FeatureExtractor:
-    """Images ``(B, 3, H, W)`` in [0, 1] -> features ``(B, C, h, w)``.
-
-    Attributes: ``name``; ``stride`` (input pixels per feature cell at ``input_size``);
-    ``input_size`` (``(h, w)`` the network sees, or ``None`` for the image's own size);
-    ``distance`` (``"cosine"`` or ``"ssim"``); ``device``.
-    """
-
-    name: str = "base"
-    stride: int = 1
-    input_size: tuple[int, int] | None = None
-    distance: str = "cosine"
-    device: torch.device = torch.device("cpu")
-
-    def __call__(self, images: torch.Tensor) -> torch.Tensor:
-        if images.ndim != 4 or images.shape[1] != 3:
-            raise ValueError(f"expected images (B, 3, H, W), got {tuple(images.shape)}")
-        with torch.inference_mode():
-            return self.forward(images.to(self.device, torch.float32)).float()
-
-    def forward(self, images: torch.Tensor) -> torch.Tensor:  # pragma: no cover - interface
-        raise NotImplementedError
-
-    def prepare(self, images: torch.Tensor, mean, std) -> torch.Tensor:
-        """Resize ``(B, 3, H, W)`` to ``input_size`` (bilinear, antialiased) and normalise."""
-        if self.input_size is not None and tuple(images.shape[-2:]) != tuple(self.input_size):
-            images = F.interpolate(images, size=self.input_size, mode="bilinear",
-                                   antialias=True, align_corners=False)
-        mean = torch.tensor(mean, device=images.device).view(1, 3, 1, 1)
-        std = torch.tensor(std, device=images.device).view(1, 3, 1, 1)
-        return (images - mean) / std
-
-
-Factory = Callable[..., FeatureExtractor]
-_REGISTRY: dict[str, Factory] = {}
-
-
-def register_features(name: str, factory: Factory) -> None:
-    """Register ``factory(weights: str | None, device: str, **options) -> FeatureExtractor``."""
-    _REGISTRY[name] = factory
-
-
-def available_features() -> list[str]:
-    """Names accepted by :func:`load_features` (``unet`` once the diffusion package registers it)."""
-    _import_plugins()
-    return sorted(_REGISTRY)
-
-
-def _import_plugins() -> None:
-    # ``unet`` lives in its own module because it needs the diffusion package.
-    import anomsynth.analysis.unet_features  # noqa: F401
-
-
-def load_features(name: str, weights: str | os.PathLike | None = None, device: str = "cpu",
-                  **options) -> FeatureExtractor:
-    """Build the extractor ``name`` with weights from ``weights`` (a file), the cache, or online."""
-    if name not in _REGISTRY:
-        _import_plugins()
-    if name not in _REGISTRY:
-        raise AnomsynthError(f"unknown features {name!r}; choose one of {', '.join(available_features())}")
-    if weights is not None and not Path(weights).exists():
-        raise AnomsynthError(f"weights file for features {name!r} not found: {weights} "
-                             f"(offline alternatives: {OFFLINE_ALTERNATIVES})")
-    return _REGISTRY[name](weights=None if weights is None else str(weights), device=device, **options)
 
 
 # --------------------------------------------------------------------------------------------
@@ -392,15 +327,17 @@ def _image_factory(name: str, distance: str):
     return factory
 
 
-register_features("maskclip", _clip_factory(maskclip=True))
-register_features("clip", _clip_factory(maskclip=False))
-for _name in TIMM_SPECS:
-    register_features(_name, _timm_factory(_name))
-register_features("rgb", _image_factory("rgb", "cosine"))
-register_features("ssim", _image_factory("ssim", "ssim"))
+
+def builtin_factories() -> dict[str, Callable[..., FeatureExtractor]]:
+    """The network and pixel extractors of this module, by registry name."""
+    factories = {"maskclip": _clip_factory(maskclip=True), "clip": _clip_factory(maskclip=False)}
+    factories.update({name: _timm_factory(name) for name in TIMM_SPECS})
+    factories["rgb"] = _image_factory("rgb", "cosine")
+    factories["ssim"] = _image_factory("ssim", "ssim")
+    return factories
+
 
 __all__ = [
-    "FeatureExtractor", "ClipFeatures", "TimmFeatures", "ImageFeatures", "register_features",
-    "available_features", "load_features", "load_state_dict_file", "resize_positional_embedding",
-    "clip_tokens", "maskclip_value_path", "hub_offline",
+    "FeatureExtractor", "ClipFeatures", "TimmFeatures", "ImageFeatures", "builtin_factories",
+    "load_state_dict_file", "resize_positional_embedding", "clip_tokens", "maskclip_value_path", "hub_offline",
 ]

@@ -19,6 +19,13 @@ def cosine_distance_map(feat_a: torch.Tensor, feat_b: torch.Tensor, eps: float =
     return (1.0 - (a * b).sum(1)).clamp(0.0, 2.0)
 
 
+def euclidean_distance_map(feat_a: torch.Tensor, feat_b: torch.Tensor) -> torch.Tensor:
+    """``||a - b||_2`` over channels: ``(B, C, H, W)`` x2 -> ``(B, H, W)``."""
+    if feat_a.shape != feat_b.shape:
+        raise ValueError(f"feature shapes differ: {tuple(feat_a.shape)} vs {tuple(feat_b.shape)}")
+    return (feat_a.float() - feat_b.float()).square().sum(1).sqrt()
+
+
 def rgb_difference(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Euclidean RGB distance ``||a - b||_2 / sqrt(3)``: ``(B, 3, H, W)`` x2 in [0, 1] -> ``(B, H, W)`` in [0, 1]."""
     if a.shape != b.shape:
@@ -44,7 +51,7 @@ def ssim_map(a: torch.Tensor, b: torch.Tensor, win_size: int = 7) -> torch.Tenso
     return torch.from_numpy(np.stack(out).astype(np.float32))
 
 
-DISTANCES = {"cosine": cosine_distance_map, "ssim": ssim_map}
+DISTANCES = {"cosine": cosine_distance_map, "euclidean": euclidean_distance_map, "ssim": ssim_map}
 
 
 def feature_distance(feat_a: torch.Tensor, feat_b: torch.Tensor, kind: str = "cosine") -> torch.Tensor:

@@ -15,7 +15,7 @@ import threading
 import torch
 import torch.nn.functional as F
 
-from anomsynth.analysis.features import FeatureExtractor, register_features
+from anomsynth.analysis.extractor import FeatureExtractor
 from anomsynth.diffusion.models import Denoiser, DiffusersUNet, load_model
 from anomsynth.diffusion.schedule import alpha_bar_at, q_sample
 from anomsynth.errors import AnomsynthError
@@ -85,9 +85,7 @@ class UNetFeatures(FeatureExtractor):
         return total / self.ensemble
 
 
-def _unet_factory(weights=None, device="cpu", **options):
+def unet_factory(weights=None, device="cpu", **options):
     """``weights``: a model spec (folder of the project's format or diffusers); default: built-in."""
     return UNetFeatures(load_model(weights or "default", device), **options)
 
-
-register_features("unet", _unet_factory)

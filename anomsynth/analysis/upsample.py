@@ -1,7 +1,12 @@
-"""Feature upsampling to the input's resolution: bilinear, or a joint bilateral upsampler (JBU).
+"""Feature upsampling to the input's resolution: ``bilinear``, ``bilateral`` or ``jbu``.
 
-The JBU follows FeatUp's idea (Fu et al., ICLR 2024): a stack of stages, each roughly doubling the
-resolution. A stage upsamples the features bicubically to the stage size and then filters them with
+* ``bilateral``: a *parameter-free* joint bilateral filter stack (Kopf et al. 2007's joint
+  bilateral upsampling with fixed Gaussian kernels). It is not FeatUp: nothing is learned.
+* ``jbu``: FeatUp's learned JBU (Fu et al., ICLR 2024), only with its trained weights loaded by
+  path (:func:`load_featup_jbu`); FeatUp's stage layout: every stage doubles the resolution
+  (4 stages, 14 -> 224 for CLIP at 224 px); the result is then resized to the target size.
+
+Both are stacks of stages. A stage upsamples the features bicubically to the stage size and then filters them with
 a kernel over a ``(2r+1)^2`` window that is a spatial Gaussian times a *range* kernel computed on
 the guidance image (average-pooled to the stage size), so features do not leak across image edges.
 
@@ -150,11 +155,11 @@ class JBUStage(nn.Module):
 class JBUStack(nn.Module):
     """Stacked JBU stages: features ``(B, C, h, w)``, guide ``(B, 3, H, W)`` in [0, 1] -> ``(B, C, H, W)``.
 
-    Parameter-free by default (as many stages as keep each factor <= 2; radius 3, sigma_spatial 1
-    (= radius/1 in window units, i.e. 3 px), sigma_range 0.1 in RGB). ``learned=True, feat_dim=C``
-    builds FeatUp's 4-stage ``JBUStack`` layout (``up1``..``up4``, ``fixup_proj.1``) so its
-    state dict loads strictly; the 4 stages then span the factor geometrically (2x each for the
-    usual 14 -> 224).
+    Parameter-free by default (the ``bilateral`` upsampler: as many stages as keep each factor
+    <= 2; radius 3, sigma_spatial 1 (= radius/1 in window units, i.e. 3 px), sigma_range 0.1 in
+    RGB). ``learned=True, feat_dim=C`` builds FeatUp's 4-stage ``JBUStack`` layout (``up1``..``up4``,
+    ``fixup_proj.1``) so its state dict loads strictly; as in FeatUp every learned stage doubles
+    the resolution (16x in all), and the result is resized bilinearly to the guide's size.
     """
 
     def __init__(self, radius: int = 3, sigma_spatial: float = 1.0, sigma_range: float = 0.1,
@@ -179,10 +184,19 @@ class JBUStack(nn.Module):
         features of size ``source`` and a guide ``(B_guide, 3, H, W)``. The kernels depend only on
         the guide, so one list serves every channel chunk and every image sharing the guide."""
         target = tuple(guide.shape[-2:])
+        if self.learned:  # FeatUp: fixed 2x stages
+            sizes = [(source[0] * 2 ** i, source[1] * 2 ** i) for i in range(1, self.n_stages + 1)]
+        else:
+            sizes = stage_sizes(tuple(source), target, self.n_stages)
         out = []
-        for i, size in enumerate(stage_sizes(tuple(source), target, self.n_stages)):
+        for i, size in enumerate(sizes):
             stage = getattr(self, f"up{i + 1}") if self.learned else self.stage
-            small_guide = guide if size == target else F.adaptive_avg_pool2d(guide, size)
+            if size == target:
+                small_guide = guide
+            elif size[0] <= target[0] and size[1] <= target[1]:
+                small_guide = F.adaptive_avg_pool2d(guide, size)
+            else:
+                small_guide = F.interpolate(guide, size=size, mode="bilinear", align_corners=False)
             out.append((stage, small_guide, stage.kernel(small_guide)))
         return out
 
@@ -196,7 +210,7 @@ class JBUStack(nn.Module):
             x = stage(x, small_guide, kernel)
         if self.learned:
             x = x + 0.1 * self.fixup_proj(x)
-        return x
+        return bilinear(x, tuple(guide.shape[-2:]))
 
 
 def jbu_from_featup_state_dict(state: dict[str, torch.Tensor]) -> JBUStack:
@@ -238,19 +252,25 @@ def featup_hub_jbu(backbone: str = "maskclip") -> JBUStack:  # pragma: no cover 
 _DEFAULT_JBU: JBUStack | None = None
 
 
-def upsample(features: torch.Tensor, guide: torch.Tensor, method: str = "jbu",
+UPSAMPLERS = ("bilateral", "bilinear", "jbu")
+
+
+def upsample(features: torch.Tensor, guide: torch.Tensor, method: str = "bilateral",
              upsampler: nn.Module | None = None) -> torch.Tensor:
     """``features (B, C, h, w)`` -> ``(B, C, H, W)`` at the size of ``guide (B, 3, H, W)``.
 
-    ``method``: ``"bilinear"`` or ``"jbu"`` (parameter-free :class:`JBUStack`, or ``upsampler``
-    when given, e.g. one from :func:`load_featup_jbu`).
+    ``method``: ``"bilinear"``, ``"bilateral"`` (the parameter-free :class:`JBUStack`) or ``"jbu"``
+    (FeatUp's learned JBU: ``upsampler`` must be given, e.g. from :func:`load_featup_jbu`).
     """
     global _DEFAULT_JBU
     size = tuple(guide.shape[-2:])
     if method == "bilinear":
         return bilinear(features, size)
-    if method != "jbu":
-        raise AnomsynthError(f"unknown upsample method {method!r}; choose jbu or bilinear")
+    if method not in UPSAMPLERS:
+        raise AnomsynthError(f"unknown upsample method {method!r}; choose one of {', '.join(UPSAMPLERS)}")
+    if method == "jbu" and upsampler is None:
+        raise AnomsynthError("upsample 'jbu' is FeatUp's learned JBU: give its weights (--jbu-checkpoint FILE); "
+                             "the parameter-free filter is 'bilateral'")
     if tuple(features.shape[-2:]) == size:
         return features
     if upsampler is None:

@@ -13,23 +13,32 @@ from pathlib import Path
 
 import numpy as np
 
-from anomsynth.analysis.analyze import SEGMENTERS, Analyzer, AnalyzerConfig
+from anomsynth.analysis.analyze import COMPARE_AT, FUSED, SEGMENTERS, Analyzer, AnalyzerConfig
+from anomsynth.analysis.fusion import FUSION_RULES, calibration_path
 from anomsynth.analysis.segments import SAM_KINDS, SamSettings
+from anomsynth.analysis.upsample import UPSAMPLERS
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import load_image
 
-DEFAULT_FEATURES = "unet"
+DEFAULTS = AnalyzerConfig()
 
 
 def add_analysis_args(p: argparse.ArgumentParser) -> None:
-    """Options of the analysis half (shared with ``detect``)."""
+    """Options of the analysis half (shared with ``detect``); defaults are AnalyzerConfig's."""
     g = p.add_argument_group("analysis")
-    g.add_argument("--features", default=DEFAULT_FEATURES,
-                   help="feature space: unet, rgb, ssim, maskclip, clip, dinov2, dino, vit, resnet "
-                        f"(default {DEFAULT_FEATURES}: the diffusion model's own features, offline)")
+    g.add_argument("--features", default=DEFAULTS.features,
+                   help="feature space: fused (default: the --fusion spaces, calibrated and combined), or one of "
+                        "lab, texture, unet, rgb, ssim, maskclip, clip, dinov2, dino, vit, resnet")
+    g.add_argument("--fusion", default=",".join(DEFAULTS.fusion), help="spaces fused by --features fused")
+    g.add_argument("--fusion-rule", choices=FUSION_RULES, default=DEFAULTS.fusion_rule)
+    g.add_argument("--calibration", default=None, metavar="FILE",
+                   help="null statistics per space (default: calibration.json beside the model; else each image by itself)")
+    g.add_argument("--compare-at", choices=COMPARE_AT, default=DEFAULTS.compare_at,
+                   help="edit: compare both images at the edit's resolution; input: the edit upscaled to the input")
     g.add_argument("--weights", help="weights for the feature network (for unet: a model spec, default the built-in)")
-    g.add_argument("--upsample", choices=("jbu", "bilinear"), default="jbu")
-    g.add_argument("--jbu-checkpoint", help="FeatUp JBU-stack state dict (default: parameter-free JBU)")
+    g.add_argument("--upsample", choices=UPSAMPLERS, default=DEFAULTS.upsample,
+                   help="bilateral: parameter-free joint bilateral filter; jbu: FeatUp's learned JBU (--jbu-checkpoint)")
+    g.add_argument("--jbu-checkpoint", help="FeatUp JBU-stack state dict (needed by --upsample jbu)")
     g.add_argument("--upsample-rank", type=int, default=None,
                    help="upsample only the top-R feature directions (approximate; ~C/R x faster JBU)")
     g.add_argument("--segments", choices=SEGMENTERS, default="superpixel")
@@ -53,8 +62,10 @@ def add_parser(subparsers) -> None:
 
 
 def analyzer_config_from_args(args: argparse.Namespace, device: str) -> AnalyzerConfig:
+    fusion = tuple(name.strip() for name in args.fusion.split(",") if name.strip())
     return AnalyzerConfig(
-        features=args.features, weights=args.weights, upsample=args.upsample,
+        features=args.features, fusion=fusion, fusion_rule=args.fusion_rule, calibration=args.calibration,
+        compare_at=args.compare_at, weights=args.weights, upsample=args.upsample,
         jbu_checkpoint=args.jbu_checkpoint, segments=args.segments,
         sam_checkpoint=args.sam_checkpoint, sam_kind=args.sam_kind,
         sam_settings=SamSettings(points_per_side=args.sam_points),
@@ -88,7 +99,11 @@ def write_outputs(out: Path, image, result) -> None:
 def run(args: argparse.Namespace) -> int:
     image = load_image(args.input)
     edited = load_image(args.edited)
-    result = Analyzer(analyzer_config_from_args(args, args.device))(image, edited)
+    config = analyzer_config_from_args(args, args.device)
+    if config.features == FUSED and config.calibration is None:
+        found = calibration_path(args.weights or "default")
+        config = AnalyzerConfig(**{**config.__dict__, "calibration": None if found is None else str(found)})
+    result = Analyzer(config)(image, edited)
     out = Path(args.outdir)
     write_outputs(out, image, result)
     total = sum(result.timings.values())

@@ -137,7 +137,7 @@ class Engine:
 
                 self._extractors[key] = UNetFeatures(self.denoiser)
             else:
-                from anomsynth.analysis.features import load_features
+                from anomsynth.analysis.registry import load_features
 
                 self._extractors[key] = load_features(name, weights, self.device)
         return self._extractors[key]

@@ -1,0 +1,61 @@
+"""``python -m anomsynth calibrate DATA -o calibration.json``: the null of each fused feature space.
+
+DATA holds *in-distribution* images: a folder of images, or a world dataset (its validation
+scene ``world-val`` is used). Each is edited with the given settings and analysed; the median and
+99th percentile of every fused space's raw scores are written to a calibration file. Put it beside
+the model as ``calibration.json`` (then ``detect`` and the app use it) or pass ``--calibration``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from tqdm.auto import tqdm
+
+from anomsynth.cli.analyze import add_analysis_args, analyzer_config_from_args
+from anomsynth.cli.common import add_edit_args, add_model_args, edit_config_from_args, model_from_args
+from anomsynth.errors import AnomsynthError
+from anomsynth.pipeline import Detector, DetectorConfig, calibrate
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser("calibrate", help="null statistics of the fused feature spaces from ID images",
+                                   description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("data", metavar="DATA", help="folder of in-distribution images, or a world dataset root")
+    parser.add_argument("-o", "--out", required=True, metavar="FILE", help="calibration JSON to write")
+    parser.add_argument("--n", type=int, default=24, help="number of images (evenly spaced)")
+    add_model_args(parser)
+    add_edit_args(parser)
+    add_analysis_args(parser)
+    parser.set_defaults(func=run)
+
+
+def in_distribution_images(root: Path, n: int) -> list[Path]:
+    """``n`` evenly spaced image files: a world's ``world-val`` scene, or any folder's images."""
+    from anomsynth.data.world import VAL_SCENE, is_world
+    from anomsynth.diffusion.train import find_images
+
+    folder = root / "RUGD_frames-with-annotations" / VAL_SCENE if is_world(root) else root
+    files = find_images(folder)
+    if n < 1:
+        raise AnomsynthError(f"--n must be at least 1, got {n}")
+    step = max(1, len(files) // n)
+    return files[::step][:n]
+
+
+def run(args: argparse.Namespace) -> int:
+    denoiser = model_from_args(args)
+    analysis = analyzer_config_from_args(args, str(denoiser.device))
+    if analysis.features != "fused":
+        raise AnomsynthError("calibration is for --features fused (a single space needs none)")
+    config = DetectorConfig(model=args.model, edit=edit_config_from_args(args),
+                            analysis=analysis, device=str(denoiser.device))
+    files = in_distribution_images(Path(args.data), args.n)
+    bar = tqdm(total=len(files), desc="calibrating")
+    calibration = calibrate(Detector(config, denoiser=denoiser), files, callback=lambda done, total: bar.update(1),
+                            source={"data": str(args.data), "model": str(args.model)})
+    bar.close()
+    path = calibration.save(args.out)
+    print(", ".join(f"{k}: median {v.median:.4g}, q99 {v.q99:.4g}" for k, v in calibration.spaces.items()) + f" -> {path}")
+    return 0
