@@ -44,7 +44,7 @@ def test_detector_gives_a_map_at_the_input_size(tiny_model_dir):
     assert first.anomaly.shape == (45, 70) and first.anomaly.dtype == np.float32
     assert np.isfinite(first.anomaly).all() and first.anomaly.max() > 0
     assert first.edited.shape == (3, 45, 70) and first.edited_model.shape == (3, 16, 20)
-    assert {"edit", "features", "segments", "analysis"} <= set(first.timings)
+    assert {"edit", "features unet", "segments", "analysis"} <= set(first.timings)
     again = detector.detect(image)
     assert np.array_equal(first.anomaly, again.anomaly)  # same seed, same map
     batch = detector.detect_many([image, torch.rand(3, 30, 30)])
