@@ -2,13 +2,15 @@
 
 import json
 
+import pytest
 import torch
 from safetensors.torch import load_file
 
 from anomsynth.cli import main
 from anomsynth.diffusion.models import load_model
 from anomsynth.diffusion.sampler import sample_unguided
-from anomsynth.diffusion.train import Trainer, find_images
+from anomsynth.diffusion.train import TrainConfig, Trainer, find_images
+from anomsynth.errors import AnomsynthError
 from anomsynth.world.dataset import write_world_dataset
 
 from conftest import TINY
@@ -60,3 +62,53 @@ def test_train_command_on_a_world_dataset_exports_a_loadable_model(tmp_path):
     assert json.loads((run_dir / "checkpoint.json").read_text())["step"] == 3
     assert main(["train", str(root), "-o", str(run_dir), "--size", "16x20", "--channels", "16,32", "--attention", "0,1",
                  "--steps", "3", "--batch-size", "4"]) == 2  # other settings: refused, nothing overwritten
+
+
+def test_min_snr_weights_and_cosine_learning_rate_by_hand():
+    import math
+
+    from anomsynth.diffusion.train import learning_rate, loss_weights
+
+    config = TrainConfig(loss_weighting="min-snr", min_snr_gamma=5.0, prediction="v")
+    alpha_bar = torch.tensor([0.5, 0.99, 0.01])  # SNR 1, 99, 1/99
+    expected = torch.tensor([1 / 2, 5 / 100, (1 / 99) / (1 / 99 + 1)])
+    assert torch.allclose(loss_weights(config, alpha_bar), expected, rtol=1e-5)
+    eps_config = TrainConfig(loss_weighting="min-snr", prediction="epsilon")
+    assert torch.allclose(loss_weights(eps_config, alpha_bar), torch.tensor([1.0, 5 / 99, 1.0]), rtol=1e-5)
+    assert torch.equal(loss_weights(TrainConfig(), alpha_bar), torch.ones(3))
+    cosine = TrainConfig(lr=1e-3, lr_min=1e-5, warmup_steps=10, steps=110, lr_schedule="cosine")
+    assert learning_rate(cosine, 4) == pytest.approx(5e-4)  # warm-up
+    assert learning_rate(cosine, 10) == pytest.approx(1e-3)
+    assert learning_rate(cosine, 60) == pytest.approx(1e-5 + 0.5 * (1e-3 - 1e-5) * (1 + math.cos(math.pi / 2)))
+    assert learning_rate(cosine, 110) == pytest.approx(1e-5)
+    with pytest.raises(AnomsynthError, match="loss_weighting"):
+        TrainConfig(loss_weighting="snr")
+
+
+def test_warm_start_copies_the_exported_weights(tiny_model_dir, tmp_path):
+    from anomsynth.diffusion.models import load_model
+    from anomsynth.diffusion.train import Trainer
+
+    config = TrainConfig(**{**TINY.__dict__, "init_from": str(tiny_model_dir)})
+    trainer = Trainer(config, torch.zeros(2, 3, 16, 20, dtype=torch.uint8), tmp_path / "run")
+    source = load_model(tiny_model_dir).network.state_dict()
+    for name, value in trainer.model.network.state_dict().items():
+        assert torch.equal(value, source[name]), name
+    for name, value in trainer.ema.network.state_dict().items():
+        assert torch.equal(value, source[name]), name
+
+
+def test_device_training_script_runs_tiny_on_cpu(tmp_path):
+    import json
+    import os
+    import subprocess
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "OUT": str(tmp_path / "out"), "TINY": "1", "TQDM_DISABLE": "1"}
+    subprocess.run(["bash", str(root / "benchmarks" / "train_on_device.sh")], env=env, check=True, cwd=root,
+                   capture_output=True, timeout=600)
+    figures = json.loads((tmp_path / "out" / "figures.json").read_text())
+    assert figures["steps"] == 2 and figures["image_size"] == [16, 20]
+    assert (tmp_path / "out" / "model" / "model.safetensors").is_file()
+    assert (tmp_path / "out" / "samples.png").stat().st_size > 100
