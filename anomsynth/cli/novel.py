@@ -25,6 +25,8 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--workers", type=int, default=2, help="processes (default 2); output is the same for any")
     parser.add_argument("--min-object-pixels", type=int, default=None,
                         help="every object shows at least this many pixels (default 20 at 64x80, scaled by area)")
+    parser.add_argument("--sample-grid", metavar="PNG", default=None,
+                        help="also write a grid with one outlined example per kind (at --size, from --seed)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
 
@@ -36,6 +38,11 @@ def run(args: argparse.Namespace) -> int:
     summary = write_novel_dataset(args.out_dir, args.n_val, args.n_test, size=size, seed=args.seed, n_id=args.n_id,
                                   workers=args.workers, min_object_pixels=args.min_object_pixels,
                                   progress=not args.no_progress)
+    if args.sample_grid:
+        from anomsynth.world.novel_grid import save_kind_grid
+
+        save_kind_grid(args.sample_grid, size=size, seed=args.seed)
+        print(f"Sample grid: {args.sample_grid}")
     parts = [f"{split}: {info['scenes']['world-ood']} frames with {info['n_anomalies']} objects"
              for split, info in summary["splits"].items()]
     print(f"Wrote {size[0]}x{size[1]} novel-anomaly sets to {args.out_dir} in {summary['seconds']:.1f} s "

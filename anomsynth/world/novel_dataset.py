@@ -11,11 +11,13 @@ read it unchanged::
     OUTDIR/<split>/RUGD_clean-twins/world-ood/[annotations/]     clean twins
     OUTDIR/<split>/world.json                                    manifest (novel kind of every object)
 
-Seeds: frame ``i`` of split ``S`` draws its 1-3 kinds from ``image_seed(seed, S + "/kinds", i)``
-(fixed across retries, so retries do not favour easy kinds) and its scene from
-:func:`~anomsynth.world.dataset.image_seed` of ``(seed, S, i, attempt)``; the ID frames use ``(seed, "novel-id", i, 0)`` and are the same in both
-splits. Scene names hash into the seed, so the splits draw disjoint seed streams; the writer
-checks that no scene seed repeats across val, test and ID frames.
+Seeds (:func:`~anomsynth.world.dataset.image_seed`): frame ``i`` of split ``S`` draws its 1-3 kinds
+from ``image_seed(seed, S + "/kinds", i)`` (fixed across retries, so retries do not favour easy
+kinds) and its scene from ``image_seed(seed, S, i, attempt)``; the ID frames use
+``image_seed(seed, "novel-id", i)`` and are the same in both splits. The split name is hashed into
+every seed (streams differ from each other and from the world's ``world-*`` scenes, so no novel
+background is a training image of a world dataset); the writer checks that no scene seed repeats
+across val, test and the ID frames.
 """
 
 from __future__ import annotations

@@ -45,6 +45,11 @@ def scene_colours(world: World, rng: np.random.Generator) -> list[np.ndarray]:
     return [jitter(rng, c, 0.06) for c in colours]
 
 
+def described(style: str, look: str, texture: str, colours) -> dict:
+    """A painter's manifest description of the object it drew."""
+    return {"style": style, "look": look, "texture": texture, "colours": list(colours)}
+
+
 def lambert(nx, ny, nz, ambient: float = 0.45) -> np.ndarray:
     """Diffuse shading of unit normals (x right, y up, z toward the camera) -> same shape."""
     return ambient + (1 - ambient) * np.clip(nx * LIGHT[0] + ny * LIGHT[1] + nz * LIGHT[2], 0, 1)
@@ -129,7 +134,8 @@ class Body:
         return 0.5 / self.world.canvas.scale / self.s
 
 
-def ground_coordinates(world: World, region: Region, item: Item, angle: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def ground_coordinates(world: World, region: Region, item: Item,
+                       angle: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ground-plane coordinates (metres, rotated by ``angle``) of a region's pixels around the
     item's foot -> (a, c, below): ``a`` across, ``c`` along, ``below`` True under the horizon."""
     dy = region.y - world.horizon
