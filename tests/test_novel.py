@@ -13,7 +13,7 @@ from anomsynth.errors import AnomsynthError
 from anomsynth.eval.datasets import Source, class_pixel_counts
 from anomsynth.world import render_scene
 from anomsynth.world.novel import NOVEL_KINDS, render_novel_scene
-from anomsynth.world.novel_dataset import SPLITS, write_novel_dataset
+from anomsynth.world.novel_dataset import SPLITS, check_disjoint, write_novel_dataset
 
 GENERIC = RUGD_ID["container/generic-object"]
 
@@ -115,6 +115,15 @@ def test_dataset_written_and_read_back(tmp_path):
     # the ID frames are the world's own ID scenes, the same in both splits
     id_frame = "RUGD_frames-with-annotations/world-train/novel-id_00000.png"
     assert (tmp_path / "novel-val" / id_frame).read_bytes() == (tmp_path / "novel-test" / id_frame).read_bytes()
+
+
+def test_repeated_seed_refused():
+    records = [{"scene": "world-ood", "seed": 1}, {"scene": "world-ood", "seed": 2}, {"scene": "world-train", "seed": 3}]
+    check_disjoint(records)
+    with pytest.raises(AnomsynthError, match="seeds repeat"):
+        check_disjoint(records + [{"scene": "world-ood", "seed": 2}])
+    with pytest.raises(AnomsynthError, match="seeds repeat"):
+        check_disjoint(records + [{"scene": "world-ood", "seed": 3}])
 
 
 def test_same_for_any_worker_count(tmp_path):
