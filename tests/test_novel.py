@@ -13,7 +13,7 @@ from anomsynth.errors import AnomsynthError
 from anomsynth.eval.datasets import Source, class_pixel_counts
 from anomsynth.world import render_scene
 from anomsynth.world.novel import NOVEL_KINDS, render_novel_scene
-from anomsynth.world.novel_dataset import SPLITS, check_disjoint, write_novel_dataset
+from anomsynth.world.novel_dataset import SPLITS, check_disjoint, split_kinds, write_novel_dataset
 
 GENERIC = RUGD_ID["container/generic-object"]
 
@@ -115,6 +115,14 @@ def test_dataset_written_and_read_back(tmp_path):
     # the ID frames are the world's own ID scenes, the same in both splits
     id_frame = "RUGD_frames-with-annotations/world-train/novel-id_00000.png"
     assert (tmp_path / "novel-val" / id_frame).read_bytes() == (tmp_path / "novel-test" / id_frame).read_bytes()
+
+
+def test_kinds_balanced_and_prefix_stable():
+    frames = split_kinds(0, "novel-test", 60)
+    assert frames == split_kinds(0, "novel-test", 90)[:60] and frames != split_kinds(0, "novel-val", 60)
+    assert {len(f) for f in frames} == {1, 2, 3}
+    per_kind = [sum(kind in f for f in frames) for kind in NOVEL_KINDS]
+    assert max(per_kind) - min(per_kind) <= 2, per_kind
 
 
 def test_repeated_seed_refused():

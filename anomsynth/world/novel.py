@@ -32,11 +32,12 @@ NOVEL_KINDS = tuple(KINDS)
 SCENE_KIND_WEIGHTS = (0.4, 0.3, 0.15, 0.15)  # as in scene.render_scene
 SCREEN_EXTENT = (0.1, 0.9)  # an object's largest size on screen, fraction of the frame height
 OCCLUDER_CHANCE = 0.3
+COUNT_WEIGHTS = (0.5, 0.3, 0.2)  # 1, 2 or 3 objects per frame
 
 
 def random_kinds(rng: np.random.Generator) -> list[str]:
-    """1-3 novel kinds (probabilities 0.5, 0.3, 0.2), each uniform over NOVEL_KINDS."""
-    count = 1 + int(rng.choice(3, p=[0.5, 0.3, 0.2]))
+    """1-3 novel kinds (probabilities COUNT_WEIGHTS), each uniform over NOVEL_KINDS."""
+    count = 1 + int(rng.choice(3, p=COUNT_WEIGHTS))
     return [NOVEL_KINDS[int(rng.integers(len(NOVEL_KINDS)))] for _ in range(count)]
 
 

@@ -11,9 +11,11 @@ read it unchanged::
     OUTDIR/<split>/RUGD_clean-twins/world-ood/[annotations/]     clean twins
     OUTDIR/<split>/world.json                                    manifest (novel kind of every object)
 
-Seeds (:func:`~anomsynth.world.dataset.image_seed`): frame ``i`` of split ``S`` draws its 1-3 kinds
-from ``image_seed(seed, S + "/kinds", i)`` (fixed across retries, so retries do not favour easy
-kinds) and its scene from ``image_seed(seed, S, i, attempt)``; the ID frames use
+Seeds (:func:`~anomsynth.world.dataset.image_seed`): frame ``i`` of split ``S`` draws its number of
+objects (1-3) from ``image_seed(seed, S + "/count", i)`` and takes that many kinds from a stream
+of shuffled rounds of all kinds (``image_seed(seed, S + "/kinds", 0)``), so every kind appears
+about equally often and a longer split extends a shorter one; kinds stay fixed across retries
+(retries do not favour easy kinds). Its scene is ``image_seed(seed, S, i, attempt)``; the ID frames use
 ``image_seed(seed, "novel-id", i)`` and are the same in both splits. The split name is hashed into
 every seed (streams differ from each other and from the world's ``world-*`` scenes, so no novel
 background is a training image of a world dataset); the writer checks that no scene seed repeats
@@ -35,7 +37,7 @@ from anomsynth.data.classes import labels_to_colors
 from anomsynth.data.rugd import ANNOTATIONS_DIR, COLORMAP_FILE, FRAMES_DIR, write_colormap
 from anomsynth.errors import AnomsynthError
 from anomsynth.world.dataset import CLEAN_TWINS_DIR, MANIFEST, OOD_SCENE, image_seed
-from anomsynth.world.novel import NOVEL_KINDS, random_kinds, render_novel_scene
+from anomsynth.world.novel import COUNT_WEIGHTS, NOVEL_KINDS, render_novel_scene
 from anomsynth.world.scene import render_scene
 
 SPLITS = ("novel-val", "novel-test")
@@ -57,16 +59,27 @@ def accept(objects: list[dict], n_laid_out: int, min_pixels: int) -> bool:
                                               for o in objects)
 
 
+def split_kinds(seed: int, split: str, n: int) -> list[list[str]]:
+    """The kinds of frames 0..n-1 of ``split``: 1-3 each, from shuffled rounds of NOVEL_KINDS."""
+    counts = [1 + int(np.random.default_rng(image_seed(seed, f"{split}/count", i)).choice(3, p=COUNT_WEIGHTS))
+              for i in range(n)]
+    order_rng = np.random.default_rng(image_seed(seed, f"{split}/kinds", 0))
+    stream: list[str] = []
+    while len(stream) < sum(counts):
+        stream += [NOVEL_KINDS[k] for k in order_rng.permutation(len(NOVEL_KINDS))]
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    return [stream[starts[i]:starts[i + 1]] for i in range(n)]
+
+
 def render_job(job: tuple) -> dict:
     """Render one frame (retrying a novel frame until its objects are accepted) and write its files."""
-    root, split, scene, index, seed, size, min_pixels = job
+    root, split, scene, index, seed, size, min_pixels, kinds = job
     root = Path(root)
     name = f"{split if scene == OOD_SCENE else ID_STREAM}_{index:05d}.png"
     if scene == ID_SCENE:
         attempt, s = 0, image_seed(seed, ID_STREAM, index)
         result = render_scene(s, size, allow_anomalies=False)
     else:
-        kinds = random_kinds(np.random.default_rng(image_seed(seed, f"{split}/kinds", index)))
         for attempt in range(MAX_ATTEMPTS):
             s = image_seed(seed, split, index, attempt)
             result = render_novel_scene(s, size, kinds)
@@ -101,8 +114,9 @@ def split_manifest(split: str, records: list[dict], size, seed: int, min_pixels:
         "split": split,
         "size": list(size),
         "seed": int(seed),
-        "seed_scheme": f"kinds image_seed(seed, '{split}/kinds', index); scene image_seed(seed, {split!r}, index, "
-                       f"attempt); ID frames image_seed(seed, {ID_STREAM!r}, index)",
+        "seed_scheme": f"objects per frame image_seed(seed, '{split}/count', index); kinds: shuffled rounds from "
+                       f"image_seed(seed, '{split}/kinds', 0); scene image_seed(seed, {split!r}, index, attempt); "
+                       f"ID frames image_seed(seed, {ID_STREAM!r}, index)",
         "min_object_pixels": int(min_pixels),
         "max_object_fraction": MAX_FRACTION,
         "scenes": {ID_SCENE: n_id, OOD_SCENE: len(novel)},
@@ -136,8 +150,9 @@ def write_novel_dataset(out_dir: str | Path, n_val: int, n_test: int, size: tupl
     jobs = []
     for split in SPLITS:
         prepare_root(out / split)
-        jobs += [(str(out / split), split, ID_SCENE, i, seed, size, min_pixels) for i in range(n_id)]
-        jobs += [(str(out / split), split, OOD_SCENE, i, seed, size, min_pixels) for i in range(counts[split])]
+        jobs += [(str(out / split), split, ID_SCENE, i, seed, size, min_pixels, []) for i in range(n_id)]
+        jobs += [(str(out / split), split, OOD_SCENE, i, seed, size, min_pixels, kinds)
+                 for i, kinds in enumerate(split_kinds(seed, split, counts[split]))]
     started = time.perf_counter()
     records = list(_run(jobs, workers, progress))
     seconds = time.perf_counter() - started
