@@ -201,11 +201,13 @@ def paint_banner(world: World, item: Item) -> dict:
     panel = (np.abs(u) <= w / 2) & (v >= clearance) & (v <= clearance + h)
     style = ("gradient", "hatch", "pixel-camouflage")[rng.integers(3)]
     if style == "gradient":
-        (n1, c1), (n2, c2) = saturated(rng), saturated(rng)
+        n1, c1 = saturated(rng)
+        n2, c2 = saturated(rng, exclude=(n1,))
         t = np.clip((u / w + 0.5) * np.cos(rng.uniform(0, 1)) + (v - clearance) / h * 0.3, 0, 1)
         face, look, texture, names = mix(c1, c2, t), "saturated", "smooth gradient", [n1, n2]
     elif style == "hatch":
-        (n1, c1), (n2, c2) = saturated(rng), saturated(rng, exclude=())
+        n1, c1 = saturated(rng)
+        n2, c2 = saturated(rng, exclude=(n1,))
         face = choose(stripes(u + v, w / rng.uniform(14, 28)), c1, c2 * 0.4)
         look, texture, names = "saturated", "high-frequency stripes", [n1, n2]
     else:
