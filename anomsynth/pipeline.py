@@ -31,6 +31,18 @@ def default_analysis() -> AnalyzerConfig:
     return AnalyzerConfig()
 
 
+def resolve_analysis(analysis: AnalyzerConfig, model: str | Path, device: str | torch.device = "cpu") -> AnalyzerConfig:
+    """A copy of ``analysis`` (the caller's config is never changed) with the device and, for fused
+    features without a calibration file, the ``calibration.json`` beside the model if it has one."""
+    from anomsynth.analysis.fusion import calibration_path
+
+    analysis = dataclasses.replace(analysis, device=str(device))
+    if analysis.calibration is None and analysis.features == "fused":
+        found = calibration_path(model)
+        analysis = dataclasses.replace(analysis, calibration=None if found is None else str(found))
+    return analysis
+
+
 @dataclass
 class DetectorConfig:
     model: str = "default"
@@ -70,15 +82,8 @@ class Detector:
         return self._denoiser
 
     def analysis_config(self) -> AnalyzerConfig:
-        """The analysis settings with the device and, when none is given, the calibration file
-        beside the model (a copy: the caller's config is never changed)."""
-        from anomsynth.analysis.fusion import calibration_path
-
-        analysis = dataclasses.replace(self.config.analysis, device=str(self.config.device))
-        if analysis.calibration is None and analysis.features == "fused":
-            found = calibration_path(self.config.model)
-            analysis = dataclasses.replace(analysis, calibration=None if found is None else str(found))
-        return analysis
+        """The analysis settings as this detector runs them (see :func:`resolve_analysis`)."""
+        return resolve_analysis(self.config.analysis, self.config.model, self.config.device)
 
     @property
     def analyzer(self) -> Analyzer:
