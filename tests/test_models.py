@@ -74,7 +74,7 @@ def test_diffusers_folder_round_trip(tmp_path):
     model = load_model(tmp_path / "pipe")
     assert model.prediction == "v" and model.schedule.timesteps == 500 and model.image_size == (16, 24)
     x, t = torch.randn(1, 3, 16, 24), torch.tensor([250])
-    torch.testing.assert_close(model(x, t), unet(x, t).sample, atol=0, rtol=0)
+    torch.testing.assert_close(model(x, t), unet(x, t).sample, atol=1e-5, rtol=1e-4)  # separate passes: kernels differ by CPU
     reference = DDPMScheduler.from_pretrained(tmp_path / "pipe" / "scheduler")
     torch.testing.assert_close(model.schedule.alpha_bar.float(), reference.alphas_cumprod, atol=1e-6, rtol=0)
 

@@ -7,25 +7,35 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from anomsynth.diffusion.analytic import gaussian_denoiser
 from anomsynth.diffusion.guidance import GUIDANCE_MODES, get_guidance, lam_from_strength
 from anomsynth.diffusion.models import load_model
-from anomsynth.diffusion.sampler import (
-    SamplerConfig, guided_steps, run_sampler, step_coefficients, timestep_indices,
-)
+from anomsynth.diffusion.denoiser import Prediction
+from anomsynth.diffusion.sampler import SamplerConfig, guided_steps, run_sampler, timestep_indices
+from anomsynth.diffusion.schedulers import DDIMStep, DDPMStep, make_step
 from anomsynth.diffusion.schedule import NoiseSchedule, alpha_bar_at
 from anomsynth.diffusion.toy import ToyExperiment, run_toy
 from anomsynth.errors import AnomsynthError
 
 
-def test_ddpm_step_matches_diffusers():
+def _x0(x_t, eps, a):
+    return (x_t - (1 - a) ** 0.5 * eps) / a**0.5
+
+
+@pytest.mark.parametrize("inference_steps", [None, 50])
+def test_ddpm_step_matches_diffusers(inference_steps):
+    """Every timestep and respaced (diffusers' set_timesteps: beta = 1 - a_i / a_j)."""
     scheduler = DDPMScheduler(num_train_timesteps=1000, beta_schedule="linear", clip_sample=False)
-    schedule = NoiseSchedule(scheduler.betas.double())
+    stride = 1
+    if inference_steps:
+        scheduler.set_timesteps(inference_steps)
+        stride = 1000 // inference_steps
+    ddpm = DDPMStep(NoiseSchedule(scheduler.betas.double()))
     torch.manual_seed(0)
     x_t, eps = torch.randn(2, 3, 4, 4), torch.randn(2, 3, 4, 4)
-    for i in (999, 500, 10):
+    for i in (999 if stride == 1 else 980, 500, 10 if stride == 1 else 0):
         reference = scheduler.step(eps, i, x_t, generator=torch.Generator().manual_seed(7)).prev_sample
-        a_i, a_j = float(alpha_bar_at(schedule, i)), float(alpha_bar_at(schedule, i - 1))
-        c = step_coefficients("ddpm", a_i, a_j, 0.0)
-        x0 = (x_t - (1 - a_i) ** 0.5 * eps) / a_i**0.5
-        ours = c["x0"] * x0 + c["x_t"] * x_t + c["sigma"] * torch.randn(x_t.shape, generator=torch.Generator().manual_seed(7))
+        j = i - stride
+        noise = torch.randn(x_t.shape, generator=torch.Generator().manual_seed(7)) if j >= 0 else None
+        a_i = float(alpha_bar_at(ddpm.schedule, i))
+        ours = ddpm.step(x_t, Prediction(_x0(x_t, eps, a_i), eps), i, max(j, -1), None, noise)
         torch.testing.assert_close(ours, reference, atol=2e-5, rtol=1e-5)
 
 
@@ -33,32 +43,50 @@ def test_ddpm_step_matches_diffusers():
 def test_ddim_step_matches_diffusers(eta):
     scheduler = DDIMScheduler(num_train_timesteps=1000, beta_schedule="linear", clip_sample=False, set_alpha_to_one=True)
     scheduler.set_timesteps(50)
-    schedule = NoiseSchedule(scheduler.betas.double())
+    ddim = DDIMStep(NoiseSchedule(scheduler.betas.double()), eta=eta)
     torch.manual_seed(0)
     x_t, eps = torch.randn(2, 3, 4, 4), torch.randn(2, 3, 4, 4)
     for k in (0, 25, 49):
         i = int(scheduler.timesteps[k])
-        j = i - 1000 // 50
+        j = max(i - 1000 // 50, -1)
         reference = scheduler.step(eps, i, x_t, eta=eta, generator=torch.Generator().manual_seed(3)).prev_sample
-        a_i, a_j = float(alpha_bar_at(schedule, i)), float(alpha_bar_at(schedule, max(j, -1)))
-        c = step_coefficients("ddim", a_i, a_j, eta)
-        x0 = (x_t - (1 - a_i) ** 0.5 * eps) / a_i**0.5
-        ours = c["x0"] * x0 + c["eps"] * eps + c["sigma"] * torch.randn(x_t.shape, generator=torch.Generator().manual_seed(3))
+        noise = torch.randn(x_t.shape, generator=torch.Generator().manual_seed(3)) if ddim.noise_std(i, j) > 0 else None
+        a_i = float(alpha_bar_at(ddim.schedule, i))
+        ours = ddim.step(x_t, Prediction(_x0(x_t, eps, a_i), eps), i, j, None, noise)
         torch.testing.assert_close(ours, reference, atol=2e-5, rtol=1e-5)
 
 
-def test_ddim_shift_equals_score_correction():
-    """c * g added to the DDIM update equals the DDIM update with eps' = eps - sqrt(1 - a_i) g."""
-    a_i, a_j, eta = 0.3, 0.5, 0.5
-    c = step_coefficients("ddim", a_i, a_j, eta)
+@pytest.mark.parametrize("sampler", ["ddpm", "ddim"])
+def test_guided_step_is_the_diffusers_step_with_corrected_eps(sampler):
+    """step(g) == diffusers' step with eps' = eps - sqrt(1 - a_i) g == unguided step + shift_scale * g."""
+    cls = DDPMScheduler if sampler == "ddpm" else DDIMScheduler
+    scheduler = cls(num_train_timesteps=1000, beta_schedule="linear", clip_sample=False)
+    scheduler.set_timesteps(20)
+    ours = make_step(sampler, NoiseSchedule(scheduler.betas.double()), clip_x0=False, eta=0.0)
     torch.manual_seed(0)
-    x_t, eps, g = torch.randn(3, 5), torch.randn(3, 5), torch.randn(3, 5)
+    x_t, eps, g = torch.randn(2, 3, 4, 4), torch.randn(2, 3, 4, 4), torch.randn(2, 3, 4, 4)
+    for i in (950, 500, 100):
+        j = i - 50
+        a_i = float(alpha_bar_at(ours.schedule, i))
+        noise = torch.randn(x_t.shape, generator=torch.Generator().manual_seed(5)) if ours.noise_std(i, j) > 0 else None
+        corrected = eps - (1 - a_i) ** 0.5 * g
+        reference = scheduler.step(corrected, i, x_t, generator=torch.Generator().manual_seed(5)).prev_sample
+        guided = ours.step(x_t, Prediction(_x0(x_t, eps, a_i), eps), i, j, g, noise)
+        torch.testing.assert_close(guided, reference, atol=1e-4, rtol=1e-4)
+        unguided = ours.step(x_t, Prediction(_x0(x_t, eps, a_i), eps), i, j, None, noise)
+        torch.testing.assert_close(guided, unguided + ours.shift_scale(i, j) * g, atol=1e-4, rtol=1e-4)
+    if sampler == "ddpm":  # one step: the weight on g is about beta (Sigma-scaled guidance's size)
+        assert ours.shift_scale(500, 499) == pytest.approx(float(ours.schedule.betas[500]), rel=0.02)
 
-    def update(e):
-        x0 = (x_t - (1 - a_i) ** 0.5 * e) / a_i**0.5
-        return c["x0"] * x0 + c["eps"] * e
 
-    torch.testing.assert_close(update(eps) + c["shift"] * g, update(eps - (1 - a_i) ** 0.5 * g), atol=1e-5, rtol=1e-5)
+def test_clipping_bounds_the_corrected_clean_estimate():
+    ddim = DDIMStep(NoiseSchedule.named("linear", 1000), clip_x0=True)
+    x_t = torch.zeros(1, 4)
+    prediction = Prediction(torch.zeros(1, 4), torch.zeros(1, 4))
+    huge = torch.full((1, 4), 1e6)
+    x0 = ddim.guided_x0(prediction, 999, huge)
+    assert float(x0.max()) == 1.0
+    assert torch.isfinite(ddim.step(x_t, prediction, 999, 979, huge)).all()
 
 
 def test_timestep_indices():
@@ -72,7 +100,8 @@ def test_timestep_indices():
 # --- the analytic Gaussian model ----------------------------------------------------------------
 
 def toy(guidance, **kw):
-    defaults = dict(prior_mean=[0.5], prior_std=[0.3], input=[-0.5], lam=2.0, guidance=guidance, samples=4000, seed=0)
+    defaults = dict(prior_mean=[0.5], prior_std=[0.3], input=[-0.5], lam=2.0, guidance=guidance, samples=4000, seed=0,
+                    sampler="ddpm", evaluate_at="mean")  # the authors' setting
     return run_toy(ToyExperiment(**{**defaults, **kw}))
 
 
@@ -87,8 +116,9 @@ def test_unguided_reproduces_the_prior():
     assert abs(report["sample_var"] - 0.09) < 3 * report["var_standard_error"]
 
 
-@pytest.mark.parametrize("sampler, steps, evaluate_at", [("ddpm", None, "mean"), ("ddpm", None, "x_t"), ("ddim", 1000, "x_t")])
+@pytest.mark.parametrize("sampler, steps, evaluate_at", [("ddpm", None, "x_t"), ("ddim", 1000, "x_t")])
 def test_ideal_guidance_reproduces_the_posterior(sampler, steps, evaluate_at):
+    """Mean and variance (the mean alone, for every combination: test_guidance_exact.py)."""
     report = toy("ideal", sampler=sampler, steps=steps, eta=1.0 if sampler == "ddim" else 0.0,
                  evaluate_at=evaluate_at, timesteps=2000)
     assert within(report), report
@@ -138,15 +168,16 @@ def test_ideal_mode_needs_the_analytic_model(tiny_model_dir):
 # --- on a real (tiny) UNet ----------------------------------------------------------------------
 
 @pytest.mark.parametrize("mode", [m for m in GUIDANCE_MODES if m != "ideal"])
-@pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
-@pytest.mark.parametrize("evaluate_at", ["mean", "x_t"])
-def test_every_mode_runs_and_records_steps(tiny_model_dir, mode, sampler, evaluate_at):
+@pytest.mark.parametrize("sampler, steps, evaluate_at", [("ddim", 5, "x_t"), ("ddpm", 5, "x_t"), ("ddpm", None, "mean")])
+def test_every_mode_runs_and_records_steps(tiny_model_dir, mode, sampler, steps, evaluate_at):
+    """Shapes and bookkeeping on a real network (the values are checked on the analytic model)."""
     denoiser = load_model(tiny_model_dir)
     x_in = torch.rand(2, 3, 16, 20) * 2 - 1
-    config = SamplerConfig(guidance=mode, lam=lam_from_strength(1e4, 3 * 16 * 20), sampler=sampler, steps=5,
-                           t_start=600, evaluate_at=evaluate_at)
+    t_start = 600 if steps else 5  # DDPM at the mean runs every timestep: 5 of them
+    config = SamplerConfig(guidance=mode, lam=lam_from_strength(1e4, 3 * 16 * 20), sampler=sampler, steps=steps,
+                           t_start=t_start, evaluate_at=evaluate_at)
     records = list(guided_steps(denoiser, x_in, config, [0, 1]))
-    assert len(records) == 5 and records[0].t == 600 and records[-1].next_index == -1
+    assert len(records) == 5 and records[0].t == t_start and records[-1].next_index == -1
     for r in records:
         assert r.x_t.shape == r.x0_hat.shape == r.grad.shape == (2, 3, 16, 20)
         assert r.grad_norm.shape == (2,)
@@ -199,6 +230,8 @@ def test_exploding_guidance_names_the_step_and_the_fix(tiny_model_dir):
     (dict(sampler="euler"), "unknown sampler"), (dict(guidance="magic"), "unknown guidance"),
     (dict(t_start=0), "t_start must be between"), (dict(steps=0), "steps must be"),
     (dict(eta=2.0), "eta must be"), (dict(lam=float("nan")), "finite"), (dict(evaluate_at="x0"), "evaluate_at"),
+    (dict(evaluate_at="mean", sampler="ddim"), r"evaluate_at='mean' with ddim misses the target.*valid: "),
+    (dict(evaluate_at="mean", sampler="ddpm", steps=50), r"with respaced ddpm .*valid: .*'mean' with ddpm over every"),
 ])
 def test_bad_settings(tiny_model_dir, bad, message):
     denoiser = load_model(tiny_model_dir)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from contextlib import contextmanager
 
 import torch
@@ -11,7 +12,6 @@ from tqdm.auto import tqdm
 from anomsynth.diffusion.edit import EditConfig
 from anomsynth.diffusion.guidance import GUIDANCE_MODES
 from anomsynth.diffusion.models import DDPMPytorchSettings, load_model
-from anomsynth.diffusion.sampler import EVALUATION_POINTS, SAMPLERS
 from anomsynth.errors import AnomsynthError
 
 
@@ -67,29 +67,33 @@ def model_from_args(args: argparse.Namespace):
     return denoiser
 
 
+IMAGE_GUIDANCE_MODES = tuple(m for m in GUIDANCE_MODES if m != "ideal")  # ideal: the analytic model only
+
+
+def add_settings_args(parser: argparse.ArgumentParser, title: str, names=None, choices: dict | None = None) -> None:
+    """One option per EditConfig field (or those in ``names``): its default, help and choices
+    come from the field; ``choices`` narrows them per field."""
+    group = parser.add_argument_group(title)
+    for f in dataclasses.fields(EditConfig):
+        if names is not None and f.name not in names:
+            continue
+        group.add_argument(f"--{f.name.replace('_', '-')}", type=f.metadata["parse"], default=f.default,
+                           choices=(choices or {}).get(f.name, f.metadata["choices"]), help=f.metadata["help"])
+
+
+def settings_from_args(args: argparse.Namespace, names=None) -> dict:
+    """The EditConfig field values (or those in ``names``) parsed by :func:`add_settings_args`."""
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(EditConfig) if names is None or f.name in names}
+
+
 def add_edit_args(parser: argparse.ArgumentParser) -> None:
-    group = parser.add_argument_group("synthesis")
-    defaults = EditConfig()
-    group.add_argument("--guidance", default=defaults.guidance, choices=[m for m in GUIDANCE_MODES if m != "ideal"])
-    group.add_argument("--strength", type=float, default=defaults.strength,
-                       help="authors' scale: objective = -strength * mean squared difference in [-1, 1] (default %(default)g)")
-    group.add_argument("--sampler", default=defaults.sampler, choices=SAMPLERS)
-    group.add_argument("--steps", type=int, default=None,
-                       help="reverse steps (default: 50 for DDIM, every timestep for DDPM)")
-    group.add_argument("--t-start", type=int, default=defaults.t_start,
-                       help="start from the input noised to this t (1..T) instead of pure noise at T")
-    group.add_argument("--eta", type=float, default=defaults.eta, help="DDIM eta (0 deterministic, 1 DDPM-like)")
-    group.add_argument("--evaluate-at", default=defaults.evaluate_at, choices=EVALUATION_POINTS,
-                       help="guidance at the step's predicted mean (authors) or at x_t (cheaper)")
-    group.add_argument("--seed", type=int, default=defaults.seed)
+    add_settings_args(parser, "synthesis", choices={"guidance": IMAGE_GUIDANCE_MODES})
 
 
 def edit_config_from_args(args: argparse.Namespace) -> EditConfig:
-    steps = args.steps if args.steps is not None else (50 if args.sampler == "ddim" else None)
-    return EditConfig(
-        guidance=args.guidance, strength=args.strength, sampler=args.sampler, steps=steps, t_start=args.t_start,
-        eta=args.eta, evaluate_at=args.evaluate_at, seed=args.seed,
-    )
+    config = EditConfig(**settings_from_args(args))
+    config.validate()
+    return config
 
 
 @contextmanager

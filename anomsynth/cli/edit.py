@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 from anomsynth.cli.common import add_edit_args, add_model_args, edit_config_from_args, model_from_args, step_observer
@@ -55,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
         recorder.log_images(inputs=result.inputs_model, edited=result.edited_model)
         recorder.close()
     summary = {"inputs": [str(p) for p in inputs], "outputs": [str(p) for p in paths], "model": str(args.model),
-               "settings": asdict(config), "seconds": round(elapsed, 3), "device": str(denoiser.device)}
+               "settings": config.to_dict(), "cli_args": config.cli_args(), "seconds": round(elapsed, 3), "device": str(denoiser.device)}
     (out / "edit.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"wrote {len(paths)} edited image(s) to {out} in {elapsed:.1f} s")
     return 0

@@ -5,9 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
-from anomsynth.diffusion.guidance import GUIDANCE_MODES
-from anomsynth.diffusion.sampler import EVALUATION_POINTS, SAMPLERS
-from anomsynth.diffusion.toy import ToyExperiment, run_toy
+from anomsynth.cli.common import add_settings_args, settings_from_args
+from anomsynth.diffusion.toy import SHARED_SETTINGS, ToyExperiment, run_toy
 from anomsynth.errors import AnomsynthError
 
 
@@ -21,30 +20,23 @@ def float_list(text: str) -> list[float]:
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser("toy", help="the analytic Gaussian example (no weights needed)",
                                    description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--guidance", default="reverse", choices=list(GUIDANCE_MODES))
     parser.add_argument("--prior-mean", type=float_list, default=[0.5], help="m, or m1,m2,... per dimension")
     parser.add_argument("--prior-std", type=float_list, default=[0.3])
     parser.add_argument("--input", type=float_list, default=[-0.5], help="y, the input to stay close to")
     parser.add_argument("--lam", type=float, default=2.0, help="lambda of r_sim = exp(-lam ||x - y||^2)")
     parser.add_argument("--samples", type=int, default=4000)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--sampler", default="ddpm", choices=SAMPLERS)
-    parser.add_argument("--steps", type=int, default=None, help="default: all T for DDPM")
-    parser.add_argument("--eta", type=float, default=0.0)
-    parser.add_argument("--evaluate-at", default="mean", choices=EVALUATION_POINTS)
     parser.add_argument("--timesteps", type=int, default=1000)
     parser.add_argument("--json", action="store_true", help="print JSON only")
+    add_settings_args(parser, "sampling (as for edit)", SHARED_SETTINGS)
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     if args.lam < 0:
         raise AnomsynthError("--lam must be >= 0")
-    steps = args.steps if args.steps is not None else (None if args.sampler == "ddpm" else 100)
     report = run_toy(ToyExperiment(
         prior_mean=args.prior_mean, prior_std=args.prior_std, input=args.input, lam=args.lam,
-        guidance=args.guidance, samples=args.samples, seed=args.seed, sampler=args.sampler, steps=steps,
-        eta=args.eta, evaluate_at=args.evaluate_at, timesteps=args.timesteps,
+        samples=args.samples, timesteps=args.timesteps, **settings_from_args(args, SHARED_SETTINGS),
     ))
     if args.json:
         print(json.dumps(report))

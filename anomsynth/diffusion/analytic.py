@@ -19,7 +19,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from anomsynth.diffusion.models import Denoiser
+from anomsynth.diffusion.denoiser import Denoiser
 from anomsynth.diffusion.schedule import NoiseSchedule, broadcast
 
 

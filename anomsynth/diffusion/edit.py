@@ -11,42 +11,11 @@ from typing import Callable, Sequence
 
 import torch
 
-from anomsynth.diffusion.guidance import lam_from_strength
-from anomsynth.diffusion.models import Denoiser
-from anomsynth.diffusion.sampler import SamplerConfig, StepRecord, run_sampler
+from anomsynth.diffusion.denoiser import Denoiser
+from anomsynth.diffusion.sampler import StepRecord, run_sampler
+from anomsynth.diffusion.settings import MAX_STRENGTH, EditConfig  # noqa: F401 (re-exported)
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import from_model_range, resize, to_model_range
-
-MAX_STRENGTH = 1e9
-
-
-@dataclass
-class EditConfig:
-    """Settings of an edit. ``strength`` is the authors' scale: the guidance objective is
-    -strength * mean((x - x_input)^2) over pixels in [-1, 1] (1e4 to 3e4 in their figures);
-    ``t_start`` is in paper units 1..T (None: from pure noise at T)."""
-
-    guidance: str = "reverse"
-    strength: float = 1e4
-    sampler: str = "ddim"
-    steps: int | None = 50
-    t_start: int | None = None
-    eta: float = 0.0
-    evaluate_at: str = "x_t"  # as good as "mean" on the world (README), and cheaper
-    seed: int = 0
-
-    def sampler_config(self, values_per_sample: int) -> SamplerConfig:
-        if not (0 <= float(self.strength) <= MAX_STRENGTH):
-            raise AnomsynthError(f"strength must be between 0 and {MAX_STRENGTH:g}, got {self.strength}")
-        return SamplerConfig(
-            guidance=self.guidance,
-            lam=lam_from_strength(self.strength, values_per_sample),
-            sampler=self.sampler,
-            steps=self.steps,
-            t_start=self.t_start,
-            eta=self.eta,
-            evaluate_at=self.evaluate_at,
-        )
 
 
 @dataclass

@@ -26,7 +26,7 @@ from typing import Callable
 
 import torch
 
-from anomsynth.diffusion.models import Denoiser, Prediction
+from anomsynth.diffusion.denoiser import Denoiser, Prediction
 from anomsynth.diffusion.schedule import alpha_bar_at, broadcast
 from anomsynth.errors import AnomsynthError
 
@@ -130,3 +130,36 @@ def evaluate_guidance(
 ) -> torch.Tensor:
     """g (same shape as x) of ``mode`` at (x, index)."""
     return mode.gradient(x, index, denoiser, y, lam, prediction)
+
+
+@dataclass(frozen=True)
+class Guidance:
+    """The guidance hook of one sampling run: ``grad(x, i, prediction)`` -> g (detached).
+
+    ``target`` is the input y (B, ...) in [-1, 1], ``lam`` (B,) the strength in [-1, 1] units.
+    ``prediction`` may be the step's own denoiser output at (x, i), kept differentiable when
+    ``needs_graph`` (the reverse mode then back-propagates through it instead of running the
+    denoiser again).
+    """
+
+    mode: GuidanceMode
+    denoiser: Denoiser
+    target: torch.Tensor
+    lam: torch.Tensor
+
+    @property
+    def active(self) -> bool:
+        return self.mode.name != "none" and bool((self.lam > 0).any())
+
+    @property
+    def needs_graph(self) -> bool:
+        return self.active and self.mode.needs_graph
+
+    def grad(self, x: torch.Tensor, index: int, prediction: Prediction | None = None) -> torch.Tensor:
+        if not self.active:
+            return torch.zeros_like(x)
+        with torch.set_grad_enabled(self.mode.needs_graph):
+            if prediction is None and self.mode.uses_prediction and not self.mode.needs_graph and index >= 0:
+                prediction = self.denoiser.predict(x, index)
+            g = self.mode.gradient(x, index, self.denoiser, self.target, self.lam, prediction)
+        return g.detach()

@@ -4,20 +4,14 @@
 so callers (progress bars, the app's live view, Rerun) observe the loop without touching it, and
 stop it by not asking for the next step. :func:`run_sampler` drains it and returns the result.
 
-One step goes from code index i (noise level t = i + 1) to j (the next index, -1 = clean):
+The step math lives in ``schedulers.py`` (DDPM / DDIM step objects), the guidance in the
+``Guidance`` hook of ``guidance.py``, and which sampler x evaluation point x spacing is allowed
+in the table of ``settings.py``. One step from index i to j (j = -1: clean), by evaluation point:
 
-* DDPM (ancestral; over a subsequence of timesteps the respaced betas 1 - a_i / a_j are used):
-  x_j = mean(x_i) + Sigma * g + sqrt(Sigma) z, Sigma the posterior variance (Ho et al.).
-* DDIM (eta in [0, 1]): the guidance enters as a score correction, eps' = eps - sqrt(1 - a_i) g
-  (Dhariwal & Nichol, Sec. 4.2): mu0 and eps are re-derived from eps', mu0 is clipped as in the
-  unguided step, and the DDIM update proceeds. Without clipping this adds c * g to x_j with
-  c = sqrt(a_j) (1 - a_i) / sqrt(a_i) - sqrt(1 - a_j - sigma^2) sqrt(1 - a_i) (the record's
-  ``shift_scale``); c grows like 1 / sqrt(a_i) at high noise, which the clipping keeps in bounds.
-
-Where g is evaluated (``evaluate_at``):
-* ``mean`` (the authors): at the step's deterministic update x' (noise level j), with index j;
-  mu0-based modes run the denoiser once more there.
-* ``x_t``: at x_i itself, reusing the step's own denoiser call (cheaper).
+* ``x_t``: g = grad log r at (x_i, i), reusing the step's own denoiser call, applied as a score
+  correction eps' = eps - sqrt(1 - a_i) g before the ordinary step (any sampler, any spacing).
+* ``mean`` (the authors, DDPM over every timestep): x' = the step's posterior mean (level j),
+  g at (x', j) (mu0-based modes run the denoiser once more there), x_j = x' + Sigma g + sqrt(Sigma) z.
 """
 
 from __future__ import annotations
@@ -28,14 +22,15 @@ from typing import Iterator, Sequence
 import numpy as np
 import torch
 
-from anomsynth.diffusion.guidance import GuidanceMode, evaluate_guidance, get_guidance
-from anomsynth.diffusion.models import Denoiser, Prediction
-from anomsynth.diffusion.schedule import alpha_bar_at, eps_from_x0, q_sample, x0_from_eps
+from anomsynth.diffusion.denoiser import Denoiser
+from anomsynth.diffusion.guidance import Guidance, get_guidance
+from anomsynth.diffusion.schedule import alpha_bar_at, q_sample
+from anomsynth.diffusion.schedulers import DDPMStep, ReverseStep, make_step
+from anomsynth.diffusion.settings import (  # noqa: F401 (re-exported: SAMPLERS, EVALUATION_POINTS, SamplerConfig)
+    EVALUATION_POINTS, SAMPLERS, SamplerConfig, check_combination,
+)
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import from_model_range
-
-SAMPLERS = ("ddim", "ddpm")
-EVALUATION_POINTS = ("mean", "x_t")
 
 
 @dataclass
@@ -50,40 +45,12 @@ class StepRecord:
     x0_hat: torch.Tensor  # mu0(x_t), clipped when the model clips
     grad: torch.Tensor  # g = grad log r_sim at the evaluation point
     grad_norm: torch.Tensor  # (B,) L2 norm of g per sample
-    shift_scale: float  # c: x_next = update + c * g
+    shift_scale: float  # c: x_next = unguided update + c * g (before clipping)
     x_next: torch.Tensor
 
     @property
     def t(self) -> int:
         return self.index + 1
-
-
-@dataclass
-class SamplerConfig:
-    """Settings of one guided sampling run (lam in [-1, 1] units, see guidance.py)."""
-
-    guidance: str = "reverse"
-    lam: float = 0.0
-    sampler: str = "ddim"
-    steps: int | None = 50  # None: every timestep from t_start down (DDPM's default)
-    t_start: int | None = None  # paper units 1..T; None: start from pure noise at T
-    eta: float = 0.0  # DDIM only
-    evaluate_at: str = "x_t"  # as good as "mean" on the world (README), and cheaper
-
-    def validate(self, timesteps: int) -> None:
-        get_guidance(self.guidance)
-        if self.sampler not in SAMPLERS:
-            raise AnomsynthError(f"unknown sampler {self.sampler!r}; choose one of {', '.join(SAMPLERS)}")
-        if self.evaluate_at not in EVALUATION_POINTS:
-            raise AnomsynthError(f"evaluate_at must be one of {', '.join(EVALUATION_POINTS)}, got {self.evaluate_at!r}")
-        if self.t_start is not None and not 1 <= self.t_start <= timesteps:
-            raise AnomsynthError(f"t_start must be between 1 and T = {timesteps}, got {self.t_start}")
-        if self.steps is not None and self.steps < 1:
-            raise AnomsynthError(f"steps must be at least 1, got {self.steps}")
-        if not 0.0 <= self.eta <= 1.0:
-            raise AnomsynthError(f"eta must be in [0, 1], got {self.eta}")
-        if not np.isfinite(self.lam) or self.lam < 0:
-            raise AnomsynthError(f"guidance strength must be a finite number >= 0, got lam = {self.lam}")
 
 
 def timestep_indices(start_index: int, steps: int | None) -> list[int]:
@@ -95,38 +62,32 @@ def timestep_indices(start_index: int, steps: int | None) -> list[int]:
     return sorted(set(grid.tolist()), reverse=True)
 
 
-def step_coefficients(sampler: str, a_i: float, a_j: float, eta: float) -> dict:
-    """Scalars of one step i -> j from alpha_bar at both ends (a_j = 1 at the end).
-
-    Returns coefficients of x0 and of x_i (DDPM) or of x0 and eps (DDIM), the noise std and the
-    guidance shift scale c.
-    """
-    if sampler == "ddpm":
-        beta = 1.0 - a_i / a_j
-        variance = beta * (1.0 - a_j) / (1.0 - a_i)
-        return {
-            "x0": np.sqrt(a_j) * beta / (1.0 - a_i),
-            "x_t": np.sqrt(1.0 - beta) * (1.0 - a_j) / (1.0 - a_i),
-            "eps": 0.0,
-            "sigma": np.sqrt(variance),
-            "shift": variance,
-        }
-    sigma = eta * np.sqrt((1.0 - a_j) / (1.0 - a_i) * (1.0 - a_i / a_j))
-    direction = np.sqrt(max(1.0 - a_j - sigma**2, 0.0))
-    shift = np.sqrt(a_j) * (1.0 - a_i) / np.sqrt(a_i) - direction * np.sqrt(1.0 - a_i)
-    return {"x0": np.sqrt(a_j), "x_t": 0.0, "eps": direction, "sigma": sigma, "shift": shift}
+def guide_at_x_t(scheduler: ReverseStep, guidance: Guidance, denoiser: Denoiser, x: torch.Tensor, i: int, j: int,
+                 noise: torch.Tensor | None):
+    """g at (x_i, i) from the step's own forward, as a score correction -> (x0_hat, g, x_next, c)."""
+    with torch.set_grad_enabled(guidance.needs_graph):
+        source = x.detach().requires_grad_(guidance.needs_graph)
+        prediction = denoiser.predict(source, i)
+    g = guidance.grad(source, i, prediction)
+    prediction = prediction.detached()
+    x_next = scheduler.step(x, prediction, i, j, g if guidance.active else None, noise)
+    return scheduler.clip(prediction.x0), g, x_next, scheduler.shift_scale(i, j)
 
 
-def clip_if(denoiser: Denoiser, x0: torch.Tensor) -> torch.Tensor:
-    return x0.clamp(-1.0, 1.0) if denoiser.clip_x0 else x0
+def guide_at_mean(scheduler: DDPMStep, guidance: Guidance, denoiser: Denoiser, x: torch.Tensor, i: int, j: int,
+                  noise: torch.Tensor | None):
+    """The authors' rule: g at the posterior mean mu (level j), x_j = mu + Sigma g + sqrt(Sigma) z."""
+    with torch.no_grad():
+        prediction = denoiser.predict(x, i)
+    mean = scheduler.update(x, scheduler.clip(prediction.x0), i, j)
+    g = guidance.grad(mean, j)
+    x_next = mean + scheduler.variance(i, j) * g
+    if noise is not None:
+        x_next = x_next + scheduler.noise_std(i, j) * noise
+    return scheduler.clip(prediction.x0), g, x_next, scheduler.variance(i, j)
 
 
-def apply_update(coef: dict, x_t: torch.Tensor, x0: torch.Tensor, a_i: float) -> torch.Tensor:
-    """The deterministic part of a step from x_t and its (clipped) mu0: DDPM's posterior mean or
-    DDIM's sqrt(a_j) x0 + sqrt(1 - a_j - sigma^2) eps, eps re-derived from the clipped x0."""
-    if coef["eps"]:
-        return coef["x0"] * x0 + coef["eps"] * eps_from_x0(x_t, x0, a_i)
-    return coef["x0"] * x0 + coef["x_t"] * x_t
+GUIDED_UPDATES = {"x_t": guide_at_x_t, "mean": guide_at_mean}
 
 
 def _noise(shape: Sequence[int], generators: list[torch.Generator], like: torch.Tensor) -> torch.Tensor:
@@ -158,55 +119,29 @@ def guided_steps(
     """
     schedule = denoiser.schedule
     config.validate(schedule.timesteps)
-    mode: GuidanceMode = get_guidance(config.guidance)
-    generators = make_generators(seeds, x_input.shape[0])
-    lam = torch.full((x_input.shape[0],), float(config.lam), device=x_input.device, dtype=x_input.dtype)
     start = schedule.timesteps - 1 if config.t_start is None else config.t_start - 1
+    indices = timestep_indices(start, config.resolved_steps)
+    if config.guidance != "none":
+        check_combination(config.sampler, config.evaluate_at, every_timestep=len(indices) == start + 1)
+    scheduler = make_step(config.sampler, schedule, denoiser.clip_x0, config.eta)
+    lam = torch.full((x_input.shape[0],), float(config.lam), device=x_input.device, dtype=x_input.dtype)
+    guidance = Guidance(get_guidance(config.guidance), denoiser, x_input, lam)
+    update = GUIDED_UPDATES[config.evaluate_at] if guidance.active else guide_at_x_t
+    generators = make_generators(seeds, x_input.shape[0])
     noise = _noise(x_input.shape, generators, x_input)
-    if config.t_start is None:
-        x = noise
-    else:
-        x = q_sample(x_input, noise, alpha_bar_at(schedule, start))
-    indices = timestep_indices(start, config.steps)
-    guided = config.guidance != "none" and config.lam > 0
+    x = noise if config.t_start is None else q_sample(x_input, noise, alpha_bar_at(schedule, start))
     for step, i in enumerate(indices):
         j = indices[step + 1] if step + 1 < len(indices) else -1
-        a_i, a_j = float(alpha_bar_at(schedule, i)), float(alpha_bar_at(schedule, j))
-        coef = step_coefficients(config.sampler, a_i, a_j, config.eta)
-        keep_graph = guided and mode.needs_graph and config.evaluate_at == "x_t"
-        with torch.set_grad_enabled(keep_graph):
-            source = x.detach().requires_grad_(keep_graph)
-            prediction = denoiser.predict(source, i)
-        x0 = clip_if(denoiser, prediction.x0.detach())
-        update = apply_update(coef, x, x0, a_i)
-        if not guided:
-            grad = torch.zeros_like(x)
-        elif config.evaluate_at == "x_t":
-            grad = evaluate_guidance(mode, denoiser, source, i, x_input, lam, prediction)
-        else:
-            point_prediction = None
-            if mode.uses_prediction and not mode.needs_graph and j >= 0:
-                with torch.no_grad():
-                    point_prediction = denoiser.predict(update, j)
-            grad = evaluate_guidance(mode, denoiser, update, j, x_input, lam, point_prediction)
-        grad = grad.detach()
-        if not guided:
-            x_next = update
-        elif config.sampler == "ddpm":
-            x_next = update + coef["shift"] * grad
-        else:  # DDIM: score correction eps' = eps - sqrt(1 - a_i) g, then mu0 clipped as usual
-            eps_guided = prediction.eps.detach() - np.sqrt(1.0 - a_i) * grad
-            x_next = apply_update(coef, x, clip_if(denoiser, x0_from_eps(x, eps_guided, a_i)), a_i)
-        if j >= 0 and coef["sigma"] > 0:
-            x_next = x_next + coef["sigma"] * _noise(x.shape, generators, x)
+        noise = _noise(x.shape, generators, x) if scheduler.noise_std(i, j) > 0 else None
+        x0_hat, grad, x_next, shift = update(scheduler, guidance, denoiser, x, i, j, noise)
         if not (torch.isfinite(x_next).all() and torch.isfinite(grad).all()):
             raise AnomsynthError(
                 f"guidance produced NaN/inf at step {step + 1} of {len(indices)} (t = {i + 1}); "
                 f"lower the strength (lam = {config.lam:.3g})"
             )
-        yield StepRecord(step, len(indices), i, j, x.detach(), x0, grad,
-                         grad.flatten(1).norm(dim=1), float(coef["shift"]), x_next.detach())
-        x = x_next.detach()
+        x_next = x_next.detach()
+        yield StepRecord(step, len(indices), i, j, x.detach(), x0_hat, grad, grad.flatten(1).norm(dim=1), shift, x_next)
+        x = x_next
 
 
 @dataclass

@@ -10,24 +10,31 @@ from dataclasses import dataclass
 import torch
 
 from anomsynth.diffusion.analytic import gaussian_denoiser, guided_target
-from anomsynth.diffusion.sampler import SamplerConfig, run_sampler
+from anomsynth.diffusion.sampler import run_sampler
 from anomsynth.diffusion.schedule import NoiseSchedule
+from anomsynth.diffusion.settings import EditConfig, SamplerConfig
 from anomsynth.errors import AnomsynthError
 
+# the settings the toy shares with an edit; their defaults and CLI options are EditConfig's
+SHARED_SETTINGS = ("guidance", "sampler", "steps", "eta", "evaluate_at", "seed")
 
-@dataclass
+
+@dataclass(frozen=True)
 class ToyExperiment:
+    """Prior N(prior_mean, prior_std^2) per dimension, input y, r = exp(-lam (x - y)^2); the
+    sampler settings (and their defaults) are :class:`EditConfig`'s, with lam for strength."""
+
     prior_mean: list[float]
     prior_std: list[float]
     input: list[float]
     lam: float
-    guidance: str = "reverse"
+    guidance: str = EditConfig.guidance
     samples: int = 4000
-    seed: int = 0
-    sampler: str = "ddpm"
-    steps: int | None = None
-    eta: float = 0.0
-    evaluate_at: str = "mean"
+    seed: int = EditConfig.seed
+    sampler: str = EditConfig.sampler
+    steps: int | None = EditConfig.steps  # None: DDIM 50, DDPM every timestep
+    eta: float = EditConfig.eta
+    evaluate_at: str = EditConfig.evaluate_at
     schedule: str = "linear"
     timesteps: int = 1000
 
@@ -71,6 +78,8 @@ def run_toy(experiment: ToyExperiment, return_samples: bool = False) -> dict:
     report = {
         "guidance": experiment.guidance,
         "sampler": experiment.sampler,
+        "steps": result.steps_done,
+        "evaluate_at": experiment.evaluate_at,
         "lam": experiment.lam,
         "samples": n,
         "sample_mean": samples.mean(dim=0).tolist(),
