@@ -4,7 +4,8 @@ Run:  python benchmarks/bench_guidance.py [--threads N] [--sizes 64x64,128x128] 
 
 Uses the default model's architecture with random weights (speed does not depend on the
 weights). Prints a markdown table of ms per step and the ratio to an unguided step measured in
-the same run, a whole 50-step DDIM edit, and a batch of 4 against a batch of 1.
+the same run, a whole 50-step DDIM edit, and a batch of 4 against a batch of 1. Guidance at x_t
+is timed with DDIM; at the mean with DDPM over every timestep (the only sampler allowed there).
 """
 
 from __future__ import annotations
@@ -19,10 +20,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
-from anomsynth.diffusion.edit import EditConfig, edit_images
-from anomsynth.diffusion.guidance import lam_from_strength
-from anomsynth.diffusion.sampler import SamplerConfig, guided_steps
-from anomsynth.diffusion.train import TrainConfig, new_denoiser
+from anomsynth.diffusion.edit import EditConfig, edit_images  # noqa: E402
+from anomsynth.diffusion.guidance import lam_from_strength  # noqa: E402
+from anomsynth.diffusion.sampler import SamplerConfig, guided_steps  # noqa: E402
+from anomsynth.diffusion.train import TrainConfig, new_denoiser  # noqa: E402
 
 MODES = ("reverse", "reverse-approx", "forward", "mismatched")
 TARGETS = {("reverse", "x_t"): 3.0, ("reverse-approx", "x_t"): 1.2, ("reverse", "mean"): 4.0,
@@ -59,6 +60,7 @@ def main() -> None:
         x_in = torch.rand(1, 3, *size) * 2 - 1
         lam = lam_from_strength(1e4, x_in[0].numel())
         base = dict(sampler="ddim", steps=args.steps + 2, t_start=500, lam=lam)
+        at_mean = dict(sampler="ddpm", steps=None, t_start=args.steps + 2, lam=lam)  # every timestep
         with torch.no_grad():
             unguided = time_steps(denoiser, x_in, SamplerConfig(guidance="none", **base), args.steps, args.repeats)
         print(f"### {size[0]}x{size[1]}: unguided step {unguided * 1e3:.1f} ms\n")
@@ -66,7 +68,7 @@ def main() -> None:
         print("|---|---|---:|---:|---:|")
         for at in ("x_t", "mean"):
             for mode in MODES:
-                config = SamplerConfig(guidance=mode, evaluate_at=at, **base)
+                config = SamplerConfig(guidance=mode, evaluate_at=at, **(base if at == "x_t" else at_mean))
                 with torch.no_grad():
                     seconds = time_steps(denoiser, x_in, config, args.steps, args.repeats)
                 target = TARGETS.get((mode, at))
@@ -74,19 +76,16 @@ def main() -> None:
                       f"{'<= %.1fx' % target if target else ''} |")
         x4 = x_in.expand(4, -1, -1, -1).contiguous()
         for mode in ("none", "reverse"):
-            config = SamplerConfig(guidance=mode, evaluate_at="mean", **base)
+            config = SamplerConfig(guidance=mode, evaluate_at="x_t", **base)
             with torch.no_grad():
                 one = time_steps(denoiser, x_in, config, args.steps, args.repeats)
                 four = time_steps(denoiser, x4, config, args.steps, args.repeats)
-            print(f"| batch of 4 vs 1 ({mode}) | mean | {four * 1e3:.1f} | {four / one:.2f}x of batch 1 | <= 2.5x |")
+            print(f"| batch of 4 vs 1 ({mode}) | x_t | {four * 1e3:.1f} | {four / one:.2f}x of batch 1 | <= 2.5x |")
         image = torch.rand(3, *size)
         start = time.perf_counter()
-        edit_images(denoiser, [image], EditConfig(guidance="reverse", steps=50, evaluate_at="mean"))
-        whole = time.perf_counter() - start
-        start = time.perf_counter()
-        edit_images(denoiser, [image], EditConfig(guidance="reverse", steps=50, evaluate_at="x_t"))
+        edit_images(denoiser, [image], EditConfig(guidance="reverse", sampler="ddim", steps=50, evaluate_at="x_t"))
         whole_xt = time.perf_counter() - start
-        print(f"\nwhole 50-step DDIM edit with reverse guidance: {whole:.2f} s (at the mean), {whole_xt:.2f} s (at x_t)\n")
+        print(f"\nwhole 50-step DDIM edit with reverse guidance at x_t: {whole_xt:.2f} s\n")
 
 
 if __name__ == "__main__":

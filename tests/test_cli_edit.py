@@ -3,9 +3,11 @@
 import json
 
 import numpy as np
+import pytest
 from PIL import Image
 
 from anomsynth.cli import main
+from anomsynth.errors import AnomsynthError
 
 
 def write_image(path, size=(37, 29), mode="RGB"):
@@ -52,9 +54,53 @@ def test_edit_errors_are_one_line(tiny_model_dir, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("error:") and "not an image file" in err and "\n" not in err
     good = write_image(tmp_path / "in.png")
-    assert main(["edit", str(good), "-o", str(tmp_path / "o"), "--model", str(tiny_model_dir), "--steps", "10",
-                 "--guidance", "mismatched", "--strength", "1e9", "--sampler", "ddpm"]) == 2
+    # the authors' rule (x_j = mu + Sigma g, unclipped) explodes when lam * Sigma >> 1
+    assert main(["edit", str(good), "-o", str(tmp_path / "o"), "--model", str(tiny_model_dir), "--t-start", "60",
+                 "--guidance", "mismatched", "--strength", "1e9", "--sampler", "ddpm", "--evaluate-at", "mean"]) == 2
     err = capsys.readouterr().err.strip()
     assert "NaN/inf" in err and "lower the strength" in err
     assert main(["edit", str(good), "-o", str(tmp_path / "o"), "--model", str(tmp_path / "nowhere.pt")]) == 2
     assert "no such checkpoint" in capsys.readouterr().err
+
+
+# --- the settings: one source (EditConfig), the CLI derived from it ------------------------------
+
+def test_edit_options_are_editconfig_fields_and_cli_args_round_trip():
+    import dataclasses
+
+    from anomsynth.cli import build_parser
+    from anomsynth.cli.common import edit_config_from_args
+    from anomsynth.diffusion.edit import EditConfig
+
+    parser = build_parser()
+    defaults = edit_config_from_args(parser.parse_args(["edit", "in.png", "-o", "out"]))
+    assert defaults == EditConfig()  # the CLI's defaults are EditConfig's
+    config = EditConfig(guidance="forward", strength=2.5e4, sampler="ddpm", steps=None, t_start=700, eta=0.0,
+                        evaluate_at="mean", seed=11)
+    args = config.cli_args()
+    assert args[:4] == ["--guidance", "forward", "--strength", "25000.0"] and "--steps" not in args
+    for command in (["edit", "in.png", "-o", "out"], ["detect", "in.png", "-o", "out"]):
+        assert edit_config_from_args(parser.parse_args(command + args)) == config
+    assert EditConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
+    assert EditConfig.from_dict({"steps": "20", "strength": "3e4"}) == EditConfig(steps=20, strength=3e4)
+    with pytest.raises(AnomsynthError, match="unknown edit setting.*valid: guidance"):
+        EditConfig.from_dict({"stepz": 3})
+    with pytest.raises(dataclasses.FrozenInstanceError):  # nobody mutates a caller's config
+        config.steps = 3
+
+
+def test_steps_are_resolved_per_sampler():
+    from anomsynth.diffusion.edit import EditConfig
+
+    assert EditConfig().resolved_steps == 50
+    assert EditConfig(sampler="ddpm").resolved_steps is None  # every timestep
+    assert EditConfig(sampler="ddpm", steps=20).resolved_steps == 20
+
+
+def test_a_refused_combination_is_one_line(tiny_model_dir, tmp_path, capsys):
+    good = write_image(tmp_path / "in.png")
+    assert main(["edit", str(good), "-o", str(tmp_path / "o"), "--model", str(tiny_model_dir),
+                 "--sampler", "ddim", "--evaluate-at", "mean"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: guidance at evaluate_at='mean' with ddim misses the target") and "\n" not in err
+    assert "valid: evaluate_at='x_t' with ddim" in err
