@@ -61,7 +61,7 @@ def main() -> None:
     parser.add_argument("--strengths", default="3e3,1e4,3e4")
     parser.add_argument("--steps", type=int, default=50)
     parser.add_argument("--t-start", type=int, default=None)
-    parser.add_argument("--evaluate-at", default="mean")
+    parser.add_argument("--evaluate-at", default=EditConfig.evaluate_at, help="x_t (DDIM allows only x_t)")
     parser.add_argument("--batch", type=int, default=25)
     parser.add_argument("--json", default=None, help="write all figures here")
     args = parser.parse_args()
