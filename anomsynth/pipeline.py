@@ -61,6 +61,7 @@ class Detection:
     analysis: AnalysisResult
     timings: dict[str, float]
     stopped: bool = False
+    composite: torch.Tensor | None = None  # (3, H, W) the input plus the upsampled change (detail kept)
 
     @property
     def anomaly(self) -> np.ndarray:
@@ -118,7 +119,8 @@ class Detector:
             analysis = self.analyzer(image, result.edited_model[k])
             timings = {"load_model": loaded - started, "edit": (edited_at - loaded) / len(tensors),
                        **analysis.timings, "analysis": time.perf_counter() - analysis_started}
-            detections.append(Detection(image, result.edited[k], result.edited_model[k], analysis, timings, result.stopped))
+            detections.append(Detection(image, result.edited[k], result.edited_model[k], analysis, timings, result.stopped,
+                                        result.composites[k]))
         return detections
 
 

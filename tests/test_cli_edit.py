@@ -104,3 +104,22 @@ def test_a_refused_combination_is_one_line(tiny_model_dir, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: guidance at evaluate_at='mean' with ddim misses the target") and "\n" not in err
     assert "valid: evaluate_at='x_t' with ddim" in err
+
+
+def test_detail_composite_keeps_unchanged_detail_and_adds_the_change(tiny_model_dir, tmp_path):
+    import torch
+
+    from anomsynth.diffusion.edit import detail_composite
+
+    image = torch.rand(3, 32, 40, generator=torch.Generator().manual_seed(0)) * 0.5 + 0.25
+    small = torch.nn.functional.interpolate(image[None], size=(16, 20), mode="bilinear", antialias=True)[0]
+    unchanged = detail_composite(image, small, small)
+    assert torch.allclose(unchanged, image)  # no change: the input's full detail, not a blurry upscale
+    changed = small.clone()
+    changed[:, 4:8, 5:10] += 0.2
+    out = detail_composite(image, small, changed)
+    assert torch.allclose(out[:, 10:14, 12:18], (image[:, 10:14, 12:18] + 0.2).clamp(0, 1), atol=1e-5)  # inside
+    assert torch.allclose(out[:, 24:, 30:], image[:, 24:, 30:])  # far from the change
+    source = write_image(tmp_path / "in.png", size=(37, 29))
+    assert main(["edit", str(source), "-o", str(tmp_path / "out"), "--model", str(tiny_model_dir), "--steps", "2"]) == 0
+    assert Image.open(tmp_path / "out" / "edited_composite.png").size == (37, 29)

@@ -48,12 +48,16 @@ def run(args: argparse.Namespace) -> int:
     elapsed = time.perf_counter() - started
     out = Path(args.out)
     paths = [p for group in output_paths(out, inputs, args.samples) for p in group]
-    for path, edited in zip(paths, result.edited):
+    composites = []
+    for path, edited, composite in zip(paths, result.edited, result.composites):
         save_image(edited, path)
+        composites.append(path.with_name(path.stem + "_composite.png"))
+        save_image(composite, composites[-1])
     if recorder is not None:
         recorder.log_images(inputs=result.inputs_model, edited=result.edited_model)
         recorder.close()
-    summary = {"inputs": [str(p) for p in inputs], "outputs": [str(p) for p in paths], "model": str(args.model),
+    summary = {"inputs": [str(p) for p in inputs], "outputs": [str(p) for p in paths],
+               "composites": [str(p) for p in composites], "model": str(args.model),
                "settings": config.to_dict(), "cli_args": config.cli_args(), "seconds": round(elapsed, 3), "device": str(denoiser.device)}
     (out / "edit.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"wrote {len(paths)} edited image(s) to {out} in {elapsed:.1f} s")

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import torch
+import torch.nn.functional as F
 
 from anomsynth.diffusion.denoiser import Denoiser
 from anomsynth.diffusion.sampler import StepRecord, run_sampler
@@ -18,14 +19,28 @@ from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import from_model_range, resize, to_model_range
 
 
+def detail_composite(image: torch.Tensor, input_model: torch.Tensor, edited_model: torch.Tensor) -> torch.Tensor:
+    """The input plus the edit's change, upsampled: ``(3, H, W)``, ``(3, h, w)`` x2 -> ``(3, H, W)``.
+
+    ``image + bilinear(edited_model - input_model)``, clipped to [0, 1]: where the model changed
+    nothing the input's own detail stays sharp, where it changed the image its content shows.
+    (The analysis compares at the model's resolution and does not use it.)
+    """
+    change = (edited_model.float() - input_model.float())[None]
+    if tuple(change.shape[-2:]) != tuple(image.shape[-2:]):
+        change = F.interpolate(change, size=tuple(image.shape[-2:]), mode="bilinear", align_corners=False)
+    return (image.float() + change[0].to(image.device)).clamp(0.0, 1.0)
+
+
 @dataclass
 class EditResult:
-    edited: list[torch.Tensor]  # each (3, H, W) in [0, 1] at its input's size
+    edited: list[torch.Tensor]  # each (3, H, W) in [0, 1] at its input's size: the edit upscaled
     edited_model: torch.Tensor  # (B, 3, h, w) in [0, 1] at the model's resolution
     inputs_model: torch.Tensor  # (B, 3, h, w) the inputs as the model saw them
     steps_done: int
     stopped: bool = False
     records: list = field(default_factory=list)
+    composites: list[torch.Tensor] = field(default_factory=list)  # each (3, H, W): see detail_composite
 
 
 def edit_images(
@@ -56,4 +71,6 @@ def edit_images(
     result = run_sampler(denoiser, to_model_range(batch), sampler_config, seeds, callback, keep_records)
     edited_model = from_model_range(result.images.detach().float())
     edited = [resize(edited_model[k].cpu(), tuple(image.shape[-2:])) for k, image in enumerate(images)]
-    return EditResult(edited, edited_model.cpu(), batch.cpu(), result.steps_done, result.stopped, result.records)
+    composites = [detail_composite(image.float().cpu(), batch[k].cpu(), edited_model[k].cpu()) for k, image in enumerate(images)]
+    return EditResult(edited, edited_model.cpu(), batch.cpu(), result.steps_done, result.stopped, result.records,
+                      composites)
