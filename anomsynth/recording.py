@@ -11,10 +11,17 @@ count) and ``t`` (the paper's noise level 1..T):
 * ``guidance_norm`` (L2 norm of g, one scalar per sample), ``shift_scale`` (c in
   x_next = update + c * g) and ``timestep`` (t) as scalar series.
 
-With a batch of B > 1 the entities get a ``sample_<k>/`` prefix. :meth:`StepRecorder.log_images`
-adds the inputs and edits, :meth:`StepRecorder.log_maps` the analysis maps (anomaly, RGB
-difference, segments), logged as static entities. Images are logged at the resolution they come
-in (the model's, for the sampler's tensors).
+With a batch of B > 1 the entities get a ``sample_<k>/`` prefix; several runs in one recording
+(``compare``: one per guidance mode) each get their own subtree with ``prefix="<mode>"``.
+:meth:`StepRecorder.log_images` adds the inputs and edits, :meth:`StepRecorder.log_maps` the
+analysis maps (anomaly, RGB difference, segments), logged as static entities. Images are logged
+at the resolution they come in (the model's, for the sampler's tensors).
+
+Every recording carries a blueprint (:func:`step_blueprint`, sent by :meth:`StepRecorder.layout`
+or at construction): input | x_t | mu0 | edited in a row, the guidance magnitude image, |g| and
+the timestep as time series, the maps; the time panel opens on the ``step`` timeline in
+*following* mode, so a finished recording opens at its last step (Rerun 0.39's blueprint has no
+field for a fixed time cursor; following the latest data is how it gets there).
 
 Usage::
 
@@ -58,7 +65,8 @@ class StepRecorder:
     back from :attr:`recording_id`). Call :meth:`close` (or use ``with``) to flush the file.
     """
 
-    def __init__(self, path: str | Path, application: str = "anomsynth", recording_id: str | None = None):
+    def __init__(self, path: str | Path, application: str = "anomsynth", recording_id: str | None = None,
+                 prefixes: list[str] | None = None, batch: int = 1):
         import rerun as rr
 
         self._rr = rr
@@ -74,56 +82,73 @@ class StepRecorder:
         self.stream.save(str(self.path))
         self.steps_logged = 0
         self._closed = False
+        self.layout(prefixes or [""], batch)
+
+    def layout(self, prefixes: list[str], batch: int = 1) -> None:
+        """Send the blueprint for runs under ``prefixes`` ("" = the root) with ``batch`` samples
+        each; the last one sent wins (call again once the batch size is known)."""
+        self._layout = (list(prefixes), int(batch))
+        self.stream.send_blueprint(step_blueprint(prefixes, batch))
 
     # -- per step -------------------------------------------------------------------------------
 
-    def _entity(self, name: str, k: int, batch: int) -> str:
-        return name if batch == 1 else f"sample_{k}/{name}"
+    def _entity(self, name: str, k: int, batch: int, prefix: str = "") -> str:
+        return _join(prefix, name if batch == 1 else f"sample_{k}/{name}")
 
-    def log_step(self, record) -> None:
-        """Log one :class:`~anomsynth.diffusion.sampler.StepRecord` (returns None: never stops the run)."""
+    def log_step(self, record, prefix: str = "") -> None:
+        """Log one :class:`~anomsynth.diffusion.sampler.StepRecord` (returns None: never stops the
+        run) under ``prefix`` (e.g. the guidance mode; "" = the root)."""
         rr, rec = self._rr, self.stream
         rec.set_time("step", sequence=int(record.step))
         rec.set_time("t", sequence=int(record.t))
         x_t = record.x_t
         batch = x_t.shape[0]
+        if batch != self._layout[1]:  # a batch run: lay out one row per sample
+            self.layout(self._layout[0], batch)
         images = x_t.ndim == 4 and x_t.shape[1] in (1, 3, 4)
         norms = record.grad_norm.detach().float().cpu().numpy().reshape(-1)
-        rec.log("timestep", rr.Scalars(float(record.t)))
-        rec.log("shift_scale", rr.Scalars(float(record.shift_scale)))
+        rec.log(_join(prefix, "timestep"), rr.Scalars(float(record.t)))
+        rec.log(_join(prefix, "shift_scale"), rr.Scalars(float(record.shift_scale)))
         for k in range(batch):
-            rec.log(self._entity("guidance_norm", k, batch), rr.Scalars(float(norms[k])))
+            rec.log(self._entity("guidance_norm", k, batch, prefix), rr.Scalars(float(norms[k])))
         if images:
             xt, mu0 = _model_to_uint8(x_t), _model_to_uint8(record.x0_hat)
             magnitude = record.grad.detach().float().cpu().square().sum(1).sqrt().numpy()  # (B, H, W)
             for k in range(batch):
-                rec.log(self._entity("x_t", k, batch), rr.Image(xt[k]))
-                rec.log(self._entity("mu0", k, batch), rr.Image(mu0[k]))
+                rec.log(self._entity("x_t", k, batch, prefix), rr.Image(xt[k]))
+                rec.log(self._entity("mu0", k, batch, prefix), rr.Image(mu0[k]))
                 peak = float(magnitude[k].max())
-                rec.log(self._entity("guidance", k, batch),
+                rec.log(self._entity("guidance", k, batch, prefix),
                         rr.Image(heatmap(magnitude[k], vmin=0.0, vmax=peak if peak > 0 else 1.0, cmap="viridis")))
         self.steps_logged += 1
 
     __call__ = log_step  # a recorder is itself a sampler callback
 
+    def under(self, prefix: str):
+        """A sampler callback logging under ``prefix`` (one subtree per run)."""
+        return lambda record: self.log_step(record, prefix)
+
     # -- results --------------------------------------------------------------------------------
 
-    def log_images(self, inputs: torch.Tensor, edited: torch.Tensor) -> None:
-        """Inputs and edits ``(B, 3, h, w)`` in [0, 1] as static images ``input`` and ``edited``."""
+    def log_images(self, inputs: torch.Tensor | None, edited: torch.Tensor | None, prefix: str = "") -> None:
+        """Inputs and edits ``(B, 3, h, w)`` in [0, 1] as static images ``input`` and ``edited``
+        (under ``prefix``; either may be None)."""
         rr, rec = self._rr, self.stream
-        a, b = _unit_to_uint8(inputs), _unit_to_uint8(edited)
-        for k in range(a.shape[0]):
-            rec.log(self._entity("input", k, a.shape[0]), rr.Image(a[k]), static=True)
-        for k in range(b.shape[0]):
-            rec.log(self._entity("edited", k, b.shape[0]), rr.Image(b[k]), static=True)
+        for name, images in (("input", inputs), ("edited", edited)):
+            if images is None:
+                continue
+            a = _unit_to_uint8(images)
+            for k in range(a.shape[0]):
+                rec.log(self._entity(name, k, a.shape[0], prefix), rr.Image(a[k]), static=True)
 
     def log_maps(self, anomaly: np.ndarray | None = None, rgbdiff: np.ndarray | None = None,
-                 segments: np.ndarray | None = None, image=None, sample: int = 0, batch: int = 1) -> None:
+                 segments: np.ndarray | None = None, image=None, sample: int = 0, batch: int = 1,
+                 prefix: str = "") -> None:
         """Final analysis maps as static entities: ``maps/anomaly`` (inferno heatmap and the raw
         float map ``maps/anomaly_raw``), ``maps/rgb_difference``, ``maps/segments`` (a segmentation
         image, ids + 1 so uncovered pixels are 0) and ``maps/input`` (``image`` (3, H, W) in [0, 1])."""
         rr, rec = self._rr, self.stream
-        prefix = "maps" if batch == 1 else f"sample_{sample}/maps"
+        prefix = _join(prefix, "maps" if batch == 1 else f"sample_{sample}/maps")
         if image is not None:
             rec.log(f"{prefix}/input", rr.Image(to_uint8(image)), static=True)
         if anomaly is not None:
@@ -150,6 +175,62 @@ class StepRecorder:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _join(prefix: str, name: str) -> str:
+    return f"{prefix.strip('/')}/{name}" if prefix.strip("/") else name
+
+
+def _run_views(prefix: str, batch: int, label: str):
+    """Views of one run (one sampler sample): images in a row, guidance, series, maps."""
+    import rerun.blueprint as rrb
+
+    def path(name: str, k: int) -> str:
+        return "/" + _join(prefix, name if batch == 1 else f"sample_{k}/{name}")
+
+    def title(text: str) -> str:
+        return f"{label}: {text}" if label else text
+
+    rows = []
+    for k in range(batch):
+        sample = "" if batch == 1 else f" [{k}]"
+        images = [rrb.Spatial2DView(origin=path(name, k), name=title(name + sample))
+                  for name in ("input", "x_t", "mu0", "edited")]
+        maps = [rrb.Spatial2DView(origin=path("guidance", k), name=title("|g| per pixel" + sample)),
+                rrb.Spatial2DView(origin=path("maps/anomaly", k), name=title("anomaly map" + sample)),
+                rrb.Spatial2DView(origin=path("maps/rgb_difference", k), name=title("RGB difference" + sample)),
+                rrb.Spatial2DView(origin=path("maps", k), contents=[f"+ {path('maps/input', k)}",
+                                                                     f"+ {path('maps/segments', k)}"],
+                                  name=title("segments" + sample))]
+        rows += [rrb.Horizontal(*images), rrb.Horizontal(*maps)]
+    series = rrb.Horizontal(
+        rrb.TimeSeriesView(origin="/" + prefix.strip("/"), contents=[f"+ {path('guidance_norm', k)}" for k in range(batch)],
+                           name=title("|g| (L2 norm of the guidance)")),
+        rrb.TimeSeriesView(origin="/" + _join(prefix, "timestep"), name=title("timestep t")))
+    return rows, series
+
+
+def step_blueprint(prefixes: list[str] | None = None, batch: int = 1):
+    """The layout of a recording: per run (``prefixes``, "" = the root) the image row
+    (input | x_t | mu0 | edited) and the map row (|g| image, anomaly, RGB difference, segments),
+    then |g| and t as time series; several runs go into tabs. The time panel shows ``step``,
+    following the latest step."""
+    import rerun.blueprint as rrb
+
+    prefixes = prefixes or [""]
+    tabs = []
+    for prefix in prefixes:
+        rows, series = _run_views(prefix, batch, prefix if len(prefixes) > 1 else "")
+        tabs.append(rrb.Vertical(*rows, series, name=prefix or "run", row_shares=[3] * len(rows) + [2]))
+    if len(prefixes) > 1:
+        norms = rrb.TimeSeriesView(origin="/", contents=[f"+ /{_join(p, 'guidance_norm')}" for p in prefixes],
+                                   name="|g| of every mode")
+        body = rrb.Vertical(rrb.Tabs(*tabs), norms, row_shares=[4, 1])
+    else:
+        body = tabs[0]
+    return rrb.Blueprint(body, rrb.TimePanel(timeline="step", play_state="following", state="expanded"),
+                         rrb.SelectionPanel(state="collapsed"), rrb.BlueprintPanel(state="collapsed"),
+                         auto_views=False)
 
 
 def read_recording(path: str | Path) -> dict:

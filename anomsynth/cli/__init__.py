@@ -13,7 +13,7 @@ import sys
 
 from anomsynth.errors import AnomsynthError
 
-COMMANDS = ("edit", "toy", "world", "train", "analyze", "detect", "eval", "prepare")
+COMMANDS = ("edit", "toy", "world", "train", "analyze", "detect", "compare", "sweep", "eval", "prepare")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -2,6 +2,11 @@
 
 Defaults: the built-in model, reverse timestep matching, the model's own (unet) features, JBU,
 superpixel segments; nothing is downloaded. Writes ``edited.png`` and the analysis outputs.
+
+``--samples N``: N seeds (seed .. seed+N-1) in one batch; ``anomaly.npy`` is the mean of the N
+maps, ``uncertainty.npy`` their per-pixel standard deviation, ``samples/`` every edit and map,
+``samples.png`` the panel. ``--anytime K``: also the map after K evenly spaced numbers of steps
+(``anytime/step_NNN.npy``, NNN = steps done; the last is the final map) and ``anytime.png``.
 """
 
 from __future__ import annotations
@@ -12,8 +17,11 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
+import numpy as np
+
 from anomsynth.cli.analyze import add_analysis_args, analyzer_config_from_args, write_outputs
 from anomsynth.cli.common import add_edit_args, add_model_args, edit_config_from_args, model_from_args, step_observer
+from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import load_image, save_image
 from anomsynth.pipeline import Detector, DetectorConfig
 
@@ -24,6 +32,12 @@ def add_parser(subparsers) -> None:
     parser.add_argument("input", metavar="INPUT")
     parser.add_argument("-o", "--out", required=True, help="output folder")
     parser.add_argument("--rerun", default=None, metavar="FILE.rrd", help="record every reverse step to a Rerun file")
+    parser.add_argument("--samples", type=int, default=1, metavar="N",
+                        help="edit with N seeds in one batch: mean map, per-pixel std (uncertainty.npy), panel figure")
+    parser.add_argument("--anytime", type=int, default=0, metavar="K",
+                        help="also write the map after K evenly spaced step counts (anytime/step_NNN.npy, strip figure)")
+    parser.add_argument("--anytime-exact", action="store_true",
+                        help="score the intermediate anytime maps exactly like the final one (slower)")
     add_model_args(parser)
     add_edit_args(parser)
     add_analysis_args(parser)
@@ -31,17 +45,34 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.samples < 1:
+        raise AnomsynthError(f"--samples must be at least 1, got {args.samples}")
+    if args.anytime < 0:
+        raise AnomsynthError(f"--anytime must be at least 1, got {args.anytime}")
+    if args.samples > 1 and args.anytime:
+        raise AnomsynthError("--samples and --anytime do not combine; run them separately")
     image = load_image(args.input)
     denoiser = model_from_args(args)
     config = DetectorConfig(model=args.model, edit=edit_config_from_args(args),
                             analysis=analyzer_config_from_args(args, str(denoiser.device)), device=str(denoiser.device))
     detector = Detector(config, denoiser=denoiser)
+    if args.samples > 1:
+        return run_samples(args, detector, image)
     started = time.perf_counter()
+    anytime = None
     with step_observer(config.edit, args.rerun, "anomsynth-detect") as (on_step, recorder):
-        detection = detector.detect(image, callback=on_step)
+        if args.anytime:
+            from anomsynth.explore.anytime import detect_anytime
+
+            anytime = detect_anytime(detector, image, args.anytime, callback=on_step, exact=args.anytime_exact)
+            detection = anytime.detection
+        else:
+            detection = detector.detect(image, callback=on_step)
     elapsed = time.perf_counter() - started
     out = Path(args.out)
     write_outputs(out, image, detection.analysis)
+    if anytime is not None:
+        write_anytime(out, anytime)
     save_image(detection.edited, out / "edited.png")
     if recorder is not None:
         recorder.log_images(inputs=detection.input[None], edited=detection.edited[None])
@@ -51,6 +82,58 @@ def run(args: argparse.Namespace) -> int:
     (out / "detect.json").write_text(json.dumps({
         "input": str(args.input), "model": str(args.model), "edit": asdict(config.edit),
         "analysis": {k: v for k, v in asdict(config.analysis).items() if k != "sam_settings"},
-        "timings": detection.timings, "seconds": elapsed}, indent=2, default=str) + "\n")
+        "timings": detection.timings, "seconds": elapsed,
+        **({"anytime": {"steps_done": anytime.steps_done, "t": anytime.timesteps, "exact": anytime.exact}}
+           if anytime is not None else {})}, indent=2, default=str) + "\n")
     print(f"anomaly map {detection.anomaly.shape[1]}x{detection.anomaly.shape[0]} in {elapsed:.1f} s -> {out}")
+    return 0
+
+
+def write_anytime(out: Path, anytime) -> None:
+    from anomsynth.explore.figures import anytime_figure
+
+    folder = out / "anytime"
+    folder.mkdir(parents=True, exist_ok=True)
+    for n, values in zip(anytime.steps_done, anytime.maps):
+        np.save(folder / f"step_{n:03d}.npy", values.astype(np.float32))
+    anytime_figure(anytime, out / "anytime.png")
+
+
+def run_samples(args: argparse.Namespace, detector: Detector, image) -> int:
+    """--samples N: one batch of N seeds, the mean map, the per-pixel std, every sample."""
+    from anomsynth import viz
+    from anomsynth.explore.figures import samples_figure
+    from anomsynth.explore.uncertainty import detect_samples
+
+    config = detector.config
+    started = time.perf_counter()
+    with step_observer(config.edit, args.rerun, "anomsynth-detect") as (on_step, recorder):
+        result = detect_samples(detector, image, args.samples, callback=on_step)
+    elapsed = time.perf_counter() - started
+    out = Path(args.out)
+    try:
+        (out / "samples").mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise AnomsynthError(f"cannot create output folder {out} ({error.strerror})") from None
+    np.save(out / "anomaly.npy", result.mean)
+    np.save(out / "uncertainty.npy", result.std)
+    viz.save_png(viz.heatmap(result.mean), out / "anomaly.png")
+    viz.save_png(viz.heatmap(result.std, vmin=0.0, cmap="viridis"), out / "uncertainty.png")
+    save_image(result.edited[0], out / "edited.png")
+    for k, (edited, values) in enumerate(zip(result.edited, result.maps)):
+        save_image(edited, out / "samples" / f"edited_{k}.png")
+        np.save(out / "samples" / f"anomaly_{k}.npy", values)
+    samples_figure(result, out / "samples.png")
+    if recorder is not None:
+        n = len(result.edited)
+        recorder.log_images(inputs=image[None].expand(n, -1, -1, -1), edited=result.edited_stack())
+        for k, values in enumerate(result.maps):
+            recorder.log_maps(anomaly=values, segments=result.segment_ids, image=image, sample=k, batch=n)
+        recorder.close()
+    (out / "detect.json").write_text(json.dumps({
+        "input": str(args.input), "model": str(args.model), "edit": asdict(config.edit), "samples": args.samples,
+        "seeds": result.seeds, "analysis": {k: v for k, v in asdict(config.analysis).items() if k != "sam_settings"},
+        "mean_std": float(result.std.mean()), "timings": result.timings, "seconds": elapsed},
+        indent=2, default=str) + "\n")
+    print(f"mean of {args.samples} maps and their std, {image.shape[2]}x{image.shape[1]}, in {elapsed:.1f} s -> {out}")
     return 0

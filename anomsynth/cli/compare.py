@@ -1,0 +1,93 @@
+"""``python -m anomsynth compare INPUT -o OUTDIR --guidance reverse,forward,mismatched``: the same
+image edited with several guidance modes in lockstep (the same seed: the same initial noise and
+the same per-step noise), each edit analysed the same way.
+
+Writes ``OUTDIR/<mode>/edited.png`` and ``anomaly.npy``, ``compare.png`` (every mode's edit and
+map, the maps on one shared colour scale), ``divergence.json`` and ``divergence.png`` (per step,
+the RMS distance between every pair of modes' x_t and mu0(x_t)), ``compare.json``. With
+``--rerun F.rrd``: one recording, one ``step`` timeline, one entity subtree per mode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from anomsynth.cli.analyze import add_analysis_args, analyzer_config_from_args
+from anomsynth.cli.common import add_edit_args, add_model_args, edit_config_from_args, model_from_args
+from anomsynth.errors import AnomsynthError
+from anomsynth.imageio import load_image, save_image
+from anomsynth.pipeline import Detector, DetectorConfig
+
+DEFAULT_MODES = "reverse,forward,mismatched"
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser("compare", help="guidance modes side by side, in lockstep", description=__doc__,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter, conflict_handler="resolve")
+    parser.add_argument("input", metavar="INPUT")
+    parser.add_argument("-o", "--out", required=True, help="output folder")
+    parser.add_argument("--rerun", default=None, metavar="FILE.rrd", help="record every mode's steps to one Rerun file")
+    add_model_args(parser)
+    add_edit_args(parser)
+    parser.add_argument("--guidance", default=DEFAULT_MODES,
+                        help=f"comma-separated modes: reverse, reverse-approx, forward, mismatched, none (default {DEFAULT_MODES})")
+    add_analysis_args(parser)
+    parser.set_defaults(func=run, embedding="none")  # the instruments draw no t-SNE
+
+
+def detector_from_args(args: argparse.Namespace, guidance: str) -> Detector:
+    """A Detector from the shared model / edit / analysis options, with ``guidance``."""
+    denoiser = model_from_args(args)
+    edit = edit_config_from_args(argparse.Namespace(**{**vars(args), "guidance": guidance}))
+    config = DetectorConfig(model=args.model, edit=edit, analysis=analyzer_config_from_args(args, str(denoiser.device)),
+                            device=str(denoiser.device))
+    return Detector(config, denoiser=denoiser)
+
+
+def run(args: argparse.Namespace) -> int:
+    from anomsynth.explore.compare import compare_modes, parse_modes
+    from anomsynth.explore.figures import compare_figure, divergence_figure
+
+    modes = parse_modes(args.guidance)
+    image = load_image(args.input)
+    detector = detector_from_args(args, modes[0])
+    recorder = None
+    if args.rerun:
+        from anomsynth.recording import StepRecorder
+
+        recorder = StepRecorder(args.rerun, application="anomsynth-compare", prefixes=modes)
+    started = time.perf_counter()
+    callback = (lambda mode, record: recorder.log_step(record, mode)) if recorder is not None else None
+    result = compare_modes(detector, image, modes, seed=args.seed, callback=callback)
+    elapsed = time.perf_counter() - started
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise AnomsynthError(f"cannot create output folder {out} ({error.strerror})") from None
+    for mode, run_ in result.runs.items():
+        save_image(run_.edited, out / mode / "edited.png")
+        np.save(out / mode / "anomaly.npy", run_.anomaly)
+        if recorder is not None:
+            recorder.log_images(inputs=image[None], edited=run_.edited[None], prefix=mode)
+            recorder.log_maps(anomaly=run_.anomaly, segments=result.segment_ids, image=image, prefix=mode)
+    if recorder is not None:
+        recorder.close()
+    divergence = result.divergence()
+    (out / "divergence.json").write_text(json.dumps({
+        "distance": "per step, RMS over all values ([-1, 1] model range) of the difference between two modes",
+        **divergence}, indent=1) + "\n")
+    compare_figure(result, out / "compare.png")
+    divergence_figure(divergence, out / "divergence.png")
+    (out / "compare.json").write_text(json.dumps({
+        "input": str(args.input), "model": str(args.model), "modes": modes, "seed": result.seed,
+        "edit": asdict(detector.config.edit), "mean_anomaly": {m: float(r.anomaly.mean()) for m, r in result.runs.items()},
+        "timings": result.timings, "seconds": elapsed}, indent=2, default=str) + "\n")
+    print(f"{len(result.runs)} modes compared in {elapsed:.1f} s -> {out}")
+    return 0

@@ -1,0 +1,82 @@
+"""``python -m anomsynth sweep INPUT -o OUTDIR --strengths 3e3,1e4,3e4 --t-starts 0,500,800
+[--mask MASK.png]``: one edit per (strength, t_start) cell, the same seed, the same analysis.
+
+``--t-starts 0`` means from pure noise at T; otherwise the input is noised to that t (paper units
+1..T). Writes ``sweep.png`` (rows: strengths, columns: starts; each cell its edit and its map on
+one shared colour scale), ``sweep.json`` (per cell: the map's and the RGB change's mean, inside
+and outside the mask, and the map's average precision against the mask when one is given) and
+``cells/s<strength>_t<start>/`` (edited.png, anomaly.npy). The mask: any image, non-zero =
+anomalous, resized to the input (nearest).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from anomsynth.cli.analyze import add_analysis_args
+from anomsynth.cli.common import add_edit_args, add_model_args
+from anomsynth.cli.compare import detector_from_args
+from anomsynth.errors import AnomsynthError
+from anomsynth.imageio import load_image, save_image
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser("sweep", help="edits and maps over strength x start", description=__doc__,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter, conflict_handler="resolve")
+    parser.add_argument("input", metavar="INPUT")
+    parser.add_argument("-o", "--out", required=True, help="output folder")
+    parser.add_argument("--strengths", default="3e3,1e4,3e4", help="comma-separated strengths (authors' scale)")
+    parser.add_argument("--t-starts", default="0,500,800", help="comma-separated starts in paper t; 0 = from pure noise")
+    parser.add_argument("--mask", default=None, help="ground-truth mask image (non-zero = anomalous)")
+    add_model_args(parser)
+    add_edit_args(parser)
+    parser.add_argument("--strength", type=float, default=1e4, help=argparse.SUPPRESS)  # --strengths instead
+    parser.add_argument("--t-start", type=int, default=None, help=argparse.SUPPRESS)  # --t-starts instead
+    add_analysis_args(parser)
+    parser.set_defaults(func=run, embedding="none")
+
+
+def load_mask(path: str, size: tuple[int, int]) -> np.ndarray:
+    """A mask file -> (H, W) bool at ``size`` (nearest)."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as mask:
+            values = np.asarray(mask.convert("L").resize((size[1], size[0]), Image.NEAREST))
+    except (OSError, UnidentifiedImageError) as error:
+        raise AnomsynthError(f"cannot read mask {path} ({error.__class__.__name__})") from None
+    return values > 0
+
+
+def run(args: argparse.Namespace) -> int:
+    from anomsynth.explore.figures import sweep_figure
+    from anomsynth.explore.sweep import parse_numbers, sweep
+
+    strengths = parse_numbers(args.strengths, float, "--strengths")
+    t_starts = parse_numbers(args.t_starts, int, "--t-starts")
+    image = load_image(args.input)
+    mask = load_mask(args.mask, tuple(image.shape[-2:])) if args.mask else None
+    detector = detector_from_args(args, args.guidance)
+    started = time.perf_counter()
+    result = sweep(detector, image, strengths, t_starts, mask=mask, seed=args.seed)
+    elapsed = time.perf_counter() - started
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise AnomsynthError(f"cannot create output folder {out} ({error.strerror})") from None
+    for cell in result.cells:
+        folder = out / "cells" / f"s{cell.strength:g}_t{cell.t_start}"
+        save_image(cell.edited, folder / "edited.png")
+        np.save(folder / "anomaly.npy", cell.anomaly)
+    sweep_figure(result, out / "sweep.png")
+    summary = {"input": str(args.input), "model": str(args.model), "guidance": args.guidance,
+               **result.summary(), "seconds": elapsed}
+    (out / "sweep.json").write_text(json.dumps(summary, indent=1) + "\n")
+    print(f"{len(result.cells)} cells in {elapsed:.1f} s -> {out}")
+    return 0

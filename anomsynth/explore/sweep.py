@@ -1,0 +1,108 @@
+"""Strength x start sweep: one edit per (strength, t_start) cell, same seed, same analysis.
+
+``t_start = 0`` means "from pure noise at T" (the sampler's ``t_start=None``); otherwise the
+input is noised to t_start (paper units 1..T) and denoised from there. Each cell is exactly an
+``edit`` run with those settings and the seed; its map is scored against the input with the
+input's features and segments computed once. Per cell: the anomaly map's and the RGB change's
+mean over the image, and inside / outside a ground-truth mask when one is given, with the map's
+average precision against the mask (scikit-learn's ``average_precision_score``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from anomsynth.analysis.score import rgb_difference
+from anomsynth.diffusion.edit import edit_images
+from anomsynth.diffusion.sampler import StepRecord
+from anomsynth.errors import AnomsynthError
+from anomsynth.explore.shared import InputAnalysis, change_outside_inside
+from anomsynth.pipeline import Detector
+
+
+@dataclass
+class SweepCell:
+    strength: float
+    t_start: int  # 0 = from pure noise
+    edited: torch.Tensor  # (3, H, W) in [0, 1] at the input's size
+    edited_model: torch.Tensor  # (3, h, w) at the model's
+    anomaly: np.ndarray  # (H, W) float32
+    rgb_change: np.ndarray  # (H, W) float32 in [0, 1]
+    stats: dict = field(default_factory=dict)
+
+
+@dataclass
+class SweepResult:
+    input: torch.Tensor
+    strengths: list[float]
+    t_starts: list[int]
+    seed: int
+    cells: list[SweepCell]  # row-major: strengths x t_starts
+    mask: np.ndarray | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def cell(self, strength: float, t_start: int) -> SweepCell:
+        return self.cells[self.strengths.index(strength) * len(self.t_starts) + self.t_starts.index(t_start)]
+
+    def summary(self) -> dict:
+        return {"seed": self.seed, "strengths": self.strengths, "t_starts": self.t_starts,
+                "t_start_0_means": "from pure noise at T", "mask": self.mask is not None,
+                "cells": [{"strength": c.strength, "t_start": c.t_start, **c.stats} for c in self.cells]}
+
+
+def parse_numbers(text: str, kind=float, name: str = "values") -> list:
+    try:
+        values = [kind(float(v)) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise AnomsynthError(f"{name} must be comma-separated numbers, got {text!r}") from None
+    if not values:
+        raise AnomsynthError(f"give at least one of {name}")
+    return values
+
+
+def cell_stats(anomaly: np.ndarray, rgb_change: np.ndarray, mask: np.ndarray | None) -> dict:
+    """Summary numbers of one cell (see the module docstring)."""
+    stats = {"anomaly": change_outside_inside(anomaly, mask), "rgb_change": change_outside_inside(rgb_change, mask)}
+    if mask is not None:
+        from sklearn.metrics import average_precision_score
+
+        stats["ap"] = float(average_precision_score(mask.ravel(), anomaly.ravel())) if mask.any() else float("nan")
+    return stats
+
+
+def sweep(detector: Detector, image: torch.Tensor, strengths: Sequence[float], t_starts: Sequence[int],
+          mask: np.ndarray | None = None, seed: int | None = None,
+          callback: Callable[[StepRecord], bool | None] | None = None) -> SweepResult:
+    """Edit ``image`` (3, H, W) in [0, 1] once per (strength, t_start) and analyse each edit.
+    ``mask`` (H, W) bool marks the anomalous pixels, if known."""
+    timesteps = detector.denoiser.schedule.timesteps
+    for t in t_starts:
+        if not 0 <= int(t) <= timesteps:
+            raise AnomsynthError(f"t-starts must be in 0..{timesteps} (0 = from pure noise), got {t}")
+    if mask is not None and mask.shape != tuple(image.shape[-2:]):
+        raise AnomsynthError(f"mask is {mask.shape[1]}x{mask.shape[0]}, the image {image.shape[2]}x{image.shape[1]}")
+    seed = detector.config.edit.seed if seed is None else int(seed)
+    started = time.perf_counter()
+    edits = []
+    for strength in strengths:
+        for t in t_starts:
+            config = replace(detector.config.edit, strength=float(strength), t_start=int(t) or None)
+            edits.append(edit_images(detector.denoiser, [image], config, [seed], callback))
+    edited_at = time.perf_counter()
+    shared = InputAnalysis(detector.analyzer, image)
+    maps = shared.maps([e.edited_model[0] for e in edits])
+    aligned = shared.aligned([e.edited_model[0] for e in edits])
+    rgb = rgb_difference(shared.image[None].expand_as(aligned), aligned).numpy().astype(np.float32)
+    cells, k = [], 0
+    for strength in strengths:
+        for t in t_starts:
+            cells.append(SweepCell(float(strength), int(t), edits[k].edited[0], edits[k].edited_model[0], maps[k], rgb[k],
+                                   cell_stats(maps[k], rgb[k], mask)))
+            k += 1
+    timings = {"edit": edited_at - started, "analysis": time.perf_counter() - edited_at}
+    return SweepResult(image, [float(s) for s in strengths], [int(t) for t in t_starts], seed, cells, mask, timings)
