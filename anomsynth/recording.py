@@ -17,8 +17,8 @@ With a batch of B > 1 the entities get a ``sample_<k>/`` prefix; several runs in
 analysis maps (anomaly, RGB difference, segments), logged as static entities. Images are logged
 at the resolution they come in (the model's, for the sampler's tensors).
 
-Every recording carries a blueprint (:func:`step_blueprint`, sent by :meth:`StepRecorder.layout`
-or at construction): input | x_t | mu0 | edited in a row, the guidance magnitude image, |g| and
+Every recording carries one blueprint (:func:`step_blueprint`, sent with the first step, when
+the batch size is known, or at :meth:`StepRecorder.close`): input | x_t | mu0 | edited in a row, the guidance magnitude image, |g| and
 the timestep as time series, the maps; the time panel opens on the ``step`` timeline in
 *following* mode, so a finished recording opens at its last step (Rerun 0.39's blueprint has no
 field for a fixed time cursor; following the latest data is how it gets there).
@@ -82,13 +82,14 @@ class StepRecorder:
         self.stream.save(str(self.path))
         self.steps_logged = 0
         self._closed = False
-        self.layout(prefixes or [""], batch)
+        self._layout = (list(prefixes or [""]), int(batch))
+        self._layout_sent = False  # sent with the first step (its batch size decides) or at close
 
     def layout(self, prefixes: list[str], batch: int = 1) -> None:
-        """Send the blueprint for runs under ``prefixes`` ("" = the root) with ``batch`` samples
-        each; the last one sent wins (call again once the batch size is known)."""
+        """Send the blueprint for runs under ``prefixes`` ("" = the root) with ``batch`` samples each."""
         self._layout = (list(prefixes), int(batch))
         self.stream.send_blueprint(step_blueprint(prefixes, batch))
+        self._layout_sent = True
 
     # -- per step -------------------------------------------------------------------------------
 
@@ -103,7 +104,7 @@ class StepRecorder:
         rec.set_time("t", sequence=int(record.t))
         x_t = record.x_t
         batch = x_t.shape[0]
-        if batch != self._layout[1]:  # a batch run: lay out one row per sample
+        if not self._layout_sent:  # one row per sample of the batch
             self.layout(self._layout[0], batch)
         images = x_t.ndim == 4 and x_t.shape[1] in (1, 3, 4)
         norms = record.grad_norm.detach().float().cpu().numpy().reshape(-1)
@@ -165,6 +166,8 @@ class StepRecorder:
     def close(self) -> Path:
         """Flush and close the file; returns its path. Safe to call twice."""
         if not self._closed:
+            if not self._layout_sent:
+                self.layout(*self._layout)
             self.stream.flush()
             self.stream.disconnect()
             self._closed = True
@@ -269,3 +272,26 @@ def read_scalars(path: str | Path, entity: str, timeline: str = "step") -> list[
             continue
         pairs.extend((int(t), float(v[0])) for t, v in zip(data[timeline], data[column]) if v)
     return sorted(pairs)
+
+
+def read_blueprint(path: str | Path) -> dict:
+    """The last blueprint in an ``.rrd`` file: ``{"timeline", "play_state", "views": {name:
+    origin}}`` (play_state as Rerun's PlayState name); for tests and sanity checks."""
+    from rerun.blueprint.components import PlayState
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(path))
+    blueprints = reader.blueprints()
+    if not blueprints:
+        raise AnomsynthError(f"{path} holds no blueprint")
+    out = {"timeline": None, "play_state": None, "views": {}}
+    for chunk in reader.stream(store=blueprints[-1]).to_chunks():
+        data = chunk.to_record_batch().to_pydict()
+        if chunk.entity_path == "/time_panel":
+            if data.get("TimePanelBlueprint:timeline"):
+                out["timeline"] = data["TimePanelBlueprint:timeline"][0][0]
+            if data.get("TimePanelBlueprint:play_state"):
+                out["play_state"] = PlayState(data["TimePanelBlueprint:play_state"][0][0]).name
+        elif data.get("ViewBlueprint:space_origin"):
+            out["views"][data["ViewBlueprint:display_name"][0][0]] = data["ViewBlueprint:space_origin"][0][0]
+    return out

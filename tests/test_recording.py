@@ -9,7 +9,7 @@ import torch
 from anomsynth.diffusion.edit import EditConfig, edit_images
 from anomsynth.diffusion.models import load_model
 from anomsynth.errors import AnomsynthError
-from anomsynth.recording import StepRecorder, read_recording, read_scalars
+from anomsynth.recording import StepRecorder, read_blueprint, read_recording, read_scalars
 
 
 @pytest.fixture(scope="module")
@@ -94,3 +94,33 @@ def test_bad_path_is_a_user_error(tmp_path):
     with pytest.raises(AnomsynthError, match="not a readable Rerun recording"):
         (tmp_path / "empty.rrd").write_bytes(b"")
         read_recording(tmp_path / "empty.rrd")
+
+
+def test_recordings_carry_a_blueprint(tiny, tmp_path):
+    """The layout opens on the step timeline, following to the last step, with the image row,
+    the guidance views and the maps; a batch gets one row per sample; modes get subtrees."""
+    path = tmp_path / "one.rrd"
+    _record(tiny, path, steps=2, seed=1)
+    layout = read_blueprint(path)
+    assert layout["timeline"] == "step" and layout["play_state"] == "Following"
+    views = layout["views"]
+    for name, origin in (("input", "/input"), ("x_t", "/x_t"), ("mu0", "/mu0"), ("edited", "/edited"),
+                         ("|g| per pixel", "/guidance"), ("timestep t", "/timestep"), ("anomaly map", "/maps/anomaly")):
+        assert views[name] == origin, name
+    assert read_recording(path)["recordings"] == 1  # the blueprint is its own store, not a second recording
+
+    batch = tmp_path / "batch.rrd"
+    with StepRecorder(batch) as recorder:
+        edit_images(tiny, [torch.rand(3, 16, 20), torch.rand(3, 16, 20)], EditConfig(steps=2), callback=recorder)
+    views = read_blueprint(batch)["views"]
+    assert views["x_t [1]"] == "/sample_1/x_t" and views["mu0 [0]"] == "/sample_0/mu0"
+
+    modes = tmp_path / "modes.rrd"
+    with StepRecorder(modes, prefixes=["reverse", "none"]) as recorder:
+        for mode in ("reverse", "none"):
+            edit_images(tiny, [torch.rand(3, 16, 20)], EditConfig(guidance=mode, steps=2), callback=recorder.under(mode))
+    info, views = read_recording(modes), read_blueprint(modes)["views"]
+    assert info["entities"]["/reverse/x_t"] == 2 and info["entities"]["/none/guidance_norm"] == 2
+    assert "/x_t" not in info["entities"]
+    assert views["reverse: x_t"] == "/reverse/x_t" and views["none: mu0"] == "/none/mu0"
+    assert "|g| of every mode" in views

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from anomsynth.analysis.score import rgb_difference
 from anomsynth.cli.analyze import add_analysis_args, analyzer_config_from_args
 from anomsynth.cli.common import add_edit_args, add_model_args, edit_config_from_args, model_from_args
 from anomsynth.errors import AnomsynthError
@@ -76,7 +77,8 @@ def run(args: argparse.Namespace) -> int:
         np.save(out / mode / "anomaly.npy", run_.anomaly)
         if recorder is not None:
             recorder.log_images(inputs=image[None], edited=run_.edited[None], prefix=mode)
-            recorder.log_maps(anomaly=run_.anomaly, segments=result.segment_ids, image=image, prefix=mode)
+            rgbdiff = rgb_difference(image[None], run_.edited[None])[0].numpy()
+            recorder.log_maps(anomaly=run_.anomaly, rgbdiff=rgbdiff, segments=result.segment_ids, image=image, prefix=mode)
     if recorder is not None:
         recorder.close()
     divergence = result.divergence()

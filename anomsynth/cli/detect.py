@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     if recorder is not None:
         recorder.log_images(inputs=detection.input[None], edited=detection.edited[None])
         recorder.log_maps(anomaly=detection.anomaly, rgbdiff=detection.analysis.rgb_difference,
-                          segments=detection.analysis.segment_ids)
+                          segments=detection.analysis.segment_ids, image=detection.input)
         recorder.close()
     (out / "detect.json").write_text(json.dumps({
         "input": str(args.input), "model": str(args.model), "edit": asdict(config.edit),

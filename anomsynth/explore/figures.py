@@ -23,7 +23,7 @@ def _rgb(image: torch.Tensor) -> np.ndarray:
 def _save(fig: Figure, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100, bbox_inches="tight")
+    fig.savefig(path, dpi=100)
     return path
 
 
@@ -46,13 +46,13 @@ def samples_figure(result, path) -> Path:
     n = len(result.edited)
     cols = 3 + min(n, 4)
     rows = 1 + (max(0, n - 4) + cols - 1) // cols
-    fig = Figure(figsize=(2.6 * cols, 2.4 * rows))
+    fig = Figure(layout="constrained", figsize=(2.6 * cols, 2.4 * rows))
     axes = fig.subplots(rows, cols, squeeze=False)
     _image_axis(axes[0, 0], _rgb(result.input), "input")
     shown = _image_axis(axes[0, 1], result.mean, f"mean of {n} maps", cmap=CMAP)
-    fig.colorbar(shown, ax=axes[0, 1], fraction=0.046, label="anomaly (1 - cos)")
+    fig.colorbar(shown, ax=axes[0, 1], shrink=0.8, label="anomaly")
     shown = _image_axis(axes[0, 2], result.std, f"std over {n} seeds", cmap="viridis")
-    fig.colorbar(shown, ax=axes[0, 2], fraction=0.046, label="std")
+    fig.colorbar(shown, ax=axes[0, 2], shrink=0.8, label="std")
     slots = [(0, 3 + k) for k in range(min(n, 4))] + [(r, c) for r in range(1, rows) for c in range(cols)]
     for k, (r, c) in enumerate(slots):
         if k < n:
@@ -67,7 +67,7 @@ def compare_figure(result, path) -> Path:
     """Row 1: input and each mode's edit; row 2: each mode's map on ONE shared colour scale."""
     modes = result.modes
     cols = len(modes) + 1
-    fig = Figure(figsize=(2.6 * cols, 4.8))
+    fig = Figure(layout="constrained", figsize=(2.6 * cols, 4.8))
     axes = fig.subplots(2, cols, squeeze=False)
     _image_axis(axes[0, 0], _rgb(result.input), "input")
     axes[1, 0].axis("off")
@@ -76,16 +76,16 @@ def compare_figure(result, path) -> Path:
     for k, mode in enumerate(modes, start=1):
         run = result.runs[mode]
         _image_axis(axes[0, k], _rgb(run.edited), f"{mode}: edit")
-        shown = _image_axis(axes[1, k], run.anomaly, f"{mode}: map (mean {run.anomaly.mean():.3f})",
+        shown = _image_axis(axes[1, k], run.anomaly, f"map, mean {run.anomaly.mean():.3f}",
                             cmap=CMAP, vmin=lo, vmax=hi)
-    fig.colorbar(shown, ax=list(axes[1, 1:]), fraction=0.03, label="anomaly (1 - cos), shared scale")
+    fig.colorbar(shown, ax=list(axes[1, 1:]), shrink=0.9, label="anomaly, shared scale")
     fig.suptitle(f"Guidance modes in lockstep (seed {result.seed})")
     return _save(fig, path)
 
 
 def divergence_figure(divergence: dict, path) -> Path:
     """Per-step RMS distance of every pair of modes: x_t (left) and mu0(x_t) (right)."""
-    fig = Figure(figsize=(10, 3.6))
+    fig = Figure(layout="constrained", figsize=(10, 3.6))
     axes = fig.subplots(1, 2)
     steps = divergence["steps"]
     for key, ax in zip(("x_t", "mu0"), axes):
@@ -104,7 +104,7 @@ def anytime_figure(result, path) -> Path:
     """Row 1: the image each map came from (mu0 after n steps, the final edit last); row 2: the
     maps on one shared colour scale."""
     k = len(result.maps)
-    fig = Figure(figsize=(2.2 * k + 1, 4.4))
+    fig = Figure(layout="constrained", figsize=(2.2 * k + 1, 4.4))
     axes = fig.subplots(2, k, squeeze=False)
     lo, hi = _shared_range(result.maps)
     shown = None
@@ -114,7 +114,7 @@ def anytime_figure(result, path) -> Path:
         _image_axis(axes[0, i], _rgb(result.previews[i]), label)
         shown = _image_axis(axes[1, i], result.maps[i], f"step {result.steps_done[i]}" + (" (final)" if last else ""),
                             cmap=CMAP, vmin=lo, vmax=hi)
-    fig.colorbar(shown, ax=list(axes[1]), fraction=0.02, label="anomaly, shared scale")
+    fig.colorbar(shown, ax=list(axes[1]), shrink=0.9, label="anomaly, shared scale")
     scoring = "exact" if result.exact else "preview scoring before the last"
     fig.suptitle(f"Anytime maps ({scoring})")
     return _save(fig, path)
@@ -123,7 +123,7 @@ def anytime_figure(result, path) -> Path:
 def sweep_figure(result, path) -> Path:
     """A grid: rows = strengths, columns = t_starts; each cell its edit and its map (shared scale)."""
     rows, cols = len(result.strengths), len(result.t_starts)
-    fig = Figure(figsize=(2.3 * 2 * cols + 1, 2.2 * rows + 0.6))
+    fig = Figure(layout="constrained", figsize=(2.3 * 2 * cols + 1, 2.2 * rows + 0.6))
     axes = fig.subplots(rows, 2 * cols, squeeze=False)
     lo, hi = _shared_range([c.anomaly for c in result.cells])
     shown = None
@@ -134,6 +134,6 @@ def sweep_figure(result, path) -> Path:
             _image_axis(axes[r, 2 * c], _rgb(cell.edited), f"s={strength:g}, {start}")
             title = f"AP {cell.stats['ap']:.3f}" if "ap" in cell.stats else f"mean {cell.anomaly.mean():.3f}"
             shown = _image_axis(axes[r, 2 * c + 1], cell.anomaly, title, cmap=CMAP, vmin=lo, vmax=hi)
-    fig.colorbar(shown, ax=axes.ravel().tolist(), fraction=0.02, label="anomaly, shared scale")
+    fig.colorbar(shown, ax=axes.ravel().tolist(), shrink=0.6, label="anomaly, shared scale")
     fig.suptitle(f"Strength (rows) x start (columns), seed {result.seed}")
     return _save(fig, path)

@@ -1,0 +1,96 @@
+"""Costs of the instruments relative to one detect, on ONE thread, built-in model, 256x320 input.
+
+    OMP_NUM_THREADS=1 python benchmarks/bench_explore.py [--image assets/examples/world-011-park.png] [--steps 50]
+
+Measured in one run, each case once after a warm-up detect (model loaded, first-call costs paid).
+Times are CPU seconds of this process (``time.process_time``: on one thread this is the work
+done, and it does not count time lost to other jobs on a shared machine); wall seconds are
+printed too. Two analysis settings: ``embedding none`` (what the instruments compute: the
+like-for-like base) and the defaults (t-SNE included: what ``detect`` computes). Prints a
+markdown table and a JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from anomsynth.diffusion.edit import EditConfig  # noqa: E402
+from anomsynth.explore.anytime import detect_anytime  # noqa: E402
+from anomsynth.explore.compare import compare_modes  # noqa: E402
+from anomsynth.explore.shared import InputAnalysis  # noqa: E402
+from anomsynth.explore.uncertainty import detect_samples  # noqa: E402
+from anomsynth.imageio import load_image  # noqa: E402
+from anomsynth.pipeline import Detector, DetectorConfig, default_analysis  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def timed(fn):
+    cpu, wall = time.process_time(), time.perf_counter()
+    out = fn()
+    return out, time.process_time() - cpu, time.perf_counter() - wall
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--image", default=str(ROOT / "assets/examples/world-011-park.png"))
+    parser.add_argument("--steps", type=int, default=50)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    image = load_image(args.image)
+    edit = EditConfig(steps=args.steps)
+    no_tsne = default_analysis()
+    no_tsne.embedding = "none"
+    base = Detector(DetectorConfig(edit=edit, analysis=no_tsne))
+    full = Detector(DetectorConfig(edit=edit), denoiser=base.denoiser)
+    base.detect(image)  # warm-up: model load, first calls
+    full.detect(image)
+
+    rows, raw = [], {}
+    detection, raw["detect"], wall_detect = timed(lambda: base.detect(image))
+    _, raw["samples_1"], _ = timed(lambda: detect_samples(base, image, 1))
+    _, raw["samples_4"], wall_s4 = timed(lambda: detect_samples(base, image, 4))
+    _, raw["compare_3"], wall_c3 = timed(lambda: compare_modes(base, image, ["reverse", "forward", "mismatched"]))
+    anytime, raw["anytime_10"], wall_a10 = timed(lambda: detect_anytime(base, image, 10))
+    _, raw["detect_tsne"], wall_dt = timed(lambda: full.detect(image))
+    _, raw["anytime_10_tsne"], wall_at = timed(lambda: detect_anytime(full, image, 10))
+
+    shared = InputAnalysis(base.analyzer, image, segment_ids=detection.analysis.segment_ids)
+    preview = shared.preview_maps([anytime.detection.edited_model])[0]
+    agreement = float(np.corrcoef(preview.ravel(), anytime.maps[-1].ravel())[0, 1])
+
+    def ratio(a, b):
+        return raw[a] / raw[b]
+
+    rows.append(("`--samples 4` vs one detect (same analysis, no t-SNE)", ratio("samples_4", "detect"), "<= 3x"))
+    rows.append(("`--samples 4` vs `--samples 1`", ratio("samples_4", "samples_1"), ""))
+    rows.append(("`compare` of reverse, forward, mismatched vs one (reverse) detect", ratio("compare_3", "detect"), "<= 3.2x"))
+    rows.append(("`--anytime 10` vs detect, no t-SNE", ratio("anytime_10", "detect"), "<= 1.15x"))
+    rows.append(("`--anytime 10` vs detect, defaults (t-SNE)", ratio("anytime_10_tsne", "detect_tsne"), "<= 1.15x"))
+    print(f"256x320 input, {args.steps} DDIM steps, reverse guidance, unet features, JBU, superpixels; one thread")
+    print(f"one detect: {raw['detect']:.2f} CPU s ({wall_detect:.2f} s wall) without t-SNE, "
+          f"{raw['detect_tsne']:.2f} CPU s ({wall_dt:.2f} s wall) with\n")
+    print("| case | CPU seconds | ratio | target |")
+    print("|---|---:|---:|---:|")
+    seconds = [raw["samples_4"], raw["samples_4"], raw["compare_3"], raw["anytime_10"], raw["anytime_10_tsne"]]
+    for (name, r, target), s in zip(rows, seconds):
+        print(f"| {name} | {s:.2f} | {r:.2f}x | {target} |")
+    print(f"\npreview scoring vs exact on the final edit: correlation {agreement:.3f}")
+    print(json.dumps({"cpu_seconds": raw, "wall_seconds": {"detect": wall_detect, "samples_4": wall_s4,
+                      "compare_3": wall_c3, "anytime_10": wall_a10, "detect_tsne": wall_dt, "anytime_10_tsne": wall_at},
+                      "preview_correlation": agreement}))
+
+
+if __name__ == "__main__":
+    main()
