@@ -132,6 +132,9 @@ def test_anytime_points_and_last_map_is_final(detector):
     np.testing.assert_allclose(result.maps[-1], plain.anomaly, atol=1e-6)
     assert all(m.shape == image.shape[-2:] for m in result.maps)
     assert not np.allclose(result.maps[0], result.maps[-1], atol=1e-3)  # the map changes over the steps
+    agreement = result.agreement()
+    assert agreement[-1] == pytest.approx(1.0)
+    assert agreement[0] == pytest.approx(np.corrcoef(result.maps[0].ravel(), result.maps[-1].ravel())[0, 1])
     exact = detect_anytime(det6, image, k=3, seed=4, exact=True)
     # an exact intermediate map is the analysis of that step's mu0
     np.testing.assert_allclose(exact.maps[0], det6.analyzer(image, exact.previews[0]).anomaly, atol=ATOL)

@@ -83,7 +83,9 @@ def run(args: argparse.Namespace) -> int:
         "input": str(args.input), "model": str(args.model), "edit": asdict(config.edit),
         "analysis": {k: v for k, v in asdict(config.analysis).items() if k != "sam_settings"},
         "timings": detection.timings, "seconds": elapsed,
-        **({"anytime": {"steps_done": anytime.steps_done, "t": anytime.timesteps, "exact": anytime.exact}}
+        **({"anytime": {"steps_done": anytime.steps_done, "t": anytime.timesteps, "exact": anytime.exact,
+                        "correlation_with_final": anytime.agreement(),
+                        "mean": [float(m.mean()) for m in anytime.maps]}}
            if anytime is not None else {})}, indent=2, default=str) + "\n")
     print(f"anomaly map {detection.anomaly.shape[1]}x{detection.anomaly.shape[0]} in {elapsed:.1f} s -> {out}")
     return 0

@@ -47,6 +47,16 @@ class AnytimeResult:
     exact: bool
     timings: dict[str, float] = field(default_factory=dict)
 
+    def agreement(self) -> list[float]:
+        """Pearson correlation of each map with the final map (1.0 for the last): how close the
+        map after n steps already is to the one after all of them."""
+        final = self.maps[-1].ravel().astype(np.float64)
+        out = []
+        for values in self.maps:
+            v = values.ravel().astype(np.float64)
+            out.append(float(np.corrcoef(v, final)[0, 1]) if v.std() > 0 and final.std() > 0 else float("nan"))
+        return out
+
 
 def detect_anytime(detector: Detector, image: torch.Tensor, k: int, seed: int | None = None,
                    callback: Callable[[StepRecord], bool | None] | None = None, exact: bool = False) -> AnytimeResult:

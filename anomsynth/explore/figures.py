@@ -100,21 +100,28 @@ def divergence_figure(divergence: dict, path) -> Path:
     return _save(fig, path)
 
 
-def anytime_figure(result, path) -> Path:
-    """Row 1: the image each map came from (mu0 after n steps, the final edit last); row 2: the
-    maps on one shared colour scale."""
+def anytime_figure(result, path, per_row: int = 5) -> Path:
+    """Pairs of rows, ``per_row`` points each: the image each map came from (mu0 after n steps,
+    the final edit last) above its map; all maps on one shared colour scale."""
     k = len(result.maps)
-    fig = Figure(layout="constrained", figsize=(2.2 * k + 1, 4.4))
-    axes = fig.subplots(2, k, squeeze=False)
+    cols = min(k, per_row)
+    groups = (k + cols - 1) // cols
+    fig = Figure(layout="constrained", figsize=(2.4 * cols + 1, 4.4 * groups))
+    axes = fig.subplots(2 * groups, cols, squeeze=False)
     lo, hi = _shared_range(result.maps)
     shown = None
+    for ax in axes.ravel():
+        ax.axis("off")
     for i in range(k):
+        row, col = 2 * (i // cols), i % cols
         last = i == k - 1
-        label = "final edit" if last else f"mu0 after {result.steps_done[i]}"
-        _image_axis(axes[0, i], _rgb(result.previews[i]), label)
-        shown = _image_axis(axes[1, i], result.maps[i], f"step {result.steps_done[i]}" + (" (final)" if last else ""),
-                            cmap=CMAP, vmin=lo, vmax=hi)
-    fig.colorbar(shown, ax=list(axes[1]), shrink=0.9, label="anomaly, shared scale")
+        label = "final edit" if last else f"mu0 after {result.steps_done[i]} steps"
+        axes[row, col].axis("on")
+        axes[row + 1, col].axis("on")
+        _image_axis(axes[row, col], _rgb(result.previews[i]), label)
+        shown = _image_axis(axes[row + 1, col], result.maps[i],
+                            f"map after {result.steps_done[i]}" + (" (final)" if last else ""), cmap=CMAP, vmin=lo, vmax=hi)
+    fig.colorbar(shown, ax=axes.ravel().tolist(), shrink=0.6, label="anomaly, shared scale")
     scoring = "exact" if result.exact else "preview scoring before the last"
     fig.suptitle(f"Anytime maps ({scoring})")
     return _save(fig, path)
