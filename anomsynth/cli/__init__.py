@@ -13,7 +13,8 @@ import sys
 
 from anomsynth.errors import AnomsynthError
 
-COMMANDS = ("edit", "toy", "world", "novel", "train", "analyze", "detect", "calibrate", "eval", "prepare")
+COMMANDS = ("edit", "toy", "world", "novel", "train", "analyze", "detect", "compare", "sweep", "calibrate", "eval",
+            "prepare")
 
 
 def build_parser() -> argparse.ArgumentParser:
