@@ -237,7 +237,10 @@ class Analyzer:
             return torch.stack([resize(image, tuple(edited.shape[-2:])), edited])
         return torch.stack([image, resize(edited, tuple(image.shape[-2:]))])
 
-    def __call__(self, image: torch.Tensor, edited: torch.Tensor) -> AnalysisResult:
+    def __call__(self, image: torch.Tensor, edited: torch.Tensor, segment_ids: np.ndarray | None = None,
+                 embedding: str | None = None) -> AnalysisResult:
+        """``segment_ids`` (H, W) of this input, when already computed, are reused;
+        ``embedding`` overrides the config's feature view (e.g. ``"none"`` for many edits)."""
         for name, t in (("input", image), ("edited", edited)):
             if t.ndim != 3 or t.shape[0] != 3:
                 raise AnomsynthError(f"{name} image must be (3, H, W), got {tuple(t.shape)}")
@@ -275,16 +278,17 @@ class Analyzer:
             lap("calibrate+fuse")
         else:
             raw = raw_maps[c.features]
-        ids = self.segments(image)
+        ids = self.segments(image) if segment_ids is None else np.asarray(segment_ids)
         lap("segments")
         anomaly = segment_mean(raw, ids).astype(np.float32)
         lap("segment_mean")
         rgb = rgb_difference(image[None], edited_aligned[None])[0].numpy().astype(np.float32)
         lap("rgb_difference")
         emb_a = emb_b = None
-        if c.embedding != "none":
+        method = c.embedding if embedding is None else embedding
+        if method != "none":
             both = joint_features(shown, tuple(pair.shape[-2:]))
-            emb_a, emb_b = joint_embedding(both[0], both[1], method=c.embedding)
+            emb_a, emb_b = joint_embedding(both[0], both[1], method=method)
         lap("embedding")
         return AnalysisResult(anomaly=anomaly, raw_score=raw.astype(np.float32), segment_ids=ids,
                               rgb_difference=rgb, embedding_input=emb_a, embedding_edited=emb_b,
