@@ -2,8 +2,10 @@
 
 Computes each method's anomaly map for N evaluation images (cached per image: run it again to
 resume), then the class-frequency-weighted pixel AUC-PR (average precision and trapezoid), best
-pixel F1 and SegmentMeIfYouCan's F1*; writes OUTDIR/table.md, results.json and pr_curves.png.
-Without --methods: the paper's method and every baseline / ablation that runs offline.
+pixel F1 and SegmentMeIfYouCan's F1* (under SMIYC's and the paper's size rules), each with a 95%
+bootstrap interval over images; `ours` minus every other method (paired bootstrap); which stage
+failed on each component `ours` misses. Writes OUTDIR/table.md, results.json, pr_curves.png and
+failures/. Without --methods: the paper's method and every baseline / ablation that runs offline.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from anomsynth.errors import AnomsynthError
 
 
 def add_parser(subparsers) -> None:
+    from anomsynth.eval.config import METRIC_VARIANTS
     from anomsynth.eval.methods import BUILTIN, DEFAULT_METHODS
     from anomsynth.eval.metrics import DEFAULT_BINS
 
@@ -43,10 +46,16 @@ def add_parser(subparsers) -> None:
     m = p.add_argument_group("metrics")
     m.add_argument("--bins", type=int, default=DEFAULT_BINS, help="score bins of the streaming histograms")
     m.add_argument("--min-pred-size", type=int, default=None,
-                   help="F1*: discard predicted components below this many pixels (default: SMIYC's 500 px "
-                        "scaled to the image area)")
+                   help="F1* (SMIYC rules): discard predicted components below this many pixels (default: SMIYC's "
+                        "500 px at 2048x1024 scaled to the image area, at least 4)")
     m.add_argument("--min-gt-size", type=int, default=None,
-                   help="F1*: ignore GT components below this many pixels (default: SMIYC's 100 px scaled)")
+                   help="F1* (SMIYC rules): ignore GT components below this many pixels (default: 100 px scaled, "
+                        "at least 4)")
+    m.add_argument("--metric-variant", choices=METRIC_VARIANTS, default="ours",
+                   help="ours (default); authors: also the authors' own AUC-PR and segment F1 (their public code)")
+    m.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples over images (0 = no intervals)")
+    m.add_argument("--bootstrap-seed", type=int, default=0)
+    m.add_argument("--no-attribution", action="store_true", help="skip the failure attribution of 'ours'")
     m.add_argument("--weight-frames", type=int, default=2000,
                    help="training frames read for the class frequencies (evenly spaced; 0 = all)")
     b = p.add_argument_group("baselines")
@@ -67,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
 
     from anomsynth.cli.common import resolve_device
     from anomsynth.diffusion.edit import EditConfig
-    from anomsynth.eval.runner import EvalConfig
+    from anomsynth.eval.config import EvalConfig
     from anomsynth.eval.runner import run as run_eval
 
     if args.threads:
@@ -81,6 +90,8 @@ def run(args: argparse.Namespace) -> int:
         edit=EditConfig(strength=args.strength, sampler=args.sampler, steps=steps, t_start=args.t_start, eta=args.eta,
                         seed=args.seed),
         seed=args.seed, bins=args.bins, min_pred_size=args.min_pred_size, min_gt_size=args.min_gt_size,
+        metric_variant=args.metric_variant, bootstrap=args.bootstrap, bootstrap_seed=args.bootstrap_seed,
+        attribution=not args.no_attribution,
         weight_frames=args.weight_frames or None, fit_images=args.fit_images, fit_samples=args.fit_samples,
         workers=args.workers, ray_address=args.ray_address, gpus_per_worker=args.gpus_per_worker,
         threads_per_worker=args.threads_per_worker, plots=not args.no_plots)

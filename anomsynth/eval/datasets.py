@@ -151,21 +151,26 @@ def evenly_spaced(items: list, n: int | None) -> list:
 
 
 def class_pixel_counts(source: Source, max_frames: int | None = 2000, progress: bool = False) -> dict:
-    """Pixel counts per class id over (up to ``max_frames`` evenly spaced) ID training frames."""
+    """Per class id over (up to ``max_frames`` evenly spaced) ID training frames: ``counts`` =
+    pixels of the class, ``image_counts`` = frames that contain it (the authors' "image frequency"
+    is ``image_counts / frames``); ``frames`` = ID frames used."""
     from tqdm.auto import tqdm
 
     items = evenly_spaced(source.train_items(), max_frames)
     counts = np.zeros(256, np.int64)
+    image_counts = np.zeros(256, np.int64)
     used = 0
     for item in tqdm(items, desc="class frequencies", disable=not progress):
         label = source.load_label(item)
         if not source.is_id_training_label(label):
             continue
-        counts += np.bincount(label.ravel(), minlength=256)[:256]
+        frame_counts = np.bincount(label.ravel(), minlength=256)[:256]
+        counts += frame_counts
+        image_counts += frame_counts > 0
         used += 1
     if used == 0:
         raise AnomsynthError("no in-distribution training frames to count class frequencies on")
-    return {"frames": used, "counts": counts.tolist()}
+    return {"frames": used, "counts": counts.tolist(), "image_counts": image_counts.tolist()}
 
 
 __all__ = ["Source", "Item", "DATASETS", "evenly_spaced", "class_pixel_counts"]

@@ -37,6 +37,10 @@ Conventions (every function here):
   ``F1(tau) = 2 TP / (2 TP + FN + FP)``; F1* is the mean over tau. Weighted F1* replaces every
   pixel count ``|.|`` by the sum of the pixels' weights (GT pixels weigh 1, so only predicted
   pixels on ID classes are re-weighted); with unit weights it is exactly SMIYC's number.
+- **Size rules at the evaluated resolution** (:class:`SizeRules`): ``smiyc`` = SMIYC's 500 / 100 px
+  (predicted / GT, on 2048x1024 frames) scaled by image area, ``paper`` = the authors' 500 px
+  segments (both, on 550x688 RUGD frames) scaled by area; both never below 4 px
+  (``MIN_COMPONENT_FLOOR``). At 64x80: smiyc 4 / 4 px, paper 7 / 7 px. Tables report F1* under both.
 
 Streaming: :class:`PixelHistogram` accumulates weighted positive/negative counts in fixed bins
 image by image (memory flat in the number of images); its AP / trapezoid / best F1 equal the
@@ -55,6 +59,9 @@ DEFAULT_BINS = 1 << 16
 SMIYC_FRAME_PIXELS = 2048 * 1024  # Cityscapes-size frames the SMIYC size rules were set for
 SMIYC_MIN_PRED_SIZE = 500  # anomaly track: predicted components smaller than this are discarded
 SMIYC_MIN_GT_SIZE = 100  # anomaly track: ground-truth components smaller than this are ignored
+AUTHORS_FRAME_PIXELS = 550 * 688  # RUGD frames as the authors evaluated them
+AUTHORS_SEGMENT_SIZE = 500  # the authors' minimum segment size (predicted and ground truth), px at 550x688
+MIN_COMPONENT_FLOOR = 4  # no size rule goes below 4 px: a 1-2 px blob is noise, not a component
 EIGHT_CONNECTED = np.ones((3, 3), dtype=bool)
 
 
@@ -262,17 +269,29 @@ class PixelHistogram:
 
 @dataclass(frozen=True)
 class SizeRules:
-    """SMIYC's minimum sizes in pixels: predicted components below ``min_pred_size`` are
+    """Minimum component sizes in pixels: predicted components below ``min_pred_size`` are
     discarded, ground-truth components below ``min_gt_size`` are ignored (made void)."""
 
     min_pred_size: int = SMIYC_MIN_PRED_SIZE
     min_gt_size: int = SMIYC_MIN_GT_SIZE
+    name: str = field(default="custom", compare=False)
 
     @classmethod
-    def scaled(cls, height: int, width: int) -> "SizeRules":
-        """The anomaly track's rules (500 / 100 px on 2048x1024 frames) scaled by image area."""
+    def scaled(cls, height: int, width: int, floor: int = MIN_COMPONENT_FLOOR) -> "SizeRules":
+        """SMIYC's anomaly-track rules (500 / 100 px on 2048x1024 frames) scaled by image area,
+        never below ``floor`` px. At 2048x1024 exactly 500 / 100; at 64x80 the floor: 4 / 4."""
         area = height * width / SMIYC_FRAME_PIXELS
-        return cls(max(1, round(SMIYC_MIN_PRED_SIZE * area)), max(0, round(SMIYC_MIN_GT_SIZE * area)))
+        return cls(max(floor, round(SMIYC_MIN_PRED_SIZE * area)), max(floor, round(SMIYC_MIN_GT_SIZE * area)), "smiyc")
+
+    @classmethod
+    def paper(cls, height: int, width: int, floor: int = MIN_COMPONENT_FLOOR) -> "SizeRules":
+        """The authors' rule (500 px segments, predicted and ground truth, on 550x688 RUGD frames)
+        scaled by image area, never below ``floor`` px. At 64x80: 7 / 7."""
+        size = max(floor, round(AUTHORS_SEGMENT_SIZE * height * width / AUTHORS_FRAME_PIXELS))
+        return cls(size, size, "paper")
+
+    def describe(self) -> str:
+        return f"pred >= {self.min_pred_size} px, GT >= {self.min_gt_size} px"
 
 
 @dataclass
@@ -283,6 +302,14 @@ class FrameComponents:
     ppv: np.ndarray  # (n_pred,)
     gt_sizes: np.ndarray  # (n_gt,) pixels
     pred_sizes: np.ndarray  # (n_pred,) pixels
+    gt_ids: np.ndarray | None = None  # (n_gt,) id of each kept GT component in ``gt_labels``
+    gt_labels: np.ndarray | None = None  # (H, W) int 8-connected GT components (0 = none)
+
+    def tallies(self, thresholds: np.ndarray = SIOU_THRESHOLDS) -> np.ndarray:
+        """``(3, T)`` TP / FN / FP counts of this frame at each sIoU threshold."""
+        t = np.asarray(thresholds)[:, None]
+        return np.stack([(self.siou[None] >= t).sum(1), (self.siou[None] < t).sum(1),
+                         (self.ppv[None] < t).sum(1)]).astype(np.int64)
 
 
 def frame_components(pred: np.ndarray, ood: np.ndarray, void: np.ndarray, weight: np.ndarray | None = None,
@@ -330,7 +357,8 @@ def frame_components(pred: np.ndarray, ood: np.ndarray, void: np.ndarray, weight
         ppv.append(w_pred_on_gt[k] / w_pred[k])
         pred_sizes.append(int(pred_px[k]))
     return FrameComponents(np.array(siou, np.float64), np.array(ppv, np.float64),
-                           np.array([int(gt_px[i]) for i in kept_gt], np.int64), np.array(pred_sizes, np.int64))
+                           np.array([int(gt_px[i]) for i in kept_gt], np.int64), np.array(pred_sizes, np.int64),
+                           np.array(kept_gt, np.int64), gt_ids)
 
 
 @dataclass
@@ -353,10 +381,10 @@ class ComponentCounts:
                 setattr(self, name, np.zeros(n, np.int64))
 
     def update(self, frame: FrameComponents) -> None:
-        t = self.thresholds[:, None]
-        self.tp += (frame.siou[None] >= t).sum(1)
-        self.fn += (frame.siou[None] < t).sum(1)
-        self.fp += (frame.ppv[None] < t).sum(1)
+        tp, fn, fp = frame.tallies(self.thresholds)
+        self.tp += tp
+        self.fn += fn
+        self.fp += fp
         self.siou_sum += float(frame.siou.sum())
         self.n_gt += len(frame.siou)
         self.ppv_sum += float(frame.ppv.sum())
@@ -400,7 +428,7 @@ def f1_star(frames, rules: SizeRules = SizeRules()) -> float:
 
 
 __all__ = [
-    "SIOU_THRESHOLDS", "DEFAULT_BINS", "SizeRules", "PixelHistogram", "ComponentCounts", "FrameComponents",
+    "SIOU_THRESHOLDS", "DEFAULT_BINS", "MIN_COMPONENT_FLOOR", "SizeRules", "PixelHistogram", "ComponentCounts", "FrameComponents",
     "class_weights", "pixel_weights", "average_precision", "pr_auc_trapezoid", "pr_curve", "best_f1",
     "frame_components", "f1_star",
 ]
