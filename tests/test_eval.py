@@ -74,10 +74,57 @@ def test_end_to_end_on_four_world_images(single):
     assert results["methods"][0]["weighted"]["ap"] == pytest.approx(exact, abs=2e-3)
 
 
+def test_intervals_comparisons_and_failure_attribution(single):
+    out, results = single
+    assert results["bootstrap"]["resamples"] == 1000
+    for r in results["methods"]:
+        assert r["size_rules"] == {"smiyc": {"min_pred_size": 4, "min_gt_size": 4},
+                                   "paper": {"min_pred_size": 4, "min_gt_size": 4}}  # 32x40: both at the floor
+        for kind in ("weighted", "unweighted"):
+            for figure in ("ap", "auc_trapz", "f1_star", "f1_star_paper"):
+                lo, hi = r[kind]["ci95"][figure]
+                assert 0.0 <= lo <= r[kind][figure] + 1e-9 and r[kind][figure] <= hi + 1e-9 and hi <= 1.0
+            assert r[kind]["ci95"]["ap"][1] > r[kind]["ci95"]["ap"][0]  # 4 different images: a real spread
+    table = (out / "table.md").read_text()
+    ours = results["methods"][0]
+    assert f"{ours['weighted']['ap']:.3f} [{ours['weighted']['ci95']['ap'][0]:.2f}, " in table
+    assert "F1* (SMIYC rules)" in table and "F1* (paper rules)" in table and "pred >= 4 px" in table
+    comparisons = {c["method"]: c for c in results["comparisons"]}
+    assert set(comparisons) == {r["method"] for r in results["methods"][1:]}
+    for c in comparisons.values():
+        other = next(r for r in results["methods"] if r["method"] == c["method"])
+        d = c["weighted.ap"]
+        assert d["difference"] == pytest.approx(ours["weighted"]["ap"] - other["weighted"]["ap"])
+        assert d["ci95"][0] <= d["ci95"][1] and isinstance(d["intervals_separate"], bool)
+    fa = results["failure_attribution"]
+    assert fa["method"] == "ours" and fa["n_gt_components"] == ours["weighted"]["n_gt_components"]
+    assert sum(fa["counts"].values()) == fa["n_missed"] and 0 < fa["n_missed"] <= fa["n_gt_components"]
+    crops = sorted((out / "failures").glob("*.png"))
+    shown = sum(len(v) for v in fa["worst"].values())
+    assert len(crops) == shown and all(len(v) == min(3, fa["counts"][c]) for c, v in fa["worst"].items())
+    assert crops and crops[0].stat().st_size > 2000 and "Failure attribution of `ours`" in table
+
+
 def test_resume_computes_nothing_and_settings_are_checked(single, world, tiny_model_dir):
     out, first = single
     again = run(_config(world, tiny_model_dir, out))
     assert again["images_computed"] == 0 and _figures(again) == _figures(first)
+    # a method added on resume reuses the cached edits and knows their edit time (not NaN)
+    more = run(_config(world, tiny_model_dir, out, methods=METHODS + ",rgb", metric_variant="authors"))
+    assert more["images_computed"] == 4
+    rgb = next(r for r in more["methods"] if r["method"] == "rgb")
+    ours = next(r for r in more["methods"] if r["method"] == "ours")
+    assert ours["seconds_per_image"]["edit"] > 0
+    assert rgb["seconds_per_image"]["edit"] == pytest.approx(ours["seconds_per_image"]["edit"])
+    for name in first["images"]:
+        assert Cache(out).load_meta(resolve("rgb"), name)["edit_s"] == Cache(out).load_meta(resolve("ours"), name)["edit_s"]
+    # the authors' definitions, with intervals, and unchanged figures of ours
+    a = ours["authors"]
+    assert 0 < a["auc_pr"] <= 1 and 0 < a["auc_pr_perfect"] <= 1 and a["auc_pr_norm"] == pytest.approx(a["auc_pr"] / a["auc_pr_perfect"])
+    assert a["ci95"]["auc_pr"][0] <= a["auc_pr"] <= a["ci95"]["auc_pr"][1] and 0 <= a["segment_f1"] <= 1
+    assert np.isclose(np.linspace(0.2, 0.9, 8), a["segment_threshold"]).sum() == 1
+    assert ours["weighted"]["ap"] == first["methods"][0]["weighted"]["ap"]
+    assert "AUC-PR (authors)" in (out / "table.md").read_text()
     with pytest.raises(AnomsynthError, match="other settings"):
         run(_config(world, tiny_model_dir, out, edit=EditConfig(steps=4)))
 
