@@ -8,6 +8,8 @@ harness adds per image and method — against one detection (``Detector.detect``
 model (50 DDIM steps, reverse guidance, default analysis). Target: < 5 %.
 (2) Memory: 1,000 synthetic maps streamed through the metrics; peak traced memory (tracemalloc)
 after 100 and after all maps, and the process's peak RSS. Flat = the two peaks agree.
+(3) Bootstrap: 1,000 resamples of ``--maps`` images' per-image statistics (1,024-bin weighted
+histograms and F1* tallies) -> AP, trapezoid AUC-PR and F1* per resample; seconds per method.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ def synthetic(rng, h, w):
 def per_image_overhead(h, w, repeats=50) -> float:
     from anomsynth.eval.datasets import Source  # noqa: F401  (import cost not counted)
     from anomsynth.eval.methods import resolve
-    from anomsynth.eval.runner import Cache
+    from anomsynth.eval.cache import Cache
 
     rng = np.random.default_rng(0)
     table = np.ones(256)
@@ -100,6 +102,22 @@ def memory(n_maps: int, h: int, w: int) -> dict:
             "max_rss_MiB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
+def bootstrap_seconds(n_images: int, resamples: int = 1000) -> float:
+    """Seconds for the bootstrap figures of one method (AP, trapezoid, F1*) over ``n_images``."""
+    from anomsynth.eval import bootstrap as B
+
+    rng = np.random.default_rng(2)
+    per_image = rng.random((n_images, 2, B.COARSE_BINS))
+    tallies = rng.integers(0, 5, size=(n_images, 3, 11))
+    started = time.perf_counter()
+    counts = B.resample_counts(n_images, resamples, seed=0)
+    pooled = B.pooled(counts, per_image)
+    B.interval(B.average_precision_binned(pooled[:, 0], pooled[:, 1]))
+    B.interval(B.auc_trapezoid_binned(pooled[:, 0], pooled[:, 1]))
+    B.interval(B.f1_star_from_tallies(B.pooled(counts, tallies)))
+    return time.perf_counter() - started
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--model", default=None, help="model for the detection time (default: skip)")
@@ -116,6 +134,8 @@ def main() -> None:
     result = memory(args.maps, h, w)
     print(f"memory over {args.maps} synthetic maps: peak traced {result['peak_traced_MiB']} MiB "
           f"(after 100 / all), max RSS {result['max_rss_MiB']:.0f} MiB; AP {result['ap']:.3f}, F1* {result['f1_star']:.3f}")
+    for n in (200, args.maps):
+        print(f"bootstrap (1,000 resamples, AP + trapezoid + F1*) over {n} images: {bootstrap_seconds(n):.2f} s per method")
 
 
 if __name__ == "__main__":

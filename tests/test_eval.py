@@ -252,3 +252,12 @@ def test_prepare_rugd_keeps_id_frames_of_training_scenes(tmp_path):
     write_colormap(root / "RUGD_annotations" / "RUGD_annotation-colormap.txt")
     assert main(["prepare", "rugd", str(root), "-o", str(tmp_path / "id")]) == 0
     assert sorted(p.name for p in (tmp_path / "id").glob("*.png")) == ["trail_00001.png"]  # vehicle frame and test scene out
+
+
+def test_bad_report_settings_are_refused_in_one_line(world, tmp_path):
+    from anomsynth.cli import main
+
+    with pytest.raises(AnomsynthError, match="unknown metric variant 'paper'"):
+        run(EvalConfig(dataset="world", root=str(world), out=str(tmp_path / "a"), metric_variant="paper"))
+    assert main(["eval", "--dataset", "world", "--root", str(world), "-o", str(tmp_path / "b"), "--bootstrap", "-1"]) == 2
+    assert not (tmp_path / "b").exists()
