@@ -116,10 +116,17 @@ def _crop(bbox, shape, margin: int = 8, minimum: int = 24) -> tuple[slice, slice
     return (_widen(r0 - margin, r1 + margin, shape[0], minimum), _widen(c0 - margin, c1 + margin, shape[1], minimum))
 
 
+def crop_score_range(lo: float, threshold: float) -> tuple[float, float]:
+    """Colour scale of the crops' maps: from the run's lowest score to twice the threshold's
+    distance above it, so the threshold sits at mid-scale (bright = predicted anomalous)."""
+    return lo, lo + 2 * max(threshold - lo, 1e-12)
+
+
 def write_crop(path: Path, image: torch.Tensor, edited, raw: np.ndarray, final: np.ndarray, gt: np.ndarray,
                component: np.ndarray, bbox, score_range, title: str) -> Path:
     """A small PNG: input | edit | raw map | final map | GT (the component white, other
-    anomalies grey), cropped around ``bbox``; both maps on the method's score range."""
+    anomalies grey), cropped around ``bbox``. Both maps share one colour scale ``score_range``
+    = (vmin, vmax); :func:`crop_score_range` puts the threshold at mid-scale."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -149,4 +156,4 @@ def write_crop(path: Path, image: torch.Tensor, edited, raw: np.ndarray, final: 
 
 
 __all__ = ["SIOU_MISSED", "EDIT_RATIO", "CAUSES", "CAUSE_TEXT", "rgb_change", "classify", "attribute_frame",
-           "summarize", "write_crop"]
+           "summarize", "crop_score_range", "write_crop"]

@@ -182,12 +182,13 @@ class _Attribution:
         for case in FA.attribute_frame(change, raw, anomaly, ood, void, threshold, rules, weight):
             self.cases.append({"image": name, **case})
 
-    def finish(self, out: Path, score_range, plots: bool) -> dict:
+    def finish(self, out: Path, lowest_score: float, plots: bool) -> dict:
         if self.skipped:
             return {"method": self.method.name, "skipped": self.skipped}
         if self.threshold is None:
             return {"method": self.method.name, "skipped": "no threshold (no OOD pixels)"}
         summary = FA.summarize(self.cases, self.threshold)
+        score_range = FA.crop_score_range(lowest_score, self.threshold)
         folder = out / "failures"
         for old in folder.glob("*.png") if folder.is_dir() else ():
             old.unlink()
@@ -205,7 +206,8 @@ class _Attribution:
                 FA.write_crop(file, image, self.cache.load_edit(key, name), self.cache.load_raw(self.method, name),
                               anomaly, ood, frame.gt_labels == case["component"], case["bbox"], score_range,
                               f"{name}: {cause} (sIoU {case['siou']:.2f}, change ratio {case['change_ratio']:.1f}, "
-                              f"raw {case['raw_mean']:.3g}, final {case['final_mean']:.3g}, threshold {self.threshold:.3g})")
+                              f"raw {case['raw_mean']:.3g}, final {case['final_mean']:.3g}, threshold {self.threshold:.3g} "
+                              f"= mid colour scale)")
                 case["crop"] = str(file.relative_to(out))
         return {"method": self.method.name, "threshold": self.threshold, "siou_missed": FA.SIOU_MISSED,
                 "edit_ratio": FA.EDIT_RATIO, "size_rules": {"min_pred_size": self.rules.min_pred_size,
@@ -260,7 +262,7 @@ def write_report(config, methods: list[Method], items, frequencies: dict, cache,
     }
     if collector is not None:
         target_row = next(r for r in rows if r["method"] == target.name)
-        results["failure_attribution"] = collector.finish(out, target_row["score_range"], config.plots)
+        results["failure_attribution"] = collector.finish(out, target_row["score_range"][0], config.plots)
     (out / "results.json").write_text(json.dumps(results, indent=1))
     (out / "table.md").write_text(markdown_table(results))
     if config.plots:
