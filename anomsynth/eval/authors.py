@@ -30,6 +30,10 @@ segment is predicted anomalous when its mean normalised score exceeds ``tau``; t
 ``TP += y, FP += 1 - y`` if predicted, else ``FN += y, TN += 1 - y``, summed over images, for
 ``tau`` in 0.2, 0.3, ..., 0.9; ``F1(tau) = 2TP / (2TP + FN + FP)`` and the score is the best
 ``tau``'s. It is a segment classification score, not SMIYC's component F1* (no sIoU).
+
+Not implemented: their unweighted ``obj_metric`` (SMIYC's sIoU F1 with 500 px for predicted and GT
+components, at the best of the same 8 normalised thresholds; ``eval_way.py`` runs it with
+``obj = False``). Our "F1* (paper rules)" uses the same size rule at the best-pixel-F1 threshold.
 """
 
 from __future__ import annotations
