@@ -333,6 +333,7 @@ def builtin_factories() -> dict[str, Callable[..., FeatureExtractor]]:
     factories = {"maskclip": _clip_factory(maskclip=True), "clip": _clip_factory(maskclip=False)}
     factories.update({name: _timm_factory(name) for name in TIMM_SPECS})
     factories["rgb"] = _image_factory("rgb", "cosine")
+    factories["rgbdiff"] = _image_factory("rgbdiff", "euclidean")  # the plain RGB difference
     factories["ssim"] = _image_factory("ssim", "ssim")
     return factories
 

@@ -3,7 +3,7 @@
 A :class:`Method` is data. Detector methods (ours, guidance baselines, analysis ablations, SSIM)
 are an :class:`~anomsynth.diffusion.edit.EditConfig` and an
 :class:`~anomsynth.analysis.analyze.AnalyzerConfig`, both given as overrides of the run's base
-settings (the base is "ours": reverse timestep matching, ``unet`` features, JBU, superpixels);
+settings (the base is "ours": reverse timestep matching, the fused CIELAB + texture analysis, superpixels);
 methods whose edit settings agree share one edit per image and seed, methods whose analysis
 differs only in ``segments`` share the raw score. Baseline methods (GMM, nearest neighbour,
 flow) are an estimator of :mod:`anomsynth.eval.baselines` on a feature space, "+ segments".
@@ -118,19 +118,27 @@ BUILTIN: dict[str, Method] = {m.name: m for m in (
     _m("forward", "Forward timestep matching", "guidance", "Forward timestep matching", edit={"guidance": "forward"}),
     _m("reverse-approx", "Reverse matching, gradient w.r.t. mu0 only", "guidance", None,
        edit={"guidance": "reverse-approx"}),
-    _m("rgb", "Ours w/ RGB features", "ablation", "Ours w/ RGB", analysis={"features": "rgb"}),
+    _m("rgb", "Ours w/ RGB features (cosine)", "ablation", "Ours w/ RGB", analysis={"features": "rgb"}),
+    _m("rgbdiff", "Plain RGB difference of the same edit + superpixels", "ablation", "Ours w/ RGB",
+       analysis={"features": "rgbdiff"}),
+    _m("lab", "Ours w/ CIELAB only", "ablation", None, analysis={"features": "lab"}),
+    _m("texture", "Ours w/ texture only", "ablation", None, analysis={"features": "texture"}),
+    _m("unet", "Ours w/ U-Net features only (the earlier default)", "ablation", "Ours w/ FeatUp",
+       analysis={"features": "unet"}),
     _m("no-segments", "Ours w/o segments", "ablation", "Ours w/o SAM", analysis={"segments": "none"}),
-    _m("bilinear", "Ours w/o JBU (bilinear upsampling)", "ablation", "Ours w/o FeatUp", analysis={"upsample": "bilinear"}),
+    _m("bilinear", "Ours w/ bilinear instead of the bilateral upsampler", "ablation", "Ours w/o FeatUp",
+       analysis={"upsample": "bilinear"}),
     _m("resnet", "Ours w/ ResNet", "ablation", "Ours w/ ResNet", analysis={"features": "resnet"}),
     _m("dinov2", "Ours w/ DINOv2", "ablation", "Ours w/ DINOv2", analysis={"features": "dinov2"}),
     _m("vit", "Ours w/ ViT", "ablation", "Ours w/ ViT", analysis={"features": "vit"}),
     _m("clip", "Ours w/ CLIP", "ablation", "Ours w/ CLIP", analysis={"features": "clip"}),
     _m("dino", "Ours w/ DINOv1", "ablation", "Ours w/ DINOv1", analysis={"features": "dino"}),
     _m("maskclip", "Ours w/ MaskCLIP (paper's features)", "ours", "Ours w/ FeatUp", analysis={"features": "maskclip"}),
-    _m("ours", "Ours (reverse matching, U-Net features, JBU, superpixels)", "ours", "Ours w/ FeatUp"),
+    _m("ours", "Ours (reverse matching; CIELAB + texture, calibrated; superpixels)", "ours", "Ours w/ FeatUp"),
 )}
 
-DEFAULT_METHODS = ("ssim", "gmm", "nn", "flow", "mismatched", "forward", "rgb", "no-segments", "bilinear", "ours")
+DEFAULT_METHODS = ("ssim", "gmm", "nn", "flow", "mismatched", "forward", "rgb", "rgbdiff", "lab", "texture", "unet",
+                   "no-segments", "ours")
 NEEDS_WEIGHTS = {"maskclip", "clip", "dinov2", "dino", "vit", "resnet"}
 
 
