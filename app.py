@@ -1,28 +1,27 @@
 """anomsynth: anomaly detection by diffusion-guided synthesis, as an interactive Gradio app.
 
 ``python app.py`` serves it on http://127.0.0.1:7860 (Hugging Face Spaces runs this file too).
-Upload an image (or click an example); the default model edits it toward its training
-distribution with similarity-guided reverse diffusion while x_t and mu0(x_t) stream into the page,
-then the analysis shows where the edit changed the image: the anomaly map.
+Upload an image (or click an example with ground truth); the default model edits it toward its
+training distribution with similarity-guided reverse diffusion while x_t and mu0(x_t) stream into
+the page, then the analysis shows where the edit changed the image: the anomaly map.
 
 Environment: ``ANOMSYNTH_MODEL`` (what "built-in default" loads; default ``default``),
 ``ANOMSYNTH_DEVICE`` (auto | cpu | cuda), ``ANOMSYNTH_CONCURRENCY`` (requests run at once;
 default 1 on CPU, 2 on a GPU), ``ANOMSYNTH_ALLOW_MODEL_PATHS`` (0 refuses user-given model paths),
-``GRADIO_SERVER_NAME`` / ``GRADIO_SERVER_PORT``. The app is a thin layer: everything it computes
-comes from :class:`anomsynth.pipeline.Detector` via :mod:`anomsynth.ui.service`.
+``GRADIO_SERVER_NAME`` / ``GRADIO_SERVER_PORT``. The page is a thin layer: the controls are named
+after the library's settings (:mod:`anomsynth.ui.settings`), the events are in
+:mod:`anomsynth.ui.handlers`, and everything computed comes from :class:`anomsynth.pipeline.Detector`.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-import tempfile
-import threading
-import traceback
 from pathlib import Path
 
 os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("GRADIO_RUN_HISTORY", "False")  # Gradio's "Runs" page cannot show this app's outputs
 
 import gradio as gr  # noqa: E402
 import numpy as np  # noqa: E402
@@ -30,172 +29,266 @@ import numpy as np  # noqa: E402
 from anomsynth.diffusion.guidance import GUIDANCE_MODES  # noqa: E402
 from anomsynth.diffusion.sampler import EVALUATION_POINTS, SAMPLERS  # noqa: E402
 from anomsynth.errors import AnomsynthError  # noqa: E402
-from anomsynth.pipeline import Detector  # noqa: E402
-from anomsynth.ui import service  # noqa: E402
-from anomsynth.ui.service import (SOURCES, ModelChoice, ModelPool, Outcome, RunSettings,  # noqa: E402
-                                  detector_config, parse_ddpm_settings, prepare_input, result_panels,
-                                  stream_detection, summary_markdown)
+from anomsynth.ui import handlers  # noqa: E402
+from anomsynth.ui.examples import ground_truth_table, load_examples  # noqa: E402
+from anomsynth.ui.models import SOURCES, ModelPool, auto_device, env_flag  # noqa: E402
+from anomsynth.ui.settings import default_values, feature_availability  # noqa: E402
+from anomsynth.viz import resize_nearest, side_by_side  # noqa: E402
 
 log = logging.getLogger("anomsynth.app")
 ROOT = Path(__file__).resolve().parent
 EXAMPLES_DIR = ROOT / "assets" / "examples"
 GUIDANCE_CHOICES = [m for m in GUIDANCE_MODES if m != "ideal"]
-FEATURE_CHOICES = ["unet", "rgb", "ssim", "maskclip", "clip", "dino", "dinov2", "vit", "resnet"]
+
+# the event's inputs and outputs, by name (the API endpoint /detect takes INPUT_NAMES in this order)
+SETTING_NAMES = ("strength", "steps", "guidance", "sampler", "t_start", "seed", "eta", "evaluate_at",
+                 "features", "upsample", "segments", "embedding")
+INPUT_NAMES = ("image", *SETTING_NAMES, "compare", "record", "source", "model_path", "ddpm_dim", "ddpm_mults",
+               "ddpm_objective", "ddpm_schedule", "ddpm_timesteps", "ddpm_size")
+OUTPUT_NAMES = ("status", "stop", "results", "x_t", "mu0", "grad", "scrub", "scrub_caption", "input", "edited",
+                "tsne", "anomaly", "anomaly_bar", "threshold", "mask", "scores", "comparison", "rgb", "rgb_bar",
+                "segment_view", "download", "rrd", "viewer", "state")
 
 INTRO = """# anomsynth — anomalies by synthesis
-Upload an off-road image. A diffusion model trained on anomaly-free scenes **edits** it with
-similarity-guided reverse diffusion (reverse timestep matching): in-distribution pixels stay,
-out-of-distribution objects are replaced. Where the edit changed the image — compared in a feature
-space, averaged over segments — is the **anomaly map**. x_t and the predicted clean image
-mu0(x_t) stream in while the sampler runs."""
+A diffusion model trained on anomaly-free off-road scenes **edits** your image with
+similarity-guided reverse diffusion: in-distribution pixels stay, out-of-distribution objects are
+replaced. Where the edit changed the image (in a feature space, averaged over segments) is the
+**anomaly map**. Click an example (its ground truth in green) or upload an image, then **Run**."""
+
+CSS = """#live-xt img, #live-mu0 img, #live-grad img { image-rendering: pixelated; object-fit: contain; }
+.caption p { font-size: 0.82em; color: var(--body-text-color-subdued); margin: 0; line-height: 1.25; }
+#stop-button:disabled { opacity: 0.35; }
+#examples .caption-label { font-size: 0.75em; white-space: normal; }"""
+
+CAPTIONS = {
+    "live": "x_t is the noisy image at step t, mu0(x_t) the model's current guess of the clean image, |g| where the "
+            "guidance pulls (per-pixel norm). All at the model's resolution.",
+    "input": "the input, as analysed.",
+    "edited": "the edit, made at the model's resolution ({size}) and resized to the input: the model only knows that size.",
+    "tsne": "input | edited features in one joint t-SNE (PCA) embedding: equal colours mean similar features; "
+            "colours that change mark what the edit changed.",
+    "anomaly": "anomaly map: 1 − cosine similarity of the two images' features, averaged over segments. Bright = changed.",
+    "mask": "the map thresholded (red) and, for examples, the ground-truth outline (green).",
+    "rgb": "plain RGB difference, for contrast: colour changes that are not anomalies show here too.",
+    "segments": "the superpixel segments the map is averaged over.",
+}
 
 
-CSS = "#live-xt img, #live-mu0 img { image-rendering: pixelated; width: 100%; height: 100%; object-fit: contain; }"
+def _image(label: str, elem_id: str, height: int = 230, **kwargs) -> gr.Image:
+    return gr.Image(label=label, elem_id=elem_id, height=height, interactive=False, format="png",
+                    show_label=True, **kwargs)
 
 
-def _run_dir() -> Path:
-    return Path(tempfile.mkdtemp(prefix="anomsynth-run-"))
+def _caption(text: str) -> gr.Markdown:
+    return gr.Markdown(text, elem_classes=["caption"])
+
+
+def _example_gallery(examples):
+    """Thumbnails (image | ground-truth mask) with the example's AP with the defaults."""
+    items = []
+    for e in examples:
+        from PIL import Image
+
+        image = np.asarray(Image.open(e.image_path).convert("RGB"))
+        mask = np.repeat((e.mask * 255).astype(np.uint8)[..., None], 3, axis=2)
+        h, w = image.shape[0] // 2, image.shape[1] // 2
+        thumb = side_by_side(resize_nearest(image, (h, w)), resize_nearest(mask, (h, w)), gap=3)
+        ap = f"AP {e.ap:.2f}" if e.ap is not None else "AP not measured"
+        items.append((thumb, f"{e.name}: {ap}" + (f" — {e.caption}" if e.caption else "")))
+    return gr.Gallery(items, label="examples with ground truth (image | OOD mask, AP with the defaults); click to run",
+                      elem_id="examples", columns=2, rows=3, height=330, allow_preview=False, object_fit="contain")
 
 
 def build_app(model: str | Path | None = None, device: str | None = None, concurrency: int | None = None,
               examples_dir: str | Path | None = EXAMPLES_DIR, allow_model_paths: bool | None = None,
               stream_every: float = 1.0, preload: bool = True) -> gr.Blocks:
-    """The app as a ``gr.Blocks`` with its queue configured (launch it yourself).
+    """The app as a ``gr.Blocks`` with its queue configured (launch it with ``demo.launch_kwargs``).
 
     ``model``: what "built-in default" loads (default ``$ANOMSYNTH_MODEL`` or ``"default"``);
     ``device``: auto | cpu | cuda; ``concurrency``: requests computed at once (others wait in the
-    queue); ``stream_every``: seconds between streamed x_t/mu0 frames (sent at the model's
-    resolution and scaled up by the browser: encoding frames in the server costs sampler time).
+    queue); ``stream_every``: seconds between streamed x_t/mu0 frames.
     """
     model = str(model or os.environ.get("ANOMSYNTH_MODEL", "default"))
     device = device or os.environ.get("ANOMSYNTH_DEVICE", "auto")
-    device = service.auto_device() if device == "auto" else device
+    device = auto_device() if device == "auto" else device
     if concurrency is None:
         concurrency = int(os.environ.get("ANOMSYNTH_CONCURRENCY", "2" if device.startswith("cuda") else "1"))
     if allow_model_paths is None:
-        allow_model_paths = service.env_flag("ANOMSYNTH_ALLOW_MODEL_PATHS", True)
+        allow_model_paths = env_flag("ANOMSYNTH_ALLOW_MODEL_PATHS", True)
     pool = ModelPool(model, device, allow_paths=allow_model_paths)
-    startup_note = ""
+    startup_note, model_size = "", None
     if preload:
         try:
-            pool.preload()
+            model_size = pool.preload().image_size
         except AnomsynthError as error:  # the app still starts; runs with this model report it
             startup_note = f"⚠ {error}"
             log.warning("built-in model not loaded: %s", error)
+    examples = load_examples(examples_dir) if examples_dir and Path(examples_dir).is_dir() else []
+    ground_truths = ground_truth_table(examples)
+    unavailable = {name: why for name, why in feature_availability().items() if why}
+    feature_choices = [(name if name not in unavailable else f"{name} — {unavailable[name]}", name)
+                       for name in feature_availability()]
+    defaults = default_values()
+    size_text = "x".join(map(str, model_size)) if model_size else "its training size"
 
-    defaults = RunSettings()  # the library's defaults
     with gr.Blocks(title="anomsynth — anomalies by synthesis") as demo:
-        state = gr.State({})
+        c: dict[str, gr.components.Component] = {"state": gr.State(handlers.Session())}
         gr.Markdown(INTRO)
         if startup_note:
             gr.Markdown(startup_note)
         with gr.Tab("Detect anomalies"):
             with gr.Row():
-                with gr.Column(scale=1, min_width=320):
-                    image = gr.Image(label="image", type="filepath", image_mode=None,
-                                     sources=["upload", "webcam", "clipboard"], elem_id="input-image", height=260)
+                with gr.Column(scale=1, min_width=340):
+                    c["image"] = gr.Image(label="image", type="filepath", image_mode=None, height=220,
+                                          sources=["upload", "webcam", "clipboard"], elem_id="input-image")
+                    gallery = _example_gallery(examples) if examples else None
                     with gr.Row():
                         run_button = gr.Button("Run", variant="primary", elem_id="run-button")
-                        stop_button = gr.Button("Stop", variant="stop", elem_id="stop-button")
-                    strength = gr.Slider(2.0, 6.0, value=defaults.strength_log10, step=0.1, elem_id="strength",
-                                         label="guidance strength, log10 (authors' scale: 4 = 1e4, 4.5 ≈ 3e4)")
-                    steps = gr.Slider(1, 1000, value=defaults.steps, step=1, label="reverse steps", elem_id="steps")
+                        c["stop"] = gr.Button("Stop", variant="stop", elem_id="stop-button", interactive=False)
+                    c["strength"] = gr.Slider(2.0, 6.0, value=defaults["strength"], step=0.1, elem_id="strength",
+                                              label="guidance strength, log10 (authors' scale: 4 = 1e4)")
+                    c["steps"] = gr.Slider(1, 1000, value=defaults["steps"], step=1, label="reverse steps",
+                                           elem_id="steps")
                     with gr.Row():
-                        guidance = gr.Dropdown(GUIDANCE_CHOICES, value=defaults.guidance, label="guidance mode")
-                        sampler = gr.Dropdown(list(SAMPLERS), value=defaults.sampler, label="sampler")
+                        c["guidance"] = gr.Dropdown(GUIDANCE_CHOICES, value=defaults["guidance"], label="guidance mode")
+                        c["sampler"] = gr.Dropdown(list(SAMPLERS), value=defaults["sampler"], label="sampler")
+                    c["compare"] = gr.CheckboxGroup(GUIDANCE_CHOICES, value=[], elem_id="compare-modes",
+                                                    label="compare: also run these modes (same seed, same noise; "
+                                                          "one colour scale)")
                     with gr.Row():
-                        t_start = gr.Number(defaults.t_start, precision=0, minimum=0, label="t_start (0 = pure noise at T)")
-                        seed = gr.Number(defaults.seed, precision=0, minimum=0, label="seed")
+                        c["t_start"] = gr.Number(defaults["t_start"], precision=0, minimum=0,
+                                                 label="t_start (0 = pure noise at T)")
+                        c["seed"] = gr.Number(defaults["seed"], precision=0, minimum=0, label="seed")
                     with gr.Row():
-                        features = gr.Dropdown(FEATURE_CHOICES, value=defaults.features, label="feature space",
-                                               info="unet works offline; CLIP/DINO need cached weights")
-                        upsample = gr.Dropdown(["jbu", "bilinear"], value=defaults.upsample, label="upsampler")
+                        c["features"] = gr.Dropdown(feature_choices, value=defaults["features"], label="feature space",
+                                                    elem_id="features", info="unet, rgb and ssim always run here")
+                        c["upsample"] = gr.Dropdown(["jbu", "bilinear"], value=defaults["upsample"], label="upsampler")
                     with gr.Row():
-                        segments = gr.Checkbox(defaults.segments, label="segments (superpixel mean)")
-                        record = gr.Checkbox(False, label="Rerun recording", elem_id="record")
+                        c["segments"] = gr.Checkbox(defaults["segments"], label="segments (superpixel mean)")
+                        c["record"] = gr.Checkbox(False, label="Rerun recording", elem_id="record")
                     with gr.Accordion("more settings", open=False):
                         with gr.Row():
-                            eta = gr.Slider(0.0, 1.0, value=defaults.eta, step=0.05, label="DDIM eta")
-                            evaluate_at = gr.Dropdown(list(EVALUATION_POINTS), value=defaults.evaluate_at,
-                                                      label="guidance evaluated at")
-                        embedding = gr.Dropdown(["tsne", "pca", "none"], value=defaults.embedding, label="feature view")
-                    with gr.Accordion("model", open=False):
-                        source = gr.Radio(list(SOURCES), value="built-in default", label="model")
-                        model_path = gr.Textbox("", label="path (diffusers/anomsynth folder or model-N.pt)",
-                                                placeholder="/path/to/model")
+                            c["eta"] = gr.Slider(0.0, 1.0, value=defaults["eta"], step=0.05, label="DDIM eta")
+                            c["evaluate_at"] = gr.Dropdown(list(EVALUATION_POINTS), value=defaults["evaluate_at"],
+                                                           label="guidance evaluated at")
+                        c["embedding"] = gr.Dropdown(["tsne", "pca", "none"], value=defaults["embedding"],
+                                                     label="feature view")
+                    with gr.Accordion("model", open=False, visible=allow_model_paths):
+                        c["source"] = gr.Radio(list(SOURCES), value="built-in default", label="model")
+                        c["model_path"] = gr.Textbox("", label="path (diffusers/anomsynth folder or model-N.pt)")
                         with gr.Row():
-                            ddpm_dim = gr.Number(64, precision=0, label="Unet dim")
-                            ddpm_mults = gr.Textbox("1,2,4,8", label="dim_mults")
-                            ddpm_timesteps = gr.Number(1000, precision=0, label="timesteps")
+                            c["ddpm_dim"] = gr.Number(64, precision=0, label="Unet dim")
+                            c["ddpm_mults"] = gr.Textbox("1,2,4,8", label="dim_mults")
+                            c["ddpm_timesteps"] = gr.Number(1000, precision=0, label="timesteps")
                         with gr.Row():
-                            ddpm_objective = gr.Dropdown(["pred_v", "pred_noise", "pred_x0"], value="pred_v",
-                                                         label="objective")
-                            ddpm_schedule = gr.Dropdown(["sigmoid", "cosine", "linear"], value="sigmoid",
-                                                        label="beta schedule")
-                            ddpm_size = gr.Textbox("152x240", label="image size HxW")
+                            c["ddpm_objective"] = gr.Dropdown(["pred_v", "pred_noise", "pred_x0"], value="pred_v",
+                                                              label="objective")
+                            c["ddpm_schedule"] = gr.Dropdown(["sigmoid", "cosine", "linear"], value="sigmoid",
+                                                             label="beta schedule")
+                            c["ddpm_size"] = gr.Textbox("152x240", label="image size HxW")
                 with gr.Column(scale=2):
-                    status = gr.Markdown("Upload an image and press **Run**.", elem_id="status")
+                    c["status"] = gr.Markdown("Pick an example or upload an image, then press **Run**.",
+                                              elem_id="status")
                     with gr.Row():
-                        live_xt = gr.Image(label="x_t (streamed)", elem_id="live-xt", height=200, interactive=False, format="png")
-                        live_mu0 = gr.Image(label="mu0(x_t) (streamed)", elem_id="live-mu0", height=200,
-                                            interactive=False, format="png")
-                    with gr.Row():
-                        input_panel = gr.Image(label="input", elem_id="panel-input", height=240, interactive=False, format="png")
-                        edited_panel = gr.Image(label="edited", elem_id="panel-edited", height=240, interactive=False, format="png")
-                    with gr.Row():
-                        tsne_panel = gr.Image(label="feature view (t-SNE): input | edited", elem_id="panel-tsne",
-                                              height=240, interactive=False, format="png")
-                        anomaly_panel = gr.Image(label="anomaly map", elem_id="panel-anomaly", height=240,
-                                                 interactive=False, format="png")
-                    with gr.Row():
-                        overlay_panel = gr.Image(label="anomaly overlay", elem_id="panel-overlay", height=240,
-                                                 interactive=False, format="png")
-                        rgb_panel = gr.Image(label="RGB difference (for contrast)", elem_id="panel-rgb", height=240,
-                                             interactive=False, format="png")
-                        segments_panel = gr.Image(label="segments", elem_id="panel-segments", height=240,
-                                                  interactive=False, format="png")
-                    with gr.Row():
-                        anomaly_file = gr.File(label="anomaly map (.npy, float32 H×W)", elem_id="anomaly-file")
-                        rrd_file = gr.File(label="Rerun recording (.rrd)", elem_id="rrd-file")
-                    viewer = _rerun_viewer()
-
-            if examples_dir and Path(examples_dir).is_dir():
-                paths = sorted(str(p) for p in Path(examples_dir).glob("*.png"))
-                if paths:
-                    examples = gr.Examples(paths, inputs=[image], label="examples (world scenes with anomalies; "
-                                           "click one to run it)", examples_per_page=8)
-                else:
-                    examples = None
-            else:
-                examples = None
+                        c["x_t"] = _image("x_t", "live-xt", 170)
+                        c["mu0"] = _image("mu0(x_t)", "live-mu0", 170)
+                        c["grad"] = _image("|g|", "live-grad", 170)
+                    c["scrub"] = gr.Slider(1, 2, value=1, step=1, label="step (scrub through the last run)",
+                                           visible=False, elem_id="scrub")
+                    c["scrub_caption"] = _caption(CAPTIONS["live"])
+                    with gr.Column(visible=False) as c["results"]:
+                        with gr.Row():
+                            for key, label in (("input", "input"), ("edited", "edited"), ("tsne", "feature view")):
+                                with gr.Column(min_width=160):
+                                    c[key] = _image(label, f"panel-{key}", 200)
+                                    _caption(CAPTIONS[key].format(size=size_text))
+                        with gr.Row():
+                            with gr.Column(min_width=240):
+                                c["anomaly"] = _image("anomaly map", "panel-anomaly", 240)
+                                c["anomaly_bar"] = gr.Image(show_label=False, elem_id="anomaly-bar", height=62,
+                                                            interactive=False, container=False, format="png")
+                                _caption(CAPTIONS["anomaly"])
+                            with gr.Column(min_width=240):
+                                c["mask"] = _image("thresholded map", "panel-mask", 240)
+                                c["threshold"] = gr.Slider(0.0, 1.0, value=0.5, step=0.001, elem_id="threshold",
+                                                           label="threshold (anomaly score)")
+                                c["scores"] = gr.Markdown(elem_id="scores")
+                                _caption(CAPTIONS["mask"])
+                        with gr.Row():
+                            pin_button = gr.Button("Pin this result (compare it with the next run)",
+                                                   elem_id="pin-button", size="sm")
+                            clear_button = gr.Button("Clear pins", size="sm")
+                            c["pins"] = gr.Markdown("nothing pinned", elem_id="pins")
+                        c["comparison"] = gr.Image(label="comparison: one colour scale, one threshold",
+                                                   elem_id="comparison", visible=False, interactive=False,
+                                                   format="png")
+                        with gr.Row():
+                            with gr.Column(min_width=200):
+                                c["rgb"] = _image("RGB difference", "panel-rgb", 200)
+                                c["rgb_bar"] = gr.Image(show_label=False, height=62, interactive=False,
+                                                        container=False, format="png")
+                                _caption(CAPTIONS["rgb"])
+                            with gr.Column(min_width=200):
+                                c["segment_view"] = _image("segments", "panel-segments", 200)
+                                _caption(CAPTIONS["segments"])
+                        with gr.Row():
+                            c["download"] = gr.File(label="download all (.zip: images, .npy maps, settings.json, "
+                                                          "command.txt)", elem_id="download")
+                            c["rrd"] = gr.File(label="Rerun recording (.rrd)", elem_id="rrd-file")
+                    c["viewer"] = _rerun_viewer()
 
         with gr.Tab("Teaching: 1-D Gaussian"):
-            _teaching_tab()
+            _teaching_tab(demo)
 
-        inputs = [image, strength, steps, guidance, sampler, t_start, seed, features, upsample, segments, record,
-                  eta, evaluate_at, embedding, source, model_path, ddpm_dim, ddpm_mults, ddpm_objective,
-                  ddpm_schedule, ddpm_timesteps, ddpm_size, state]
-        outputs = [status, live_xt, live_mu0, input_panel, edited_panel, tsne_panel, anomaly_panel, overlay_panel,
-                   rgb_panel, segments_panel, anomaly_file, rrd_file] + ([viewer] if viewer is not None else [])
-        names = ["status", "x_t", "mu0", "input", "edited", "tsne", "anomaly", "overlay", "rgb_difference",
-                 "segments", "anomaly_file", "rrd_file", "viewer"]
-        by_name = dict(zip(names, outputs))
+        inputs = [c[name] for name in INPUT_NAMES] + [c["state"]]
+        outputs = [c[name] for name in OUTPUT_NAMES if c.get(name) is not None]
+
+        def named(updates: dict) -> dict:
+            return {c[k]: v for k, v in updates.items() if c.get(k) is not None}
 
         def run(*values, progress=gr.Progress()):
-            yield from _run_request(pool, device, by_name, stream_every, values, progress)
+            by_name = dict(zip(INPUT_NAMES, values[:-1]))
+            for update in handlers.run(pool, device, ground_truths, stream_every, by_name, values[-1], progress):
+                yield named(update)
 
         # preprocess=False: the function sees the raw upload payload and checks it itself, so a bad
         # file gets the library's one-line message instead of a generic processing error.
         run_button.click(run, inputs, outputs, api_name="detect", preprocess=False, concurrency_id="detect",
                          concurrency_limit=concurrency)
-        if examples is not None:
-            examples.load_input_event.then(run, inputs, outputs, preprocess=False, concurrency_id="detect",
-                                           concurrency_limit=concurrency, api_visibility="private")
-        stop_button.click(_stop, [state], None, api_name="stop", queue=False)
+        c["stop"].click(handlers.stop_run, [c["state"]], None, api_name="stop", queue=False)
+        c["image"].upload(lambda v: named(handlers.check_upload(v)), [c["image"]], [c["status"]], preprocess=False,
+                          api_visibility="private")
+        c["threshold"].change(lambda t, s: named(handlers.threshold_outputs(t, s)), [c["threshold"], c["state"]],
+                              [c["mask"], c["scores"], c["comparison"]], trigger_mode="always_last",
+                              api_name="threshold")
+        c["scrub"].change(lambda k, s: named(handlers.scrub_outputs(k, s)), [c["scrub"], c["state"]],
+                          [c["x_t"], c["mu0"], c["grad"], c["scrub_caption"]], trigger_mode="always_last",
+                          api_visibility="private")
+        pin_outputs = [c["mask"], c["scores"], c["comparison"], c["pins"]]
+        pin_button.click(lambda s: named(handlers.pin(s)), [c["state"]], pin_outputs, api_name="pin")
+        clear_button.click(lambda s: named(handlers.clear_pins(s)), [c["state"]], pin_outputs, api_visibility="private")
+
+        def check_features(name):
+            if name in unavailable:
+                message = f"the {name} feature space cannot run here: {unavailable[name]}; choose unet, rgb or ssim"
+                gr.Warning(message)
+                return {c["status"]: f"⚠ {message}"}
+            return {}
+
+        c["features"].change(check_features, [c["features"]], [c["status"]], api_visibility="private")
+        if gallery is not None:
+            paths = [str(e.image_path) for e in examples]
+
+            def pick(evt: gr.SelectData):
+                return paths[evt.index]
+
+            gallery.select(pick, None, [c["image"]], api_visibility="private").then(
+                run, inputs, outputs, preprocess=False, concurrency_id="detect", concurrency_limit=concurrency,
+                api_visibility="private")
 
     demo.queue(default_concurrency_limit=concurrency, max_size=64)
     demo.pool = pool  # for tests and benchmarks
-    demo.launch_css = CSS  # gradio 6 takes css at launch()
+    demo.launch_kwargs = {"css": CSS, "run_history": False, "footer_links": ["api", "gradio"]}
     return demo
 
 
@@ -209,131 +302,54 @@ def _rerun_viewer():
                  elem_id="rerun-viewer", panel_states={"blueprint": "collapsed", "selection": "collapsed"})
 
 
-def _stop(state: dict):
-    event = state.get("stop") if isinstance(state, dict) else None
-    if event is not None:
-        event.set()
-        gr.Info("stopping after the current step")
-
-
-def _run_request(pool: ModelPool, device: str, out: dict, stream_every: float, values, progress):
-    (image, strength, steps, guidance, sampler, t_start, seed, features, upsample, segments, record, eta,
-     evaluate_at, embedding, source, model_path, ddpm_dim, ddpm_mults, ddpm_objective, ddpm_schedule,
-     ddpm_timesteps, ddpm_size, state) = values
-    stop = threading.Event()
-    if isinstance(state, dict):
-        state["stop"] = stop
-    recorder = None
-    try:
-        settings = RunSettings(strength_log10=strength, steps=steps, guidance=guidance, sampler=sampler,
-                               t_start=t_start or 0, seed=seed or 0, eta=eta, evaluate_at=evaluate_at,
-                               features=features, upsample=upsample, segments=bool(segments), embedding=embedding)
-        config = detector_config(settings, device=device)
-        kind = SOURCES.get(source, "default")
-        ddpm = (parse_ddpm_settings(ddpm_dim, ddpm_mults, ddpm_objective, ddpm_schedule, ddpm_timesteps, ddpm_size)
-                if kind == "ddpm-pytorch" else None)
-        choice = ModelChoice(kind, model_path or "", ddpm)
-        tensor, notes = prepare_input(image)
-        for note in notes:
-            gr.Warning(note)
-        from anomsynth.viz import to_uint8
-
-        first = {key: None for key in out if key != "status"}
-        first.update(input=to_uint8(tensor), status="loading the model …")
-        if "viewer" in out:  # the embedded viewer shows only when this run records
-            first["viewer"] = gr.update(value=None, visible=bool(record))
-        yield {out[k]: v for k, v in first.items()}
-        run_dir = _run_dir()
-        if record:
-            from anomsynth.recording import StepRecorder
-
-            recorder = StepRecorder(run_dir / "steps.rrd", application="anomsynth-app")
-        with pool.lease(choice) as denoiser:
-            detector = Detector(config, denoiser=denoiser)
-            outcome = None
-            for item in stream_detection(detector, tensor, config.edit.seed, stop, recorder, every_s=stream_every,
-                                         live_scale=1):
-                if isinstance(item, Outcome):
-                    outcome = item
-                    break
-                progress((item.step, item.total), desc=f"step {item.step}/{item.total} (t = {item.t})")
-                yield {out["x_t"]: item.x_t, out["mu0"]: item.mu0,
-                       out["status"]: f"sampling: step {item.step}/{item.total}, t = {item.t}, "
-                                      f"|g| = {item.grad_norm:.3g}, {item.elapsed:.1f} s"}
-        detection = outcome.detection
-        if detection.stopped:
-            gr.Warning(f"stopped after {outcome.steps_done} steps; the result uses the last mu0 estimate")
-        panels = result_panels(detection)
-        np.save(run_dir / "anomaly.npy", detection.anomaly.astype(np.float32))
-        result = {out["status"]: summary_markdown(outcome, config, device, notes),
-                  out["anomaly_file"]: str(run_dir / "anomaly.npy")}
-        for key in ("input", "edited", "tsne", "anomaly", "overlay", "rgb_difference", "segments"):
-            result[out[key]] = panels.get(key)
-        if recorder is not None:
-            batch = detection.edited_model[None]
-            from anomsynth.imageio import resize
-
-            recorder.log_images(inputs=resize(detection.input, tuple(batch.shape[-2:]))[None], edited=batch)
-            recorder.log_maps(anomaly=detection.anomaly, rgbdiff=detection.analysis.rgb_difference,
-                              segments=detection.analysis.segment_ids, image=detection.input)
-            path = str(recorder.close())
-            result[out["rrd_file"]] = path
-            if "viewer" in out:
-                result[out["viewer"]] = gr.update(value=path, visible=True)
-        yield result
-    except AnomsynthError as error:
-        raise gr.Error(str(error), print_exception=False) from None
-    except gr.Error:
-        raise
-    except Exception as error:  # a bug: keep the server alive, tell the user, log the traceback
-        log.error("run failed:\n%s", traceback.format_exc())
-        raise gr.Error(f"internal error ({type(error).__name__}: {str(error).splitlines()[0][:200] if str(error) else ''}); "
-                       "see the server log", print_exception=False) from None
-    finally:
-        stop.set()
-        if recorder is not None:
-            recorder.close()
-
-
-def _teaching_tab():
-    from anomsynth.ui.teaching import toy_figure
-
-    gr.Markdown("""### Guided sampling of a 1-D Gaussian, exactly
+TEACHING_INTRO = """### Guidance on a 1-D Gaussian, against the exact answer
 The prior is q(x) = N(m, s²) and the denoiser is its closed form, so the only error left is the
-guidance's. The red curve is the true target q(x)·exp(-λ(x-y)²); `ideal` is the exact guidance
-(closed form, only possible here). The approximations — `reverse` (the paper's reverse timestep
-matching), `reverse-approx`, `forward`, `mismatched` — miss it by different amounts; note also the
-size of the guidance at t = T, which the paper argues should be ≈ 0. Pick a mode and λ and compare.""")
+guidance's. Every mode runs with the same noise; the red curve is the exact target
+q(x)·exp(−λ(x−y)²) and `ideal` the exact guidance (closed form, only possible here). Change
+anything: the plot and the table update."""
+
+
+def _teaching_tab(demo: gr.Blocks):
+    from anomsynth.ui.teaching import EXPLANATION, toy_comparison
+
+    gr.Markdown(TEACHING_INTRO)
     with gr.Row():
         with gr.Column(scale=1, min_width=280):
-            mode = gr.Dropdown(list(GUIDANCE_MODES), value="reverse", label="guidance mode")
-            lam = gr.Slider(0.0, 20.0, value=2.0, step=0.1, label="λ (guidance strength)")
-            prior_mean = gr.Number(0.0, label="prior mean m")
-            prior_std = gr.Number(0.5, label="prior std s")
-            y = gr.Number(1.5, label="input y")
-            sampler = gr.Dropdown(list(SAMPLERS), value="ddpm", label="sampler")
-            steps = gr.Slider(10, 1000, value=1000, step=10, label="steps")
-            samples = gr.Slider(200, 20000, value=2000, step=100, label="samples")
-            go = gr.Button("Sample", variant="primary", elem_id="toy-button")
-        with gr.Column(scale=2):
-            plot = gr.Plot(label="samples vs prior vs true target", elem_id="toy-plot")
-            table = gr.Markdown()
+            lam = gr.Slider(0.0, 20.0, value=2.0, step=0.1, label="λ (guidance strength)", elem_id="toy-lam")
+            prior_mean = gr.Number(0.5, label="prior mean m")
+            prior_std = gr.Number(0.3, label="prior std s", minimum=0.01)
+            y = gr.Number(-0.5, label="input y")
+            sampler = gr.Dropdown(list(SAMPLERS), value="ddim", label="sampler")
+            steps = gr.Slider(10, 1000, value=50, step=10, label="steps")
+            samples = gr.Slider(200, 5000, value=1000, step=100, label="samples per mode")
+            gr.Markdown(EXPLANATION)
+        with gr.Column(scale=3):
+            plot = gr.Plot(label="all modes vs the exact target; |g| against t", elem_id="toy-plot")
+            table = gr.Markdown(elem_id="toy-table")
 
-    def sample(mode, lam, prior_mean, prior_std, y, sampler, steps, samples):
+    controls = [lam, prior_mean, prior_std, y, sampler, steps, samples]
+
+    def sample(lam, prior_mean, prior_std, y, sampler, steps, samples):
         try:
-            fig, text, _ = toy_figure(mode, lam, prior_mean, prior_std, y, int(samples), sampler, int(steps))
-        except AnomsynthError as error:
-            raise gr.Error(str(error), print_exception=False) from None
+            fig, text, _ = toy_comparison(float(lam), float(prior_mean), float(prior_std), float(y), str(sampler),
+                                          int(steps), int(samples))
+        except (AnomsynthError, TypeError, ValueError) as error:
+            gr.Warning(str(error))
+            return gr.skip(), f"⚠ {error}"
         return fig, text
 
-    go.click(sample, [mode, lam, prior_mean, prior_std, y, sampler, steps, samples], [plot, table], api_name="toy")
+    for control in controls:  # every change redraws; a burst of changes runs only the last one
+        control.change(sample, controls, [plot, table], trigger_mode="always_last", api_visibility="private",
+              concurrency_id="toy")
+    demo.load(sample, controls, [plot, table], api_name="toy")
 
 
 def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     demo = build_app()
     demo.launch(server_name=os.environ.get("GRADIO_SERVER_NAME", "127.0.0.1"),
-                server_port=int(os.environ.get("GRADIO_SERVER_PORT", "7860")), show_error=True, css=CSS)
+                server_port=int(os.environ.get("GRADIO_SERVER_PORT", "7860")), show_error=True,
+                **demo.launch_kwargs)
 
 
 if __name__ == "__main__":

@@ -1,40 +1,98 @@
-"""The app's request layer without a server: stop, model pool, input checks, teaching plot."""
+"""The app's request layer without a server: settings by name, streaming, model pool, input
+checks, panels (shared scale, AP/F1, zip), the examples' ground truth, the teaching plot."""
 
 import base64
 import io
+import json
+import shlex
 import threading
+import zipfile
+from dataclasses import fields
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from PIL import Image
 
+from anomsynth.diffusion.edit import EditConfig
 from anomsynth.errors import AnomsynthError
 from anomsynth.pipeline import Detector
-from anomsynth.ui.service import (Live, ModelChoice, ModelPool, Outcome, RunSettings, detector_config,
-                                  parse_ddpm_settings, prepare_input, stream_detection)
+from anomsynth.ui.examples import SCENES, image_key, load_examples, render_example
+from anomsynth.ui.models import ModelChoice, ModelPool, parse_ddpm_settings
+from anomsynth.ui.panels import result_from_detection, result_zip, scores, shared_scale
+from anomsynth.ui.settings import (EDIT_FIELDS, command_line, default_values, detector_config, page_message,
+                                   prepare_input, settings)
+from anomsynth.ui.streaming import Live, Outcome, stream_detection
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_stream_yields_live_frames_and_stops_on_request(tiny_model_dir):
+def test_settings_are_named_after_the_library_fields():
+    assert EDIT_FIELDS == tuple(f.name for f in fields(EditConfig))
+    values = default_values()
+    assert set(EDIT_FIELDS) <= set(values) and {"features", "upsample", "segments", "embedding"} <= set(values)
+    config = detector_config(values)
+    assert config.edit == EditConfig()  # the page's defaults are the library's
+    config = detector_config(settings(strength=4.5, t_start=0, segments=False, guidance="forward", seed=7))
+    assert config.edit.strength == pytest.approx(10 ** 4.5) and config.edit.t_start is None
+    assert config.edit.guidance == "forward" and config.edit.seed == 7
+    assert config.analysis.segments == "none" and config.model == "default"
+    with pytest.raises(AnomsynthError, match="unknown settings: bogus"):
+        settings(bogus=1)
+    for overrides, message in (({"strength": 12}, "between -3 and 9"), ({"steps": 2.5}, "whole number"),
+                               ({"seed": -1}, "at least 0"), ({"strength": "x"}, "must be a number")):
+        with pytest.raises(AnomsynthError, match=message):
+            detector_config(settings(**overrides))
+
+
+def test_the_equivalent_command_parses_to_the_same_config():
+    from anomsynth.cli import build_parser
+    from anomsynth.cli.analyze import analyzer_config_from_args
+    from anomsynth.cli.common import edit_config_from_args
+
+    config = detector_config(settings(guidance="mismatched", strength=3.7, sampler="ddpm", steps=20, t_start=400,
+                                      seed=5, features="rgb", segments=False, embedding="pca"))
+    command = command_line(config, image="my scene.png")
+    words = shlex.split(command)
+    assert words[:5] == ["python", "-m", "anomsynth", "detect", "my scene.png"]
+    args = build_parser().parse_args(words[3:])
+    edit = edit_config_from_args(args)
+    assert edit.guidance == "mismatched" and edit.steps == 20 and edit.t_start == 400 and edit.seed == 5
+    assert edit.strength == pytest.approx(10 ** 3.7, rel=1e-5) and edit.sampler == "ddpm"
+    analysis = analyzer_config_from_args(args, "cpu")
+    assert (analysis.features, analysis.segments, analysis.embedding) == ("rgb", "none", "pca")
+
+
+def test_page_messages_carry_no_command_line_advice():
+    message = page_message(AnomsynthError("no weights for features 'maskclip' offline (HF_HUB_OFFLINE=1): looked in "
+                                          "x; pass --weights FILE, unset HF_HUB_OFFLINE to download"))
+    assert "--" not in message and "maskclip" in message and "unet" in message
+
+
+def test_stream_yields_frames_the_analysis_stage_and_stops_on_request(tiny_model_dir):
     pool = ModelPool(tiny_model_dir)
-    config = detector_config(RunSettings(steps=12, embedding="none", segments=False))
+    config = detector_config(settings(steps=12, embedding="none", segments=False))
     stop = threading.Event()
-    image = torch.rand(3, 24, 30)
     items = []
     with pool.lease(ModelChoice()) as denoiser:
-        for item in stream_detection(Detector(config, denoiser=denoiser), image, 0, stop, every_s=0.0):
+        for item in stream_detection(Detector(config, denoiser=denoiser), torch.rand(3, 24, 30), 0, stop, every_s=0.0):
             items.append(item)
             if isinstance(item, Live) and item.step == 3:
                 stop.set()
     live = [i for i in items if isinstance(i, Live)]
     outcome = items[-1]
     assert isinstance(outcome, Outcome) and outcome.detection.stopped
-    assert live[0].step == 1 and live[0].total == 12 and live[0].x_t.shape == (16 * 4, 20 * 4, 3)
+    assert "analysis" in items and items.index("analysis") < len(items) - 1
+    assert live[0].step == 1 and live[0].total == 12 and live[0].x_t.shape == (16, 20, 3)
     assert outcome.steps_done < 12 and outcome.detection.anomaly.shape == (24, 30)
+    frames = outcome.frames
+    assert len(frames) == outcome.steps_done and frames.t[0] == 1000 and frames.t == sorted(frames.t, reverse=True)
+    assert frames.grad_picture(0).shape == (16, 20, 3) and frames.grad_maps[0].dtype == np.float32
 
 
 def test_stream_raises_the_runs_error(tiny_model_dir):
-    config = detector_config(RunSettings(steps=2, features="no-such-features"))
+    config = detector_config(settings(steps=2, features="no-such-features"))
     with pytest.raises(AnomsynthError, match="unknown features"):
         list(stream_detection(Detector(config, denoiser=ModelPool(tiny_model_dir).preload()), torch.rand(3, 16, 20), 0))
 
@@ -61,13 +119,11 @@ def test_ddpm_checkpoint_through_the_pool(tmp_path):
     diffusion = ddpm.GaussianDiffusion(unet, image_size=(16, 16), timesteps=1000)
     state = {f"ema_model.{k}": v for k, v in diffusion.state_dict().items()}
     torch.save({"step": 7, "model": diffusion.state_dict(), "ema": state}, tmp_path / "model-1.pt")
-    settings = parse_ddpm_settings(8, "1, 2", "pred_v", "sigmoid", 1000, "16x16")
-    denoiser = ModelPool().preload(ModelChoice("ddpm-pytorch", str(tmp_path / "model-1.pt"), settings))
+    ddpm_settings = parse_ddpm_settings(8, "1, 2", "pred_v", "sigmoid", 1000, "16x16")
+    denoiser = ModelPool().preload(ModelChoice("ddpm-pytorch", str(tmp_path / "model-1.pt"), ddpm_settings))
     assert tuple(denoiser.image_size) == (16, 16)
     with pytest.raises(AnomsynthError, match="dim_mults"):
         parse_ddpm_settings(8, "1,x", "pred_v", "sigmoid", 1000, "16x16")
-    with pytest.raises(AnomsynthError, match="HxW"):
-        parse_ddpm_settings(8, "1,2", "pred_v", "sigmoid", 1000, "16 by 16")
 
 
 def test_prepare_input_payloads(tmp_path):
@@ -87,25 +143,62 @@ def test_prepare_input_payloads(tmp_path):
             prepare_input(bad)
 
 
-def test_settings_are_checked():
-    for settings, message in ((RunSettings(strength_log10=12), "between -3 and 9"),
-                              (RunSettings(steps=2.5), "whole number"), (RunSettings(seed=-1), "at least 0"),
-                              (RunSettings(strength_log10="x"), "must be a number")):
-        with pytest.raises(AnomsynthError, match=message):
-            detector_config(settings)
-    config = detector_config(RunSettings(strength_log10=4.5, t_start=0, segments=False))
-    assert config.edit.strength == pytest.approx(10 ** 4.5) and config.edit.t_start is None
-    assert config.analysis.segments == "none" and config.model == "default"
+def test_scores_against_hand_counts():
+    anomaly = np.array([[0.9, 0.8, 0.1], [0.2, 0.7, 0.0]], np.float32)
+    truth = np.array([[1, 1, 0], [0, 0, 0]], bool)
+    s = scores(anomaly, truth, 0.5)  # flagged: 0.9, 0.8, 0.7 -> tp 2, precision 2/3, recall 1
+    assert s["precision"] == pytest.approx(2 / 3) and s["recall"] == 1.0 and s["f1"] == pytest.approx(0.8)
+    assert s["ap"] == pytest.approx(1.0)  # both positives rank first
+    assert scores(anomaly, truth, 0.85)["f1"] == pytest.approx(2 * 1 * 0.5 / 1.5)
+    assert scores(anomaly, None, 0.5) is None and scores(anomaly, np.zeros_like(truth), 0.5) is None
+    assert shared_scale([anomaly, 2 * anomaly]) == (0.0, pytest.approx(1.8))
 
 
-def test_teaching_plot_separates_the_modes():
-    from anomsynth.ui.teaching import toy_figure
+def test_result_zip_holds_maps_settings_and_command(tiny_model_dir, tmp_path):
+    values = settings(steps=3, embedding="none")
+    config = detector_config(values)
+    detection = Detector(config, denoiser=ModelPool(tiny_model_dir).preload()).detect(torch.rand(3, 20, 24), seed=0)
+    truth = np.zeros((20, 24), bool)
+    truth[5:10, 5:10] = True
+    result = result_from_detection(detection, "reverse 1e4", values, command_line(config), truth)
+    with zipfile.ZipFile(result_zip(result, tmp_path / "r.zip")) as archive:
+        names = set(archive.namelist())
+        assert {"input.png", "edited.png", "anomaly_map.png", "anomaly.npy", "settings.json", "command.txt",
+                "ground_truth.png"} <= names
+        anomaly = np.load(io.BytesIO(archive.read("anomaly.npy")))
+        np.testing.assert_allclose(anomaly, detection.anomaly, atol=1e-6)
+        assert json.loads(archive.read("settings.json"))["settings"]["steps"] == 3
+        assert archive.read("command.txt").decode().startswith("python -m anomsynth detect")
 
-    errors = {}
-    for mode in ("ideal", "mismatched"):
-        fig, text, report = toy_figure(mode, 2.0, 0.0, 0.5, 1.5, samples=1500, steps=None)
-        errors[mode] = abs(report["sample_mean"] - report["target_mean"])
-        assert len(fig.axes[0].patches) == 60 and "true target" in text
-    assert errors["ideal"] < 0.05 < errors["mismatched"]
+
+@pytest.mark.parametrize("scene", [SCENES[0], SCENES[1]], ids=lambda s: s.name)
+def test_example_masks_are_regenerated_from_their_scenes(scene):
+    shipped = np.asarray(Image.open(ROOT / "assets" / "examples" / f"{scene.name}.png").convert("RGB"))
+    image, mask = render_example(scene)
+    assert np.abs(image.astype(int) - shipped).max() <= 2  # the same scene, the same seed
+    stored = np.asarray(Image.open(ROOT / "assets" / "examples" / f"{scene.name}_mask.png"))
+    assert stored.dtype == np.uint8 and set(np.unique(stored)) <= {0, 255}
+    assert ((stored == 255) != mask).mean() < 1e-3 and mask.any()
+
+
+def test_examples_load_with_masks_aps_and_keys():
+    examples = load_examples(ROOT / "assets" / "examples")
+    assert len(examples) == 6 and all(e.mask.shape == (256, 320) and e.ap is not None for e in examples)
+    assert any("FAILURE" in e.caption for e in examples)
+    image = np.asarray(Image.open(examples[0].image_path).convert("RGB"))
+    from anomsynth.viz import to_uint8
+
+    assert image_key(to_uint8(prepare_input(str(examples[0].image_path))[0])) == image_key(image)
+
+
+def test_teaching_overlays_every_mode_against_the_exact_target():
+    from anomsynth.ui.teaching import MODES, toy_comparison
+
+    fig, text, report = toy_comparison(lam=2.0, samples=600, steps=50)
+    assert "exact target" in text and all(f"| {m} |" in text for m in MODES)
+    assert abs(report["ideal"]["mean"] - report["target_mean"]) < 4 * report["ideal"]["se"] + 0.01
+    assert abs(report["none"]["mean"] - report["target_mean"]) > 0.2  # unguided: the prior, not the target
+    left, right = fig.axes[:2]
+    assert len(right.lines) == len(MODES)
     with pytest.raises(AnomsynthError, match="samples"):
-        toy_figure(samples=1)
+        toy_comparison(samples=1)

@@ -19,7 +19,7 @@ def serving(demo, port: int | None = None) -> Iterator[str]:
     closes the server afterwards."""
     port = port or free_port()
     demo.launch(server_name="127.0.0.1", server_port=port, prevent_thread_lock=True, quiet=True,
-                show_error=True, share=False, css=getattr(demo, "launch_css", None))
+                show_error=True, share=False, **getattr(demo, "launch_kwargs", {}))
     try:
         yield f"http://127.0.0.1:{port}/"
     finally:

@@ -1,9 +1,10 @@
-"""The teaching tab: the analytic 1-D Gaussian experiment of the engine, drawn with matplotlib.
+"""The teaching tab: every guidance mode on the analytic 1-D Gaussian, against the exact target.
 
 Prior q(x) = N(m, s^2); guidance r_sim(x, y) = exp(-lam (x - y)^2); the true guided target
 q(x) r_sim(x, y) is Gaussian again (:func:`anomsynth.diffusion.analytic.guided_target`). The
-sampler runs with the closed-form denoiser of the prior, so any gap between the histogram and the
-target curve is the guidance mode's own error, not a network's.
+sampler runs with the closed-form denoiser of the prior, so any gap between a mode's samples and
+the target is the guidance mode's own error, not a network's. All modes share the seed (the same
+noise), and each run is small (hundreds of samples, tens of steps) so the tab redraws quickly.
 """
 
 from __future__ import annotations
@@ -11,59 +12,107 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import torch
 
-from anomsynth.diffusion.toy import ToyExperiment, run_toy
+from anomsynth.diffusion.analytic import gaussian_denoiser, guided_target
+from anomsynth.diffusion.guidance import GUIDANCE_MODES
+from anomsynth.diffusion.sampler import SamplerConfig, run_sampler
+from anomsynth.diffusion.schedule import NoiseSchedule
 from anomsynth.errors import AnomsynthError
+
+MODES = ("ideal", "reverse", "reverse-approx", "forward", "mismatched", "none")
+COLOURS = {"ideal": "#111111", "reverse": "#1f77b4", "reverse-approx": "#9467bd", "forward": "#ff7f0e",
+           "mismatched": "#8c564b", "none": "#7f7f7f"}
+EXPLANATION = """**When is reverse matching close to ideal?** The ideal guidance (Eq. 3) needs
+E[r(x0) | x_t]; reverse timestep matching uses r(E[x0 | x_t]) instead. On this Gaussian the
+exact guidance is the reverse one times 1 / (1 + 2·λ·Var(x0 | x_t)). For **weak guidance**
+(small λ) that factor is ≈ 1 and `reverse` lands on the target; for **strong guidance** it is
+far below 1 at the noisy steps, so `reverse` pushes too hard and **overshoots toward the input y**,
+with a **variance that is too small**. `forward` and `mismatched` compare x_t with the input at
+the wrong noise level: they move the mean too little and shrink the variance (to zero with
+deterministic DDIM). `reverse-approx` skips the Jacobian and overshoots. At t = T the ideal
+guidance is ≈ 0 (pure noise says nothing about x0): compare the modes' |g| on the right.
+`ideal` on the target shows the sampler itself is exact; try DDPM with fewer steps than T to
+see a sampler's own bias (even `ideal` then misses)."""
 
 
 def _normal_pdf(x: np.ndarray, mean: float, var: float) -> np.ndarray:
     return np.exp(-0.5 * (x - mean) ** 2 / var) / math.sqrt(2 * math.pi * var)
 
 
-def toy_figure(guidance: str = "reverse", lam: float = 2.0, prior_mean: float = 0.0, prior_std: float = 0.5,
-               y: float = 1.5, samples: int = 2000, sampler: str = "ddpm", steps: int | None = 100, seed: int = 0):
-    """Run the toy and return ``(matplotlib Figure, markdown summary, report dict)``."""
-    import matplotlib
+def sample_mode(mode: str, lam: float, prior_mean: float, prior_std: float, y: float, sampler: str,
+                steps: int | None, samples: int, seed: int) -> dict:
+    """One mode's samples ``(N,)`` and its mean |g| per step (with t) on the 1-D Gaussian."""
+    schedule = NoiseSchedule.named("linear", 1000)
+    denoiser = gaussian_denoiser([prior_mean], [prior_std], schedule)
+    x_input = torch.full((samples, 1), float(y))
+    config = SamplerConfig(guidance=mode, lam=float(lam), sampler=sampler, steps=steps, evaluate_at="x_t")
+    t, grad = [], []
 
-    matplotlib.use("Agg", force=False)
+    def trace(record):
+        t.append(record.t)
+        grad.append(float(record.grad.abs().mean()))
+
+    with torch.no_grad():
+        result = run_sampler(denoiser, x_input, config, seed, callback=trace)
+    return {"samples": result.images.double().reshape(-1).numpy(), "t": np.array(t), "grad": np.array(grad)}
+
+
+def toy_comparison(lam: float = 2.0, prior_mean: float = 0.5, prior_std: float = 0.3, y: float = -0.5,
+                   sampler: str = "ddim", steps: int = 50, samples: int = 1000, seed: int = 0, modes=MODES):
+    """All ``modes`` with the same noise -> ``(Figure, markdown table, {mode: moments})``."""
     from matplotlib.figure import Figure
 
-    if not 2 <= int(samples) <= 100_000:
-        raise AnomsynthError(f"samples must be between 2 and 100000, got {samples}")
+    if not 100 <= int(samples) <= 20_000:
+        raise AnomsynthError(f"samples must be between 100 and 20000, got {samples}")
     if not np.isfinite(float(lam)) or float(lam) < 0:
-        raise AnomsynthError(f"lam must be a finite number >= 0, got {lam}")
-    experiment = ToyExperiment(prior_mean=[float(prior_mean)], prior_std=[float(prior_std)], input=[float(y)],
-                               lam=float(lam), guidance=str(guidance), samples=int(samples), seed=int(seed),
-                               sampler=str(sampler), steps=None if not steps else int(steps))
-    report = run_toy(experiment, return_samples=True)
-    values = report["samples_tensor"].reshape(-1).cpu().numpy()
-    prior_m, prior_v = report["prior_mean"], report["prior_var"]
-    target_m, target_v = report["target_mean"], report["target_var"]
-    lo = min(prior_m - 4 * math.sqrt(prior_v), float(y) - 0.5, float(np.percentile(values, 0.5)))
-    hi = max(prior_m + 4 * math.sqrt(prior_v), float(y) + 0.5, float(np.percentile(values, 99.5)))
+        raise AnomsynthError(f"λ must be a finite number >= 0, got {lam}")
+    if not float(prior_std) > 0:
+        raise AnomsynthError(f"the prior's std must be positive, got {prior_std}")
+    unknown = [m for m in modes if m not in GUIDANCE_MODES]
+    if unknown:
+        raise AnomsynthError(f"unknown guidance modes: {', '.join(unknown)}")
+    target_m, target_v = (float(v) for v in guided_target([prior_mean], [prior_std], [y], float(lam)))
+    runs = {m: sample_mode(m, lam, prior_mean, prior_std, y, sampler, int(steps) or None, int(samples), int(seed))
+            for m in modes}
+    prior_v = float(prior_std) ** 2
+    spread = 4 * max(math.sqrt(prior_v), math.sqrt(target_v))
+    lo = min(prior_mean, y, target_m) - spread
+    hi = max(prior_mean, y, target_m) + spread
     grid = np.linspace(lo, hi, 400)
 
-    fig = Figure(figsize=(7.5, 4.0), dpi=100, layout="tight")
-    ax = fig.add_subplot()
-    ax.hist(np.clip(values, lo, hi), bins=60, range=(lo, hi), density=True, color="#7aa6d6", alpha=0.75,
-            label=f"samples ({guidance}, {sampler.upper()})")
-    ax.plot(grid, _normal_pdf(grid, prior_m, prior_v), color="0.35", ls="--", lw=1.6, label="prior q(x)")
-    ax.plot(grid, _normal_pdf(grid, target_m, target_v), color="#d62728", lw=2.2,
-            label="true target q(x)·exp(-λ(x-y)²)")
-    ax.axvline(float(y), color="#2ca02c", lw=1.5, label=f"input y = {float(y):g}")
-    ax.set_xlim(lo, hi)
-    ax.set_xlabel("x")
-    ax.set_ylabel("density")
-    ax.set_title(f"λ = {float(lam):g}: sample mean {report['sample_mean']:.3f} vs target {target_m:.3f}")
-    ax.legend(loc="upper left", fontsize=8, frameon=False)
+    fig = Figure(figsize=(11, 4.2), dpi=100, layout="constrained")
+    left, right = fig.subplots(1, 2, width_ratios=[1.5, 1])
+    left.fill_between(grid, _normal_pdf(grid, target_m, target_v), color="#d62728", alpha=0.18)
+    left.plot(grid, _normal_pdf(grid, target_m, target_v), color="#d62728", lw=2.5, label="exact target")
+    left.plot(grid, _normal_pdf(grid, float(prior_mean), prior_v), color="0.4", ls="--", lw=1.2, label="prior q(x)")
+    left.axvline(float(y), color="#2ca02c", lw=1.3, label=f"input y = {float(y):g}")
+    moments = {}
+    for mode, run in runs.items():
+        values = run["samples"]
+        mean, var = float(values.mean()), float(values.var(ddof=1))
+        moments[mode] = {"mean": mean, "var": var, "se": math.sqrt(var / len(values))}
+        left.hist(np.clip(values, lo, hi), bins=50, range=(lo, hi), density=True, histtype="step", lw=1.5,
+                  color=COLOURS.get(mode), label=mode)
+        right.plot(run["t"], run["grad"], color=COLOURS.get(mode), lw=1.5, label=mode)
+    left.set_xlim(lo, hi)
+    left.set_ylim(0, 2.2 * float(_normal_pdf(np.array([target_m]), target_m, target_v)[0]))  # collapsed modes: clipped
+    left.set_xlabel("x")
+    left.set_ylabel("density")
+    left.set_title(f"λ = {float(lam):g}, {sampler.upper()} {int(steps)} steps, {int(samples)} samples per mode",
+                   fontsize=10)
+    left.legend(fontsize=8, frameon=False, loc="upper left")
+    right.set_xlabel("t (noise level; sampling runs right to left)")
+    right.set_ylabel("mean |g|")
+    right.set_yscale("symlog", linthresh=1e-3)
+    right.set_xlim(1000, 0)
+    right.set_title("guidance size against t", fontsize=10)
 
-    error = abs(report["sample_mean"] - target_m) / max(report["mean_standard_error"], 1e-12)
-    text = (f"| | mean | variance |\n|---|---|---|\n"
-            f"| prior | {prior_m:.3f} | {prior_v:.3f} |\n"
-            f"| true target | {target_m:.3f} | {target_v:.3f} |\n"
-            f"| samples ({int(samples)}) | {report['sample_mean']:.3f} ± {report['mean_standard_error']:.3f} | "
-            f"{report['sample_var']:.3f} ± {report['var_standard_error']:.3f} |\n\n"
-            f"The sample mean is **{error:.1f} standard errors** from the true target's. "
-            f"Mean |guidance| at t = T: {report['mean_abs_guidance_at_T']:.3g} "
-            f"(the exact guidance is ≈ 0 at t = T; reverse timestep matching nearly so, the baselines are not).")
-    return fig, text, report
+    rows = ["| | mean | variance | mean − target | variance / target's |", "|---|---:|---:|---:|---:|",
+            f"| **exact target** | **{target_m:.3f}** | **{target_v:.4f}** | | |",
+            f"| prior | {float(prior_mean):.3f} | {prior_v:.4f} | {float(prior_mean) - target_m:+.3f} | "
+            f"{prior_v / target_v:.2f} |"]
+    for mode, m in moments.items():
+        rows.append(f"| {mode} | {m['mean']:.3f} ± {m['se']:.3f} | {m['var']:.4f} | {m['mean'] - target_m:+.3f} | "
+                    f"{m['var'] / target_v:.2f} |")
+    return fig, "\n".join(rows), {"target_mean": target_m, "target_var": target_v, **moments}

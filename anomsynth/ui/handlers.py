@@ -1,0 +1,318 @@
+"""What the page's events do: a run (one or several guidance modes, same seed), pinning, the
+threshold, the step scrubber. Inputs and outputs are addressed by name: ``values`` is
+``{input name: value}``, and each handler yields ``{output name: value}`` dicts; ``app.py`` maps
+names to components. A user error never replaces the results on the page: it becomes a
+warning and a status line, and every other output is left as it was.
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+import threading
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import gradio as gr
+import numpy as np
+import torch
+
+from anomsynth.errors import AnomsynthError
+from anomsynth.pipeline import Detector
+from anomsynth.ui.examples import image_key
+from anomsynth.ui.models import SOURCES, ModelChoice, ModelPool, parse_ddpm_settings
+from anomsynth.ui.panels import (Result, colourbar, comparison_figure, map_picture, mask_picture,
+                                 result_from_detection, result_zip, scores_text, shared_scale)
+from anomsynth.ui.settings import EDIT_FIELDS, ANALYSIS_FIELDS, command_line, detector_config, page_message, prepare_input
+from anomsynth.ui.streaming import Frames, Live, Outcome, stream_detection
+from anomsynth.viz import heatmap, side_by_side, resize_nearest, to_uint8
+
+log = logging.getLogger("anomsynth.app")
+MAX_PINNED = 3
+
+
+@dataclass
+class Session:
+    """Per-browser-session state (``gr.State``): the last run's results and frames, the pins."""
+
+    stop: threading.Event | None = None
+    results: list[Result] = field(default_factory=list)  # the last run: one per guidance mode
+    frames: Frames | None = None  # every step of the last run's first mode
+    pinned: list[Result] = field(default_factory=list)
+    pinned_from: set[int] = field(default_factory=set)  # ids of the results that were pinned
+    threshold: float = 0.0
+
+    def shown(self) -> list[Result]:
+        """What the comparison shows: the pins, then this run's results not pinned already."""
+        return self.pinned + [r for r in self.results if id(r) not in self.pinned_from]
+
+
+def session(state) -> Session:
+    return state if isinstance(state, Session) else Session()
+
+
+def _model_choice(values: dict) -> tuple[ModelChoice, list[str]]:
+    kind = SOURCES.get(values.get("source"), "default")
+    ddpm = None
+    if kind == "ddpm-pytorch":
+        ddpm = parse_ddpm_settings(values["ddpm_dim"], values["ddpm_mults"], values["ddpm_objective"],
+                                   values["ddpm_schedule"], values["ddpm_timesteps"], values["ddpm_size"])
+    path = values.get("model_path") or ""
+    args = [] if kind == "default" else ["--model", path]
+    if ddpm is not None:
+        args += ["--ddpm-dim", str(ddpm.dim), "--ddpm-dim-mults", ",".join(map(str, ddpm.dim_mults)),
+                 "--ddpm-objective", ddpm.objective, "--ddpm-schedule", ddpm.beta_schedule,
+                 "--ddpm-timesteps", str(ddpm.timesteps), "--ddpm-image-size", "x".join(map(str, ddpm.image_size))]
+    return ModelChoice(kind, path, ddpm), args
+
+
+def _file_name(value) -> str:
+    name = value.get("orig_name") if isinstance(value, dict) else None
+    return Path(str(name or (value.get("path") if isinstance(value, dict) else value) or "INPUT.png")).name
+
+
+def _modes(values: dict) -> list[str]:
+    modes = [str(values["guidance"])]
+    for mode in values.get("compare") or []:
+        if mode not in modes:
+            modes.append(mode)
+    return modes
+
+
+def _label(config) -> str:
+    return f"{config.edit.guidance} {config.edit.strength:.0e}".replace("e+0", "e")
+
+
+def check_upload(value) -> dict:
+    """On upload: a file that is not an image gets its message at once."""
+    if value is None:
+        return {}
+    try:
+        _, notes = prepare_input(value)
+    except AnomsynthError as error:
+        message = page_message(error)
+        gr.Warning(message)
+        return {"status": f"⚠ {message}"}
+    return {"status": "  \n".join(["Ready: press **Run**."] + [f"*{n}*" for n in notes])}
+
+
+def stop_run(state) -> None:
+    s = session(state)
+    if s.stop is not None and not s.stop.is_set():
+        s.stop.set()
+        gr.Info("stopping after the current step")
+
+
+def run(pool: ModelPool, device: str, ground_truths: dict, stream_every: float, values: dict, state,
+        progress) -> Iterator[dict]:
+    """The Run button: edit and analyse with every chosen guidance mode (one seed), streaming."""
+    s = session(state)
+    stop = threading.Event()
+    s.stop = stop
+    try:
+        yield from _run(pool, device, ground_truths, stream_every, values, s, stop, progress)
+    except AnomsynthError as error:
+        message = page_message(error)
+        gr.Warning(message)
+        yield {"status": f"⚠ {message}" + (" — the results below are from the previous run." if s.results else ""),
+               "stop": gr.update(interactive=False), "state": s}
+    except Exception as error:  # a bug: keep the server and the page's results, log the traceback
+        log.error("run failed:\n%s", traceback.format_exc())
+        first = str(error).splitlines()[0][:200] if str(error) else ""
+        gr.Warning(f"internal error ({type(error).__name__}: {first})")
+        yield {"status": f"⚠ internal error ({type(error).__name__}: {first}); see the server log",
+               "stop": gr.update(interactive=False), "state": s}
+    finally:
+        stop.set()
+
+
+def _run(pool, device, ground_truths, stream_every, values, s: Session, stop, progress) -> Iterator[dict]:
+    choice, model_args = _model_choice(values)
+    settings = {name: values[name] for name in EDIT_FIELDS + ANALYSIS_FIELDS if name in values}
+    configs = [detector_config(dict(settings, guidance=mode), device=device) for mode in _modes(values)]
+    tensor, notes = prepare_input(values["image"])
+    for note in notes:
+        gr.Warning(note)
+    truth = ground_truths.get(image_key(to_uint8(tensor)))
+    embedding = configs[0].analysis.embedding
+    for config in configs:  # the feature view is drawn after the map (the map comes first)
+        config.analysis.embedding = "none"
+    yield {"status": "loading the model …", "stop": gr.update(interactive=True)}
+    record = bool(values.get("record"))
+    run_dir = Path(tempfile.mkdtemp(prefix="anomsynth-run-"))
+    recorder = None
+    if record:
+        from anomsynth.recording import StepRecorder
+
+        recorder = StepRecorder(run_dir / "steps.rrd", application="anomsynth-app")
+    results, frames, outcomes = [], None, []
+    try:
+        with pool.lease(choice) as denoiser:
+            for k, config in enumerate(configs):
+                detector = Detector(config, denoiser=denoiser)
+                detector.analyzer.extractor  # loads the feature network now: missing weights fail before the edit
+                prefix = f"{config.edit.guidance} ({k + 1}/{len(configs)}): " if len(configs) > 1 else ""
+                outcome = None
+                for item in stream_detection(detector, tensor, config.edit.seed, stop,
+                                             recorder if k == 0 else None, every_s=stream_every):
+                    if isinstance(item, Outcome):
+                        outcome = item
+                    elif item == "analysis":
+                        progress(1.0, desc=f"{prefix}analysis: features, upsampling, segments")
+                        yield {"status": f"{prefix}sampling done; **analysis**: features, upsampling, segments …"}
+                    elif isinstance(item, Live):
+                        progress((item.step, item.total), desc=f"{prefix}step {item.step}/{item.total} (t = {item.t})")
+                        yield {"x_t": item.x_t, "mu0": item.mu0,
+                               "status": f"{prefix}sampling: step {item.step}/{item.total}, t = {item.t}, "
+                                         f"|g| = {item.grad_norm:.3g}, {item.elapsed:.1f} s"}
+                if stop.is_set() and outcome.detection.stopped:
+                    gr.Warning(f"stopped after {outcome.steps_done} steps; the result uses the last mu0 estimate")
+                config.analysis.embedding = embedding
+                command = command_line(config, image=_file_name(values["image"]), model_args=model_args)
+                result = result_from_detection(outcome.detection, _label(config),
+                                               dict(settings, guidance=config.edit.guidance), command, truth)
+                results.append(result)
+                outcomes.append(outcome)
+                if k == 0:
+                    frames = outcome.frames
+                    s.results, s.frames, s.pinned_from = [result], frames, set()
+                    yield _map_outputs(s, result)  # the anomaly map as soon as it exists
+                    if embedding != "none":
+                        result.tsne = feature_view(detector, outcome.detection, embedding)
+                if stop.is_set():
+                    break
+    finally:
+        if recorder is not None:
+            _finish_recording(recorder, outcomes)
+    s.results = results
+    out = _map_outputs(s, results[0])
+    out.update(_final_outputs(s, results[0], outcomes[0], run_dir, recorder, notes, device))
+    yield out
+
+
+def feature_view(detector: Detector, detection, method: str) -> np.ndarray:
+    """The joint t-SNE/PCA picture (input | edited) of both images' features, at the input's size."""
+    from anomsynth.analysis.embed import joint_embedding
+
+    a = detection.analysis
+    with torch.inference_mode():
+        feats = detector.analyzer.extractor(torch.stack([detection.input.float(), a.edited_aligned.float()]))
+    emb_a, emb_b = joint_embedding(feats[0], feats[1], method=method)
+    h, w = detection.input.shape[-2:]
+    return side_by_side(resize_nearest(emb_a, (h, w)), resize_nearest(emb_b, (h, w)), gap=6)
+
+
+def _finish_recording(recorder, outcomes) -> None:
+    if outcomes:
+        from anomsynth.imageio import resize
+
+        d = outcomes[0].detection
+        recorder.log_images(inputs=resize(d.input, tuple(d.edited_model.shape[-2:]))[None], edited=d.edited_model[None])
+        recorder.log_maps(anomaly=d.anomaly, rgbdiff=d.analysis.rgb_difference, segments=d.analysis.segment_ids,
+                          image=d.input)
+    recorder.close()
+
+
+def default_threshold(maps) -> float:
+    return round(0.5 * shared_scale(maps)[1], 4)
+
+
+def _map_outputs(s: Session, result: Result) -> dict:
+    """The main panels of ``result``: its map on the scale shared with the compared results."""
+    shown = s.shown()
+    scale = shared_scale([r.anomaly for r in shown])
+    s.threshold = default_threshold([r.anomaly for r in shown])
+    out = {"results": gr.update(visible=True), "input": result.input, "edited": result.edited,
+           "anomaly": map_picture(result.anomaly, scale),
+           "anomaly_bar": colourbar(scale, "anomaly score (1 − cosine similarity)" +
+                                    (", shared by the compared results" if len(shown) > 1 else "")),
+           "threshold": gr.update(maximum=float(scale[1]), value=s.threshold, step=float(scale[1]) / 200),
+           **threshold_outputs(s.threshold, s)}
+    return out
+
+
+def _final_outputs(s: Session, result: Result, outcome: Outcome, run_dir: Path, recorder, notes, device) -> dict:
+    frames = outcome.frames
+    n = len(frames)
+    out = {"tsne": result.tsne, "segment_view": result.segments,
+           "rgb": heatmap(result.rgb_difference, vmin=0.0, vmax=1.0, cmap="inferno"),
+           "rgb_bar": colourbar((0.0, 1.0), "RGB difference (mean absolute, 0..1)"),
+           "scrub": gr.update(minimum=1, maximum=max(n, 1), value=n, visible=n > 0, interactive=n > 1),
+           **scrub_outputs(n, s),
+           "download": str(result_zip(result, run_dir / "anomsynth-result.zip", frames)),
+           "stop": gr.update(interactive=False), "state": s,
+           "status": _summary(s, outcome, device, notes)}
+    if recorder is not None:
+        out["rrd"] = str(recorder.path) if hasattr(recorder, "path") else str(run_dir / "steps.rrd")
+        out["viewer"] = gr.update(value=out["rrd"], visible=True)
+    return out
+
+
+def _summary(s: Session, outcome: Outcome, device: str, notes) -> str:
+    d, result = outcome.detection, s.results[0]
+    t = d.timings
+    st = result.settings
+    modes = ", ".join(r.label for r in s.results)
+    parts = [f"**{'stopped' if d.stopped else 'done'}** in {outcome.elapsed:.1f} s on {device}: "
+             f"{outcome.steps_done} {str(st['sampler']).upper()} steps, {modes}, features {st['features']}, "
+             f"seed {st['seed']}; edit {t.get('edit', 0):.1f} s, analysis {t.get('analysis', 0):.1f} s; anomaly score "
+             f"range {float(np.min(result.anomaly)):.3f}–{float(np.max(result.anomaly)):.3f}."]
+    parts += [f"*{n}*" for n in notes]
+    parts.append(f"Equivalent command: `{result.command}`")
+    return "  \n".join(parts)
+
+
+def threshold_outputs(threshold, state) -> dict:
+    """The mask at ``threshold``, its AP / F1 where there is ground truth, and the comparison."""
+    s = session(state)
+    if not s.results:
+        return {}
+    threshold = float(threshold)
+    s.threshold = threshold
+    main = s.results[0]
+    out = {"mask": mask_picture(main.input, main.anomaly >= threshold, main.ground_truth),
+           "scores": scores_text(main, threshold)}
+    shown = s.shown()
+    if len(shown) > 1:
+        out["comparison"] = gr.update(value=comparison_figure(shown, threshold), visible=True)
+    else:
+        out["comparison"] = gr.update(value=None, visible=False)
+    return out
+
+
+def pin(state) -> dict:
+    s = session(state)
+    if not s.results:
+        gr.Warning("run first, then pin the result to compare it with the next run")
+        return {}
+    current = s.results[0]
+    if id(current) in s.pinned_from:
+        gr.Info("this result is pinned already")
+        return {}
+    s.pinned = (s.pinned + [Result(**{**current.__dict__, "label": current.label + " (pinned)"})])[-MAX_PINNED:]
+    s.pinned_from.add(id(current))
+    out = threshold_outputs(s.threshold, s)
+    out["pins"] = f"{len(s.pinned)} pinned: " + ", ".join(r.label for r in s.pinned)
+    return out
+
+
+def clear_pins(state) -> dict:
+    s = session(state)
+    s.pinned, s.pinned_from = [], set()
+    out = threshold_outputs(s.threshold, s)
+    out["pins"] = "nothing pinned"
+    return out
+
+
+def scrub_outputs(k, state) -> dict:
+    """Step ``k`` (1-based) of the last run: x_t, mu0(x_t) and |g| (on one scale for all steps)."""
+    s = session(state)
+    frames = s.frames
+    if frames is None or not len(frames):
+        return {}
+    k = int(min(max(int(k), 1), len(frames))) - 1
+    return {"x_t": frames.x_t[k], "mu0": frames.mu0[k], "grad": frames.grad_picture(k),
+            "scrub_caption": f"step {k + 1}/{len(frames)}: t = {frames.t[k]}, mean |g| = {frames.grad_norm[k]:.3g} "
+                             f"(|g| panel: per-pixel norm, one colour scale for all steps)"}

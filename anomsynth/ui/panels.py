@@ -1,0 +1,204 @@
+"""Pictures of results for the page: one colour scale for compared maps, colourbars, the
+thresholded mask with its AP / F1 against ground truth, the comparison figure, the "download all" zip.
+
+A :class:`Result` is what the page keeps of one run (small numpy arrays, no tensors).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from functools import lru_cache
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from anomsynth.pipeline import Detection
+from anomsynth.viz import heatmap, overlay, resize_nearest, segment_boundaries, side_by_side, to_uint8
+
+CMAP = "inferno"
+
+
+@dataclass
+class Result:
+    """One run as the page keeps it. Images ``(H, W, 3)`` uint8 at the input's size unless noted."""
+
+    label: str  # e.g. "reverse 1e+04"
+    input: np.ndarray
+    edited: np.ndarray
+    edited_model: np.ndarray  # (h, w, 3) at the model's resolution
+    anomaly: np.ndarray  # (H, W) float32
+    rgb_difference: np.ndarray  # (H, W) float32
+    segments: np.ndarray  # (H, W) uint8 picture with boundaries
+    tsne: np.ndarray | None
+    settings: dict
+    command: str
+    ground_truth: np.ndarray | None = None  # (H, W) bool
+    timings: dict = field(default_factory=dict)
+
+
+def result_from_detection(detection: Detection, label: str, settings: dict, command: str,
+                          ground_truth: np.ndarray | None = None) -> Result:
+    a = detection.analysis
+    image = to_uint8(detection.input)
+    h, w = image.shape[:2]
+    tsne = None
+    if a.embedding_input is not None and a.embedding_edited is not None:
+        tsne = side_by_side(resize_nearest(a.embedding_input, (h, w)), resize_nearest(a.embedding_edited, (h, w)),
+                            gap=6)
+    truth = ground_truth if ground_truth is not None and ground_truth.shape == (h, w) else None
+    return Result(label, image, to_uint8(a.edited_aligned), to_uint8(detection.edited_model),
+                  a.anomaly.astype(np.float32), a.rgb_difference.astype(np.float32),
+                  segment_boundaries(image, a.segment_ids), tsne, dict(settings), command, truth,
+                  dict(detection.timings))
+
+
+def shared_scale(maps) -> tuple[float, float]:
+    """One colour scale for several anomaly maps: 0 .. the largest value (scores are >= 0)."""
+    top = max((float(np.max(m)) for m in maps), default=1.0)
+    return 0.0, top if top > 0 else 1.0
+
+
+def map_picture(values: np.ndarray, scale: tuple[float, float]) -> np.ndarray:
+    return heatmap(values, vmin=scale[0], vmax=scale[1], cmap=CMAP)
+
+
+def colourbar(scale: tuple[float, float], label: str, width_px: int = 420, cmap: str = CMAP) -> np.ndarray:
+    """A horizontal matplotlib colourbar ``(h, w, 3)`` uint8 for ``scale = (vmin, vmax)``."""
+    return _colourbar((round(float(scale[0]), 6), round(float(scale[1]), 6)), label, width_px, cmap).copy()
+
+
+@lru_cache(maxsize=64)
+def _colourbar(scale: tuple[float, float], label: str, width_px: int, cmap: str) -> np.ndarray:
+    from matplotlib import colormaps
+    from matplotlib.colors import Normalize
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width_px / 100, 0.62), dpi=100)
+    ax = fig.add_axes((0.04, 0.55, 0.92, 0.3))
+    from matplotlib.colorbar import ColorbarBase
+
+    ColorbarBase(ax, cmap=colormaps[cmap], norm=Normalize(*scale), orientation="horizontal")
+    ax.tick_params(labelsize=8, length=2, pad=1)
+    ax.set_title(label, fontsize=8, pad=2)
+    return figure_array(fig)
+
+
+def figure_array(fig) -> np.ndarray:
+    """A matplotlib Figure -> ``(h, w, 3)`` uint8 (Agg canvas)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+
+def mask_picture(image: np.ndarray, mask: np.ndarray, truth: np.ndarray | None) -> np.ndarray:
+    """The input, dimmed, with the thresholded mask in red and the ground truth's outline in green."""
+    out = (image.astype(np.float32) * 0.55).astype(np.uint8)
+    out[mask] = (0.35 * image[mask] + 0.65 * np.array([230, 40, 40])).astype(np.uint8)
+    if truth is not None:
+        edge = truth & ~(np.roll(truth, 1, 0) & np.roll(truth, -1, 0) & np.roll(truth, 1, 1) & np.roll(truth, -1, 1))
+        out[edge] = (60, 230, 60)
+    return out
+
+
+def scores(anomaly: np.ndarray, truth: np.ndarray | None, threshold: float) -> dict[str, float] | None:
+    """AP of the map (threshold-free) and F1 / precision / recall of ``anomaly >= threshold``."""
+    if truth is None or not truth.any() or truth.all():
+        return None
+    from sklearn.metrics import average_precision_score
+
+    predicted = anomaly >= threshold
+    tp = float((predicted & truth).sum())
+    precision = tp / max(float(predicted.sum()), 1.0)
+    recall = tp / float(truth.sum())
+    f1 = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
+    return {"ap": float(average_precision_score(truth.reshape(-1), anomaly.reshape(-1))), "f1": f1,
+            "precision": precision, "recall": recall, "flagged": float(predicted.mean())}
+
+
+def scores_text(result: Result, threshold: float) -> str:
+    s = scores(result.anomaly, result.ground_truth, threshold)
+    flagged = float((result.anomaly >= threshold).mean())
+    if s is None:
+        return (f"threshold {threshold:.3f}: {100 * flagged:.1f}% of the pixels flagged (no ground truth for "
+                "this image: pick an example to see AP and F1)")
+    return (f"**AP {s['ap']:.3f}** (all thresholds) · at threshold {threshold:.3f}: **F1 {s['f1']:.3f}** "
+            f"(precision {s['precision']:.2f}, recall {s['recall']:.2f}), {100 * flagged:.1f}% flagged")
+
+
+def comparison_figure(results: list[Result], threshold: float) -> np.ndarray:
+    """Columns = results; rows = edited, anomaly map on ONE shared colour scale, mask at threshold;
+    a colourbar for the shared scale. Returns ``(h, w, 3)`` uint8."""
+    from matplotlib.colors import Normalize
+    from matplotlib.figure import Figure
+
+    scale = shared_scale([r.anomaly for r in results])
+    n = len(results)
+    h, w = results[0].anomaly.shape
+    cell = min(3.0, 12.0 / n)  # inches per column
+    fig = Figure(figsize=(cell * n + 1.0, 3 * cell * h / w + 0.9), dpi=100)
+    grid = fig.add_gridspec(3, n + 1, width_ratios=[1] * n + [0.05], wspace=0.05, hspace=0.12,
+                            left=0.03, right=0.93, top=0.9, bottom=0.04)
+    image = None
+    for k, r in enumerate(results):
+        s = scores(r.anomaly, r.ground_truth, threshold)
+        title = r.label + (f"\nAP {s['ap']:.3f} · F1 {s['f1']:.3f}" if s else f"\nmax {float(r.anomaly.max()):.3f}")
+        for row, (picture, kind) in enumerate(((r.edited, None), (r.anomaly, "map"),
+                                               (mask_picture(r.input, r.anomaly >= threshold, r.ground_truth), None))):
+            ax = fig.add_subplot(grid[row, k])
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if kind == "map":
+                image = ax.imshow(picture, cmap=CMAP, norm=Normalize(*scale), interpolation="nearest")
+            else:
+                ax.imshow(picture, interpolation="nearest")
+            if row == 0:
+                ax.set_title(title, fontsize=9)
+            if k == 0:
+                ax.set_ylabel(("edited", "anomaly map", f"≥ {threshold:.3f}")[row], fontsize=9)
+    bar = fig.add_subplot(grid[1, n])
+    fig.colorbar(image, cax=bar)
+    bar.tick_params(labelsize=8)
+    bar.set_title("score", fontsize=8)
+    return figure_array(fig)
+
+
+def result_zip(result: Result, path: Path, frames=None) -> Path:
+    """"Download all": the images (PNG), the maps (.npy float32), settings.json and command.txt."""
+    def png(array: np.ndarray) -> bytes:
+        buffer = io.BytesIO()
+        Image.fromarray(array).save(buffer, format="PNG", compress_level=1)
+        return buffer.getvalue()
+
+    def npy(array: np.ndarray) -> bytes:
+        buffer = io.BytesIO()
+        np.save(buffer, array)
+        return buffer.getvalue()
+
+    scale = shared_scale([result.anomaly])
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+        for name, picture in (("input", result.input), ("edited", result.edited),
+                              ("edited_model_resolution", result.edited_model),
+                              ("anomaly_map", map_picture(result.anomaly, scale)),
+                              ("anomaly_overlay", overlay(result.input, map_picture(result.anomaly, scale), 0.55)),
+                              ("rgb_difference", heatmap(result.rgb_difference, vmin=0.0, cmap=CMAP)),
+                              ("segments", result.segments), ("feature_view", result.tsne)):
+            if picture is not None:
+                archive.writestr(f"{name}.png", png(picture), compress_type=zipfile.ZIP_STORED)
+        archive.writestr("anomaly.npy", npy(result.anomaly.astype(np.float32)))
+        archive.writestr("rgb_difference.npy", npy(result.rgb_difference.astype(np.float32)))
+        if result.ground_truth is not None:
+            archive.writestr("ground_truth.png", png(result.ground_truth.astype(np.uint8) * 255))
+        archive.writestr("settings.json", json.dumps({"label": result.label, "settings": result.settings,
+                                                      "timings_s": result.timings}, indent=2, default=str) + "\n")
+        archive.writestr("command.txt", result.command + "\n")
+        if frames is not None and len(frames):
+            archive.writestr("steps_x_t.npy", npy(np.stack(frames.x_t)))
+            archive.writestr("steps_mu0.npy", npy(np.stack(frames.mu0)))
+            archive.writestr("steps_grad_norm.npy", npy(np.stack(frames.grad_maps)))
+    return path

@@ -1,0 +1,210 @@
+"""The app's settings, by name, derived from the library's configs; input checks; the CLI command.
+
+The controls of the page are named after the fields of :class:`EditConfig` (``guidance``,
+``strength``, ``sampler``, ``steps``, ``t_start``, ``eta``, ``evaluate_at``, ``seed``) and of the
+analysis (``features``, ``upsample``, ``segments``, ``embedding``). Values arrive as a
+``{name: value}`` dict; :func:`detector_config` turns them into the library's
+:class:`DetectorConfig`. A field the engine adds to ``EditConfig`` later keeps its library
+default until the page gets a control of that name.
+"""
+
+from __future__ import annotations
+
+import base64
+import math
+import shlex
+from dataclasses import fields
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from anomsynth.analysis.analyze import AnalyzerConfig
+from anomsynth.diffusion.edit import EditConfig
+from anomsynth.errors import AnomsynthError
+from anomsynth.imageio import load_image, resize
+from anomsynth.pipeline import DetectorConfig, default_analysis
+
+MAX_SIDE = 512  # larger inputs are downscaled (keeping the aspect) before the edit and the analysis
+EDIT_FIELDS = tuple(f.name for f in fields(EditConfig))
+ANALYSIS_FIELDS = ("features", "upsample", "segments", "embedding")
+OFFLINE_FEATURES = ("unet", "rgb", "ssim")
+ONLINE_FEATURES = ("maskclip", "clip", "dino", "dinov2", "vit", "resnet")
+
+
+def _number(value, name: str) -> float:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise AnomsynthError(f"{name} must be a number, got {value!r}") from None
+    if not np.isfinite(number):
+        raise AnomsynthError(f"{name} must be a finite number, got {value!r}")
+    return number
+
+
+def _whole(value, name: str, low: int | None = None) -> int:
+    number = _number(value, name)
+    if number != int(number):
+        raise AnomsynthError(f"{name} must be a whole number, got {value!r}")
+    if low is not None and number < low:
+        raise AnomsynthError(f"{name} must be at least {low}, got {int(number)}")
+    return int(number)
+
+
+def _strength(log10_value) -> float:
+    """The page shows the strength as log10 (authors' scale: 4 = 1e4)."""
+    number = _number(log10_value, "guidance strength")
+    if not -3.0 <= number <= 9.0:
+        raise AnomsynthError(f"log10 guidance strength must be between -3 and 9, got {log10_value!r}")
+    return float(10.0 ** number)
+
+
+# page value -> library value, by field name; fields not listed pass through unchanged
+TO_LIBRARY: dict[str, Callable[[Any], Any]] = {
+    "strength": _strength,
+    "steps": lambda v: _whole(v, "steps", 1),
+    "t_start": lambda v: _whole(v or 0, "t_start", 0) or None,  # 0 on the page: from pure noise at T
+    "seed": lambda v: _whole(v or 0, "seed", 0),
+    "eta": lambda v: _number(v, "DDIM eta"),
+    "guidance": str, "sampler": str, "evaluate_at": str,
+    "features": str, "upsample": str, "embedding": str,
+    "segments": lambda v: "superpixel" if v else "none",  # a checkbox on the page
+}
+# library value -> page value (for the controls' defaults)
+TO_PAGE: dict[str, Callable[[Any], Any]] = {
+    "strength": lambda v: round(math.log10(v), 3),
+    "t_start": lambda v: v or 0,
+    "segments": lambda v: v != "none",
+}
+
+
+def default_values() -> dict[str, Any]:
+    """``{name: page value}`` of every edit and analysis setting: the library's defaults."""
+    edit, analysis = EditConfig(), default_analysis()
+    values = {name: getattr(edit, name) for name in EDIT_FIELDS}
+    values.update({name: getattr(analysis, name) for name in ANALYSIS_FIELDS})
+    return {name: TO_PAGE.get(name, lambda v: v)(value) for name, value in values.items()}
+
+
+def settings(**overrides) -> dict[str, Any]:
+    """The defaults with some values changed by name (unknown names are refused)."""
+    values = default_values()
+    unknown = set(overrides) - set(values)
+    if unknown:
+        raise AnomsynthError(f"unknown settings: {', '.join(sorted(unknown))}")
+    values.update(overrides)
+    return values
+
+
+def _convert(name: str, value):
+    return TO_LIBRARY.get(name, lambda v: v)(value)
+
+
+def detector_config(values: dict[str, Any], model: str = "default", device: str = "cpu") -> DetectorConfig:
+    """``{name: page value}`` -> the library's config (values checked here or by the library)."""
+    edit = EditConfig(**{name: _convert(name, values[name]) for name in EDIT_FIELDS if name in values})
+    analysis = default_analysis()
+    for name in ANALYSIS_FIELDS:
+        if name in values:
+            setattr(analysis, name, _convert(name, values[name]))
+    analysis.device = device
+    return DetectorConfig(model=model, edit=edit, analysis=analysis, device=device)
+
+
+def edit_cli_args(edit: EditConfig) -> list[str]:
+    """``--name value`` for every set field of the edit (``EditConfig.cli_args()`` when it exists)."""
+    if hasattr(edit, "cli_args"):
+        return list(edit.cli_args())
+    args = []
+    for f in fields(edit):
+        value = getattr(edit, f.name)
+        if value is not None:
+            args += [f"--{f.name.replace('_', '-')}", f"{value:g}" if isinstance(value, float) else str(value)]
+    return args
+
+
+def analysis_cli_args(analysis: AnalyzerConfig) -> list[str]:
+    return [arg for name in ANALYSIS_FIELDS for arg in (f"--{name}", str(getattr(analysis, name)))]
+
+
+def command_line(config: DetectorConfig, image: str = "INPUT.png", out: str = "OUT", model_args=()) -> str:
+    """The equivalent ``python -m anomsynth detect ...`` command of one run."""
+    args = ["python", "-m", "anomsynth", "detect", image, "-o", out, *model_args,
+            *edit_cli_args(config.edit), *analysis_cli_args(config.analysis)]
+    return shlex.join(args)
+
+
+# --- input ---------------------------------------------------------------------------------------
+
+
+def _decode_data_url(url: str) -> bytes:
+    try:
+        return base64.b64decode(url.split(",", 1)[1])
+    except (IndexError, ValueError):
+        raise AnomsynthError("the uploaded image data could not be decoded") from None
+
+
+def prepare_input(value: Any, max_side: int = MAX_SIDE) -> tuple[torch.Tensor, list[str]]:
+    """An upload (Gradio file payload dict, path, bytes, PIL image or array) -> ``(3, H, W)`` in
+    [0, 1] and notes for the user. Images whose long side exceeds ``max_side`` are downscaled."""
+    if value is None or (isinstance(value, dict) and not (value.get("path") or value.get("url"))):
+        raise AnomsynthError("upload an image first (or pick an example)")
+    if isinstance(value, dict):
+        path, url = value.get("path"), value.get("url") or ""
+        source = path if path else (_decode_data_url(url) if url.startswith("data:") else None)
+        if source is None:
+            raise AnomsynthError("the upload did not arrive; try again")
+        name = value.get("orig_name") or (Path(path).name if path else "image")
+    else:
+        source, name = value, (Path(value).name if isinstance(value, (str, Path)) else "image")
+    try:
+        image = load_image(source)
+    except AnomsynthError as error:
+        message = str(error)
+        if isinstance(source, (str, Path)):
+            message = message.replace(str(source), name)
+        raise AnomsynthError(message) from None
+    notes = []
+    h, w = image.shape[-2:]
+    if max(h, w) > max_side:
+        scale = max_side / max(h, w)
+        size = (max(1, round(h * scale)), max(1, round(w * scale)))
+        image = resize(image, size)
+        notes.append(f"{name} is {w}x{h}; downscaled to {size[1]}x{size[0]} for the edit and the analysis")
+    return image, notes
+
+
+# --- feature spaces -----------------------------------------------------------------------------
+
+
+def feature_availability() -> dict[str, str | None]:
+    """``{feature space: None if it can run here, else the reason}``. Offline (HF_HUB_OFFLINE=1),
+    the networks whose weights are not cached cannot run; online they download on first use."""
+    from anomsynth.analysis.features import hub_offline, load_features
+
+    reasons: dict[str, str | None] = {name: None for name in OFFLINE_FEATURES + ONLINE_FEATURES}
+    if not hub_offline():
+        return reasons
+    for name in ONLINE_FEATURES:
+        try:
+            load_features(name, device="cpu")
+        except AnomsynthError:
+            reasons[name] = "no weights on this machine (offline)"
+        except Exception as error:  # a broken install must not stop the app from starting
+            reasons[name] = f"cannot load ({type(error).__name__})"
+    return reasons
+
+
+def page_message(error: Exception) -> str:
+    """The library's one-line message, with command-line advice replaced by advice for the page."""
+    message = str(error)
+    if "offline" in message and "no weights for features" in message:
+        name = message.split("'")[1] if "'" in message else "this"
+        return (f"the {name} feature space needs network weights that are not on this machine (it runs offline); "
+                f"choose {', '.join(OFFLINE_FEATURES)}")
+    for cli, page in (("--segments sam needs --sam-checkpoint FILE (or use --segments superpixel)",
+                       "SAM segments need a SAM checkpoint; use superpixel segments"),
+                      ("pass --weights FILE", "give the weights file")):
+        message = message.replace(cli, page)
+    return message
