@@ -48,6 +48,7 @@ INPUT_NAMES = ("image", *SETTING_NAMES, "compare", "record", "source", "model_pa
 OUTPUT_NAMES = ("status", "stop", "results", "x_t", "mu0", "grad", "scrub", "scrub_caption", "input", "edited",
                 "tsne", "anomaly", "anomaly_bar", "threshold", "mask", "scores", "comparison", "rgb", "rgb_bar",
                 "segment_view", "download", "rrd", "viewer", "state")
+API_OUTPUT_NAMES = tuple(n for n in OUTPUT_NAMES if n not in ("stop", "results", "state"))  # what /detect returns
 
 INTRO = """# anomsynth — anomalies by synthesis
 A diffusion model trained on anomaly-free off-road scenes **edits** your image with
