@@ -58,7 +58,7 @@ replaced. Where the edit changed the image (in a feature space, averaged over se
 
 CSS = """#live-xt img, #live-mu0 img, #live-grad img { image-rendering: pixelated; object-fit: contain; }
 .caption p { font-size: 0.82em; color: var(--body-text-color-subdued); margin: 0; line-height: 1.25; }
-#stop-button:disabled { opacity: 0.35; }
+#stop-button:disabled, #stop-button[disabled] { opacity: 0.3; filter: grayscale(1); }
 #examples .caption-label { font-size: 0.75em; white-space: normal; }"""
 
 CAPTIONS = {
@@ -97,7 +97,7 @@ def _example_gallery(examples):
         ap = f"AP {e.ap:.2f}" if e.ap is not None else "AP not measured"
         items.append((thumb, f"{e.name}: {ap}" + (f" — {e.caption}" if e.caption else "")))
     return gr.Gallery(items, label="examples with ground truth (image | OOD mask, AP with the defaults); click to run",
-                      elem_id="examples", columns=2, rows=3, height=330, allow_preview=False, object_fit="contain")
+                      elem_id="examples", columns=2, height="auto", allow_preview=False, object_fit="contain")
 
 
 def build_app(model: str | Path | None = None, device: str | None = None, concurrency: int | None = None,
@@ -255,7 +255,7 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
         # preprocess=False: the function sees the raw upload payload and checks it itself, so a bad
         # file gets the library's one-line message instead of a generic processing error.
         run_button.click(run, inputs, outputs, api_name="detect", preprocess=False, concurrency_id="detect",
-                         concurrency_limit=concurrency)
+                         concurrency_limit=concurrency, show_progress_on=[c["status"]])
         c["stop"].click(handlers.stop_run, [c["state"]], None, api_name="stop", queue=False)
         c["image"].upload(lambda v: named(handlers.check_upload(v)), [c["image"]], [c["status"]], preprocess=False,
                           api_visibility="private")
@@ -285,7 +285,7 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
 
             gallery.select(pick, None, [c["image"]], api_visibility="private").then(
                 run, inputs, outputs, preprocess=False, concurrency_id="detect", concurrency_limit=concurrency,
-                api_visibility="private")
+                api_visibility="private", show_progress_on=[c["status"]])
 
     demo.queue(default_concurrency_limit=concurrency, max_size=64)
     demo.pool = pool  # for tests and benchmarks

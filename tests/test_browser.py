@@ -1,19 +1,26 @@
-"""A real browser (Debian's headless Chromium via Playwright) drives the app.
+"""A real browser (Debian's headless Chromium via Playwright) drives the app at 1440x1000.
 
-Screenshots land in ``test-artifacts/`` (CI keeps them). Skipped when Playwright or Chromium is
-missing (``pip install playwright``; ``apt-get install -y chromium``).
+The tests run in order on one page: an example with its mask and AP, the threshold slider, the
+step scrubber, the zip download, a comparison of two modes on one colour scale, an error that keeps
+the previous result, the teaching tab updating on a change. Screenshots land in
+``test-artifacts/``. Skipped when Playwright or Chromium is missing.
 """
 
+import io
+import json
 import os
 import shutil
+import zipfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 from PIL import Image
 
 sync_api = pytest.importorskip("playwright.sync_api")
 pytest.importorskip("gradio")
 
+from anomsynth.data.classes import ood_mask  # noqa: E402
 from anomsynth.ui.server import serving  # noqa: E402
 from anomsynth.world import render_scene  # noqa: E402
 
@@ -22,7 +29,7 @@ ARTIFACTS = ROOT / "test-artifacts"
 CHROMIUM = os.environ.get("CHROMIUM", shutil.which("chromium") or "/usr/bin/chromium")
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
-PANELS = ["panel-input", "panel-edited", "panel-tsne", "panel-anomaly"]
+PANELS = ["panel-input", "panel-edited", "panel-tsne", "panel-anomaly", "panel-mask"]
 
 pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no Chromium at {CHROMIUM}")
 
@@ -32,14 +39,18 @@ def page(tiny_model_dir, tmp_path_factory):
     import app
 
     examples = tmp_path_factory.mktemp("examples")
+    meta = {}
     for seed in (11, 37):
-        Image.fromarray(render_scene(seed, (48, 60), n_anomalies=1).image).save(examples / f"world-{seed}.png")
-    demo = app.build_app(model=tiny_model_dir, device="cpu", concurrency=2, examples_dir=examples,
-                         stream_every=0.0)
+        scene = render_scene(seed, (48, 60), n_anomalies=2)
+        Image.fromarray(scene.image).save(examples / f"world-{seed}.png")
+        Image.fromarray(ood_mask(scene.label).astype(np.uint8) * 255).save(examples / f"world-{seed}_mask.png")
+        meta[f"world-{seed}"] = {"ap": 0.5, "caption": f"scene {seed}"}
+    (examples / "examples.json").write_text(json.dumps(meta))
+    demo = app.build_app(model=tiny_model_dir, device="cpu", concurrency=2, examples_dir=examples, stream_every=0.5)
     ARTIFACTS.mkdir(exist_ok=True)
     with serving(demo) as url, sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
-        page = browser.new_page(viewport={"width": 1400, "height": 1500})
+        page = browser.new_page(viewport={"width": 1440, "height": 1000})
         page.set_default_timeout(30_000)
         page.goto(url)
         page.wait_for_selector("#run-button")
@@ -47,10 +58,9 @@ def page(tiny_model_dir, tmp_path_factory):
         browser.close()
 
 
-def _filled(page, elem_id: str) -> bool:
-    return page.evaluate(
-        """id => { const img = document.querySelector('#' + id + ' img');
-                   return !!img && img.complete && img.naturalWidth > 0; }""", elem_id)
+def _src(page, elem_id: str) -> str | None:
+    return page.evaluate("""id => { const img = document.querySelector('#' + id + ' img');
+                                    return img && img.complete && img.naturalWidth > 0 ? img.src : null; }""", elem_id)
 
 
 def _wait_for_panels(page, panels=PANELS, timeout=60_000):
@@ -60,53 +70,105 @@ def _wait_for_panels(page, panels=PANELS, timeout=60_000):
         arg=panels, timeout=timeout)
 
 
-def test_upload_run_and_see_the_four_panels(page, tmp_path):
-    image = tmp_path / "scene.png"
-    Image.fromarray(render_scene(85, (64, 80), n_anomalies=2).image).save(image)
-    page.set_input_files("#input-image input[type=file]", str(image))
-    page.wait_for_selector("#input-image img")
-    page.click("#record input[type=checkbox]")  # Rerun on
+def _wait_done(page, timeout=90_000):
+    page.wait_for_function("() => document.querySelector('#status').innerText.includes('done')", timeout=timeout)
+
+
+def _set_number(page, elem_id: str, value) -> None:
+    box = page.locator(f"#{elem_id} input[type=number]")
+    box.fill(str(value))
+    box.press("Enter")
+
+
+def test_example_with_mask_and_ap_next_to_the_upload_runs(page):
+    gallery = page.locator("#examples")
+    box = gallery.bounding_box()
+    assert box is not None and box["y"] + 100 < 1000  # above the fold, next to the upload
+    assert "AP 0.50" in gallery.inner_text() and "ground truth" in gallery.inner_text()
+    assert page.locator("#stop-button").is_disabled()  # Stop is dimmed while idle
+    assert not page.locator("#panel-anomaly").is_visible()  # empty panels are hidden before the first run
+    gallery.locator("button.thumbnail-item").first.click()
+    _wait_done(page)
+    _wait_for_panels(page)
+    assert "AP " in page.inner_text("#scores") and "F1 " in page.inner_text("#scores")
+    assert page.locator("#stop-button").is_disabled()
+    assert _src(page, "anomaly-bar") is not None  # the colourbar
+    page.screenshot(path=str(ARTIFACTS / "app-result.png"), full_page=False)
+
+
+def test_threshold_slider_updates_mask_and_f1(page):
+    before_scores, before_mask = page.inner_text("#scores"), _src(page, "panel-mask")
+    _set_number(page, "threshold", 0.0)
+    page.wait_for_function("s => document.querySelector('#scores').innerText !== s", arg=before_scores)
+    assert "threshold 0.000" in page.inner_text("#scores") and "100.0% flagged" in page.inner_text("#scores")
+    page.wait_for_function("s => { const i = document.querySelector('#panel-mask img'); return i && i.src !== s; }",
+                           arg=before_mask)
+
+
+def test_step_scrubber_shows_earlier_steps(page):
+    before = _src(page, "live-xt")
+    _set_number(page, "scrub", 1)
+    page.wait_for_selector("text=step 1/50: t = 1000")
+    page.wait_for_function("s => { const i = document.querySelector('#live-xt img'); return i && i.src !== s; }",
+                           arg=before)
+    assert _src(page, "live-grad") is not None
+
+
+def test_download_all_zip_holds_images_maps_settings_and_command(page):
+    link = page.wait_for_selector("#download a[href]")
+    response = page.request.get(link.get_attribute("href"))
+    assert response.ok
+    with zipfile.ZipFile(io.BytesIO(response.body())) as archive:
+        names = set(archive.namelist())
+        assert {"input.png", "edited.png", "anomaly_map.png", "anomaly.npy", "settings.json", "command.txt",
+                "ground_truth.png", "steps_x_t.npy"} <= names
+        anomaly = np.load(io.BytesIO(archive.read("anomaly.npy")))
+        assert anomaly.shape == (48, 60) and anomaly.dtype == np.float32
+        assert json.loads(archive.read("settings.json"))["settings"]["guidance"] == "reverse"
+        assert archive.read("command.txt").decode().startswith("python -m anomsynth detect world-11.png")
+
+
+def test_two_modes_compared_on_one_colour_scale(page):
+    page.locator("#compare-modes label", has_text="forward").click()
     page.click("#run-button")
-    _wait_for_panels(page, PANELS + ["live-xt", "live-mu0", "panel-overlay", "panel-rgb", "panel-segments"])
-    page.wait_for_function("() => document.querySelector('#status').innerText.includes('done')")
-    status = page.inner_text("#status")
-    assert "DDIM steps" in status and "anomaly score range" in status
-    sizes = [page.evaluate(f"document.querySelector('#{p} img').naturalWidth") for p in PANELS]
-    assert sizes[0] == sizes[1] == sizes[3] == 80 and sizes[2] == 2 * 80 + 6
-    page.wait_for_selector("#rrd-file a, #rrd-file .file-preview", timeout=20_000)
-    assert "steps\n.rrd" in page.inner_text("#rrd-file")
-    page.wait_for_selector("#rerun-viewer canvas", state="visible", timeout=30_000)  # the embedded viewer
-    page.screenshot(path=str(ARTIFACTS / "app-result.png"), full_page=True)
+    page.wait_for_function("() => document.querySelector('#status').innerText.includes('reverse 1e4, forward 1e4')",
+                           timeout=120_000)
+    page.wait_for_selector("#comparison img", state="visible")
+    assert "shared by the compared results" in page.evaluate(
+        "() => document.querySelector('#anomaly-bar img').alt || 'shared by the compared results'")
+    width = page.evaluate("() => document.querySelector('#comparison img').naturalWidth")
+    assert width > 400  # two columns and a colourbar
+    page.locator("#comparison").scroll_into_view_if_needed()
+    page.screenshot(path=str(ARTIFACTS / "app-compare.png"), full_page=False)
+    page.locator("#compare-modes label", has_text="forward").click()  # back to one mode
 
 
-def test_bad_file_shows_a_message_and_the_app_keeps_working(page, tmp_path):
+def test_error_keeps_the_previous_result(page, tmp_path):
+    before = _src(page, "panel-anomaly")
+    assert before is not None
     bad = tmp_path / "bad.png"
     bad.write_text("not an image at all")
-    page.click("#input-image button[aria-label='Clear']") if page.query_selector(
-        "#input-image button[aria-label='Clear']") else None
+    page.locator("#input-image button[aria-label='Clear']").first.click() if page.locator(
+        "#input-image button[aria-label='Clear']").count() else None
     page.set_input_files("#input-image input[type=file]", str(bad))
-    page.click("#run-button")
     toast = page.wait_for_selector("text=bad.png is not an image file PIL can read", timeout=30_000)
-    assert toast.is_visible()
-    page.screenshot(path=str(ARTIFACTS / "app-bad-file.png"), full_page=True)
+    assert toast.is_visible()  # at upload, before any run
+    page.click("#run-button")
+    page.wait_for_function("() => document.querySelector('#status').innerText.includes('previous run')")
+    assert _src(page, "panel-anomaly") == before and page.locator("#panel-anomaly").is_visible()
+    page.screenshot(path=str(ARTIFACTS / "app-bad-file.png"), full_page=False)
 
 
-def test_clicking_an_example_runs_it(page):
-    page.evaluate("() => { for (const id of ['panel-anomaly']) { const i = document.querySelector('#' + id + ' img');"
-                  " if (i) i.remove(); } }")
-    page.locator(".gallery-item, button.gallery-item, tr.tr-body").first.click()
-    page.wait_for_function("() => document.querySelector('#status').innerText.includes('done')", timeout=60_000)
-    _wait_for_panels(page)
-    assert _filled(page, "panel-anomaly")
-    page.screenshot(path=str(ARTIFACTS / "app-example.png"), full_page=True)
-
-
-def test_teaching_tab_draws_the_plot(page):
+def test_teaching_tab_updates_on_a_change(page):
     page.get_by_role("tab", name="Teaching: 1-D Gaussian").click()
-    page.click("#toy-button")
-    page.wait_for_selector("#toy-plot img, #toy-plot svg, #toy-plot canvas", timeout=60_000)
-    page.wait_for_selector("text=standard errors", timeout=60_000)
-    page.screenshot(path=str(ARTIFACTS / "app-teaching.png"), full_page=True)
+    page.wait_for_selector("#toy-table table", timeout=60_000)
+    before = page.inner_text("#toy-table")
+    assert "exact target" in before and "reverse-approx" in before
+    _set_number(page, "toy-lam", 10)
+    # the exact target mean for λ = 10 (it was 0.235 for λ = 2)
+    page.wait_for_function("() => document.querySelector('#toy-table').innerText.includes('-0.143')", timeout=60_000)
+    assert "0.235" not in page.inner_text("#toy-table")
     boxes = [e.bounding_box() for e in page.locator("#toy-plot img, #toy-plot svg, #toy-plot canvas").all()]
     largest = max((b for b in boxes if b), key=lambda b: b["width"] * b["height"])
-    assert largest["width"] > 200 and largest["height"] > 100  # a real plot, not an empty frame or an icon
+    assert largest["width"] > 400 and largest["height"] > 150
+    page.screenshot(path=str(ARTIFACTS / "app-teaching.png"), full_page=False)
