@@ -45,10 +45,10 @@ SETTING_NAMES = ("strength", "steps", "guidance", "sampler", "t_start", "seed", 
                  "features", "upsample", "segments", "embedding")
 INPUT_NAMES = ("image", *SETTING_NAMES, "compare", "record", "source", "model_path", "ddpm_dim", "ddpm_mults",
                "ddpm_objective", "ddpm_schedule", "ddpm_timesteps", "ddpm_size")
-OUTPUT_NAMES = ("status", "stop", "results", "x_t", "mu0", "grad", "scrub", "scrub_caption", "input", "edited",
+OUTPUT_NAMES = ("status", "stop", "live", "results", "x_t", "mu0", "grad", "scrub", "scrub_caption", "input", "edited",
                 "tsne", "anomaly", "anomaly_bar", "threshold", "mask", "scores", "comparison", "rgb", "rgb_bar",
-                "segment_view", "download", "rrd", "viewer", "state")
-API_OUTPUT_NAMES = tuple(n for n in OUTPUT_NAMES if n not in ("stop", "results", "state"))  # what /detect returns
+                "segment_view", "download", "command", "rrd", "viewer", "state")
+API_OUTPUT_NAMES = tuple(n for n in OUTPUT_NAMES if n not in ("stop", "live", "results", "state"))  # what /detect returns
 
 INTRO = """# anomsynth — anomalies by synthesis
 A diffusion model trained on anomaly-free off-road scenes **edits** your image with
@@ -56,14 +56,15 @@ similarity-guided reverse diffusion: in-distribution pixels stay, out-of-distrib
 replaced. Where the edit changed the image (in a feature space, averaged over segments) is the
 **anomaly map**. Click an example (its ground truth in green) or upload an image, then **Run**."""
 
-CSS = """#live-xt img, #live-mu0 img, #live-grad img { image-rendering: pixelated; object-fit: contain; }
+CSS = """.panel img { width: 100%; height: 100%; object-fit: contain; }
+#live-xt img, #live-mu0 img, #live-grad img { image-rendering: pixelated; }
 .caption p { font-size: 0.82em; color: var(--body-text-color-subdued); margin: 0; line-height: 1.25; }
 #stop-button:disabled, #stop-button[disabled] { opacity: 0.3; filter: grayscale(1); }
 #examples .caption-label { font-size: 0.75em; white-space: normal; }"""
 
 CAPTIONS = {
     "live": "x_t is the noisy image at step t, mu0(x_t) the model's current guess of the clean image, |g| where the "
-            "guidance pulls (per-pixel norm). All at the model's resolution.",
+            "guidance pulls (per-pixel norm, log colour scale shared by all steps). At the model's resolution.",
     "input": "the input, as analysed.",
     "edited": "the edit, made at the model's resolution ({size}) and resized to the input: the model only knows that size.",
     "tsne": "input | edited features in one joint t-SNE (PCA) embedding: equal colours mean similar features; "
@@ -77,7 +78,7 @@ CAPTIONS = {
 
 def _image(label: str, elem_id: str, height: int = 230, **kwargs) -> gr.Image:
     return gr.Image(label=label, elem_id=elem_id, height=height, interactive=False, format="png",
-                    show_label=True, **kwargs)
+                    show_label=True, elem_classes=["panel"], **kwargs)
 
 
 def _caption(text: str) -> gr.Markdown:
@@ -95,9 +96,14 @@ def _example_gallery(examples):
         h, w = image.shape[0] // 2, image.shape[1] // 2
         thumb = side_by_side(resize_nearest(image, (h, w)), resize_nearest(mask, (h, w)), gap=3)
         ap = f"AP {e.ap:.2f}" if e.ap is not None else "AP not measured"
-        items.append((thumb, f"{e.name}: {ap}" + (f" — {e.caption}" if e.caption else "")))
+        failure = " · failure" if "FAILURE" in e.caption else ""
+        items.append((thumb, f"{e.name.replace('world-', '')} · {ap}{failure}"))
     return gr.Gallery(items, label="examples with ground truth (image | OOD mask, AP with the defaults); click to run",
-                      elem_id="examples", columns=2, height="auto", allow_preview=False, object_fit="contain")
+                      elem_id="examples", columns=2, height=290, allow_preview=False, object_fit="contain")
+
+
+def _example_notes(examples) -> str:
+    return "  \n".join(f"**{e.name.replace('world-', '')}**: {e.caption}" for e in examples if e.caption)
 
 
 def build_app(model: str | Path | None = None, device: str | None = None, concurrency: int | None = None,
@@ -143,6 +149,9 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
                     c["image"] = gr.Image(label="image", type="filepath", image_mode=None, height=220,
                                           sources=["upload", "webcam", "clipboard"], elem_id="input-image")
                     gallery = _example_gallery(examples) if examples else None
+                    if examples and _example_notes(examples):
+                        with gr.Accordion("about the examples", open=False):
+                            gr.Markdown(_example_notes(examples), elem_classes=["caption"])
                     with gr.Row():
                         run_button = gr.Button("Run", variant="primary", elem_id="run-button")
                         c["stop"] = gr.Button("Stop", variant="stop", elem_id="stop-button", interactive=False)
@@ -190,27 +199,24 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
                 with gr.Column(scale=2):
                     c["status"] = gr.Markdown("Pick an example or upload an image, then press **Run**.",
                                               elem_id="status")
-                    with gr.Row():
-                        c["x_t"] = _image("x_t", "live-xt", 170)
-                        c["mu0"] = _image("mu0(x_t)", "live-mu0", 170)
-                        c["grad"] = _image("|g|", "live-grad", 170)
-                    c["scrub"] = gr.Slider(1, 2, value=1, step=1, label="step (scrub through the last run)",
-                                           visible=False, elem_id="scrub")
-                    c["scrub_caption"] = _caption(CAPTIONS["live"])
+                    with gr.Column(visible=False) as c["live"]:
+                        with gr.Row():
+                            c["x_t"] = _image("x_t", "live-xt", 140)
+                            c["mu0"] = _image("mu0(x_t)", "live-mu0", 140)
+                            c["grad"] = _image("|g|", "live-grad", 140)
+                        c["scrub"] = gr.Slider(1, 2, value=1, step=1, label="step (scrub through the last run)",
+                                               visible=False, elem_id="scrub")
+                        c["scrub_caption"] = _caption(CAPTIONS["live"])
                     with gr.Column(visible=False) as c["results"]:
                         with gr.Row():
-                            for key, label in (("input", "input"), ("edited", "edited"), ("tsne", "feature view")):
-                                with gr.Column(min_width=160):
-                                    c[key] = _image(label, f"panel-{key}", 200)
-                                    _caption(CAPTIONS[key].format(size=size_text))
-                        with gr.Row():
                             with gr.Column(min_width=240):
-                                c["anomaly"] = _image("anomaly map", "panel-anomaly", 240)
+                                c["anomaly"] = _image("anomaly map", "panel-anomaly", 250)
                                 c["anomaly_bar"] = gr.Image(show_label=False, elem_id="anomaly-bar", height=62,
-                                                            interactive=False, container=False, format="png")
+                                                            interactive=False, container=False, format="png",
+                                                            buttons=[])
                                 _caption(CAPTIONS["anomaly"])
                             with gr.Column(min_width=240):
-                                c["mask"] = _image("thresholded map", "panel-mask", 240)
+                                c["mask"] = _image("thresholded map", "panel-mask", 250)
                                 c["threshold"] = gr.Slider(0.0, 1.0, value=0.5, step=0.001, elem_id="threshold",
                                                            label="threshold (anomaly score)")
                                 c["scores"] = gr.Markdown(elem_id="scores")
@@ -224,18 +230,24 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
                                                    elem_id="comparison", visible=False, interactive=False,
                                                    format="png")
                         with gr.Row():
+                            for key, label in (("input", "input"), ("edited", "edited"), ("tsne", "feature view")):
+                                with gr.Column(min_width=160):
+                                    c[key] = _image(label, f"panel-{key}", 180)
+                                    _caption(CAPTIONS[key].format(size=size_text))
+                        with gr.Row():
                             with gr.Column(min_width=200):
-                                c["rgb"] = _image("RGB difference", "panel-rgb", 200)
+                                c["rgb"] = _image("RGB difference", "panel-rgb", 180)
                                 c["rgb_bar"] = gr.Image(show_label=False, height=62, interactive=False,
-                                                        container=False, format="png")
+                                                        container=False, format="png", buttons=[])
                                 _caption(CAPTIONS["rgb"])
                             with gr.Column(min_width=200):
-                                c["segment_view"] = _image("segments", "panel-segments", 200)
+                                c["segment_view"] = _image("segments", "panel-segments", 180)
                                 _caption(CAPTIONS["segments"])
                         with gr.Row():
                             c["download"] = gr.File(label="download all (.zip: images, .npy maps, settings.json, "
                                                           "command.txt)", elem_id="download")
                             c["rrd"] = gr.File(label="Rerun recording (.rrd)", elem_id="rrd-file")
+                        c["command"] = gr.Markdown(elem_id="command")
                     c["viewer"] = _rerun_viewer()
 
         with gr.Tab("Teaching: 1-D Gaussian"):
@@ -325,7 +337,7 @@ def _teaching_tab(demo: gr.Blocks):
             samples = gr.Slider(200, 5000, value=1000, step=100, label="samples per mode")
             gr.Markdown(EXPLANATION)
         with gr.Column(scale=3):
-            plot = gr.Plot(label="all modes vs the exact target; |g| against t", elem_id="toy-plot")
+            plot = gr.Plot(label="all modes vs the exact target; |g| against t", elem_id="toy-plot", show_label=False)
             table = gr.Markdown(elem_id="toy-table")
 
     controls = [lam, prior_mean, prior_std, y, sampler, steps, samples]

@@ -1,12 +1,14 @@
-"""App speed: time from "Run" to the anomaly map with the app's defaults, and to the first
-streamed x_t frame, measured through the app's own API (gradio_client, localhost).
+"""App speed: time from "Run" to the anomaly map with the app's defaults, against the library.
 
     OMP_NUM_THREADS=1 python benchmarks/bench_app.py [--model default] [--runs 3]
 
-The model defaults to the built-in one (assets/default-model); with --model give another folder.
-Defaults of the app: DDIM 50 steps, reverse guidance, strength 1e4, unet features, JBU,
-superpixel segments, t-SNE view, Rerun off. The first run (warm-up: caches, t-SNE import) is
-reported separately.
+The app runs in its own process (as in real use) and is driven through its API (gradio_client,
+localhost); "click-to-map" is the time from the request to the update that carries the anomaly
+map. "library" is ``Detector.detect`` with the same settings in this process, the map only (the app
+draws the t-SNE feature view after the map, so the library run skips it too). Runs alternate
+between the two so that the load of a shared machine hits both alike; medians are reported. The
+first run of each (warm-up: caches, imports) is not counted. The last line is
+``click-to-map A s, library B s, overhead C %``.
 """
 
 from __future__ import annotations
@@ -15,8 +17,10 @@ import argparse
 import json
 import os
 import statistics
+import subprocess
 import sys
 import time
+import urllib.request
 from pathlib import Path
 
 os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")
@@ -24,30 +28,41 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-DEFAULTS = dict(strength=4.0, steps=50, guidance="reverse", sampler="ddim", t_start=0, seed=0, features="unet",
-                upsample="jbu", segments=True, record=False, eta=0.0, evaluate_at="mean", embedding="tsne",
-                source="built-in default", model_path="", ddpm_dim=64, ddpm_mults="1,2,4,8", ddpm_objective="pred_v",
-                ddpm_schedule="sigmoid", ddpm_timesteps=1000, ddpm_size="152x240")
+MODEL_DEFAULTS = dict(source="built-in default", model_path="", ddpm_dim=64, ddpm_mults="1,2,4,8",
+                      ddpm_objective="pred_v", ddpm_schedule="sigmoid", ddpm_timesteps=1000, ddpm_size="152x240")
 
 
-def one_run(client, image, record=False):
+def app_run(client, image) -> tuple[float, float, float]:
+    """``(first frame s, click-to-map s, all outputs s)`` of one request with the app's defaults."""
     from gradio_client import handle_file
 
-    values = dict(DEFAULTS, record=record)
+    import app
+    from anomsynth.ui.settings import default_values
+
+    values = dict(default_values(), compare=[], record=False, image=handle_file(str(image)), **MODEL_DEFAULTS)
+    anomaly = app.API_OUTPUT_NAMES.index("anomaly")
+    x_t = app.API_OUTPUT_NAMES.index("x_t")
     started = time.perf_counter()
-    job = client.submit(handle_file(str(image)), *values.values(), api_name="/detect")
-    first = None
+    job = client.submit(*[values[name] for name in app.INPUT_NAMES], api_name="/detect")
+    first = to_map = None
     while not job.done():
-        outputs = job.outputs()
-        if first is None and any(o[1] not in (None, {}) and "__type__" not in str(o[1])[:20] for o in outputs if o):
-            first = time.perf_counter() - started
-        time.sleep(0.05)
+        for outputs in job.outputs():
+            if first is None and outputs[x_t] not in (None, {}):
+                first = time.perf_counter() - started
+            if to_map is None and isinstance(outputs[anomaly], str):
+                to_map = time.perf_counter() - started
+        time.sleep(0.02)
     result = job.result()
     total = time.perf_counter() - started
-    if first is None:
-        first = total
-    assert Path(result[10]).is_file(), "no anomaly map"
-    return first, total, result[0]
+    if not isinstance(result[anomaly], str):
+        raise SystemExit(f"no anomaly map; status: {result[0]}")
+    return first or total, to_map or total, total
+
+
+def library_run(detector, image) -> float:
+    started = time.perf_counter()
+    detector.detect(image)
+    return time.perf_counter() - started
 
 
 def main() -> int:
@@ -58,16 +73,18 @@ def main() -> int:
     parser.add_argument("--json", default=None, help="write the numbers here")
     args = parser.parse_args()
 
-    import subprocess
-    import urllib.request
-
-    import torch
     from gradio_client import Client
 
+    from anomsynth.imageio import load_image
+    from anomsynth.pipeline import Detector
     from anomsynth.ui.server import free_port
+    from anomsynth.ui.settings import default_values, detector_config
 
-    # the server runs in its own process, as in real use (a client in the same process competes
-    # for the GIL with the sampler's Python loop and slows it down)
+    config = detector_config(default_values(), model=args.model)
+    config.analysis.embedding = "none"
+    detector = Detector(config)
+    image = load_image(args.image)
+
     port = free_port()
     env = dict(os.environ, GRADIO_SERVER_PORT=str(port), ANOMSYNTH_MODEL=args.model)
     t0 = time.perf_counter()
@@ -75,7 +92,7 @@ def main() -> int:
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}/"
     try:
-        for _ in range(600):
+        for _ in range(900):
             try:
                 urllib.request.urlopen(url, timeout=1)
                 break
@@ -85,28 +102,27 @@ def main() -> int:
                 time.sleep(0.1)
         start_s = time.perf_counter() - t0
         client = Client(url, verbose=False)
-        warm_first, warm_total, _ = one_run(client, args.image)
-        firsts, totals, status = [], [], ""
+        library_run(detector, image)  # warm-up
+        app_run(client, args.image)
+        library, firsts, maps, totals = [], [], [], []
         for _ in range(args.runs):
-            first, total, status = one_run(client, args.image)
+            library.append(library_run(detector, image))
+            first, to_map, total = app_run(client, args.image)
             firsts.append(first)
+            maps.append(to_map)
             totals.append(total)
-        rec_first, rec_total, _ = one_run(client, args.image, record=True)
     finally:
         server.terminate()
         server.wait(10)
-    report = {
-        "model": args.model, "image": Path(args.image).name, "device": "cuda" if torch.cuda.is_available() else "cpu",
-        "omp_num_threads": os.environ.get("OMP_NUM_THREADS"), "cpus": os.cpu_count(), "app_start_s": round(start_s, 2),
-        "warmup": {"first_frame_s": round(warm_first, 2), "anomaly_map_s": round(warm_total, 2)},
-        "first_frame_s": round(statistics.median(firsts), 2), "anomaly_map_s": round(statistics.median(totals), 2),
-        "runs": args.runs, "all_anomaly_map_s": [round(t, 2) for t in totals],
-        "with_rerun": {"first_frame_s": round(rec_first, 2), "anomaly_map_s": round(rec_total, 2)},
-        "last_status": status,
-    }
+    a, b = statistics.median(maps), statistics.median(library)
+    report = {"model": args.model, "image": Path(args.image).name, "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+              "cpus": os.cpu_count(), "load_average": os.getloadavg(), "app_start_s": round(start_s, 2),
+              "first_frame_s": round(statistics.median(firsts), 2), "click_to_map_s": [round(t, 2) for t in maps],
+              "all_outputs_s": [round(t, 2) for t in totals], "library_s": [round(t, 2) for t in library]}
     print(json.dumps(report, indent=2))
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+    print(f"click-to-map {a:.2f} s, library {b:.2f} s, overhead {100 * (a - b) / b:.1f} %")
     return 0
 
 

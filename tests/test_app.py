@@ -85,7 +85,7 @@ def test_api_matches_the_library(server, scene_png, tiny_model_dir):
         assert Path(out[key]).is_file(), key
     assert Image.open(out["tsne"]).size == (2 * 60 + 6, 48)  # input | gap | edited
     assert "done" in out["status"] and "4 DDIM steps" in out["status"]
-    assert "python -m anomsynth detect scene.png" in out["status"] and "--seed 3" in out["status"]
+    assert "python -m anomsynth detect scene.png" in out["command"] and "--seed 3" in out["command"]
     assert out["threshold"]["maximum"] == pytest.approx(float(anomaly.max()), rel=1e-4)
     assert out["scrub"]["maximum"] == 4 and out["scrub"]["visible"]
     info = read_recording(out["rrd"])

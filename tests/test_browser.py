@@ -71,7 +71,7 @@ def _wait_for_panels(page, panels=PANELS, timeout=60_000):
 
 
 def _wait_done(page, timeout=90_000):
-    page.wait_for_function("() => document.querySelector('#status').innerText.includes('done')", timeout=timeout)
+    page.wait_for_function("() => document.querySelector('#status').innerText.includes('done in')", timeout=timeout)
 
 
 def _set_number(page, elem_id: str, value) -> None:

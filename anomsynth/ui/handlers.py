@@ -139,7 +139,7 @@ def _run(pool, device, ground_truths, stream_every, values, s: Session, stop, pr
     embedding = configs[0].analysis.embedding
     for config in configs:  # the feature view is drawn after the map (the map comes first)
         config.analysis.embedding = "none"
-    yield {"status": "loading the model …", "stop": gr.update(interactive=True)}
+    yield {"status": "loading the model …", "stop": gr.update(interactive=True), "live": gr.update(visible=True)}
     record = bool(values.get("record"))
     run_dir = Path(tempfile.mkdtemp(prefix="anomsynth-run-"))
     recorder = None
@@ -242,6 +242,7 @@ def _final_outputs(s: Session, result: Result, outcome: Outcome, run_dir: Path, 
            "scrub": gr.update(minimum=1, maximum=max(n, 1), value=n, visible=n > 0, interactive=n > 1),
            **scrub_outputs(n, s),
            "download": str(result_zip(result, run_dir / "anomsynth-result.zip", frames)),
+           "command": f"Equivalent command: `{result.command}`",
            "stop": gr.update(interactive=False), "state": s,
            "status": _summary(s, outcome, device, notes)}
     if recorder is not None:
@@ -260,7 +261,6 @@ def _summary(s: Session, outcome: Outcome, device: str, notes) -> str:
              f"seed {st['seed']}; edit {t.get('edit', 0):.1f} s, analysis {t.get('analysis', 0):.1f} s; anomaly score "
              f"range {float(np.min(result.anomaly)):.3f}–{float(np.max(result.anomaly)):.3f}."]
     parts += [f"*{n}*" for n in notes]
-    parts.append(f"Equivalent command: `{result.command}`")
     return "  \n".join(parts)
 
 
@@ -315,4 +315,4 @@ def scrub_outputs(k, state) -> dict:
     k = int(min(max(int(k), 1), len(frames))) - 1
     return {"x_t": frames.x_t[k], "mu0": frames.mu0[k], "grad": frames.grad_picture(k),
             "scrub_caption": f"step {k + 1}/{len(frames)}: t = {frames.t[k]}, mean |g| = {frames.grad_norm[k]:.3g} "
-                             f"(|g| panel: per-pixel norm, one colour scale for all steps)"}
+                             f"(|g|: per-pixel norm, log colour scale shared by all steps)"}

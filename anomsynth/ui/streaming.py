@@ -41,9 +41,11 @@ class Frames:
         return len(self.t)
 
     def grad_picture(self, k: int) -> np.ndarray:
-        """|g| of step k as a heatmap on one scale for all steps (0 .. the run's largest |g|)."""
-        top = max((float(g.max()) for g in self.grad_maps), default=1.0) or 1.0
-        return heatmap(self.grad_maps[k], vmin=0.0, vmax=top, cmap="magma")
+        """|g| of step k as a heatmap on one log10 scale for all steps (|g| spans decades over a run)."""
+        top = max((float(g.max()) for g in self.grad_maps), default=1.0)
+        top = top if top > 0 else 1.0
+        low = top * 1e-3
+        return heatmap(np.log10(np.maximum(self.grad_maps[k], low)), vmin=np.log10(low), vmax=np.log10(top), cmap="magma")
 
 
 @dataclass
