@@ -8,6 +8,7 @@ warning and a status line, and every other output is left as it was.
 from __future__ import annotations
 
 import logging
+import math
 import tempfile
 import threading
 import traceback
@@ -223,12 +224,13 @@ def _map_outputs(s: Session, result: Result) -> dict:
     """The main panels of ``result``: its map on the scale shared with the compared results."""
     shown = s.shown()
     scale = shared_scale([r.anomaly for r in shown])
-    s.threshold = default_threshold([r.anomaly for r in shown])
+    s.threshold = default_threshold([result.anomaly])  # half the main map's maximum
     out = {"results": gr.update(visible=True), "input": result.input, "edited": result.edited,
            "anomaly": map_picture(result.anomaly, scale),
            "anomaly_bar": colourbar(scale, "anomaly score (1 − cosine similarity)" +
                                     (", shared by the compared results" if len(shown) > 1 else "")),
-           "threshold": gr.update(maximum=float(scale[1]), value=s.threshold, step=float(scale[1]) / 200),
+           "threshold": gr.update(maximum=math.ceil(scale[1] * 1e4) / 1e4, value=s.threshold,
+                                  step=max(1e-4, round(scale[1] / 200, 4))),
            **threshold_outputs(s.threshold, s)}
     return out
 
