@@ -179,7 +179,7 @@ def _run(pool, device, ground_truths, stream_every, values, s: Session, stop, pr
                 if k == 0:
                     frames = outcome.frames
                     s.results, s.frames, s.pinned_from = [result], frames, set()
-                    yield _map_outputs(s, result)  # the anomaly map as soon as it exists
+                    yield _first_map(s, result)  # the anomaly map as soon as it exists
                     if embedding != "none":
                         result.tsne = feature_view(detector, outcome.detection, embedding)
                 if stop.is_set():
@@ -220,6 +220,18 @@ def default_threshold(maps) -> float:
     return round(0.5 * shared_scale(maps)[1], 4)
 
 
+def _bar_label(shown: list[Result]) -> str:
+    return "anomaly score (1 − cosine similarity)" + (", shared by the compared results" if len(shown) > 1 else "")
+
+
+def _first_map(s: Session, result: Result) -> dict:
+    """Only the map and its colourbar (little to encode: the click-to-map time); the rest follows."""
+    scale = shared_scale([r.anomaly for r in s.shown()])
+    return {"results": gr.update(visible=True), "anomaly": map_picture(result.anomaly, scale),
+            "anomaly_bar": colourbar(scale, _bar_label(s.shown())),
+            "status": "anomaly map ready; drawing the other panels …"}
+
+
 def _map_outputs(s: Session, result: Result) -> dict:
     """The main panels of ``result``: its map on the scale shared with the compared results."""
     shown = s.shown()
@@ -227,8 +239,7 @@ def _map_outputs(s: Session, result: Result) -> dict:
     s.threshold = default_threshold([result.anomaly])  # half the main map's maximum
     out = {"results": gr.update(visible=True), "input": result.input, "edited": result.edited,
            "anomaly": map_picture(result.anomaly, scale),
-           "anomaly_bar": colourbar(scale, "anomaly score (1 − cosine similarity)" +
-                                    (", shared by the compared results" if len(shown) > 1 else "")),
+           "anomaly_bar": colourbar(scale, _bar_label(shown)),
            "threshold": gr.update(maximum=math.ceil(scale[1] * 1e4) / 1e4, value=s.threshold,
                                   step=max(1e-4, round(scale[1] / 200, 4))),
            **threshold_outputs(s.threshold, s)}
