@@ -157,7 +157,8 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
                         c["stop"] = gr.Button("Stop", variant="stop", elem_id="stop-button", interactive=False)
                     c["strength"] = gr.Slider(2.0, 6.0, value=defaults["strength"], step=0.1, elem_id="strength",
                                               label="guidance strength, log10 (authors' scale: 4 = 1e4)")
-                    c["steps"] = gr.Slider(1, 1000, value=defaults["steps"], step=1, label="reverse steps",
+                    c["steps"] = gr.Slider(0, 1000, value=defaults["steps"], step=1,
+                                           label="reverse steps (0: the sampler's default, DDIM 50 / DDPM all)",
                                            elem_id="steps")
                     with gr.Row():
                         c["guidance"] = gr.Dropdown(GUIDANCE_CHOICES, value=defaults["guidance"], label="guidance mode")
@@ -171,8 +172,9 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
                         c["seed"] = gr.Number(defaults["seed"], precision=0, minimum=0, label="seed")
                     with gr.Row():
                         c["features"] = gr.Dropdown(feature_choices, value=defaults["features"], label="feature space",
-                                                    elem_id="features", info="unet, rgb and ssim always run here")
-                        c["upsample"] = gr.Dropdown(["jbu", "bilinear"], value=defaults["upsample"], label="upsampler")
+                                                    elem_id="features", info="fused (CIELAB + texture, the default), lab, texture, unet, rgb, rgbdiff and ssim always run here")
+                        c["upsample"] = gr.Dropdown(["bilateral", "bilinear"], value=defaults["upsample"],
+                                                    label="upsampler (bilateral: parameter-free, not FeatUp)")
                     with gr.Row():
                         c["segments"] = gr.Checkbox(defaults["segments"], label="segments (superpixel mean)")
                         c["record"] = gr.Checkbox(False, label="Rerun recording", elem_id="record")

@@ -81,6 +81,8 @@ def main() -> None:
     parser.add_argument("--t-start", type=int, default=None)
     parser.add_argument("--cache", default=None, help="npz of the edits (made once, reused)")
     parser.add_argument("--resamples", type=int, default=1000)
+    parser.add_argument("--analyses", default=None, help="only these, comma-separated (e.g. lab+texture,lab)")
+    parser.add_argument("--no-perfect", action="store_true", help="skip the perfect-edit column")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -91,6 +93,9 @@ def main() -> None:
     configs = [(space, AnalyzerConfig(features=space)) for space in SINGLE]
     configs += [("+".join(f), AnalyzerConfig(fusion=f)) for f in FUSIONS]
     configs += [("+".join(f) + " (each image by itself)", AnalyzerConfig(fusion=f, calibration="")) for f in FUSIONS[:1]]
+    if args.analyses:
+        wanted = args.analyses.split(",")
+        configs = [(name, config) for name, config in configs if name in wanted]
     for name, config in configs:
         started = time.perf_counter()
         if config.calibration == "":
@@ -99,11 +104,11 @@ def main() -> None:
             config = resolve_analysis(config, args.model)
         analyzer = Analyzer(dataclasses.replace(config, embedding="none"))
         results = [analyzer(inputs[k], edits[k]) for k in range(len(inputs))]
-        perfect = [analyzer(inputs[k], twins[k]) for k in range(len(inputs))]
+        perfect = [] if args.no_perfect else [analyzer(inputs[k], twins[k]) for k in range(len(inputs))]
         row = {"analysis": name,
                "segments": pooled_ap(np.stack([r.anomaly for r in results]), masks, args.resamples),
                "raw": pooled_ap(np.stack([r.raw_score for r in results]), masks, args.resamples),
-               "perfect_edit": pooled_ap(np.stack([r.anomaly for r in perfect]), masks, args.resamples),
+               "perfect_edit": pooled_ap(np.stack([r.anomaly for r in perfect]), masks, args.resamples) if perfect else None,
                "seconds_per_image": (time.perf_counter() - started) / (2 * len(inputs))}
         rows.append(row)
         print(name, row, flush=True)
@@ -112,7 +117,7 @@ def main() -> None:
           f"anomalous pixels {100 * chance:.1f}% (the AP of a random map)\n")
     print("| analysis | AP, superpixel segments | AP, no segments | AP with a perfect edit (the twin) |")
     print("|---|---|---|---|")
-    fmt = lambda t: f"{t[0]:.3f} [{t[1]:.3f}, {t[2]:.3f}]"  # noqa: E731
+    fmt = lambda t: "–" if t is None else f"{t[0]:.3f} [{t[1]:.3f}, {t[2]:.3f}]"  # noqa: E731
     for r in rows:
         print(f"| {r['analysis']} | {fmt(r['segments'])} | {fmt(r['raw'])} | {fmt(r['perfect_edit'])} |")
     if args.json:

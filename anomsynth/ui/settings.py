@@ -11,6 +11,7 @@ default until the page gets a control of that name.
 from __future__ import annotations
 
 import base64
+import dataclasses
 import math
 import shlex
 from dataclasses import fields
@@ -29,7 +30,7 @@ from anomsynth.pipeline import DetectorConfig, default_analysis
 MAX_SIDE = 512  # larger inputs are downscaled (keeping the aspect) before the edit and the analysis
 EDIT_FIELDS = tuple(f.name for f in fields(EditConfig))
 ANALYSIS_FIELDS = ("features", "upsample", "segments", "embedding")
-OFFLINE_FEATURES = ("unet", "rgb", "ssim")
+OFFLINE_FEATURES = ("fused", "lab", "texture", "unet", "rgb", "rgbdiff", "ssim")
 ONLINE_FEATURES = ("maskclip", "clip", "dino", "dinov2", "vit", "resnet")
 
 
@@ -63,7 +64,7 @@ def _strength(log10_value) -> float:
 # page value -> library value, by field name; fields not listed pass through unchanged
 TO_LIBRARY: dict[str, Callable[[Any], Any]] = {
     "strength": _strength,
-    "steps": lambda v: _whole(v, "steps", 1),
+    "steps": lambda v: _whole(v or 0, "steps", 0) or None,  # 0 on the page: the sampler's default
     "t_start": lambda v: _whole(v or 0, "t_start", 0) or None,  # 0 on the page: from pure noise at T
     "seed": lambda v: _whole(v or 0, "seed", 0),
     "eta": lambda v: _number(v, "DDIM eta"),
@@ -75,6 +76,7 @@ TO_LIBRARY: dict[str, Callable[[Any], Any]] = {
 TO_PAGE: dict[str, Callable[[Any], Any]] = {
     "strength": lambda v: round(math.log10(v), 3),
     "t_start": lambda v: v or 0,
+    "steps": lambda v: v or 0,
     "segments": lambda v: v != "none",
 }
 
@@ -104,11 +106,8 @@ def _convert(name: str, value):
 def detector_config(values: dict[str, Any], model: str = "default", device: str = "cpu") -> DetectorConfig:
     """``{name: page value}`` -> the library's config (values checked here or by the library)."""
     edit = EditConfig(**{name: _convert(name, values[name]) for name in EDIT_FIELDS if name in values})
-    analysis = default_analysis()
-    for name in ANALYSIS_FIELDS:
-        if name in values:
-            setattr(analysis, name, _convert(name, values[name]))
-    analysis.device = device
+    changes = {name: _convert(name, values[name]) for name in ANALYSIS_FIELDS if name in values}
+    analysis = dataclasses.replace(default_analysis(), device=device, **changes)
     return DetectorConfig(model=model, edit=edit, analysis=analysis, device=device)
 
 
