@@ -87,6 +87,7 @@ def test_api_matches_the_library(server, scene_png, tiny_model_dir):
     assert "done" in out["status"] and "4 DDIM steps" in out["status"]
     assert "python -m anomsynth detect scene.png" in out["command"] and "--seed 3" in out["command"]
     assert out["threshold"]["maximum"] == pytest.approx(float(anomaly.max()), abs=1.01e-4)
+    assert out["threshold"]["minimum"] <= min(0.0, float(anomaly.min()))  # calibrated scores may be negative
     assert out["scrub"]["maximum"] == 4 and out["scrub"]["visible"]
     info = read_recording(out["rrd"])
     assert info["entities"]["/x_t"] == 4 and info["entities"]["/maps/anomaly"] == 1
@@ -97,7 +98,7 @@ def test_compared_modes_run_with_the_same_seed_on_one_scale(server, scene_png, t
     client = Client(url, verbose=False)
     out = call(client, scene_png, seed=3, compare=["forward", "reverse"])  # reverse is the main mode: once
     assert Path(out["comparison"]["value"]).is_file() if isinstance(out["comparison"], dict) else Path(out["comparison"]).is_file()
-    assert "reverse 1e4, forward 1e4" in out["status"]
+    assert "reverse 3e3, forward 3e3" in out["status"]
     main = anomaly_of(out)
     np.testing.assert_allclose(main, reference(tiny_model_dir, scene_png, 3).anomaly, atol=1e-5)
     # the shared scale spans both maps: its maximum is the larger of the two maxima
@@ -132,7 +133,7 @@ def test_bad_inputs_get_page_messages_and_the_app_keeps_serving(server, scene_pn
     tiny = tmp_path / "one.png"
     Image.new("RGB", (1, 1), (10, 200, 30)).save(tiny)
     _expect_message(client, tiny, "1x1; each side must be at least 8 px")
-    _expect_message(client, scene_png, "steps must be at least 1", steps=0)
+    _expect_message(client, scene_png, "steps must be at least 0", steps=-1)
     _expect_message(client, scene_png, "t_start must be between 1 and T = 1000", t_start=5000)
     _expect_message(client, scene_png, "no such model folder", source="diffusers folder", model_path=str(tmp_path / "x"))
     _expect_message(client, scene_png, "ends in .pt", source="denoising-diffusion-pytorch checkpoint",

@@ -98,9 +98,9 @@ def test_example_with_mask_and_ap_next_to_the_upload_runs(page):
 
 def test_threshold_slider_updates_mask_and_f1(page):
     before_scores, before_mask = page.inner_text("#scores"), _src(page, "panel-mask")
-    _set_number(page, "threshold", 0.0)
+    _set_number(page, "threshold", -100.0)  # below the map's lowest value (the slider clamps to its minimum)
     page.wait_for_function("s => document.querySelector('#scores').innerText !== s", arg=before_scores)
-    assert "threshold 0.000" in page.inner_text("#scores") and "100.0% flagged" in page.inner_text("#scores")
+    assert "100.0% flagged" in page.inner_text("#scores")
     page.wait_for_function("s => { const i = document.querySelector('#panel-mask img'); return i && i.src !== s; }",
                            arg=before_mask)
 
@@ -108,7 +108,7 @@ def test_threshold_slider_updates_mask_and_f1(page):
 def test_step_scrubber_shows_earlier_steps(page):
     before = _src(page, "live-xt")
     _set_number(page, "scrub", 1)
-    page.wait_for_selector("text=step 1/50: t = 1000")
+    page.wait_for_selector("text=step 1/50: t = 600")
     page.wait_for_function("s => { const i = document.querySelector('#live-xt img'); return i && i.src !== s; }",
                            arg=before)
     assert _src(page, "live-grad") is not None
@@ -131,7 +131,7 @@ def test_download_all_zip_holds_images_maps_settings_and_command(page):
 def test_two_modes_compared_on_one_colour_scale(page):
     page.locator("#compare-modes label", has_text="forward").click()
     page.click("#run-button")
-    page.wait_for_function("() => document.querySelector('#status').innerText.includes('reverse 1e4, forward 1e4')",
+    page.wait_for_function("() => document.querySelector('#status').innerText.includes('reverse 3e3, forward 3e3')",
                            timeout=120_000)
     page.wait_for_selector("#comparison img", state="visible")
     assert "shared by the compared results" in page.evaluate(

@@ -87,11 +87,13 @@ class EditConfig:
     """Settings of an edit (frozen: derive variants with ``dataclasses.replace``)."""
 
     guidance: str = setting("reverse", "guidance mode (see guidance.py)", str, tuple(GUIDANCE_MODES))
-    strength: float = setting(1e4, "authors' scale: objective = -strength * mean squared difference in [-1, 1]", float)
+    strength: float = setting(3e3, "authors' scale: objective = -strength * mean squared difference in [-1, 1] "
+                                   "(default chosen on validation scenes with t_start 600; the authors' figures: 1e4-3e4 "
+                                   "from pure noise)", float)
     sampler: str = setting("ddim", "reverse sampler", str, SAMPLERS)
     steps: int | None = setting(None, "reverse steps; None: 50 for DDIM, every timestep for DDPM", optional_int)
-    t_start: int | None = setting(None, "start from the input noised to this t (1..T); None: from pure noise at T",
-                                  optional_int)
+    t_start: int | None = setting(600, "start from the input noised to this t (1..T); None: from pure noise at T "
+                                       "(the paper); default 600, chosen on validation scenes", optional_int)
     eta: float = setting(0.0, "DDIM eta (0 deterministic, 1 DDPM-like)", float)
     evaluate_at: str = setting("x_t", "where g is evaluated: x_t (any sampler), or the step's mean (the authors; "
                                       "DDPM over every timestep only)", str, EVALUATION_POINTS)
@@ -160,7 +162,7 @@ class SamplerConfig:
     lam: float = 0.0
     sampler: str = EditConfig.sampler
     steps: int | None = EditConfig.steps  # None: resolve_steps (DDIM 50, DDPM every timestep)
-    t_start: int | None = EditConfig.t_start  # paper units 1..T; None: start from pure noise at T
+    t_start: int | None = None  # paper units 1..T; None: start from pure noise at T (an edit's default: EditConfig)
     eta: float = EditConfig.eta  # DDIM only
     evaluate_at: str = EditConfig.evaluate_at
 

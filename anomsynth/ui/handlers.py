@@ -132,7 +132,8 @@ def run(pool: ModelPool, device: str, ground_truths: dict, stream_every: float, 
 def _run(pool, device, ground_truths, stream_every, values, s: Session, stop, progress) -> Iterator[dict]:
     choice, model_args = _model_choice(values)
     settings = {name: values[name] for name in EDIT_FIELDS + ANALYSIS_FIELDS if name in values}
-    configs = [detector_config(dict(settings, guidance=mode), device=device) for mode in _modes(values)]
+    model_spec = pool.builtin if choice.source == "default" else choice.path  # where a calibration file may lie
+    configs = [detector_config(dict(settings, guidance=mode), model=model_spec, device=device) for mode in _modes(values)]
     tensor, notes = prepare_input(values["image"])
     for note in notes:
         gr.Warning(note)
@@ -240,8 +241,8 @@ def _map_outputs(s: Session, result: Result) -> dict:
     out = {"results": gr.update(visible=True), "input": result.input, "edited": result.edited,
            "anomaly": map_picture(result.anomaly, scale),
            "anomaly_bar": colourbar(scale, _bar_label(shown)),
-           "threshold": gr.update(maximum=math.ceil(scale[1] * 1e4) / 1e4, value=s.threshold,
-                                  step=max(1e-4, round(scale[1] / 200, 4))),
+           "threshold": gr.update(minimum=math.floor(scale[0] * 1e4) / 1e4, maximum=math.ceil(scale[1] * 1e4) / 1e4,
+                                  value=s.threshold, step=max(1e-4, round((scale[1] - scale[0]) / 200, 4))),
            **threshold_outputs(s.threshold, s)}
     return out
 

@@ -57,9 +57,12 @@ def result_from_detection(detection: Detection, label: str, settings: dict, comm
 
 
 def shared_scale(maps) -> tuple[float, float]:
-    """One colour scale for several anomaly maps: 0 .. the largest value (scores are >= 0)."""
+    """One colour scale for several anomaly maps: from min(0, the lowest value) to the largest
+    (calibrated fused scores go below 0 where a pixel changed less than a typical ID pixel)."""
+    maps = list(maps)
     top = max((float(np.max(m)) for m in maps), default=1.0)
-    return 0.0, top if top > 0 else 1.0
+    low = min([0.0] + [float(np.min(m)) for m in maps])
+    return low, top if top > low else low + 1.0
 
 
 def map_picture(values: np.ndarray, scale: tuple[float, float]) -> np.ndarray:

@@ -180,7 +180,8 @@ def prepare_input(value: Any, max_side: int = MAX_SIDE) -> tuple[torch.Tensor, l
 def feature_availability() -> dict[str, str | None]:
     """``{feature space: None if it can run here, else the reason}``. Offline (HF_HUB_OFFLINE=1),
     the networks whose weights are not cached cannot run; online they download on first use."""
-    from anomsynth.analysis.features import hub_offline, load_features
+    from anomsynth.analysis.features import hub_offline
+    from anomsynth.analysis.registry import load_features
 
     reasons: dict[str, str | None] = {name: None for name in OFFLINE_FEATURES + ONLINE_FEATURES}
     if not hub_offline():

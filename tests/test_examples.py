@@ -1,0 +1,40 @@
+"""The app's bundled examples with the shipped defaults: where is the hottest segment?
+
+Issue 11 asks that the hottest segment of the default map lie on the anomaly in at least 5 of the
+6 examples; the shipped model and analysis reach 4 (README, "The app"). This test pins that level,
+so a change that makes the examples worse fails it. The examples were never used to choose a
+default (validation scenes were).
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from anomsynth.imageio import load_image
+from anomsynth.pipeline import Detector
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "assets" / "examples"
+
+
+def hottest_segment_on_anomaly(detection, mask: np.ndarray) -> float:
+    """Share of the hottest segment's pixels that are anomalous."""
+    ids = detection.analysis.segment_ids
+    score = np.where(ids >= 0, detection.anomaly, -np.inf)
+    hottest = ids == ids[np.unravel_index(np.argmax(score), score.shape)]
+    return float((mask & hottest).sum() / hottest.sum())
+
+
+@pytest.mark.parametrize("seed", [0])
+def test_hottest_segment_lies_on_the_anomaly_in_most_examples(seed):
+    detector = Detector()
+    images = sorted(p for p in EXAMPLES.glob("*.png") if not p.stem.endswith("_mask"))
+    assert len(images) == 6
+    shares = {}
+    for path in images:
+        mask = np.asarray(Image.open(path.with_name(path.stem + "_mask.png"))) > 127
+        assert mask.any() and mask.shape == (256, 320)
+        shares[path.stem] = hottest_segment_on_anomaly(detector.detect(load_image(path), seed=seed), mask)
+    hits = [name for name, share in shares.items() if share > 0.5]
+    assert len(hits) >= 4, shares
