@@ -87,7 +87,7 @@ def test_stream_yields_frames_the_analysis_stage_and_stops_on_request(tiny_model
     assert live[0].step == 1 and live[0].total == 12 and live[0].x_t.shape == (16, 20, 3)
     assert outcome.steps_done < 12 and outcome.detection.anomaly.shape == (24, 30)
     frames = outcome.frames
-    assert len(frames) == outcome.steps_done and frames.t[0] == 1000 and frames.t == sorted(frames.t, reverse=True)
+    assert len(frames) == outcome.steps_done and frames.t[0] == EditConfig().t_start and frames.t == sorted(frames.t, reverse=True)
     assert frames.grad_picture(0).shape == (16, 20, 3) and frames.grad_maps[0].dtype == np.float32
 
 

@@ -98,7 +98,8 @@ def test_example_with_mask_and_ap_next_to_the_upload_runs(page):
 
 def test_threshold_slider_updates_mask_and_f1(page):
     before_scores, before_mask = page.inner_text("#scores"), _src(page, "panel-mask")
-    _set_number(page, "threshold", -100.0)  # below the map's lowest value (the slider clamps to its minimum)
+    lowest = page.locator("#threshold input[type=range]").get_attribute("min")  # the map's lowest value
+    _set_number(page, "threshold", lowest)
     page.wait_for_function("s => document.querySelector('#scores').innerText !== s", arg=before_scores)
     assert "100.0% flagged" in page.inner_text("#scores")
     page.wait_for_function("s => { const i = document.querySelector('#panel-mask img'); return i && i.src !== s; }",

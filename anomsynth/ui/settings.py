@@ -58,7 +58,9 @@ def _strength(log10_value) -> float:
     number = _number(log10_value, "guidance strength")
     if not -3.0 <= number <= 9.0:
         raise AnomsynthError(f"log10 guidance strength must be between -3 and 9, got {log10_value!r}")
-    return float(10.0 ** number)
+    value = 10.0 ** number
+    rounded = float(f"{value:.3g}")  # the page shows log10 to 4 decimals: 3.4771 -> 3e3, not 2999.99
+    return rounded if abs(math.log10(rounded) - number) < 5e-5 else value
 
 
 # page value -> library value, by field name; fields not listed pass through unchanged
@@ -74,7 +76,7 @@ TO_LIBRARY: dict[str, Callable[[Any], Any]] = {
 }
 # library value -> page value (for the controls' defaults)
 TO_PAGE: dict[str, Callable[[Any], Any]] = {
-    "strength": lambda v: round(math.log10(v), 3),
+    "strength": lambda v: round(math.log10(v), 4),
     "t_start": lambda v: v or 0,
     "steps": lambda v: v or 0,
     "segments": lambda v: v != "none",
