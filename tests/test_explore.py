@@ -96,7 +96,7 @@ def test_compare_divergence(detector):
     assert result.modes == modes
     div = result.divergence()
     assert set(div["pairs"]) == {"reverse vs mismatched", "reverse vs none", "mismatched vs none"}
-    assert len(div["steps"]) == 3 and div["t"][0] == 1000
+    assert len(div["steps"]) == 3 and div["t"][0] == EditConfig().t_start
     for curves in div["pairs"].values():
         assert curves["x_t"][0] == pytest.approx(0.0, abs=1e-7)  # the same initial noise
     runs = result.runs

@@ -45,7 +45,7 @@ def test_recording_holds_every_step(tiny, tmp_path):
     np.testing.assert_allclose([v for _, v in logged], [n[0] for n in norms], rtol=1e-6)
     assert norms[-1][0] > 0  # guided: the gradient is not zero everywhere
     timesteps = [v for _, v in read_scalars(path, "timestep")]
-    assert timesteps == sorted(timesteps, reverse=True) and timesteps[0] == 1000
+    assert timesteps == sorted(timesteps, reverse=True) and timesteps[0] == EditConfig().t_start
 
 
 def test_maps_and_batches(tiny, tmp_path):
