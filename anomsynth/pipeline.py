@@ -25,9 +25,9 @@ from anomsynth.imageio import load_image
 
 
 def default_analysis() -> AnalyzerConfig:
-    """Offline defaults (chosen on validation scenes, README): CIELAB colour, texture and the
-    diffusion model's own features, each calibrated against its null and averaged; parameter-free
-    bilateral upsampling; superpixel segments. The same as ``AnalyzerConfig()``."""
+    """Offline defaults (chosen on validation scenes, README): CIELAB colour and texture, compared
+    at the edit's resolution, each calibrated against its null and averaged; parameter-free
+    bilateral upsampling of the map; superpixel segments. The same as ``AnalyzerConfig()``."""
     return AnalyzerConfig()
 
 
