@@ -6,9 +6,9 @@ n_k = round(k S / K), k = 1..K: the last one is n = S, and its map is the final 
 computed from the final edited image by the detector's full analysis. (The last step's mu0 is
 *not* the final image under guidance: the last DDIM step still adds the guidance correction.)
 
-Intermediate maps use the cheap preview scoring of :class:`InputAnalysis` by default (cosine on
-the feature grid, upsampled as one channel, segment mean; no t-SNE, segments of the input
-reused); ``exact=True`` scores them exactly like the final map.
+Intermediate maps are scored by :class:`InputAnalysis` (the detector's analyzer, no t-SNE, the
+input's segments reused); ``preview_maps`` and ``exact=True`` give the same maps since the
+analysis runs at the model's resolution (the flag is kept for callers that pass it).
 """
 
 from __future__ import annotations

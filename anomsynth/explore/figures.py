@@ -122,7 +122,7 @@ def anytime_figure(result, path, per_row: int = 5) -> Path:
         shown = _image_axis(axes[row + 1, col], result.maps[i],
                             f"map after {result.steps_done[i]}" + (" (final)" if last else ""), cmap=CMAP, vmin=lo, vmax=hi)
     fig.colorbar(shown, ax=axes.ravel().tolist(), shrink=0.6, label="anomaly, shared scale")
-    scoring = "exact" if result.exact else "preview scoring before the last"
+    scoring = "each scored like the final map"
     fig.suptitle(f"Anytime maps ({scoring})")
     return _save(fig, path)
 
