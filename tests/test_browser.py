@@ -100,8 +100,9 @@ def test_threshold_slider_updates_mask_and_f1(page):
     before_scores, before_mask = page.inner_text("#scores"), _src(page, "panel-mask")
     lowest = page.locator("#threshold input[type=range]").get_attribute("min")  # the map's lowest value
     _set_number(page, "threshold", lowest)
-    page.wait_for_function("s => document.querySelector('#scores').innerText !== s", arg=before_scores)
-    assert "100.0% flagged" in page.inner_text("#scores")
+    page.wait_for_function("() => document.querySelector('#scores').innerText.includes('100.0% flagged')",
+                           timeout=30_000)
+    assert page.inner_text("#scores") != before_scores
     page.wait_for_function("s => { const i = document.querySelector('#panel-mask img'); return i && i.src !== s; }",
                            arg=before_mask)
 
