@@ -78,7 +78,7 @@ def main() -> None:
     rows.append(("`compare` of reverse, forward, mismatched vs one (reverse) detect", ratio("compare_3", "detect"), "<= 3.2x"))
     rows.append(("`--anytime 10` vs detect, no t-SNE", ratio("anytime_10", "detect"), "<= 1.15x"))
     rows.append(("`--anytime 10` vs detect, defaults (t-SNE)", ratio("anytime_10_tsne", "detect_tsne"), "<= 1.15x"))
-    print(f"256x320 input, {args.steps} DDIM steps, reverse guidance, unet features, JBU, superpixels; one thread")
+    print(f"256x320 input, {args.steps} DDIM steps, reverse guidance, the default analysis ({DetectorConfig().analysis.features}); one thread")
     print(f"one detect: {raw['detect']:.2f} CPU s ({wall_detect:.2f} s wall) without t-SNE, "
           f"{raw['detect_tsne']:.2f} CPU s ({wall_dt:.2f} s wall) with\n")
     print("| case | CPU seconds | ratio | target |")
