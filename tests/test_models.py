@@ -20,7 +20,9 @@ def test_own_format_round_trip(tiny_model_dir, tmp_path):
     assert model.image_size == (16, 20)
     x, t = torch.randn(2, 3, 16, 20), torch.tensor([10, 900])
     again = load_model(save_model(model, tmp_path / "copy"))
-    torch.testing.assert_close(again(x, t), model(x, t), atol=0, rtol=0)
+    saved, loaded = model.state_dict(), again.state_dict()
+    assert saved.keys() == loaded.keys() and all(torch.equal(saved[k], loaded[k]) for k in saved)  # stored bits
+    torch.testing.assert_close(again(x, t), model(x, t), atol=1e-6, rtol=1e-5)  # two modules' forwards
     assert not list(tmp_path.glob("copy/*.pt")) and not list(tmp_path.glob("copy/*.bin"))
 
 
