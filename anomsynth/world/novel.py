@@ -16,20 +16,16 @@ import numpy as np
 from anomsynth.data.classes import RUGD_CLASSES
 from anomsynth.errors import AnomsynthError
 from anomsynth.world import objects
-from anomsynth.world.background import paint_ground, paint_sky, paint_tree_line
 from anomsynth.world.canvas import Canvas
 from anomsynth.world.layout import World
-from anomsynth.world.look import random_look
-from anomsynth.world.noise import Noise
 from anomsynth.world.novel_kinds import KINDS
 from anomsynth.world.novel_parts import GENERIC_OBJECT
 from anomsynth.world.objects import Item
 from anomsynth.world.scene import (
-    MIN_SIDE, SCENE_KINDS, Scene, finish, layout_props, off_trail, paint_foreground_grass, random_trail,
+    MIN_SIDE, Scene, finish, off_trail, paint_background, paint_foreground_grass, start_scene,
 )
 
 NOVEL_KINDS = tuple(KINDS)
-SCENE_KIND_WEIGHTS = (0.4, 0.3, 0.15, 0.15)  # as in scene.render_scene
 SCREEN_EXTENT = (0.1, 0.9)  # an object's largest size on screen, fraction of the frame height
 OCCLUDER_CHANCE = 0.3
 COUNT_WEIGHTS = (0.5, 0.3, 0.2)  # 1, 2 or 3 objects per frame
@@ -97,18 +93,8 @@ def render_novel_scene(seed: int, size: tuple[int, int] = (64, 80), kinds: list[
     height, width = (int(v) for v in size)
     if min(height, width) < MIN_SIDE:
         raise AnomsynthError(f"scene size {height}x{width} is too small; each side must be >= {MIN_SIDE}")
-    layout_seq, novel_seq, noise_seq, finish_seq = np.random.SeedSequence(int(seed) & (2**63 - 1)).spawn(4)
-    rng = np.random.default_rng(layout_seq)
-    canvas = Canvas(height, width)
-    horizon = float(rng.uniform(0.28, 0.55))
-    kind = SCENE_KINDS[rng.choice(len(SCENE_KINDS), p=SCENE_KIND_WEIGHTS)]
-    world = World(
-        canvas=canvas, noise=Noise(np.random.default_rng(noise_seq)),
-        look=random_look(rng, canvas.aspect, horizon), trail=random_trail(rng, kind),
-        horizon=horizon, cam_height=float(rng.uniform(0.6, 1.1)), kind=kind,
-    )
-    props = layout_props(world, rng)
-    creek = (float(rng.uniform(4, 25)), float(rng.uniform(0.6, 3.0)))
+    world, rng, props, creek, novel_seq, finish_seq = start_scene(height, width, seed)
+    canvas, kind, horizon = world.canvas, world.kind, world.horizon
 
     novel_rng = np.random.default_rng(novel_seq)
     if kinds is None:
@@ -118,11 +104,7 @@ def render_novel_scene(seed: int, size: tuple[int, int] = (64, 80), kinds: list[
         raise AnomsynthError(f"unknown novel kind {unknown[0]!r}; choose from {', '.join(NOVEL_KINDS)}")
     found, occluders = layout_novel(world, novel_rng, list(kinds))
 
-    paint_sky(world)
-    paint_tree_line(world, rng, float(rng.uniform(0.02, 0.12)), 250.0, channel=20)
-    if kind != "meadow" or rng.random() < 0.7:
-        paint_tree_line(world, rng, float(rng.uniform(0.03, 0.3)), float(rng.uniform(60, 150)), channel=24)
-    paint_ground(world, rng, creek if kind == "creek" else None)
+    paint_background(world, rng, creek if kind == "creek" else None)
     looks = {}
     for item in sorted(props + found + occluders, key=lambda item: -item.z):
         if item.anomaly is None:

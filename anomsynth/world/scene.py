@@ -214,6 +214,39 @@ def visible_objects(canvas: Canvas, items: list[Item]) -> list[dict]:
     return found
 
 
+SCENE_KIND_WEIGHTS = (0.4, 0.3, 0.15, 0.15)  # of SCENE_KINDS
+
+
+def start_scene(height: int, width: int, seed: int):
+    """The scene of ``seed`` before anything anomalous is laid out: ``(world, rng, props, creek,
+    objects_seq, finish_seq)``. ``rng`` is the layout stream (it paints the background later),
+    ``objects_seq`` seeds what a generator adds (the world's anomalies, or novel objects), and
+    ``finish_seq`` the sensor finish. The world's and the novel generator's scenes share it, so a
+    scene without objects is the same image in both."""
+    layout_seq, objects_seq, noise_seq, finish_seq = np.random.SeedSequence(int(seed) & (2**63 - 1)).spawn(4)
+    rng = np.random.default_rng(layout_seq)
+    canvas = Canvas(height, width)
+    horizon = float(rng.uniform(0.28, 0.55))
+    kind = SCENE_KINDS[rng.choice(len(SCENE_KINDS), p=SCENE_KIND_WEIGHTS)]
+    world = World(
+        canvas=canvas, noise=Noise(np.random.default_rng(noise_seq)),
+        look=random_look(rng, canvas.aspect, horizon), trail=random_trail(rng, kind),
+        horizon=horizon, cam_height=float(rng.uniform(0.6, 1.1)), kind=kind,
+    )
+    props = layout_props(world, rng)
+    creek = (float(rng.uniform(4, 25)), float(rng.uniform(0.6, 3.0)))
+    return world, rng, props, creek, objects_seq, finish_seq
+
+
+def paint_background(world: World, rng: np.random.Generator, water) -> None:
+    """Sky, the far and near tree lines, and the ground (with ``water``: (distance, width) or None)."""
+    paint_sky(world)
+    paint_tree_line(world, rng, float(rng.uniform(0.02, 0.12)), 250.0, channel=20)
+    if world.kind != "meadow" or rng.random() < 0.7:
+        paint_tree_line(world, rng, float(rng.uniform(0.03, 0.3)), float(rng.uniform(60, 150)), channel=24)
+    paint_ground(world, rng, water)
+
+
 def render_scene(seed: int, size: tuple[int, int] = (64, 80), n_anomalies: int | None = None,
                  allow_anomalies: bool = True) -> Scene:
     """Render scene ``seed`` at ``size = (H, W)``; 0-4 random anomalies unless ``n_anomalies``.
@@ -228,18 +261,8 @@ def render_scene(seed: int, size: tuple[int, int] = (64, 80), n_anomalies: int |
         raise AnomsynthError("n_anomalies > 0 contradicts allow_anomalies=False")
     if n_anomalies is not None and not 0 <= n_anomalies <= 16:
         raise AnomsynthError(f"n_anomalies must be between 0 and 16, got {n_anomalies}")
-    layout_seq, anomaly_seq, noise_seq, finish_seq = np.random.SeedSequence(int(seed) & (2**63 - 1)).spawn(4)
-    rng = np.random.default_rng(layout_seq)
-    canvas = Canvas(height, width)
-    horizon = float(rng.uniform(0.28, 0.55))
-    kind = SCENE_KINDS[rng.choice(len(SCENE_KINDS), p=[0.4, 0.3, 0.15, 0.15])]
-    world = World(
-        canvas=canvas, noise=Noise(np.random.default_rng(noise_seq)),
-        look=random_look(rng, canvas.aspect, horizon), trail=random_trail(rng, kind),
-        horizon=horizon, cam_height=float(rng.uniform(0.6, 1.1)), kind=kind,
-    )
-    props = layout_props(world, rng)
-    creek = (float(rng.uniform(4, 25)), float(rng.uniform(0.6, 3.0)))
+    world, rng, props, creek, anomaly_seq, finish_seq = start_scene(height, width, seed)
+    canvas, kind, horizon = world.canvas, world.kind, world.horizon
 
     arng = np.random.default_rng(anomaly_seq)
     if not allow_anomalies:
@@ -254,11 +277,7 @@ def render_scene(seed: int, size: tuple[int, int] = (64, 80), n_anomalies: int |
         creek = (bridge.z + 0.8, float(arng.uniform(0.8, 2.5)))  # the creek it spans
     water = creek if (kind == "creek" or bridge is not None) else None
 
-    paint_sky(world)
-    paint_tree_line(world, rng, float(rng.uniform(0.02, 0.12)), 250.0, channel=20)
-    if kind != "meadow" or rng.random() < 0.7:
-        paint_tree_line(world, rng, float(rng.uniform(0.03, 0.3)), float(rng.uniform(60, 150)), channel=24)
-    paint_ground(world, rng, water)
+    paint_background(world, rng, water)
     for item in sorted(props + found + occluders, key=lambda item: -item.z):
         painter = anomalies.PAINTERS[item.kind] if item.anomaly is not None else objects.PAINTERS[item.kind]
         painter(world, item)
