@@ -36,6 +36,25 @@ def image_seed(seed: int, scene: str, index: int, attempt: int = 0) -> int:
     return (high << 32 | low) & (2**63 - 1)
 
 
+def write_frame(root: Path, scene: str, name: str, result) -> None:
+    """A rendered :class:`Scene`'s image and colour label, and for ``world-ood`` its clean twin."""
+    Image.fromarray(result.image).save(root / FRAMES_DIR / scene / name)
+    Image.fromarray(labels_to_colors(result.label)).save(root / ANNOTATIONS_DIR / scene / name)
+    if scene == OOD_SCENE:
+        twins = root / CLEAN_TWINS_DIR / scene
+        Image.fromarray(result.clean_image).save(twins / name)
+        Image.fromarray(labels_to_colors(result.clean_label)).save(twins / "annotations" / name)
+
+
+def prepare_folders(root: Path, scenes) -> None:
+    """The RUGD-layout folders of ``scenes``, the clean twins' folder and the colormap file."""
+    for scene in scenes:
+        (root / FRAMES_DIR / scene).mkdir(parents=True, exist_ok=True)
+        (root / ANNOTATIONS_DIR / scene).mkdir(parents=True, exist_ok=True)
+    (root / CLEAN_TWINS_DIR / OOD_SCENE / "annotations").mkdir(parents=True, exist_ok=True)
+    write_colormap(root / ANNOTATIONS_DIR / COLORMAP_FILE)
+
+
 def render_job(job: tuple) -> dict:
     """Render one frame (retrying OOD frames until an anomaly is big enough) and write its files."""
     root, scene, index, seed, size, min_pixels = job
@@ -55,12 +74,7 @@ def render_job(job: tuple) -> dict:
     else:
         raise AnomsynthError(f"no anomaly of {min_pixels} pixels in {MAX_ATTEMPTS} tries for {name}; "
                              "use a larger size or a smaller minimum")
-    Image.fromarray(result.image).save(root / FRAMES_DIR / scene / name)
-    Image.fromarray(labels_to_colors(result.label)).save(root / ANNOTATIONS_DIR / scene / name)
-    if scene == OOD_SCENE:
-        twins = root / CLEAN_TWINS_DIR / scene
-        Image.fromarray(result.clean_image).save(twins / name)
-        Image.fromarray(labels_to_colors(result.clean_label)).save(twins / "annotations" / name)
+    write_frame(root, scene, name, result)
     return {"scene": scene, "file": name, "seed": s, "n_anomalies": n, "attempts": attempt + 1,
             "objects": result.objects, "info": result.info}
 
@@ -82,15 +96,11 @@ def write_world_dataset(out_dir: str | Path, n_train: int, n_test: int, size: tu
     size = (int(size[0]), int(size[1]))
     root = Path(out_dir)
     counts = {"world-train": n_train, "world-val": n_val, "world-test": n_test, OOD_SCENE: n_test}
-    for scene in counts:
-        (root / FRAMES_DIR / scene).mkdir(parents=True, exist_ok=True)
-        (root / ANNOTATIONS_DIR / scene).mkdir(parents=True, exist_ok=True)
-    (root / CLEAN_TWINS_DIR / OOD_SCENE / "annotations").mkdir(parents=True, exist_ok=True)
-    write_colormap(root / ANNOTATIONS_DIR / COLORMAP_FILE)
+    prepare_folders(root, counts)
 
     jobs = [(str(root), scene, i, seed, size, min_anomaly_pixels) for scene, n in counts.items() for i in range(n)]
     started = time.perf_counter()
-    records = list(_run(jobs, workers, progress))
+    records = list(run_jobs(render_job, jobs, workers, progress, "world"))
     seconds = time.perf_counter() - started
     summary = {
         "format": "anomsynth-world/1",
@@ -110,18 +120,19 @@ def write_world_dataset(out_dir: str | Path, n_train: int, n_test: int, size: tu
     return summary
 
 
-def _run(jobs: list[tuple], workers: int, progress: bool):
-    """Yield job results in job order, in ``workers`` processes when workers > 1."""
+def run_jobs(render, jobs: list[tuple], workers: int, progress: bool, desc: str, max_chunk: int = 64):
+    """Yield ``render(job)`` in job order, in ``workers`` processes when workers > 1 (``render``
+    must be a module-level function, for the spawned processes)."""
     from tqdm import tqdm
 
-    bar = tqdm(total=len(jobs), desc="world", unit="img", disable=not progress)
+    bar = tqdm(total=len(jobs), desc=desc, unit="img", disable=not progress)
     if workers == 1 or len(jobs) < 2:
         for job in jobs:
-            yield render_job(job)
+            yield render(job)
             bar.update()
     else:
         with multiprocessing.get_context("spawn").Pool(workers) as pool:
-            for record in pool.imap(render_job, jobs, chunksize=max(1, min(64, len(jobs) // (workers * 8)))):
+            for record in pool.imap(render, jobs, chunksize=max(1, min(max_chunk, len(jobs) // (workers * 8)))):
                 yield record
                 bar.update()
     bar.close()

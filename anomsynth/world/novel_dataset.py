@@ -25,18 +25,15 @@ across val, test and the ID frames.
 from __future__ import annotations
 
 import json
-import multiprocessing
 import time
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 
-from anomsynth.data.classes import labels_to_colors
-from anomsynth.data.rugd import ANNOTATIONS_DIR, COLORMAP_FILE, FRAMES_DIR, write_colormap
 from anomsynth.errors import AnomsynthError
-from anomsynth.world.dataset import CLEAN_TWINS_DIR, MANIFEST, OOD_SCENE, image_seed
+from anomsynth.world.dataset import (CLEAN_TWINS_DIR, MANIFEST, OOD_SCENE, image_seed, prepare_folders, run_jobs,
+                                     write_frame)
 from anomsynth.world.novel import COUNT_WEIGHTS, NOVEL_KINDS, render_novel_scene
 from anomsynth.world.scene import render_scene
 
@@ -88,22 +85,9 @@ def render_job(job: tuple) -> dict:
         else:
             raise AnomsynthError(f"no frame with every novel object of {min_pixels}..{MAX_FRACTION:.0%} pixels in "
                                  f"{MAX_ATTEMPTS} tries for {split}/{name}; use a larger size or a smaller minimum")
-    Image.fromarray(result.image).save(root / FRAMES_DIR / scene / name)
-    Image.fromarray(labels_to_colors(result.label)).save(root / ANNOTATIONS_DIR / scene / name)
-    if scene == OOD_SCENE:
-        twins = root / CLEAN_TWINS_DIR / OOD_SCENE
-        Image.fromarray(result.clean_image).save(twins / name)
-        Image.fromarray(labels_to_colors(result.clean_label)).save(twins / "annotations" / name)
+    write_frame(root, scene, name, result)
     return {"scene": scene, "file": name, "seed": s, "n_anomalies": len(result.objects) if scene == OOD_SCENE else 0,
             "attempts": attempt + 1, "objects": result.objects if scene == OOD_SCENE else [], "info": result.info}
-
-
-def prepare_root(root: Path) -> None:
-    for scene in (ID_SCENE, OOD_SCENE):
-        (root / FRAMES_DIR / scene).mkdir(parents=True, exist_ok=True)
-        (root / ANNOTATIONS_DIR / scene).mkdir(parents=True, exist_ok=True)
-    (root / CLEAN_TWINS_DIR / OOD_SCENE / "annotations").mkdir(parents=True, exist_ok=True)
-    write_colormap(root / ANNOTATIONS_DIR / COLORMAP_FILE)
 
 
 def split_manifest(split: str, records: list[dict], size, seed: int, min_pixels: int, n_id: int) -> dict:
@@ -149,12 +133,12 @@ def write_novel_dataset(out_dir: str | Path, n_val: int, n_test: int, size: tupl
     out = Path(out_dir)
     jobs = []
     for split in SPLITS:
-        prepare_root(out / split)
+        prepare_folders(out / split, (ID_SCENE, OOD_SCENE))
         jobs += [(str(out / split), split, ID_SCENE, i, seed, size, min_pixels, []) for i in range(n_id)]
         jobs += [(str(out / split), split, OOD_SCENE, i, seed, size, min_pixels, kinds)
                  for i, kinds in enumerate(split_kinds(seed, split, counts[split]))]
     started = time.perf_counter()
-    records = list(_run(jobs, workers, progress))
+    records = list(run_jobs(render_job, jobs, workers, progress, "novel", max_chunk=32))
     seconds = time.perf_counter() - started
     check_disjoint(records)
     summary = {"format": "anomsynth-novel/1", "size": list(size), "seed": int(seed), "kinds": list(NOVEL_KINDS),
@@ -175,20 +159,3 @@ def check_disjoint(records: list[dict]) -> None:
     id_seeds = {r["seed"] for r in records if r["scene"] == ID_SCENE}
     if len(set(novel)) != len(novel) or id_seeds & set(novel):
         raise AnomsynthError("scene seeds repeat across the novel splits; choose another --seed")
-
-
-def _run(jobs: list[tuple], workers: int, progress: bool):
-    """Yield job results in job order, in ``workers`` processes when workers > 1."""
-    from tqdm import tqdm
-
-    bar = tqdm(total=len(jobs), desc="novel", unit="img", disable=not progress)
-    if workers == 1 or len(jobs) < 2:
-        for job in jobs:
-            yield render_job(job)
-            bar.update()
-    else:
-        with multiprocessing.get_context("spawn").Pool(workers) as pool:
-            for record in pool.imap(render_job, jobs, chunksize=max(1, min(32, len(jobs) // (workers * 8)))):
-                yield record
-                bar.update()
-    bar.close()
