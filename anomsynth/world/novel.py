@@ -22,7 +22,7 @@ from anomsynth.world.novel_kinds import KINDS
 from anomsynth.world.novel_parts import GENERIC_OBJECT
 from anomsynth.world.objects import Item
 from anomsynth.world.scene import (
-    MIN_SIDE, Scene, finish, off_trail, paint_background, paint_foreground_grass, start_scene,
+    MIN_SIDE, Scene, finish, off_trail, paint_background, paint_foreground_grass, shown_items, start_scene,
 )
 
 NOVEL_KINDS = tuple(KINDS)
@@ -66,22 +66,12 @@ def layout_novel(world: World, rng: np.random.Generator, kinds: list[str]) -> tu
 
 def visible_novel(canvas: Canvas, items: list[Item], looks: dict[int, dict]) -> list[dict]:
     """Manifest records of the objects that show: class, novel kind, bbox ``[x0, y0, x1, y1)``, pixels."""
-    counts = np.bincount(canvas.owner.ravel() + 1, minlength=len(items) + 1)[1:]
-    found = []
-    for item in items:
-        count = int(counts[item.anomaly])
-        if count == 0:
-            continue
-        rows, cols = np.nonzero(canvas.owner == item.anomaly)
-        found.append({
-            "class": item.kind, "class_id": GENERIC_OBJECT, "novel_kind": item.params["novel"],
-            **looks[item.anomaly],
-            "bbox": [int(cols.min()), int(rows.min()), int(cols.max()) + 1, int(rows.max()) + 1],
-            "pixels": count, "fraction": round(count / canvas.owner.size, 5),
-            "distance_m": round(item.z, 2), "extent_m": round(item.params["extent"], 2),
-            "vegetation_in_front": bool(item.params["occluded"]),
-        })
-    return found
+    return [{
+        "class": item.kind, "class_id": GENERIC_OBJECT, "novel_kind": item.params["novel"], **looks[item.anomaly],
+        "bbox": bbox, "pixels": count, "fraction": round(count / canvas.owner.size, 5),
+        "distance_m": round(item.z, 2), "extent_m": round(item.params["extent"], 2),
+        "vegetation_in_front": bool(item.params["occluded"]),
+    } for item, count, bbox in shown_items(canvas, items)]
 
 
 def render_novel_scene(seed: int, size: tuple[int, int] = (64, 80), kinds: list[str] | None = None) -> Scene:

@@ -195,23 +195,22 @@ def finish(world: World, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarr
     return develop(c.image), develop(c.clean)
 
 
-def visible_objects(canvas: Canvas, items: list[Item]) -> list[dict]:
-    """Class, pixel bbox ``[x0, y0, x1, y1)`` and pixel count of each anomaly that shows."""
+def shown_items(canvas: Canvas, items: list[Item]) -> list[tuple[Item, int, list[int]]]:
+    """``(item, pixel count, bbox [x0, y0, x1, y1))`` of each laid-out anomaly that shows."""
     counts = np.bincount(canvas.owner.ravel() + 1, minlength=len(items) + 1)[1:]
-    found = []
+    shown = []
     for item in items:
         count = int(counts[item.anomaly])
-        if count == 0:
-            continue
-        rows, cols = np.nonzero(canvas.owner == item.anomaly)
-        found.append({
-            "class": item.kind,
-            "class_id": RUGD_CLASSES.index(item.kind),
-            "bbox": [int(cols.min()), int(rows.min()), int(cols.max()) + 1, int(rows.max()) + 1],
-            "pixels": count,
-            "distance_m": round(item.z, 2),
-        })
-    return found
+        if count:
+            rows, cols = np.nonzero(canvas.owner == item.anomaly)
+            shown.append((item, count, [int(cols.min()), int(rows.min()), int(cols.max()) + 1, int(rows.max()) + 1]))
+    return shown
+
+
+def visible_objects(canvas: Canvas, items: list[Item]) -> list[dict]:
+    """Class, pixel bbox ``[x0, y0, x1, y1)`` and pixel count of each anomaly that shows."""
+    return [{"class": item.kind, "class_id": RUGD_CLASSES.index(item.kind), "bbox": bbox, "pixels": count,
+             "distance_m": round(item.z, 2)} for item, count, bbox in shown_items(canvas, items)]
 
 
 SCENE_KIND_WEIGHTS = (0.4, 0.3, 0.15, 0.15)  # of SCENE_KINDS
