@@ -17,7 +17,7 @@ from anomsynth.analysis.analyze import COMPARE_AT, FUSED, SEGMENTERS, Analyzer, 
 from anomsynth.analysis.fusion import FUSION_RULES, calibration_path
 from anomsynth.analysis.segments import SAM_KINDS, SamSettings
 from anomsynth.analysis.upsample import UPSAMPLERS
-from anomsynth.errors import AnomsynthError
+from anomsynth.cli.common import output_folder
 from anomsynth.imageio import load_image
 
 DEFAULTS = AnalyzerConfig()
@@ -77,10 +77,7 @@ def write_outputs(out: Path, image, result) -> None:
     """anomaly.npy/png, overlay.png, segments.png, rgbdiff.png, tsne.png, timings.json."""
     from anomsynth import viz
 
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise AnomsynthError(f"cannot create output folder {out} ({error.strerror})") from None
+    output_folder(out)
     np.save(out / "anomaly.npy", result.anomaly.astype(np.float32))
     heat = viz.heatmap(result.anomaly)
     viz.save_png(heat, out / "anomaly.png")

@@ -13,10 +13,10 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from anomsynth.cli.analyze import add_analysis_args, analyzer_config_from_args
-from anomsynth.cli.common import add_edit_args, add_model_args, edit_config_from_args, model_from_args
+from anomsynth.cli.analyze import add_analysis_args
+from anomsynth.cli.common import add_edit_args, add_model_args, detector_from_args
 from anomsynth.errors import AnomsynthError
-from anomsynth.pipeline import Detector, DetectorConfig, calibrate
+from anomsynth.pipeline import calibrate
 
 
 def add_parser(subparsers) -> None:
@@ -45,15 +45,12 @@ def in_distribution_images(root: Path, n: int) -> list[Path]:
 
 
 def run(args: argparse.Namespace) -> int:
-    denoiser = model_from_args(args)
-    analysis = analyzer_config_from_args(args, str(denoiser.device))
-    if analysis.features != "fused":
+    if args.features != "fused":
         raise AnomsynthError("calibration is for --features fused (a single space needs none)")
-    config = DetectorConfig(model=args.model, edit=edit_config_from_args(args),
-                            analysis=analysis, device=str(denoiser.device))
+    detector = detector_from_args(args)
     files = in_distribution_images(Path(args.data), args.n)
     bar = tqdm(total=len(files), desc="calibrating")
-    calibration = calibrate(Detector(config, denoiser=denoiser), files, callback=lambda done, total: bar.update(1),
+    calibration = calibrate(detector, files, callback=lambda done, total: bar.update(1),
                             source={"data": str(args.data), "model": str(args.model)})
     bar.close()
     path = calibration.save(args.out)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 from contextlib import contextmanager
+from pathlib import Path
 
 import torch
 from tqdm.auto import tqdm
@@ -117,3 +118,26 @@ def step_observer(config: EditConfig, rerun_path: str | None, application: str):
                 recorder.log_step(record)
 
         yield on_step, recorder
+
+
+def output_folder(path: str | Path) -> Path:
+    """Create the output folder ``path`` (and its parents); a one-line error when that fails."""
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise AnomsynthError(f"cannot create output folder {out} ({error.strerror})") from None
+    return out
+
+
+def detector_from_args(args: argparse.Namespace, **edit_overrides):
+    """A Detector from the shared model / edit / analysis options (``edit_overrides`` replace
+    edit options by name, e.g. ``guidance``), on the model those options load."""
+    from anomsynth.cli.analyze import analyzer_config_from_args
+    from anomsynth.pipeline import Detector, DetectorConfig
+
+    denoiser = model_from_args(args)
+    edit = edit_config_from_args(argparse.Namespace(**{**vars(args), **edit_overrides}))
+    config = DetectorConfig(model=args.model, edit=edit, analysis=analyzer_config_from_args(args, str(denoiser.device)),
+                            device=str(denoiser.device))
+    return Detector(config, denoiser=denoiser)

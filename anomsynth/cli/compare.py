@@ -14,16 +14,13 @@ import argparse
 import json
 import time
 from dataclasses import asdict
-from pathlib import Path
 
 import numpy as np
 
 from anomsynth.analysis.score import rgb_difference
-from anomsynth.cli.analyze import add_analysis_args, analyzer_config_from_args
-from anomsynth.cli.common import add_edit_args, add_model_args, edit_config_from_args, model_from_args
-from anomsynth.errors import AnomsynthError
+from anomsynth.cli.analyze import add_analysis_args
+from anomsynth.cli.common import add_edit_args, add_model_args, detector_from_args, output_folder
 from anomsynth.imageio import load_image, save_image
-from anomsynth.pipeline import Detector, DetectorConfig
 
 DEFAULT_MODES = "reverse,forward,mismatched"
 
@@ -42,22 +39,13 @@ def add_parser(subparsers) -> None:
     parser.set_defaults(func=run, embedding="none")  # the instruments draw no t-SNE
 
 
-def detector_from_args(args: argparse.Namespace, guidance: str) -> Detector:
-    """A Detector from the shared model / edit / analysis options, with ``guidance``."""
-    denoiser = model_from_args(args)
-    edit = edit_config_from_args(argparse.Namespace(**{**vars(args), "guidance": guidance}))
-    config = DetectorConfig(model=args.model, edit=edit, analysis=analyzer_config_from_args(args, str(denoiser.device)),
-                            device=str(denoiser.device))
-    return Detector(config, denoiser=denoiser)
-
-
 def run(args: argparse.Namespace) -> int:
     from anomsynth.explore.compare import compare_modes, parse_modes
     from anomsynth.explore.figures import compare_figure, divergence_figure
 
     modes = parse_modes(args.guidance)
     image = load_image(args.input)
-    detector = detector_from_args(args, modes[0])
+    detector = detector_from_args(args, guidance=modes[0])
     recorder = None
     if args.rerun:
         from anomsynth.recording import StepRecorder
@@ -67,11 +55,7 @@ def run(args: argparse.Namespace) -> int:
     callback = (lambda mode, record: recorder.log_step(record, mode)) if recorder is not None else None
     result = compare_modes(detector, image, modes, seed=args.seed, callback=callback)
     elapsed = time.perf_counter() - started
-    out = Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise AnomsynthError(f"cannot create output folder {out} ({error.strerror})") from None
+    out = output_folder(args.out)
     for mode, run_ in result.runs.items():
         save_image(run_.edited, out / mode / "edited.png")
         np.save(out / mode / "anomaly.npy", run_.anomaly)

@@ -19,11 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-from anomsynth.cli.analyze import add_analysis_args, analyzer_config_from_args, write_outputs
-from anomsynth.cli.common import add_edit_args, add_model_args, edit_config_from_args, model_from_args, step_observer
+from anomsynth.cli.analyze import add_analysis_args, write_outputs
+from anomsynth.cli.common import add_edit_args, add_model_args, detector_from_args, output_folder, step_observer
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import load_image, save_image
-from anomsynth.pipeline import Detector, DetectorConfig
+from anomsynth.pipeline import Detector
 
 
 def add_parser(subparsers) -> None:
@@ -52,10 +52,8 @@ def run(args: argparse.Namespace) -> int:
     if args.samples > 1 and args.anytime:
         raise AnomsynthError("--samples and --anytime do not combine; run them separately")
     image = load_image(args.input)
-    denoiser = model_from_args(args)
-    config = DetectorConfig(model=args.model, edit=edit_config_from_args(args),
-                            analysis=analyzer_config_from_args(args, str(denoiser.device)), device=str(denoiser.device))
-    detector = Detector(config, denoiser=denoiser)
+    detector = detector_from_args(args)
+    config = detector.config
     if args.samples > 1:
         return run_samples(args, detector, image)
     started = time.perf_counter()
@@ -113,10 +111,7 @@ def run_samples(args: argparse.Namespace, detector: Detector, image) -> int:
         result = detect_samples(detector, image, args.samples, callback=on_step)
     elapsed = time.perf_counter() - started
     out = Path(args.out)
-    try:
-        (out / "samples").mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise AnomsynthError(f"cannot create output folder {out} ({error.strerror})") from None
+    output_folder(out / "samples")
     np.save(out / "anomaly.npy", result.mean)
     np.save(out / "uncertainty.npy", result.std)
     viz.save_png(viz.heatmap(result.mean), out / "anomaly.png")

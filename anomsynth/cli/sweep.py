@@ -14,13 +14,11 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from pathlib import Path
 
 import numpy as np
 
 from anomsynth.cli.analyze import add_analysis_args
-from anomsynth.cli.common import add_edit_args, add_model_args
-from anomsynth.cli.compare import detector_from_args
+from anomsynth.cli.common import add_edit_args, add_model_args, detector_from_args, output_folder
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import load_image, save_image
 
@@ -61,15 +59,11 @@ def run(args: argparse.Namespace) -> int:
     t_starts = parse_numbers(args.t_starts, int, "--t-starts")
     image = load_image(args.input)
     mask = load_mask(args.mask, tuple(image.shape[-2:])) if args.mask else None
-    detector = detector_from_args(args, args.guidance)
+    detector = detector_from_args(args, guidance=args.guidance)
     started = time.perf_counter()
     result = sweep(detector, image, strengths, t_starts, mask=mask, seed=args.seed)
     elapsed = time.perf_counter() - started
-    out = Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise AnomsynthError(f"cannot create output folder {out} ({error.strerror})") from None
+    out = output_folder(args.out)
     for cell in result.cells:
         folder = out / "cells" / f"s{cell.strength:g}_t{cell.t_start}"
         save_image(cell.edited, folder / "edited.png")
