@@ -256,7 +256,7 @@ class Analyzer:
         image = image.float().clamp(0, 1)
         edited = edited.float().clamp(0, 1)
         pair = self._pair(image, edited)
-        edited_aligned = resize(edited, tuple(image.shape[-2:]))
+        edited_aligned = pair[1] if c.compare_at == "input" else resize(edited, tuple(image.shape[-2:]))
         lap("align")
         raw_maps, shown = {}, {}
         guide = pair[0]  # spaces are scored at the pair's resolution, then the map is upsampled
