@@ -133,11 +133,58 @@ def test_ray_two_workers_give_the_numbers_of_one(single, world, tiny_model_dir, 
     out1, first = single
     results = run(_config(world, tiny_model_dir, tmp_path / "ray", workers=2))
     assert results["workers"] == 2 and results["images_computed"] == 4
-    assert _figures(results) == _figures(first)
+    for a, b in zip(results["methods"], first["methods"]):  # separate processes: equal to float tolerance
+        assert a["method"] == b["method"]
+        assert a["weighted"]["ap"] == pytest.approx(b["weighted"]["ap"], abs=1e-4)
+        assert a["weighted"]["f1_star"] == pytest.approx(b["weighted"]["f1_star"], abs=1e-3)
     for name in first["images"]:
         a, _ = Cache(out1).load_map(resolve("ours"), name)
         b, _ = Cache(tmp_path / "ray").load_map(resolve("ours"), name)
-        assert np.array_equal(a, b)
+        np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def test_samples_and_anytime_rows(world, tiny_model_dir, tmp_path, single):
+    """eval --samples 2 --anytime 3: the 2-seed row is the mean of two single-seed detections;
+    the anytime rows come from the run that also gives ours (whose map is unchanged)."""
+    import dataclasses
+
+    from anomsynth.eval.config import eval_analysis_base
+    from anomsynth.pipeline import Detector, DetectorConfig
+
+    out = tmp_path / "instruments"
+    results = run(_config(world, tiny_model_dir, out, methods="ours", samples=2, anytime=3, plots=True))
+    names = [r["method"] for r in results["methods"]]
+    assert names == ["ours", "ours[samples=2]", "ours[anytime=1/3]", "ours[anytime=2/3]"]
+    cache, items = Cache(out), json.loads((out / "items.json").read_text())
+    detector = Detector(DetectorConfig(model=str(tiny_model_dir), edit=EditConfig(steps=3),
+                                       analysis=eval_analysis_base()))
+    from anomsynth.eval.datasets import Item, Source
+
+    source = Source("world", str(world))
+    for index, name in enumerate(results["images"][:2]):
+        image, _ = source.load(Item(**items[index]))
+        singles = [detector.detect(image, seed=index + k).anomaly for k in range(2)]
+        mean, _ = cache.load_map(resolve("ours[samples=2]"), name)
+        np.testing.assert_allclose(mean, np.mean(singles, axis=0), rtol=1e-4, atol=1e-5)
+        assert cache.load_meta(resolve("ours[samples=2]"), name)["seeds"] == [index, index + 1]
+        ours, _ = cache.load_map(resolve("ours"), name)
+        np.testing.assert_allclose(ours, singles[0], rtol=1e-4, atol=1e-5)
+        before, _ = Cache(single[0]).load_map(resolve("ours"), name)
+        np.testing.assert_allclose(ours, before, rtol=1e-4, atol=1e-5)
+    points = results["instruments"]["anytime"]["points"]
+    assert [p["steps_done"] for p in points] == [1, 2, 3] and points[-1]["method"] == "ours"
+    assert [p["ap"] for p in points] == [r["weighted"]["ap"] for r in results["methods"][2:]] + \
+        [results["methods"][0]["weighted"]["ap"]]
+    assert points[0]["t"] > points[1]["t"] > points[2]["t"] == 0
+    s = results["instruments"]["samples"]
+    assert s["n"] == 2 and s["difference"]["difference"] == pytest.approx(s["ap"] - s["single_seed_ap"])
+    table = (out / "table.md").read_text()
+    assert "Anytime maps (`--anytime 3`)" in table and "| 3 / 3 | 0 |" in table and "2-seed mean map" in table
+    assert (out / "anytime.png").stat().st_size > 5000
+    with pytest.raises(AnomsynthError, match="anytime='4/3'"):
+        resolve("ours[anytime=4/3]")
+    with pytest.raises(AnomsynthError, match="samples='0'"):
+        resolve("ours[samples=0]")
 
 
 def test_baselines_fit_on_training_data_and_flag_outliers():

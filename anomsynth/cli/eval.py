@@ -16,6 +16,7 @@ from anomsynth.errors import AnomsynthError
 
 
 def add_parser(subparsers) -> None:
+    from anomsynth.cli.common import add_settings_args
     from anomsynth.eval.config import METRIC_VARIANTS
     from anomsynth.eval.methods import BUILTIN, DEFAULT_METHODS
     from anomsynth.eval.metrics import DEFAULT_BINS
@@ -36,13 +37,16 @@ def add_parser(subparsers) -> None:
     p.add_argument("--include-water", action="store_true", help="RUGD: count water as OOD (paper's appendix)")
     p.add_argument("--model", default="default", help="diffusion model: 'default' or a model folder / checkpoint")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, auto")
-    g = p.add_argument_group("synthesis (base settings of 'ours'; methods override what they change)")
-    g.add_argument("--strength", type=float, default=1e4)
-    g.add_argument("--sampler", default="ddim", choices=("ddim", "ddpm"))
-    g.add_argument("--steps", type=int, default=None, help="reverse steps (default 50 for DDIM)")
-    g.add_argument("--t-start", type=int, default=None)
-    g.add_argument("--eta", type=float, default=0.0)
-    g.add_argument("--seed", type=int, default=0, help="image i of the list is edited with seed + i")
+    add_settings_args(p, "synthesis (base settings of 'ours'; methods override what they change; defaults: detect's)",
+                      names=("strength", "sampler", "steps", "t_start", "eta", "evaluate_at"))
+    p.add_argument("--seed", type=int, default=0, help="image i of the list is edited with seed + i")
+    i = p.add_argument_group("instruments (rows added to the table)")
+    i.add_argument("--samples", type=int, default=1, metavar="N",
+                   help="add ours[samples=N]: the mean map of N seeds (image i: seeds seed+i ... seed+i+N-1), "
+                        "compared with one seed (paired bootstrap)")
+    i.add_argument("--anytime", type=int, default=0, metavar="K",
+                   help="add ours[anytime=k/K], k < K: the map from mu0(x_t) after k/K of the reverse steps; "
+                        "AUC-PR against the steps in results.json, table.md and anytime.png")
     m = p.add_argument_group("metrics")
     m.add_argument("--bins", type=int, default=DEFAULT_BINS, help="score bins of the streaming histograms")
     m.add_argument("--min-pred-size", type=int, default=None,
@@ -74,7 +78,7 @@ def add_parser(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from anomsynth.cli.common import resolve_device
+    from anomsynth.cli.common import resolve_device, settings_from_args
     from anomsynth.diffusion.edit import EditConfig
     from anomsynth.eval.config import EvalConfig
     from anomsynth.eval.runner import run as run_eval
@@ -83,15 +87,16 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     if args.n is not None and args.n < 1:
         raise AnomsynthError("--n must be at least 1")
-    steps = args.steps if args.steps is not None else (50 if args.sampler == "ddim" else None)
+    edit = EditConfig(**settings_from_args(args, ("strength", "sampler", "steps", "t_start", "eta", "evaluate_at")),
+                      seed=args.seed)
+    edit.validate()
     config = EvalConfig(
         dataset=args.dataset, root=args.root, out=args.out, methods=args.methods, n=args.n, subset=args.subset,
         split=args.split, include_water=args.include_water, model=args.model, device=str(resolve_device(args.device)),
-        edit=EditConfig(strength=args.strength, sampler=args.sampler, steps=steps, t_start=args.t_start, eta=args.eta,
-                        seed=args.seed),
+        edit=edit,
         seed=args.seed, bins=args.bins, min_pred_size=args.min_pred_size, min_gt_size=args.min_gt_size,
         metric_variant=args.metric_variant, bootstrap=args.bootstrap, bootstrap_seed=args.bootstrap_seed,
-        attribution=not args.no_attribution,
+        attribution=not args.no_attribution, samples=args.samples, anytime=args.anytime,
         weight_frames=args.weight_frames or None, fit_images=args.fit_images, fit_samples=args.fit_samples,
         workers=args.workers, ray_address=args.ray_address, gpus_per_worker=args.gpus_per_worker,
         threads_per_worker=args.threads_per_worker, plots=not args.no_plots)

@@ -7,6 +7,7 @@ Layout under ``OUT/cache``::
     edits/<key>/<image>.json       {"seconds": edit time} (so a resumed run still knows it)
     maps/<method>/<image>.npz      anomaly (H, W) float32, raw (H, W) float32 = the score before
                                    the segment mean (detector methods), meta: min/max + timings
+                                   (+ seeds of --samples maps, steps done of --anytime maps)
 
 Every file is written atomically (temporary name, then rename).
 """
@@ -20,6 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from anomsynth.eval.methods import Method
+
+INSTRUMENT_META = ("seeds", "steps_done", "total_steps", "t")  # kept in a map's meta (eval --samples / --anytime)
 
 
 def atomic_save(path: Path, writer) -> None:
@@ -61,7 +64,8 @@ class Cache:
         for method_name, anomaly in result["maps"].items():
             t = result["timings"][method_name]
             meta = json.dumps({"min": float(anomaly.min()), "max": float(anomaly.max()),
-                               "edit_s": t["edit"], "analysis_s": t["analysis"], "edit_key": t.get("edit_key")})
+                               "edit_s": t["edit"], "analysis_s": t["analysis"], "edit_key": t.get("edit_key"),
+                               **{k: t[k] for k in INSTRUMENT_META if k in t}})
             arrays = {"anomaly": anomaly, "meta": np.array(meta)}
             if raws.get(method_name) is not None:
                 arrays["raw"] = np.asarray(raws[method_name], np.float32)

@@ -30,7 +30,8 @@ class EvalConfig:
     Report-only settings (not part of :meth:`fingerprint`; change them on resume freely):
     ``methods``, ``n``, ``bins``, the size rules, ``metric_variant`` (``ours``: our definitions,
     ``authors``: also the authors' own, :mod:`anomsynth.eval.authors`), ``bootstrap`` resamples
-    and ``bootstrap_seed``, ``attribution`` (failure attribution of ``ours``), ``plots``.
+    and ``bootstrap_seed``, ``attribution`` (failure attribution of ``ours``), ``plots``, and the
+    instruments ``samples`` (add ``ours[samples=N]``) and ``anytime`` (add ``ours[anytime=k/K]``).
     """
 
     dataset: str
@@ -53,6 +54,8 @@ class EvalConfig:
     bootstrap: int = 1000
     bootstrap_seed: int = 0
     attribution: bool = True
+    samples: int = 1
+    anytime: int = 0
     weight_frames: int | None = 2000
     fit_images: int = 200
     fit_samples: int = 50_000

@@ -118,7 +118,9 @@ class Engine:
             edits[key] = torch.from_numpy(np.asarray(known["edited"]))
             edit_seconds[key] = known["seconds"]
         new_edits, raw_by_analysis, maps, raws, timings = {}, {}, {}, {}, {}
-        for name in method_names:
+        anytime_runs: dict[tuple, object] = {}
+        # anytime maps first: their run's final edit then serves the methods that share its settings
+        for name in sorted(method_names, key=lambda n: by_name[n].anytime is None):
             method = by_name[name]
             started = time.perf_counter()
             if method.is_baseline:
@@ -129,6 +131,32 @@ class Engine:
             analysis = method.analysis_config(self.analysis_base)
             ekey = config_key(edit)
             raw_key = (ekey, config_key(dataclasses.replace(analysis, segments="none")))
+            if method.samples > 1:
+                from anomsynth.explore.uncertainty import detect_samples
+
+                result = detect_samples(self.detector(edit, analysis), image, method.samples, seed=seed)
+                maps[name] = _finite(result.mean)
+                timings[name] = {**result.timings, "edit_key": None, "seeds": result.seeds}
+                continue
+            if method.anytime is not None and method.anytime[0] < method.anytime[1]:
+                from anomsynth.explore.anytime import detect_anytime
+
+                k, total = method.anytime
+                run_key = (ekey, config_key(analysis), total)
+                if run_key not in anytime_runs:
+                    anytime_runs[run_key] = run = detect_anytime(self.detector(edit, analysis), image, total, seed=seed)
+                    if ekey not in edits:
+                        edits[ekey] = run.detection.edited_model
+                        new_edits[ekey] = run.detection.edited_model.numpy().astype(np.float32)
+                        edit_seconds[ekey] = float(run.detection.timings["edit"])
+                    raw_by_analysis.setdefault(raw_key, run.detection.analysis.raw_score)
+                run = anytime_runs[run_key]
+                maps[name] = _finite(run.maps[k - 1])
+                timings[name] = {"edit": float(run.detection.timings["edit"]),
+                                 "analysis": run.timings["anytime"] / max(1, len(run.maps) - 1), "edit_key": None,
+                                 "steps_done": int(run.steps_done[k - 1]), "total_steps": int(run.steps_done[-1]),
+                                 "t": int(run.timesteps[k - 1])}
+                continue
             if ekey not in edits:  # the whole pipeline, once per edit setting
                 detection = self.detector(edit, analysis).detect(image, seed=seed)
                 edits[ekey] = detection.edited_model

@@ -10,7 +10,9 @@ flow) are an estimator of :mod:`anomsynth.eval.baselines` on a feature space, "+
 
 Names may carry overrides: ``ours[features=rgb,segments=none]``, ``forward[strength=2e4]``,
 ``gmm[features=maskclip,pca=64]``. Keys are EditConfig / AnalyzerConfig fields for detector
-methods, and ``features``, ``segments``, ``superpixels``, ``min_segment_area`` or estimator
+methods, the instruments ``samples=N`` (the mean map of N seeds, sample 0 = the method's own
+seed) and ``anytime=k/K`` (the map after the k-th of K evenly spaced reverse steps, from
+mu0(x_t); k = K is the final map), and for baselines ``features``, ``segments``, ``superpixels``, ``min_segment_area`` or estimator
 parameters for baselines. Offline, the paper's MaskCLIP is replaced by the diffusion model's own
 ``unet`` features and SAM by superpixels; the ``maskclip``-based rows run when its weights are
 available (cached or passed with ``weights=FILE``).
@@ -51,6 +53,7 @@ GROUPS = ("baseline", "guidance", "ablation", "ours")
 EDIT_KEYS = {f.name for f in dataclasses.fields(EditConfig)} - {"seed"}
 ANALYSIS_KEYS = {f.name for f in dataclasses.fields(AnalyzerConfig)} - {"sam_settings", "device"}
 BASELINE_KEYS = {"features", "weights", "segments", "superpixels", "min_segment_area"}
+INSTRUMENT_KEYS = {"samples", "anytime"}
 
 
 @dataclass(frozen=True)
@@ -63,6 +66,8 @@ class Method:
     analysis: dict = field(default_factory=dict)  # AnalyzerConfig overrides (detector methods)
     baseline: str | None = None  # estimator name (baseline methods)
     baseline_options: dict = field(default_factory=dict)  # features, segments, estimator params
+    samples: int = 1  # > 1: the mean map of this many seeds (detector methods)
+    anytime: tuple[int, int] | None = None  # (k, K): the map at the k-th of K evenly spaced steps
 
     def __hash__(self):
         return hash(self.name)
@@ -192,13 +197,16 @@ def resolve(name: str) -> Method:
     if not overrides:
         return base
     edit, analysis, options = dict(base.edit), dict(base.analysis), dict(base.baseline_options)
+    instruments = {"samples": base.samples, "anytime": base.anytime}
     pairs = {}
     for part in split_names(overrides):
         if "=" not in part:
             raise AnomsynthError(f"method override {part!r} in {name!r} is not key=value")
         key, value = (s.strip() for s in part.split("=", 1))
         key = key.replace("-", "_")
-        if base.is_baseline:
+        if key in INSTRUMENT_KEYS and not base.is_baseline:
+            instruments[key] = _parse_instrument(key, value, name)
+        elif base.is_baseline:
             options[key] = _parse_value(key, value, AnalyzerConfig if key in BASELINE_KEYS else None)
         elif key in EDIT_KEYS:
             edit[key] = _parse_value(key, value, EditConfig)
@@ -210,7 +218,37 @@ def resolve(name: str) -> Method:
     canonical = f"{base_name}[{','.join(f'{k}={v}' for k, v in sorted(pairs.items()))}]"
     label = f"{base.label} [{', '.join(f'{k}={v}' for k, v in sorted(pairs.items()))}]"
     return Method(canonical, label, base.group, base.paper_row, edit=edit, analysis=analysis,
-                  baseline=base.baseline, baseline_options=options)
+                  baseline=base.baseline, baseline_options=options, **instruments)
+
+
+def _parse_instrument(key: str, value: str, name: str):
+    """``samples=N`` -> N >= 1; ``anytime=k/K`` -> (k, K) with 1 <= k <= K."""
+    try:
+        if key == "samples":
+            n = int(value)
+            if n >= 1:
+                return n
+        else:
+            k, total = (int(v) for v in value.split("/"))
+            if 1 <= k <= total:
+                return (k, total)
+    except ValueError:
+        pass
+    want = "a whole number >= 1" if key == "samples" else "k/K with 1 <= k <= K"
+    raise AnomsynthError(f"{key}={value!r} in method {name!r}: write {want}")
+
+
+def with_instruments(methods: list[Method], samples: int = 1, anytime: int = 0, target: str = "ours") -> list[Method]:
+    """``methods`` plus ``target[samples=N]`` (``eval --samples N``) and ``target[anytime=k/K]``
+    for k = 1..K-1 (``eval --anytime K``; k = K is ``target`` itself)."""
+    if samples < 1 or anytime < 0:
+        raise AnomsynthError(f"--samples must be >= 1 and --anytime >= 0, got {samples} and {anytime}")
+    extra = ([f"{target}[samples={samples}]"] if samples > 1 else []) + \
+        [f"{target}[anytime={k}/{anytime}]" for k in range(1, anytime)]
+    if extra and target not in {m.name for m in methods}:
+        methods = methods + [resolve(target)]
+    names = {m.name for m in methods}
+    return methods + [m for m in map(resolve, extra) if m.name not in names]
 
 
 def resolve_all(text: str | list[str] | None) -> list[Method]:
@@ -227,4 +265,5 @@ def config_key(config) -> str:
     return hashlib.sha1(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
-__all__ = ["Method", "BUILTIN", "DEFAULT_METHODS", "PAPER", "resolve", "resolve_all", "split_names", "config_key"]
+__all__ = ["Method", "BUILTIN", "DEFAULT_METHODS", "PAPER", "resolve", "resolve_all", "split_names", "config_key",
+           "with_instruments"]

@@ -6,7 +6,8 @@ results.json, per method (``methods[i]``): ``weighted`` / ``unweighted`` hold ``
 ``auc_trapz``, ``best_pixel_f1``, ``f1_star`` (SMIYC rules), ``f1_star_paper`` (paper rules) ...
 and ``ci95: {figure: [lo, hi]}``; ``size_rules``; with ``--metric-variant authors`` also
 ``authors`` (their AUC-PR, its normalised form, their segment F1, with ``ci95``). Top level:
-``comparisons`` (``ours`` minus each other method, paired bootstrap) and ``failure_attribution``.
+``comparisons`` (``ours`` minus each other method, paired bootstrap), ``failure_attribution`` and
+``instruments`` (``eval --samples`` / ``--anytime``: :mod:`anomsynth.eval.instruments`; anytime.png).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import numpy as np
 
 from anomsynth.eval import attribution as FA
 from anomsynth.eval import bootstrap as B
+from anomsynth.eval import instruments as INS
 from anomsynth.eval.authors import image_frequency_labels
 from anomsynth.eval.methods import Method
 from anomsynth.eval.metrics import SizeRules, class_weights, frame_components
@@ -124,6 +126,7 @@ def markdown_table(results: dict) -> str:
                 cells += [_with_ci(d["difference"], d["ci95"]),
                           f"{'yes' if d['excludes_zero'] else 'no'} / {'yes' if d['intervals_separate'] else 'no'}"]
             lines.append(f"| `{c['method']}` | " + " | ".join(cells) + " |")
+    lines += INS.markdown(results.get("instruments") or {})
     fa = results.get("failure_attribution")
     if fa and "counts" in fa:
         lines += ["", f"Failure attribution of `{fa['method']}`: {fa['n_missed']} of {fa['n_gt_components']} GT components "
@@ -260,6 +263,7 @@ def write_report(config, methods: list[Method], items, frequencies: dict, cache,
         "methods": [{k: v for k, v in r.items() if k != "_samples"} for r in rows],
         "comparisons": comparisons,
     }
+    results["instruments"] = INS.summarize(methods, rows, cache, names, target.name if target else "ours")
     if collector is not None:
         target_row = next(r for r in rows if r["method"] == target.name)
         results["failure_attribution"] = collector.finish(out, target_row["score_range"][0], config.plots)
@@ -267,6 +271,7 @@ def write_report(config, methods: list[Method], items, frequencies: dict, cache,
     (out / "table.md").write_text(markdown_table(results))
     if config.plots:
         plot_curves(results, out / "pr_curves.png")
+        INS.plot_anytime(results["instruments"], out / "anytime.png")
     return results
 
 

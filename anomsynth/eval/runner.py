@@ -29,7 +29,7 @@ from anomsynth.eval.config import METRIC_VARIANTS, RUN_FORMAT, EvalConfig, eval_
 from anomsynth.eval.datasets import Item, class_pixel_counts, evenly_spaced
 from anomsynth.eval.engine import Engine
 from anomsynth.eval.fitting import fit_baselines
-from anomsynth.eval.methods import config_key, resolve_all
+from anomsynth.eval.methods import config_key, resolve_all, with_instruments
 
 
 def _check_run_file(out: Path, fingerprint: dict) -> None:
@@ -97,7 +97,7 @@ def run(config: EvalConfig) -> dict:
     _check(config)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    methods = resolve_all(config.methods)
+    methods = with_instruments(resolve_all(config.methods), config.samples, config.anytime)
     _check_run_file(out, config.fingerprint())
     all_items = load_items(config, out)
     chosen = evenly_spaced(list(enumerate(all_items)), config.n)
