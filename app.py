@@ -66,10 +66,12 @@ CAPTIONS = {
     "live": "x_t is the noisy image at step t, mu0(x_t) the model's current guess of the clean image, |g| where the "
             "guidance pulls (per-pixel norm, log colour scale shared by all steps). At the model's resolution.",
     "input": "the input, as analysed.",
-    "edited": "the edit, made at the model's resolution ({size}) and resized to the input: the model only knows that size.",
+    "edited": "the edit, shown as the input plus the model's change (made at {size}, the model's resolution, and "
+              "upsampled), so what it left alone stays sharp; the zip also has the raw edit resized, which the analysis compares.",
     "tsne": "input | edited features in one joint t-SNE (PCA) embedding: equal colours mean similar features; "
             "colours that change mark what the edit changed.",
-    "anomaly": "anomaly map: 1 − cosine similarity of the two images' features, averaged over segments. Bright = changed.",
+    "anomaly": "anomaly map: how much input and edit differ in the chosen feature space (default: CIELAB colour and "
+               "texture, each calibrated on in-distribution edits, then averaged), per segment. Bright = changed.",
     "mask": "the map thresholded (red) and, for examples, the ground-truth outline (green).",
     "rgb": "plain RGB difference, for contrast: colour changes that are not anomalies show here too.",
     "segments": "the superpixel segments the map is averaged over.",
@@ -108,13 +110,16 @@ def _example_notes(examples) -> str:
 
 def build_app(model: str | Path | None = None, device: str | None = None, concurrency: int | None = None,
               examples_dir: str | Path | None = EXAMPLES_DIR, allow_model_paths: bool | None = None,
-              stream_every: float = 1.0, preload: bool = True) -> gr.Blocks:
+              stream_every: float | None = None, preload: bool = True) -> gr.Blocks:
     """The app as a ``gr.Blocks`` with its queue configured (launch it with ``demo.launch_kwargs``).
 
     ``model``: what "built-in default" loads (default ``$ANOMSYNTH_MODEL`` or ``"default"``);
     ``device``: auto | cpu | cuda; ``concurrency``: requests computed at once (others wait in the
-    queue); ``stream_every``: seconds between streamed x_t/mu0 frames.
+    queue); ``stream_every``: seconds between streamed x_t/mu0 frames (default
+    ``$ANOMSYNTH_STREAM_EVERY`` or 2: each streamed update costs the sampler time, measured by
+    benchmarks/bench_app.py: 15 % overhead at 1 s, 6 % at 2 s).
     """
+    stream_every = float(stream_every if stream_every is not None else os.environ.get("ANOMSYNTH_STREAM_EVERY", "2"))
     model = str(model or os.environ.get("ANOMSYNTH_MODEL", "default"))
     device = device or os.environ.get("ANOMSYNTH_DEVICE", "auto")
     device = auto_device() if device == "auto" else device

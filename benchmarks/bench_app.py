@@ -4,7 +4,8 @@
 
 The app runs in its own process (as in real use) and is driven through its API (gradio_client,
 localhost); "click-to-map" is the time from the request to the update that carries the anomaly
-map. "library" is ``Detector.detect`` with the same settings in this process, the map only (the app
+map, plus fetching that map's image as a browser does (the client downloads no other file: a page
+fetches each streamed frame while the sampler runs, not in the way of the map). "library" is ``Detector.detect`` with the same settings in this process, the map only (the app
 draws the t-SNE feature view after the map, so the library run skips it too). Runs alternate
 between the two so that the load of a shared machine hits both alike; medians are reported. The
 first run of each (warm-up: caches, imports) is not counted. The last line is
@@ -49,14 +50,26 @@ def app_run(client, image) -> tuple[float, float, float]:
         for outputs in job.outputs():
             if first is None and outputs[x_t] not in (None, {}):
                 first = time.perf_counter() - started
-            if to_map is None and isinstance(outputs[anomaly], str):
+            if to_map is None and _picture_url(outputs[anomaly]):
+                fetch(_picture_url(outputs[anomaly]))  # what a browser does on the update: fetch the one image
                 to_map = time.perf_counter() - started
         time.sleep(0.02)
     result = job.result()
     total = time.perf_counter() - started
-    if not isinstance(result[anomaly], str):
+    if not _picture_url(result[anomaly]):
         raise SystemExit(f"no anomaly map; status: {result[0]}")
     return first or total, to_map or total, total
+
+
+def _picture_url(value) -> str | None:
+    """The URL of an image output (the client is told not to download files: a browser fetches
+    only what it shows, when it shows it)."""
+    return value.get("url") if isinstance(value, dict) else None
+
+
+def fetch(url: str) -> bytes:
+    with urllib.request.urlopen(url, timeout=30) as response:
+        return response.read()
 
 
 def library_run(detector, image) -> float:
@@ -101,7 +114,7 @@ def main() -> int:
                     raise SystemExit("the app exited during start-up")
                 time.sleep(0.1)
         start_s = time.perf_counter() - t0
-        client = Client(url, verbose=False)
+        client = Client(url, verbose=False, download_files=False)
         library_run(detector, image)  # warm-up
         app_run(client, args.image)
         library, firsts, maps, totals = [], [], [], []

@@ -24,6 +24,7 @@ from anomsynth.ui.panels import result_from_detection, result_zip, scores, share
 from anomsynth.ui.settings import (EDIT_FIELDS, command_line, default_values, detector_config, page_message,
                                    prepare_input, settings)
 from anomsynth.ui.streaming import Live, Outcome, stream_detection
+from anomsynth.viz import to_uint8
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -163,8 +164,12 @@ def test_result_zip_holds_maps_settings_and_command(tiny_model_dir, tmp_path):
     result = result_from_detection(detection, "reverse 1e4", values, command_line(config), truth)
     with zipfile.ZipFile(result_zip(result, tmp_path / "r.zip")) as archive:
         names = set(archive.namelist())
-        assert {"input.png", "edited.png", "anomaly_map.png", "anomaly.npy", "settings.json", "command.txt",
-                "ground_truth.png"} <= names
+        assert {"input.png", "edited.png", "edited_composite.png", "anomaly_map.png", "anomaly.npy", "settings.json",
+                "command.txt", "ground_truth.png"} <= names
+        composite = np.asarray(Image.open(io.BytesIO(archive.read("edited_composite.png"))))
+        np.testing.assert_array_equal(composite, result.shown_edit)  # the page shows the composite
+        expected = to_uint8(detection.composite)
+        assert composite.shape == (20, 24, 3) and np.abs(composite.astype(int) - expected).max() <= 1
         anomaly = np.load(io.BytesIO(archive.read("anomaly.npy")))
         np.testing.assert_allclose(anomaly, detection.anomaly, atol=1e-6)
         assert json.loads(archive.read("settings.json"))["settings"]["steps"] == 3

@@ -221,8 +221,19 @@ def default_threshold(maps) -> float:
     return round(0.5 * shared_scale(maps)[1], 4)
 
 
+def score_name(features: str | None) -> str:
+    """What the anomaly score of a feature space is, for colourbars."""
+    if features == "fused":
+        return "calibrated distance (0 = a typical in-distribution change, 1 = its 99th percentile)"
+    if features in ("rgbdiff", "lab"):
+        return "colour difference"
+    return "1 − cosine similarity of the features" if features not in (None, "ssim") else "1 − SSIM"
+
+
 def _bar_label(shown: list[Result]) -> str:
-    return "anomaly score (1 − cosine similarity)" + (", shared by the compared results" if len(shown) > 1 else "")
+    features = {r.settings.get("features") for r in shown}
+    name = score_name(features.pop()) if len(features) == 1 else "anomaly score"
+    return f"anomaly score: {name}" + (", shared by the compared results" if len(shown) > 1 else "")
 
 
 def _first_map(s: Session, result: Result) -> dict:
@@ -238,7 +249,7 @@ def _map_outputs(s: Session, result: Result) -> dict:
     shown = s.shown()
     scale = shared_scale([r.anomaly for r in shown])
     s.threshold = default_threshold([result.anomaly])  # half the main map's maximum
-    out = {"results": gr.update(visible=True), "input": result.input, "edited": result.edited,
+    out = {"results": gr.update(visible=True), "input": result.input, "edited": result.shown_edit,
            "anomaly": map_picture(result.anomaly, scale),
            "anomaly_bar": colourbar(scale, _bar_label(shown)),
            "threshold": gr.update(minimum=math.floor(scale[0] * 1e4) / 1e4, maximum=math.ceil(scale[1] * 1e4) / 1e4,

@@ -38,6 +38,12 @@ class Result:
     command: str
     ground_truth: np.ndarray | None = None  # (H, W) bool
     timings: dict = field(default_factory=dict)
+    composite: np.ndarray | None = None  # the input plus the upsampled change: what the page shows as "edited"
+
+    @property
+    def shown_edit(self) -> np.ndarray:
+        """The edit as the page shows it: the detail-preserving composite where there is one."""
+        return self.composite if self.composite is not None else self.edited
 
 
 def result_from_detection(detection: Detection, label: str, settings: dict, command: str,
@@ -53,7 +59,7 @@ def result_from_detection(detection: Detection, label: str, settings: dict, comm
     return Result(label, image, to_uint8(a.edited_aligned), to_uint8(detection.edited_model),
                   a.anomaly.astype(np.float32), a.rgb_difference.astype(np.float32),
                   segment_boundaries(image, a.segment_ids), tsne, dict(settings), command, truth,
-                  dict(detection.timings))
+                  dict(detection.timings), None if detection.composite is None else to_uint8(detection.composite))
 
 
 def shared_scale(maps) -> tuple[float, float]:
@@ -151,7 +157,7 @@ def comparison_figure(results: list[Result], threshold: float) -> np.ndarray:
     for k, r in enumerate(results):
         s = scores(r.anomaly, r.ground_truth, threshold)
         title = r.label + (f"\nAP {s['ap']:.3f} · F1 {s['f1']:.3f}" if s else f"\nmax {float(r.anomaly.max()):.3f}")
-        for row, (picture, kind) in enumerate(((r.edited, None), (r.anomaly, "map"),
+        for row, (picture, kind) in enumerate(((r.shown_edit, None), (r.anomaly, "map"),
                                                (mask_picture(r.input, r.anomaly >= threshold, r.ground_truth), None))):
             ax = fig.add_subplot(grid[row, k])
             ax.set_xticks([])
@@ -172,7 +178,9 @@ def comparison_figure(results: list[Result], threshold: float) -> np.ndarray:
 
 
 def result_zip(result: Result, path: Path, frames=None) -> Path:
-    """"Download all": the images (PNG), the maps (.npy float32), settings.json and command.txt."""
+    """"Download all": the images (PNG: ``edited`` = the raw edit resized to the input, which the
+    analysis compares; ``edited_composite`` = what the page shows), the maps (.npy float32),
+    settings.json and command.txt."""
     def png(array: np.ndarray) -> bytes:
         buffer = io.BytesIO()
         Image.fromarray(array).save(buffer, format="PNG", compress_level=1)
@@ -186,6 +194,7 @@ def result_zip(result: Result, path: Path, frames=None) -> Path:
     scale = shared_scale([result.anomaly])
     with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as archive:
         for name, picture in (("input", result.input), ("edited", result.edited),
+                              ("edited_composite", result.composite),
                               ("edited_model_resolution", result.edited_model),
                               ("anomaly_map", map_picture(result.anomaly, scale)),
                               ("anomaly_overlay", overlay(result.input, map_picture(result.anomaly, scale), 0.55)),
