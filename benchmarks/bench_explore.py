@@ -2,7 +2,9 @@
 
     OMP_NUM_THREADS=1 python benchmarks/bench_explore.py [--image assets/examples/world-011-park.png] [--steps 50]
 
-Measured in one run, each case once after a warm-up detect (model loaded, first-call costs paid).
+Measured in one run: ``--repeats`` rounds over all cases after a warm-up detect (model loaded,
+first-call costs paid); each case's fastest round counts (one round alone is noisy: a case run
+first pays first-call costs the others do not).
 Times are CPU seconds of this process (``time.process_time``: on one thread this is the work
 done, and it does not count time lost to other jobs on a shared machine); wall seconds are
 printed too. Two analysis settings: ``embedding none`` (what the instruments compute: the
@@ -46,6 +48,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--image", default=str(ROOT / "assets/examples/world-011-park.png"))
     parser.add_argument("--steps", type=int, default=50)
+    parser.add_argument("--repeats", type=int, default=2, help="rounds over all cases; the fastest of each counts")
     args = parser.parse_args()
     torch.set_num_threads(1)
     image = load_image(args.image)
@@ -57,14 +60,23 @@ def main() -> None:
     base.detect(image)  # warm-up: model load, first calls
     full.detect(image)
 
-    rows, raw = [], {}
-    detection, raw["detect"], wall_detect = timed(lambda: base.detect(image))
-    _, raw["samples_1"], _ = timed(lambda: detect_samples(base, image, 1))
-    _, raw["samples_4"], wall_s4 = timed(lambda: detect_samples(base, image, 4))
-    _, raw["compare_3"], wall_c3 = timed(lambda: compare_modes(base, image, ["reverse", "forward", "mismatched"]))
-    anytime, raw["anytime_10"], wall_a10 = timed(lambda: detect_anytime(base, image, 10))
-    _, raw["detect_tsne"], wall_dt = timed(lambda: full.detect(image))
-    _, raw["anytime_10_tsne"], wall_at = timed(lambda: detect_anytime(full, image, 10))
+    cases = {
+        "detect": lambda: base.detect(image),
+        "samples_1": lambda: detect_samples(base, image, 1),
+        "samples_4": lambda: detect_samples(base, image, 4),
+        "compare_3": lambda: compare_modes(base, image, ["reverse", "forward", "mismatched"]),
+        "anytime_10": lambda: detect_anytime(base, image, 10),
+        "detect_tsne": lambda: full.detect(image),
+        "anytime_10_tsne": lambda: detect_anytime(full, image, 10),
+    }
+    rows, raw, walls, outputs = [], {}, {}, {}
+    for _ in range(args.repeats):  # rounds over all cases; each case's fastest round counts
+        for name, case in cases.items():
+            outputs[name], cpu, wall = timed(case)
+            if cpu < raw.get(name, float("inf")):
+                raw[name], walls[name] = cpu, wall
+    detection, anytime = outputs["detect"], outputs["anytime_10"]
+    wall_detect, wall_dt = walls["detect"], walls["detect_tsne"]
 
     shared = InputAnalysis(base.analyzer, image, segment_ids=detection.analysis.segment_ids)
     preview = shared.preview_maps([anytime.detection.edited_model])[0]
@@ -87,8 +99,7 @@ def main() -> None:
     for (name, r, target), s in zip(rows, seconds):
         print(f"| {name} | {s:.2f} | {r:.2f}x | {target} |")
     print(f"\npreview scoring vs exact on the final edit: correlation {agreement:.3f}")
-    print(json.dumps({"cpu_seconds": raw, "wall_seconds": {"detect": wall_detect, "samples_4": wall_s4,
-                      "compare_3": wall_c3, "anytime_10": wall_a10, "detect_tsne": wall_dt, "anytime_10_tsne": wall_at},
+    print(json.dumps({"cpu_seconds": raw, "wall_seconds": walls, "repeats": args.repeats,
                       "preview_correlation": agreement}))
 
 

@@ -136,7 +136,8 @@ class Engine:
 
                 result = detect_samples(self.detector(edit, analysis), image, method.samples, seed=seed)
                 maps[name] = _finite(result.mean)
-                timings[name] = {**result.timings, "edit_key": None, "seeds": result.seeds}
+                # its own N edits (not cached: the key only groups the timings of this row)
+                timings[name] = {**result.timings, "edit_key": f"{ekey}+samples{method.samples}", "seeds": result.seeds}
                 continue
             if method.anytime is not None and method.anytime[0] < method.anytime[1]:
                 from anomsynth.explore.anytime import detect_anytime
@@ -153,7 +154,7 @@ class Engine:
                 run = anytime_runs[run_key]
                 maps[name] = _finite(run.maps[k - 1])
                 timings[name] = {"edit": float(run.detection.timings["edit"]),
-                                 "analysis": run.timings["anytime"] / max(1, len(run.maps) - 1), "edit_key": None,
+                                 "analysis": run.timings["anytime"] / max(1, len(run.maps) - 1), "edit_key": ekey,
                                  "steps_done": int(run.steps_done[k - 1]), "total_steps": int(run.steps_done[-1]),
                                  "t": int(run.timesteps[k - 1])}
                 continue
