@@ -1,9 +1,12 @@
 """The app's bundled examples with the shipped defaults: where is the hottest segment?
 
 Issue 11 asks that the hottest segment of the default map lie on the anomaly in at least 5 of the
-6 examples; the shipped model and analysis reach 4 (README, "The app"). This test pins that level,
+6 examples; the shipped model and analysis reach 3 (README, "The app"). This test pins that level,
 so a change that makes the examples worse fails it. The examples were never used to choose a
-default (validation scenes were).
+default (validation scenes were): the built-in model v2 was chosen over v1 on validation scenes
+(world AP 0.320 against 0.303, novel 0.493 against 0.493, edit error outside the anomalies 0.055
+against 0.061), and with it the park example's hottest segment moved from the bridge to a false
+alarm on the trail (4 of 6 with v1), while the examples' mean AP rose from 0.39 to 0.40.
 """
 
 from pathlib import Path
@@ -37,4 +40,5 @@ def test_hottest_segment_lies_on_the_anomaly_in_most_examples(seed):
         assert mask.any() and mask.shape == (256, 320)
         shares[path.stem] = hottest_segment_on_anomaly(detector.detect(load_image(path), seed=seed), mask)
     hits = [name for name, share in shares.items() if share > 0.5]
-    assert len(hits) >= 4, shares
+    assert len(hits) >= 3, shares
+    assert {"world-023-meadow", "world-037-meadow", "world-068-meadow"} <= set(hits), shares
