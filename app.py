@@ -119,7 +119,10 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
     ``$ANOMSYNTH_STREAM_EVERY`` or 2: each streamed update costs the sampler time, measured by
     benchmarks/bench_app.py: 15 % overhead at 1 s, 6 % at 2 s).
     """
-    stream_every = float(stream_every if stream_every is not None else os.environ.get("ANOMSYNTH_STREAM_EVERY", "2"))
+    try:
+        stream_every = float(stream_every if stream_every is not None else os.environ.get("ANOMSYNTH_STREAM_EVERY", "2"))
+    except ValueError:
+        raise SystemExit(f"ANOMSYNTH_STREAM_EVERY must be a number of seconds, got {os.environ['ANOMSYNTH_STREAM_EVERY']!r}")
     model = str(model or os.environ.get("ANOMSYNTH_MODEL", "default"))
     device = device or os.environ.get("ANOMSYNTH_DEVICE", "auto")
     device = auto_device() if device == "auto" else device

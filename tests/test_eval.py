@@ -181,6 +181,8 @@ def test_samples_and_anytime_rows(world, tiny_model_dir, tmp_path, single):
     table = (out / "table.md").read_text()
     assert "Anytime maps (`--anytime 3`)" in table and "| 3 / 3 | 0 |" in table and "2-seed mean map" in table
     assert (out / "anytime.png").stat().st_size > 5000
+    with pytest.raises(AnomsynthError, match="more points than the 3 reverse steps"):
+        run(_config(world, tiny_model_dir, tmp_path / "too-many", methods="ours", anytime=5, n=1))
     with pytest.raises(AnomsynthError, match="anytime='4/3'"):
         resolve("ours[anytime=4/3]")
     with pytest.raises(AnomsynthError, match="samples='0'"):

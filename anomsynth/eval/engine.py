@@ -15,6 +15,7 @@ import torch
 
 from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig
 from anomsynth.diffusion.edit import EditConfig
+from anomsynth.errors import AnomsynthError
 from anomsynth.eval.datasets import Item, Source
 from anomsynth.eval.methods import Method, config_key, resolve_all
 
@@ -152,6 +153,9 @@ class Engine:
                         edit_seconds[ekey] = float(run.detection.timings["edit"])
                     raw_by_analysis.setdefault(raw_key, run.detection.analysis.raw_score)
                 run = anytime_runs[run_key]
+                if len(run.maps) != total:  # fewer distinct points than K: K exceeds the step count
+                    raise AnomsynthError(f"--anytime {total} asks for more points than the {run.steps_done[-1]} "
+                                         "reverse steps of the edit; use at most that many")
                 maps[name] = _finite(run.maps[k - 1])
                 timings[name] = {"edit": float(run.detection.timings["edit"]),
                                  "analysis": run.timings["anytime"] / max(1, len(run.maps) - 1), "edit_key": ekey,

@@ -12,8 +12,8 @@ Names may carry overrides: ``ours[features=rgb,segments=none]``, ``forward[stren
 ``gmm[features=maskclip,pca=64]``. Keys are EditConfig / AnalyzerConfig fields for detector
 methods, the instruments ``samples=N`` (the mean map of N seeds, sample 0 = the method's own
 seed) and ``anytime=k/K`` (the map after the k-th of K evenly spaced reverse steps, from
-mu0(x_t); k = K is the final map), and for baselines ``features``, ``segments``, ``superpixels``, ``min_segment_area`` or estimator
-parameters for baselines. Offline, the paper's MaskCLIP is replaced by the diffusion model's own
+mu0(x_t); k = K is the final map), and for baselines ``features``, ``segments``,
+``superpixels``, ``min_segment_area`` or estimator parameters. Offline, the paper's MaskCLIP is replaced by the diffusion model's own
 ``unet`` features and SAM by superpixels; the ``maskclip``-based rows run when its weights are
 available (cached or passed with ``weights=FILE``).
 """

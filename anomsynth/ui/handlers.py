@@ -221,13 +221,17 @@ def default_threshold(maps) -> float:
     return round(0.5 * shared_scale(maps)[1], 4)
 
 
+SCORE_NAMES = {
+    "fused": "calibrated distance (0 = a typical in-distribution change, 1 = its 99th percentile)",
+    "lab": "CIELAB colour difference", "rgbdiff": "RGB difference", "texture": "texture distance", "ssim": "1 − SSIM",
+}
+
+
 def score_name(features: str | None) -> str:
-    """What the anomaly score of a feature space is, for colourbars."""
-    if features == "fused":
-        return "calibrated distance (0 = a typical in-distribution change, 1 = its 99th percentile)"
-    if features in ("rgbdiff", "lab"):
-        return "colour difference"
-    return "1 − cosine similarity of the features" if features not in (None, "ssim") else "1 − SSIM"
+    """What the anomaly score of a feature space is, for colourbars (deep features: cosine)."""
+    if features is None:
+        return "score"
+    return SCORE_NAMES.get(features, "1 − cosine similarity of the features")
 
 
 def _bar_label(shown: list[Result]) -> str:
