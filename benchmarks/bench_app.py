@@ -5,7 +5,8 @@
 The app runs in its own process (as in real use) and is driven through its API (gradio_client,
 localhost); "click-to-map" is the time from the request to the update that carries the anomaly
 map, plus fetching that map's image as a browser does (the client downloads no other file: a page
-fetches each streamed frame while the sampler runs, not in the way of the map). "library" is ``Detector.detect`` with the same settings in this process, the map only (the app
+fetches each streamed frame while the sampler runs, not in the way of the map). "library" is
+``Detector.detect`` with the same settings in this process, the map only (the app
 draws the t-SNE feature view after the map, so the library run skips it too). Runs alternate
 between the two so that the load of a shared machine hits both alike; medians are reported. The
 first run of each (warm-up: caches, imports) is not counted. The last line is

@@ -14,6 +14,9 @@ import argparse
 
 from anomsynth.errors import AnomsynthError
 
+# the EditConfig fields eval takes as options (guidance comes with each method; seed is eval's own)
+EDIT_OPTIONS = ("strength", "sampler", "steps", "t_start", "eta", "evaluate_at")
+
 
 def add_parser(subparsers) -> None:
     from anomsynth.cli.common import add_settings_args
@@ -38,7 +41,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--model", default="default", help="diffusion model: 'default' or a model folder / checkpoint")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, auto")
     add_settings_args(p, "synthesis (base settings of 'ours'; methods override what they change; defaults: detect's)",
-                      names=("strength", "sampler", "steps", "t_start", "eta", "evaluate_at"))
+                      names=EDIT_OPTIONS)
     p.add_argument("--seed", type=int, default=0, help="image i of the list is edited with seed + i")
     i = p.add_argument_group("instruments (rows added to the table)")
     i.add_argument("--samples", type=int, default=1, metavar="N",
@@ -87,8 +90,7 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     if args.n is not None and args.n < 1:
         raise AnomsynthError("--n must be at least 1")
-    edit = EditConfig(**settings_from_args(args, ("strength", "sampler", "steps", "t_start", "eta", "evaluate_at")),
-                      seed=args.seed)
+    edit = EditConfig(**settings_from_args(args, EDIT_OPTIONS), seed=args.seed)
     edit.validate()
     config = EvalConfig(
         dataset=args.dataset, root=args.root, out=args.out, methods=args.methods, n=args.n, subset=args.subset,

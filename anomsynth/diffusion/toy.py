@@ -49,8 +49,9 @@ def _broadcast_lists(*lists: list[float]) -> list[list[float]]:
     return out
 
 
-def run_toy(experiment: ToyExperiment, return_samples: bool = False) -> dict:
-    """Sample ``experiment.samples`` points; return sample and target moments per dimension."""
+def run_toy(experiment: ToyExperiment, return_samples: bool = False, on_step=None) -> dict:
+    """Sample ``experiment.samples`` points; return sample and target moments per dimension.
+    ``on_step(record)`` sees every reverse step (the teaching tab traces |g| with it)."""
     mean, std, y = _broadcast_lists(experiment.prior_mean, experiment.prior_std, experiment.input)
     if min(std) <= 0:
         raise AnomsynthError("--prior-std must be positive")
@@ -68,6 +69,8 @@ def run_toy(experiment: ToyExperiment, return_samples: bool = False) -> dict:
     def remember_first(record):
         if record.step == 0:
             first_grad["norm"] = float(record.grad.abs().mean())
+        if on_step is not None:
+            on_step(record)
 
     with torch.no_grad():
         result = run_sampler(denoiser, x_input, config, experiment.seed, callback=remember_first)

@@ -54,25 +54,23 @@ def summarize(methods: list[Method], rows: list[dict], cache, names: list[str], 
     return out
 
 
-def markdown(summary: dict) -> list[str]:
-    """Lines for table.md."""
-    from anomsynth.eval.report import _with_ci
-
+def markdown(summary: dict, with_ci) -> list[str]:
+    """Lines for table.md; ``with_ci(value, [lo, hi])`` formats a figure with its interval."""
     lines: list[str] = []
     s = summary.get("samples")
     if s:
         lines += ["", f"Uncertainty over seeds (`--samples {s['n']}`): AUC-PR of the {s['n']}-seed mean map "
-                  f"{_with_ci(s['ap'], s['ci95'])} against one seed {_with_ci(s['single_seed_ap'], s['single_seed_ci95'])}"]
+                  f"{with_ci(s['ap'], s['ci95'])} against one seed {with_ci(s['single_seed_ap'], s['single_seed_ci95'])}"]
         d = s.get("difference")
         if d:
-            lines[-1] += (f"; paired difference (mean − one seed) {_with_ci(d['difference'], d['ci95'])}, "
+            lines[-1] += (f"; paired difference (mean − one seed) {with_ci(d['difference'], d['ci95'])}, "
                           f"interval excludes 0: {'yes' if d['excludes_zero'] else 'no'}.")
     a = summary.get("anytime")
     if a:
         lines += ["", f"Anytime maps (`--anytime {a['points'][0]['of']}`): AUC-PR of `{a['target']}` computed from "
                   "mu0(x_t) after n of the reverse steps (the last row is the final map).", "",
                   "| steps done | t of x_t | AUC-PR |", "|---:|---:|---|"]
-        lines += [f"| {p['steps_done']} / {p['total_steps']} | {p['t']} | {_with_ci(p['ap'], p['ci95'])} |"
+        lines += [f"| {p['steps_done']} / {p['total_steps']} | {p['t']} | {with_ci(p['ap'], p['ci95'])} |"
                   for p in a["points"]]
     return lines
 

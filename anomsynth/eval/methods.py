@@ -13,8 +13,8 @@ Names may carry overrides: ``ours[features=rgb,segments=none]``, ``forward[stren
 methods, the instruments ``samples=N`` (the mean map of N seeds, sample 0 = the method's own
 seed) and ``anytime=k/K`` (the map after the k-th of K evenly spaced reverse steps, from
 mu0(x_t); k = K is the final map), and for baselines ``features``, ``segments``,
-``superpixels``, ``min_segment_area`` or estimator parameters. Offline, the paper's MaskCLIP is replaced by the diffusion model's own
-``unet`` features and SAM by superpixels; the ``maskclip``-based rows run when its weights are
+``superpixels``, ``min_segment_area`` or estimator parameters. Offline, the paper's MaskCLIP is
+replaced by the diffusion model's own ``unet`` features and SAM by superpixels; the ``maskclip``-based rows run when its weights are
 available (cached or passed with ``weights=FILE``).
 """
 

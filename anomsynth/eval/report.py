@@ -126,7 +126,7 @@ def markdown_table(results: dict) -> str:
                 cells += [_with_ci(d["difference"], d["ci95"]),
                           f"{'yes' if d['excludes_zero'] else 'no'} / {'yes' if d['intervals_separate'] else 'no'}"]
             lines.append(f"| `{c['method']}` | " + " | ".join(cells) + " |")
-    lines += INS.markdown(results.get("instruments") or {})
+    lines += INS.markdown(results.get("instruments") or {}, _with_ci)
     fa = results.get("failure_attribution")
     if fa and "counts" in fa:
         lines += ["", f"Failure attribution of `{fa['method']}`: {fa['n_missed']} of {fa['n_gt_components']} GT components "

@@ -80,7 +80,7 @@ def detect_anytime(detector: Detector, image: torch.Tensor, k: int, seed: int | 
     points = sorted(kept)
     shared = InputAnalysis(detector.analyzer, detection.input, segment_ids=detection.analysis.segment_ids)
     previews = [kept[n][1] for n in points]
-    maps = shared.maps(previews) if exact else shared.preview_maps(previews)
+    maps = shared.maps(previews)  # ``exact`` changes nothing: every map is scored like the final one
     steps_done = points + [last[0]]  # the final image: after every step (or the stop)
     return AnytimeResult(detection, steps_done, [kept[n][0] for n in points] + [0], maps + [detection.anomaly],
                          previews + [detection.edited_model], exact, {"anytime": time.perf_counter() - started})

@@ -87,6 +87,11 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     folder = Path(args.folder)
     meta = json.loads((folder / "examples.json").read_text()) if (folder / "examples.json").is_file() else {}
+    if args.score:
+        from anomsynth.pipeline import Detector
+        from anomsynth.ui.panels import scores
+
+        detector = Detector()  # one model load for all the examples
     for scene in SCENES:
         image, mask = render_example(scene)
         shipped_path = folder / f"{scene.name}.png"
@@ -101,10 +106,7 @@ def main(argv=None) -> int:
             Image.fromarray(image).save(shipped_path)
         Image.fromarray(mask.astype(np.uint8) * 255).save(folder / f"{scene.name}_mask.png")
         if args.score:
-            from anomsynth.pipeline import Detector
-            from anomsynth.ui.panels import scores
-
-            detection = Detector().detect(shipped_path)
+            detection = detector.detect(shipped_path)
             ap = scores(detection.anomaly, mask, float(detection.anomaly.max()) / 2)["ap"]
             meta.setdefault(scene.name, {})["ap"] = round(ap, 3)
             print(f"  AP {ap:.3f} (defaults, built-in model)")

@@ -113,18 +113,6 @@ def detector_config(values: dict[str, Any], model: str = "default", device: str 
     return DetectorConfig(model=model, edit=edit, analysis=analysis, device=device)
 
 
-def edit_cli_args(edit: EditConfig) -> list[str]:
-    """``--name value`` for every set field of the edit (``EditConfig.cli_args()`` when it exists)."""
-    if hasattr(edit, "cli_args"):
-        return list(edit.cli_args())
-    args = []
-    for f in fields(edit):
-        value = getattr(edit, f.name)
-        if value is not None:
-            args += [f"--{f.name.replace('_', '-')}", f"{value:g}" if isinstance(value, float) else str(value)]
-    return args
-
-
 def analysis_cli_args(analysis: AnalyzerConfig) -> list[str]:
     return [arg for name in ANALYSIS_FIELDS for arg in (f"--{name}", str(getattr(analysis, name)))]
 
@@ -132,7 +120,7 @@ def analysis_cli_args(analysis: AnalyzerConfig) -> list[str]:
 def command_line(config: DetectorConfig, image: str = "INPUT.png", out: str = "OUT", model_args=()) -> str:
     """The equivalent ``python -m anomsynth detect ...`` command of one run."""
     args = ["python", "-m", "anomsynth", "detect", image, "-o", out, *model_args,
-            *edit_cli_args(config.edit), *analysis_cli_args(config.analysis)]
+            *config.edit.cli_args(), *analysis_cli_args(config.analysis)]
     return shlex.join(args)
 
 

@@ -12,12 +12,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import torch
 
-from anomsynth.diffusion.analytic import gaussian_denoiser, guided_target
+from anomsynth.diffusion.analytic import guided_target
 from anomsynth.diffusion.guidance import GUIDANCE_MODES
-from anomsynth.diffusion.sampler import SamplerConfig, run_sampler
-from anomsynth.diffusion.schedule import NoiseSchedule
+from anomsynth.diffusion.toy import ToyExperiment, run_toy
 from anomsynth.errors import AnomsynthError
 
 MODES = ("ideal", "reverse", "reverse-approx", "forward", "mismatched", "none")
@@ -43,19 +41,17 @@ def _normal_pdf(x: np.ndarray, mean: float, var: float) -> np.ndarray:
 def sample_mode(mode: str, lam: float, prior_mean: float, prior_std: float, y: float, sampler: str,
                 steps: int | None, samples: int, seed: int) -> dict:
     """One mode's samples ``(N,)`` and its mean |g| per step (with t) on the 1-D Gaussian."""
-    schedule = NoiseSchedule.named("linear", 1000)
-    denoiser = gaussian_denoiser([prior_mean], [prior_std], schedule)
-    x_input = torch.full((samples, 1), float(y))
-    config = SamplerConfig(guidance=mode, lam=float(lam), sampler=sampler, steps=steps, evaluate_at="x_t")
     t, grad = [], []
 
     def trace(record):
         t.append(record.t)
         grad.append(float(record.grad.abs().mean()))
 
-    with torch.no_grad():
-        result = run_sampler(denoiser, x_input, config, seed, callback=trace)
-    return {"samples": result.images.double().reshape(-1).numpy(), "t": np.array(t), "grad": np.array(grad)}
+    experiment = ToyExperiment(prior_mean=[float(prior_mean)], prior_std=[float(prior_std)], input=[float(y)],
+                               lam=float(lam), guidance=mode, samples=samples, seed=seed, sampler=sampler,
+                               steps=steps, evaluate_at="x_t")
+    report = run_toy(experiment, return_samples=True, on_step=trace)
+    return {"samples": report["samples_tensor"].reshape(-1).numpy(), "t": np.array(t), "grad": np.array(grad)}
 
 
 def toy_comparison(lam: float = 2.0, prior_mean: float = 0.5, prior_std: float = 0.3, y: float = -0.5,
