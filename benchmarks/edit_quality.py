@@ -2,7 +2,8 @@
 
 Run:  python benchmarks/edit_quality.py --root data/world [--n 50] [--model default]
           [--modes reverse,reverse-approx,forward,mismatched,none] [--strengths 3e3,1e4,3e4]
-          [--steps 50] [--t-start 600] [--evaluate-at x_t]
+          [--steps 50] [--t-start 600 | --t-starts 600,800] [--robust-scales none,0.2]
+          [--evaluate-at x_t]
 
 For each OOD scene of the world (``world-ood``) the clean twin is the ideal edit. A good edit
 changes a lot inside the anomaly mask (error to the twin small there, and far from the input) and
@@ -27,6 +28,7 @@ import torch.nn.functional as F  # noqa: E402
 from anomsynth.data.classes import ood_mask  # noqa: E402
 from anomsynth.data.rugd import RUGDDataset  # noqa: E402
 from anomsynth.diffusion.edit import EditConfig, edit_images  # noqa: E402
+from anomsynth.diffusion.settings import optional_float, optional_int  # noqa: E402
 from anomsynth.diffusion.models import load_model  # noqa: E402
 from anomsynth.imageio import load_image, resize  # noqa: E402
 
@@ -60,7 +62,9 @@ def main() -> None:
     parser.add_argument("--modes", default="reverse,reverse-approx,forward,mismatched,none")
     parser.add_argument("--strengths", default="3e3,1e4,3e4")
     parser.add_argument("--steps", type=int, default=50)
-    parser.add_argument("--t-start", type=int, default=None)
+    parser.add_argument("--t-start", default=None, help="start t (None: pure noise)")
+    parser.add_argument("--t-starts", default=None, help="several starts, comma-separated ('none': pure noise)")
+    parser.add_argument("--robust-scales", default="none", help="robust similarity scales, comma-separated ('none': squared)")
     parser.add_argument("--evaluate-at", default=EditConfig.evaluate_at, help="x_t (DDIM allows only x_t)")
     parser.add_argument("--batch", type=int, default=25)
     parser.add_argument("--json", default=None, help="write all figures here")
@@ -74,32 +78,41 @@ def main() -> None:
                    for m in masks]
     keep = [k for k, m in enumerate(small_masks) if m.any()]
     baseline = np.mean([region_errors(small_inputs[k], small_twins[k], small_inputs[k], small_masks[k])["twin_in"] for k in keep])
+    starts = [optional_int(t) for t in (args.t_starts or str(args.t_start)).split(",")]
+    scales = [optional_float(c) for c in args.robust_scales.split(",")]
+    settings = [(mode, strength, t_start, scale)
+                for mode in args.modes.split(",")
+                for strength in ([0.0] if mode == "none" else [float(s) for s in args.strengths.split(",")])
+                for t_start in starts for scale in (scales if mode != "none" else [None])]
     rows = []
-    for mode in args.modes.split(","):
-        for strength in ([0.0] if mode == "none" else [float(s) for s in args.strengths.split(",")]):
-            config = EditConfig(guidance=mode, strength=strength, steps=args.steps, t_start=args.t_start,
-                                evaluate_at=args.evaluate_at, seed=0)
-            started = time.perf_counter()
-            edited = []
-            for start in range(0, len(keep), args.batch):
-                chunk = [small_inputs[k] for k in keep[start:start + args.batch]]
-                with torch.no_grad():
-                    edited += list(edit_images(denoiser, chunk, config).edited_model)
-            seconds = time.perf_counter() - started
-            errors = [region_errors(e, small_twins[k], small_inputs[k], small_masks[k]) for e, k in zip(edited, keep)]
-            row = {"mode": mode, "strength": strength, "seconds_per_image": seconds / len(keep),
-                   **{key: float(np.mean([e[key] for e in errors])) for key in errors[0]}}
-            rows.append(row)
-            print(f"{mode:>15} {strength:8.0e}: to twin in {row['twin_in']:.3f} out {row['twin_out']:.3f} | "
-                  f"to input in {row['input_in']:.3f} out {row['input_out']:.3f} ({row['seconds_per_image']:.2f} s/img)",
-                  flush=True)
+    for mode, strength, t_start, scale in settings:
+        config = EditConfig(guidance=mode, strength=strength, steps=args.steps, t_start=t_start,
+                            evaluate_at=args.evaluate_at, seed=0, robust_scale=scale)
+        started = time.perf_counter()
+        edited = []
+        for start in range(0, len(keep), args.batch):
+            chunk = [small_inputs[k] for k in keep[start:start + args.batch]]
+            with torch.no_grad():
+                edited += list(edit_images(denoiser, chunk, config).edited_model)
+        seconds = time.perf_counter() - started
+        errors = [region_errors(e, small_twins[k], small_inputs[k], small_masks[k]) for e, k in zip(edited, keep)]
+        row = {"mode": mode, "strength": strength, "t_start": t_start, "robust_scale": scale,
+               "seconds_per_image": seconds / len(keep),
+               **{key: float(np.mean([e[key] for e in errors])) for key in errors[0]}}
+        rows.append(row)
+        print(f"{mode:>15} {strength:8.0e} t {t_start} c {scale}: to twin in {row['twin_in']:.3f} out {row['twin_out']:.3f} | "
+              f"to input in {row['input_in']:.3f} out {row['input_out']:.3f} ({row['seconds_per_image']:.2f} s/img)",
+              flush=True)
     print(f"\n{len(keep)} OOD scenes; input vs twin inside the masks (nothing removed): {baseline:.3f}; "
-          f"steps {args.steps}, t_start {args.t_start}, evaluated at {args.evaluate_at}\n")
-    print("| guidance | strength | err. to twin, inside | err. to twin, outside | change inside | change outside |")
-    print("|---|---:|---:|---:|---:|---:|")
+          f"steps {args.steps}, evaluated at {args.evaluate_at}\n")
+    print("| guidance | strength | start | robust scale | err. to twin, inside | ratio to input's | err. to twin, outside "
+          "| change inside | change outside |")
+    print("|---|---:|---|---|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['mode']} | {r['strength']:.0e} | {r['twin_in']:.3f} | {r['twin_out']:.3f} | "
-              f"{r['input_in']:.3f} | {r['input_out']:.3f} |")
+        start = "noise" if r["t_start"] is None else r["t_start"]
+        scale = "–" if r["robust_scale"] is None else f"{r['robust_scale']:g}"
+        print(f"| {r['mode']} | {r['strength']:.0e} | {start} | {scale} | {r['twin_in']:.3f} | {r['twin_in'] / baseline:.2f} | "
+              f"{r['twin_out']:.3f} | {r['input_in']:.3f} | {r['input_out']:.3f} |")
     if args.json:
         Path(args.json).write_text(json.dumps({"rows": rows, "input_vs_twin_inside": baseline, "args": vars(args)}, indent=1))
 

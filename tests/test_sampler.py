@@ -1,11 +1,13 @@
 """The samplers against diffusers' schedulers, the guidance modes, determinism, and failures."""
 
+from dataclasses import replace
+
 import pytest
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
 
 from anomsynth.diffusion.analytic import gaussian_denoiser
-from anomsynth.diffusion.guidance import GUIDANCE_MODES, get_guidance, lam_from_strength
+from anomsynth.diffusion.guidance import GUIDANCE_MODES, get_guidance, l2_gradient, lam_from_strength, penalty
 from anomsynth.diffusion.models import load_model
 from anomsynth.diffusion.denoiser import Prediction
 from anomsynth.diffusion.sampler import SamplerConfig, guided_steps, run_sampler, timestep_indices
@@ -230,6 +232,7 @@ def test_exploding_guidance_names_the_step_and_the_fix(tiny_model_dir):
     (dict(sampler="euler"), "unknown sampler"), (dict(guidance="magic"), "unknown guidance"),
     (dict(t_start=0), "t_start must be between"), (dict(steps=0), "steps must be"),
     (dict(eta=2.0), "eta must be"), (dict(lam=float("nan")), "finite"), (dict(evaluate_at="x0"), "evaluate_at"),
+    (dict(robust_scale=0.0), r"robust_scale must be in \(0, 10\]"), (dict(robust_scale=-1.0), "robust_scale must be"),
     (dict(evaluate_at="mean", sampler="ddim"), r"evaluate_at='mean' with ddim misses the target.*valid: "),
     (dict(evaluate_at="mean", sampler="ddpm", steps=50), r"with respaced ddpm .*valid: .*'mean' with ddpm over every"),
 ])
@@ -237,3 +240,58 @@ def test_bad_settings(tiny_model_dir, bad, message):
     denoiser = load_model(tiny_model_dir)
     with pytest.raises(AnomsynthError, match=message):
         list(guided_steps(denoiser, torch.zeros(1, 3, 16, 20), SamplerConfig(**bad), [0]))
+
+
+# --- the robust similarity ------------------------------------------------------------------------
+
+def test_robust_gradient_is_the_gradient_of_its_penalty():
+    """The closed-form weight of mismatched / forward equals autograd of the Geman-McClure penalty,
+    and each pixel's penalty sums to c^2 r^2 / (r^2 + c^2) over its channels."""
+    a = torch.randn(2, 3, 4, 5, generator=torch.Generator().manual_seed(0), requires_grad=True)
+    b, lam, c = torch.randn(2, 3, 4, 5, generator=torch.Generator().manual_seed(1)), torch.tensor([2.0, 0.5]), 0.4
+    log_r = -(lam.view(2, 1, 1, 1) * penalty(a - b, c)).sum()
+    (auto,) = torch.autograd.grad(log_r, a)
+    torch.testing.assert_close(l2_gradient(a.detach(), b, lam, c), auto, atol=1e-6, rtol=1e-5)
+    r2 = ((a.detach() - b) ** 2).sum(1)
+    torch.testing.assert_close(penalty(a.detach() - b, c).sum(1), c**2 * r2 / (r2 + c**2), atol=1e-6, rtol=1e-5)
+
+
+def test_robust_similarity_holds_small_differences_and_lets_large_ones_go():
+    lam = torch.tensor([1.0])
+    near = torch.full((1, 3, 2, 2), 0.01)
+    far = torch.full((1, 3, 2, 2), 2.0)
+    zero = torch.zeros(1, 3, 2, 2)
+    torch.testing.assert_close(l2_gradient(near, zero, lam, 0.5), l2_gradient(near, zero, lam), rtol=5e-3, atol=0)
+    assert float(l2_gradient(far, zero, lam, 0.5).abs().max()) < 0.001 * float(l2_gradient(far, zero, lam).abs().max())
+
+
+def test_robust_reverse_guidance_on_a_real_network(tiny_model_dir):
+    """A huge scale is the squared difference; a small one weakens the pull where mu0 is far from y."""
+    denoiser = load_model(tiny_model_dir)
+    x = torch.randn(2, 3, 16, 20, generator=torch.Generator().manual_seed(2))
+    y, lam, i = torch.rand(2, 3, 16, 20) * 2 - 1, torch.full((2,), 1.0), 500
+    reverse = get_guidance("reverse").gradient
+    plain = reverse(x, i, denoiser, y, lam)
+    torch.testing.assert_close(reverse(x, i, denoiser, y, lam, robust_scale=1e3), plain,
+                               atol=1e-3 * float(plain.abs().mean()), rtol=1e-3)
+    robust = reverse(x, i, denoiser, y, lam, robust_scale=0.3)
+    assert float(robust.abs().mean()) < 0.5 * float(plain.abs().mean())
+    with pytest.raises(AnomsynthError, match="closed form only for the squared difference"):
+        get_guidance("ideal").gradient(x, i, denoiser, y, lam, robust_scale=0.3)
+
+
+def test_robust_scale_flows_from_the_edit_settings(tiny_model_dir):
+    from anomsynth.diffusion.edit import EditConfig, edit_images
+
+    denoiser = load_model(tiny_model_dir)
+    image = torch.rand(3, 16, 20, generator=torch.Generator().manual_seed(3))
+    config = EditConfig(strength=3e4, steps=3, t_start=800)
+    assert config.sampler_config(960).robust_scale is None
+    assert EditConfig(robust_scale=0.2).sampler_config(960).robust_scale == 0.2
+    assert EditConfig.from_dict({"robust_scale": "0.2"}).robust_scale == 0.2
+    assert EditConfig(robust_scale=0.2).cli_args()[-2:] == ["--robust-scale", "0.2"]
+    plain = edit_images(denoiser, [image], config, [0]).edited_model[0]
+    robust = edit_images(denoiser, [image], replace(config, robust_scale=0.05), [0]).edited_model[0]
+    assert float((robust - plain).abs().mean()) > 1e-3  # the scale reaches the sampler's guidance
+    again = edit_images(denoiser, [image], replace(config, robust_scale=0.05), [0]).edited_model[0]
+    torch.testing.assert_close(again, robust, atol=1e-5, rtol=0)

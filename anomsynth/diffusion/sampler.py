@@ -125,7 +125,7 @@ def guided_steps(
         check_combination(config.sampler, config.evaluate_at, every_timestep=len(indices) == start + 1)
     scheduler = make_step(config.sampler, schedule, denoiser.clip_x0, config.eta)
     lam = torch.full((x_input.shape[0],), float(config.lam), device=x_input.device, dtype=x_input.dtype)
-    guidance = Guidance(get_guidance(config.guidance), denoiser, x_input, lam)
+    guidance = Guidance(get_guidance(config.guidance), denoiser, x_input, lam, config.robust_scale)
     update = GUIDED_UPDATES[config.evaluate_at] if guidance.active else guide_at_x_t
     generators = make_generators(seeds, x_input.shape[0])
     noise = _noise(x_input.shape, generators, x_input)

@@ -82,6 +82,10 @@ def optional_int(text) -> int | None:
     return None if text is None or str(text).lower() == "none" else int(text)
 
 
+def optional_float(text) -> float | None:
+    return None if text is None or str(text).lower() == "none" else float(text)
+
+
 @dataclass(frozen=True)
 class EditConfig:
     """Settings of an edit (frozen: derive variants with ``dataclasses.replace``)."""
@@ -98,6 +102,9 @@ class EditConfig:
     evaluate_at: str = setting("x_t", "where g is evaluated: x_t (any sampler), or the step's mean (the authors; "
                                       "DDPM over every timestep only)", str, EVALUATION_POINTS)
     seed: int = setting(0, "seed of the first sample; sample k uses seed + k", int)
+    robust_scale: float | None = setting(None, "None: the paper's squared difference; c > 0 ([-1, 1] units): a robust "
+                                               "(Geman-McClure) similarity that stops pulling pixels differing from the "
+                                               "input by much more than c", optional_float)
 
     def validate(self) -> None:
         """Checks that need no model (the sampler checks the rest: t_start, the combination)."""
@@ -112,6 +119,8 @@ class EditConfig:
             raise AnomsynthError(f"steps must be at least 1, got {self.steps}")
         if not 0.0 <= self.eta <= 1.0:
             raise AnomsynthError(f"eta must be in [0, 1], got {self.eta}")
+        if self.robust_scale is not None and not 0.0 < float(self.robust_scale) <= 10.0:
+            raise AnomsynthError(f"robust_scale must be in (0, 10] or None, got {self.robust_scale}")
 
     @property
     def resolved_steps(self) -> int | None:
@@ -122,7 +131,7 @@ class EditConfig:
         self.validate()
         return SamplerConfig(guidance=self.guidance, lam=lam_from_strength(self.strength, values_per_sample),
                              sampler=self.sampler, steps=self.steps, t_start=self.t_start, eta=self.eta,
-                             evaluate_at=self.evaluate_at)
+                             evaluate_at=self.evaluate_at, robust_scale=self.robust_scale)
 
     def to_dict(self) -> dict:
         """JSON-able field values."""
@@ -165,6 +174,7 @@ class SamplerConfig:
     t_start: int | None = None  # paper units 1..T; None: start from pure noise at T (an edit's default: EditConfig)
     eta: float = EditConfig.eta  # DDIM only
     evaluate_at: str = EditConfig.evaluate_at
+    robust_scale: float | None = EditConfig.robust_scale
 
     @property
     def resolved_steps(self) -> int | None:
@@ -172,7 +182,7 @@ class SamplerConfig:
 
     def validate(self, timesteps: int) -> None:
         EditConfig(guidance=self.guidance, sampler=self.sampler, steps=self.steps, eta=self.eta,
-                   evaluate_at=self.evaluate_at).validate()
+                   evaluate_at=self.evaluate_at, robust_scale=self.robust_scale).validate()
         if self.t_start is not None and not 1 <= self.t_start <= timesteps:
             raise AnomsynthError(f"t_start must be between 1 and T = {timesteps}, got {self.t_start}")
         if not np.isfinite(self.lam) or self.lam < 0:
