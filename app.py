@@ -41,8 +41,8 @@ EXAMPLES_DIR = ROOT / "assets" / "examples"
 GUIDANCE_CHOICES = [m for m in GUIDANCE_MODES if m != "ideal"]
 
 # the event's inputs and outputs, by name (the API endpoint /detect takes INPUT_NAMES in this order)
-SETTING_NAMES = ("strength", "steps", "guidance", "sampler", "t_start", "seed", "eta", "evaluate_at",
-                 "features", "upsample", "segments", "embedding")
+SETTING_NAMES = ("strength", "steps", "samples", "guidance", "sampler", "t_start", "seed", "eta", "robust_scale",
+                 "evaluate_at", "features", "upsample", "segments", "embedding")
 INPUT_NAMES = ("image", *SETTING_NAMES, "compare", "record", "source", "model_path", "ddpm_dim", "ddpm_mults",
                "ddpm_objective", "ddpm_schedule", "ddpm_timesteps", "ddpm_size")
 OUTPUT_NAMES = ("status", "stop", "live", "results", "x_t", "mu0", "grad", "scrub", "scrub_caption", "input", "edited",
@@ -165,9 +165,12 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
                         c["stop"] = gr.Button("Stop", variant="stop", elem_id="stop-button", interactive=False)
                     c["strength"] = gr.Slider(2.0, 6.0, value=defaults["strength"], step=0.1, elem_id="strength",
                                               label="guidance strength, log10 (authors' scale: 4 = 1e4)")
-                    c["steps"] = gr.Slider(0, 1000, value=defaults["steps"], step=1,
-                                           label="reverse steps (0: the sampler's default, DDIM 50 / DDPM all)",
-                                           elem_id="steps")
+                    with gr.Row():
+                        c["steps"] = gr.Slider(0, 1000, value=defaults["steps"], step=1,
+                                               label="reverse steps (0: the default, DDIM 8 per sample / DDPM all)",
+                                               elem_id="steps")
+                        c["samples"] = gr.Slider(1, 16, value=defaults["samples"], step=1, elem_id="samples",
+                                                 label="samples (seeds; the map is their mean, the edit shown is the first)")
                     with gr.Row():
                         c["guidance"] = gr.Dropdown(GUIDANCE_CHOICES, value=defaults["guidance"], label="guidance mode")
                         c["sampler"] = gr.Dropdown(list(SAMPLERS), value=defaults["sampler"], label="sampler")
@@ -189,6 +192,9 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
                     with gr.Accordion("more settings", open=False):
                         with gr.Row():
                             c["eta"] = gr.Slider(0.0, 1.0, value=defaults["eta"], step=0.05, label="DDIM eta")
+                            c["robust_scale"] = gr.Number(defaults["robust_scale"], minimum=0, maximum=10,
+                                                          label="robust similarity scale c ([-1, 1] units; 0: the "
+                                                                "paper's squared difference)")
                             c["evaluate_at"] = gr.Dropdown(list(EVALUATION_POINTS), value=defaults["evaluate_at"],
                                                            label="guidance evaluated at")
                         c["embedding"] = gr.Dropdown(["tsne", "pca", "none"], value=defaults["embedding"],

@@ -16,8 +16,8 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from anomsynth.analysis.analyze import AnalysisResult, Analyzer, AnalyzerConfig
-from anomsynth.diffusion.edit import EditConfig, edit_images
+from anomsynth.analysis.analyze import AnalysisResult, Analyzer, AnalyzerConfig, mean_analysis
+from anomsynth.diffusion.edit import EditConfig, edit_images, sample_batch
 from anomsynth.diffusion.models import Denoiser, load_model
 from anomsynth.diffusion.sampler import StepRecord
 from anomsynth.errors import AnomsynthError
@@ -53,20 +53,34 @@ class DetectorConfig:
 
 @dataclass
 class Detection:
-    """One image's result. Images (3, H, W) in [0, 1] at the input's size."""
+    """One image's result. Images (3, H, W) in [0, 1] at the input's size.
+
+    With N samples (``EditConfig.samples``) the edit shown (``edited``, ``composite``) is sample
+    0's; ``analysis`` is the mean of the N analyses (its ``anomaly`` the mean map);
+    ``sample_edits`` (N, 3, h, w) and ``sample_maps`` (N, H, W) hold every sample.
+    """
 
     input: torch.Tensor
     edited: torch.Tensor
-    edited_model: torch.Tensor  # (3, h, w) at the model's resolution
+    edited_model: torch.Tensor  # (3, h, w) at the model's resolution (sample 0)
     analysis: AnalysisResult
     timings: dict[str, float]
     stopped: bool = False
     composite: torch.Tensor | None = None  # (3, H, W) the input plus the upsampled change (detail kept)
+    sample_edits: torch.Tensor | None = None  # (N, 3, h, w) every sample's edit at the model's resolution
+    sample_maps: np.ndarray | None = None  # (N, H, W) float32 every sample's map
+    seeds: list[int] = field(default_factory=list)  # the N samples' seeds
 
     @property
     def anomaly(self) -> np.ndarray:
-        """(H, W) float32 anomaly score, higher = more anomalous."""
+        """(H, W) float32 anomaly score, higher = more anomalous (the mean over samples)."""
         return self.analysis.anomaly
+
+    @property
+    def uncertainty(self) -> np.ndarray:
+        """(H, W) float32: per-pixel standard deviation of the samples' maps (0 for one sample)."""
+        maps = self.sample_maps if self.sample_maps is not None else self.anomaly[None]
+        return np.std(maps, axis=0).astype(np.float32)
 
 
 class Detector:
@@ -106,22 +120,38 @@ class Detector:
 
     def detect_many(self, images: Sequence[torch.Tensor | str | Path], seeds: Sequence[int] | None = None,
                     callback: Callable[[StepRecord], bool | None] | None = None) -> list[Detection]:
-        """Edit a batch together (one sampler run), then analyse each image."""
+        """Edit a batch together (one sampler run of every image's samples), then analyse each
+        image: its segments once, each sample's edit, the mean (see :class:`Detection`)."""
         tensors = [image if isinstance(image, torch.Tensor) else load_image(image) for image in images]
+        edit = self.config.edit
+        seeds = [edit.seed + k for k in range(len(tensors))] if seeds is None else [int(s) for s in seeds]
+        n = int(edit.samples)
         started = time.perf_counter()
         denoiser = self.denoiser
         loaded = time.perf_counter()
-        result = edit_images(denoiser, tensors, self.config.edit, seeds, callback)
+        batch, batch_seeds = sample_batch(tensors, seeds, n)
+        result = edit_images(denoiser, batch, edit, batch_seeds, callback)
         edited_at = time.perf_counter()
         detections = []
         for k, image in enumerate(tensors):
             analysis_started = time.perf_counter()
-            analysis = self.analyzer(image, result.edited_model[k])
+            rows = range(k * n, (k + 1) * n)
+            first = self.analyzer(image, result.edited_model[rows[0]])
+            analyses = [first] + [self.analyzer(image, result.edited_model[r], segment_ids=first.segment_ids,
+                                                embedding="none") for r in rows[1:]]
+            analysis = mean_analysis(analyses)
             timings = {"load_model": loaded - started, "edit": (edited_at - loaded) / len(tensors),
                        **analysis.timings, "analysis": time.perf_counter() - analysis_started}
-            detections.append(Detection(image, result.edited[k], result.edited_model[k], analysis, timings, result.stopped,
-                                        result.composites[k]))
+            detections.append(Detection(
+                image, result.edited[rows[0]], result.edited_model[rows[0]], analysis, timings, result.stopped,
+                result.composites[rows[0]], sample_edits=result.edited_model[rows[0]:rows[-1] + 1],
+                sample_maps=np.stack([a.anomaly for a in analyses]), seeds=batch_seeds[rows[0]:rows[-1] + 1]))
         return detections
+
+    def with_edit(self, **changes) -> "Detector":
+        """A detector sharing this one's loaded models, with some edit settings changed."""
+        config = dataclasses.replace(self.config, edit=dataclasses.replace(self.config.edit, **changes))
+        return Detector(config, denoiser=self._denoiser or self.denoiser, analyzer=self._analyzer)
 
 
 def calibrate(detector: Detector, images: Sequence[torch.Tensor | str | Path], seeds: Sequence[int] | None = None,

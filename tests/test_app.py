@@ -74,9 +74,9 @@ def reference(model_dir, image, seed, **overrides):
 
 def test_api_matches_the_library(server, scene_png, tiny_model_dir):
     url, _ = server
-    out = call(Client(url, verbose=False), scene_png, seed=3, record=True, embedding="tsne")
+    out = call(Client(url, verbose=False), scene_png, seed=3, record=True, embedding="tsne", samples=2)
     anomaly = anomaly_of(out)
-    expected = reference(tiny_model_dir, scene_png, 3)
+    expected = reference(tiny_model_dir, scene_png, 3, samples=2)  # the mean map of seeds 3 and 4
     assert anomaly.shape == (48, 60) and anomaly.dtype == np.float32
     np.testing.assert_allclose(anomaly, expected.anomaly, atol=1e-5)
     assert float(anomaly.std()) > 0
@@ -90,7 +90,8 @@ def test_api_matches_the_library(server, scene_png, tiny_model_dir):
     assert out["threshold"]["minimum"] <= min(0.0, float(anomaly.min()))  # calibrated scores may be negative
     assert out["scrub"]["maximum"] == 4 and out["scrub"]["visible"]
     info = read_recording(out["rrd"])
-    assert info["entities"]["/x_t"] == 4 and info["entities"]["/maps/anomaly"] == 1
+    assert info["entities"]["/sample_0/x_t"] == info["entities"]["/sample_1/x_t"] == 4  # every step of both samples
+    assert info["entities"]["/maps/anomaly"] == 1
 
 
 def test_compared_modes_run_with_the_same_seed_on_one_scale(server, scene_png, tiny_model_dir):
@@ -181,7 +182,7 @@ def test_four_simultaneous_clients_get_their_own_results(server, scene_png, tiny
     for k, out in results.items():
         np.testing.assert_allclose(anomaly_of(out), reference(tiny_model_dir, scene_png, seeds[k]).anomaly, atol=1e-5)
         info = read_recording(out["rrd"])
-        assert info["entities"]["/x_t"] == 4
+        assert info["entities"]["/sample_0/x_t"] == 4  # the default 6 samples, each step
         ids.add(info["recording_id"])
     assert len(ids) == 4
     assert demo.pool.loads == loads  # no new load: replicas of the loaded model serve concurrent requests

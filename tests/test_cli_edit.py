@@ -73,10 +73,12 @@ def test_edit_options_are_editconfig_fields_and_cli_args_round_trip():
     from anomsynth.diffusion.edit import EditConfig
 
     parser = build_parser()
-    defaults = edit_config_from_args(parser.parse_args(["edit", "in.png", "-o", "out"]))
+    defaults = edit_config_from_args(parser.parse_args(["detect", "in.png", "-o", "out"]))
     assert defaults == EditConfig()  # the CLI's defaults are EditConfig's
+    # but edit makes one edit per image unless asked (detect's 6 serve its mean map)
+    assert edit_config_from_args(parser.parse_args(["edit", "in.png", "-o", "out"])) == EditConfig(samples=1)
     config = EditConfig(guidance="forward", strength=2.5e4, sampler="ddpm", steps=None, t_start=700, eta=0.0,
-                        evaluate_at="mean", seed=11)
+                        evaluate_at="mean", seed=11, samples=3, robust_scale=0.25)
     args = config.cli_args()
     assert args[:4] == ["--guidance", "forward", "--strength", "25000.0"] and "--steps" not in args
     for command in (["edit", "in.png", "-o", "out"], ["detect", "in.png", "-o", "out"]):
@@ -92,7 +94,9 @@ def test_edit_options_are_editconfig_fields_and_cli_args_round_trip():
 def test_steps_are_resolved_per_sampler():
     from anomsynth.diffusion.edit import EditConfig
 
-    assert EditConfig().resolved_steps == 50
+    assert EditConfig().resolved_steps == 8 and EditConfig().samples == 6  # the validated default
+    assert EditConfig().sampler_config(960).steps == 8
+    assert EditConfig(steps=50).resolved_steps == 50
     assert EditConfig(sampler="ddpm").resolved_steps is None  # every timestep
     assert EditConfig(sampler="ddpm", steps=20).resolved_steps == 20
 

@@ -1,10 +1,12 @@
 """Evaluation harness end to end on tiny world datasets with a tiny real model; readers; baselines."""
 
+import dataclasses
 import json
 import pickle
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 from anomsynth.diffusion.edit import EditConfig
@@ -28,7 +30,7 @@ def world(tmp_path_factory):
 
 def _config(world, model, out, **kw):
     base = dict(dataset="world", root=str(world), out=str(out), methods=METHODS, n=4, model=str(model),
-                edit=EditConfig(steps=3), fit_images=8, fit_samples=2000, progress=False, plots=False)
+                edit=EditConfig(steps=3, samples=1), fit_images=8, fit_samples=2000, progress=False, plots=False)
     base.update(kw)
     return EvalConfig(**base)
 
@@ -156,7 +158,7 @@ def test_samples_and_anytime_rows(world, tiny_model_dir, tmp_path, single):
     names = [r["method"] for r in results["methods"]]
     assert names == ["ours", "ours[samples=2]", "ours[anytime=1/3]", "ours[anytime=2/3]"]
     cache, items = Cache(out), json.loads((out / "items.json").read_text())
-    detector = Detector(DetectorConfig(model=str(tiny_model_dir), edit=EditConfig(steps=3),
+    detector = Detector(DetectorConfig(model=str(tiny_model_dir), edit=EditConfig(steps=3, samples=1),
                                        analysis=eval_analysis_base()))
     from anomsynth.eval.datasets import Item, Source
 
@@ -177,16 +179,47 @@ def test_samples_and_anytime_rows(world, tiny_model_dir, tmp_path, single):
         [results["methods"][0]["weighted"]["ap"]]
     assert points[0]["t"] > points[1]["t"] > points[2]["t"] == 0
     s = results["instruments"]["samples"]
-    assert s["n"] == 2 and s["difference"]["difference"] == pytest.approx(s["ap"] - s["single_seed_ap"])
+    assert s["n"] == 2 and s["target_samples"] == 1
+    assert s["difference"]["difference"] == pytest.approx(s["ap"] - s["target_ap"])
     table = (out / "table.md").read_text()
-    assert "Anytime maps (`--anytime 3`)" in table and "| 3 / 3 | 0 |" in table and "2-seed mean map" in table
+    assert "Anytime maps (`--anytime 3`)" in table and "| 3 / 3 | 0 |" in table and "2-seed mean map" in table and "against 1 seed " in table
     assert (out / "anytime.png").stat().st_size > 5000
     with pytest.raises(AnomsynthError, match="more points than the 3 reverse steps"):
         run(_config(world, tiny_model_dir, tmp_path / "too-many", methods="ours", anytime=5, n=1))
     with pytest.raises(AnomsynthError, match="anytime='4/3'"):
         resolve("ours[anytime=4/3]")
-    with pytest.raises(AnomsynthError, match="samples='0'"):
+    with pytest.raises(AnomsynthError, match="samples='0'.*from 1 to 64"):
         resolve("ours[samples=0]")
+    assert resolve("ours[samples=3]").edit_config(EditConfig()).samples == 3
+
+
+def test_rows_sharing_an_edit_average_its_samples(world, tiny_model_dir, tmp_path):
+    """With 2 samples per edit, ours is the detector's mean map, and an ablation that shares the
+    edit (another feature space) is the mean of its analyses of both cached samples."""
+    from anomsynth.analysis.analyze import Analyzer
+    from anomsynth.eval.config import eval_analysis_base
+    from anomsynth.eval.datasets import Item, Source
+    from anomsynth.pipeline import Detector, DetectorConfig
+
+    out = tmp_path / "two-samples"
+    edit = EditConfig(steps=3, samples=2)
+    results = run(_config(world, tiny_model_dir, out, methods="ours,ours[features=lab]", edit=edit))
+    cache, items = Cache(out), json.loads((out / "items.json").read_text())
+    source = Source("world", str(world))
+    analysis = eval_analysis_base()
+    detector = Detector(DetectorConfig(model=str(tiny_model_dir), edit=edit, analysis=analysis))
+    lab = Analyzer(dataclasses.replace(analysis, features="lab"))
+    for index, name in enumerate(results["images"][:2]):
+        image, _ = source.load(Item(**items[index]))
+        key = cache.load_meta(resolve("ours"), name)["edit_key"]
+        edits = cache.load_edit(key, name)
+        assert edits.shape[0] == 2 and cache.load_meta(resolve("ours"), name)["seeds"] == [index, index + 1]
+        ours, _ = cache.load_map(resolve("ours"), name)
+        np.testing.assert_allclose(ours, detector.detect(image, seed=index).anomaly, rtol=1e-4, atol=1e-5)
+        expected = np.mean([lab(image, torch.from_numpy(e)).anomaly for e in edits], axis=0)
+        got, _ = cache.load_map(resolve("ours[features=lab]"), name)
+        np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-5)
+        assert np.abs(lab(image, torch.from_numpy(edits[0])).anomaly - expected).max() > 1e-4  # both samples count
 
 
 def test_baselines_fit_on_training_data_and_flag_outliers():

@@ -1,12 +1,14 @@
 """The app's bundled examples with the shipped defaults: where is the hottest segment?
 
 Issue 11 asks that the hottest segment of the default map lie on the anomaly in at least 5 of the
-6 examples; the shipped model and analysis reach 3 (README, "The app"). This test pins that level,
-so a change that makes the examples worse fails it. The examples were never used to choose a
-default (validation scenes were): the built-in model v2 was chosen over v1 on validation scenes
-(world AP 0.320 against 0.303, novel 0.493 against 0.493, edit error outside the anomalies 0.055
-against 0.061), and with it the park example's hottest segment moved from the bridge to a false
-alarm on the trail (4 of 6 with v1), while the examples' mean AP rose from 0.39 to 0.40.
+6 examples; the shipped defaults reach 2 (README, "The app"). This test pins that level and the
+examples' mean AP, so a change that makes the examples worse fails it. The examples were never
+used to choose a default (validation scenes were): the built-in model v2 was chosen over v1 on
+validation scenes, and with it the park example's hottest segment moved from the bridge to a false
+alarm on the trail (4 of 6 with v1 -> 3); the default of 6 samples x 8 steps was chosen over one
+sample of 50 on validation scenes (AP +0.009 world, +0.031 novel), and with it the examples' mean
+AP rose from 0.404 to 0.416 (five of six rose) while the house example's hottest segment moved off
+the house (3 of 6 -> 2; its AP fell from 0.43 to 0.23).
 """
 
 from pathlib import Path
@@ -14,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
+from sklearn.metrics import average_precision_score
 
 from anomsynth.imageio import load_image
 from anomsynth.pipeline import Detector
@@ -34,11 +37,14 @@ def test_hottest_segment_lies_on_the_anomaly_in_most_examples(seed):
     detector = Detector()
     images = sorted(p for p in EXAMPLES.glob("*.png") if not p.stem.endswith("_mask"))
     assert len(images) == 6
-    shares = {}
+    shares, precision = {}, {}
     for path in images:
         mask = np.asarray(Image.open(path.with_name(path.stem + "_mask.png"))) > 127
         assert mask.any() and mask.shape == (256, 320)
-        shares[path.stem] = hottest_segment_on_anomaly(detector.detect(load_image(path), seed=seed), mask)
+        detection = detector.detect(load_image(path), seed=seed)
+        shares[path.stem] = hottest_segment_on_anomaly(detection, mask)
+        precision[path.stem] = average_precision_score(mask.ravel(), detection.anomaly.ravel())
     hits = [name for name, share in shares.items() if share > 0.5]
-    assert len(hits) >= 3, shares
-    assert {"world-023-meadow", "world-037-meadow", "world-068-meadow"} <= set(hits), shares
+    assert len(hits) >= 2, shares
+    assert {"world-023-meadow", "world-037-meadow"} <= set(hits), shares
+    assert np.mean(list(precision.values())) > 0.40, precision  # 0.416 measured (0.404 with one sample of 50)

@@ -33,7 +33,7 @@ def scene(seed=3, size=(32, 40)):
 
 @pytest.fixture(scope="module")
 def detector(tiny_model_dir):
-    config = DetectorConfig(model=str(tiny_model_dir), edit=EditConfig(steps=3, seed=1),
+    config = DetectorConfig(model=str(tiny_model_dir), edit=EditConfig(steps=3, seed=1, samples=1),
                             analysis=AnalyzerConfig(features="unet", embedding="none"))
     return Detector(config)
 
@@ -61,7 +61,7 @@ def test_samples_mean_is_the_mean_of_single_seed_maps(detector):
     assert result.std.max() > 1e-4  # different seeds give different maps
     for k, single in enumerate(singles):
         np.testing.assert_allclose(result.maps[k], single, atol=ATOL)
-    with pytest.raises(AnomsynthError, match="at least 1"):
+    with pytest.raises(AnomsynthError, match="between 1 and 64"):
         detect_samples(detector, image, n=0)
 
 
@@ -206,8 +206,14 @@ def test_detect_anytime_command(tiny_model_dir, tmp_path, scene_file):
     assert files == ["step_001.npy", "step_002.npy", "step_003.npy"]
     np.testing.assert_allclose(np.load(out / "anytime" / "step_003.npy"), np.load(out / "anomaly.npy"), atol=1e-6)
     assert (out / "anytime.png").stat().st_size > 5000
-    assert main(["detect", str(scene_file), "-o", str(out), "--anytime", "3", "--samples", "2",
-                 *common_args(tiny_model_dir)]) == 2
+    # with 2 samples every anytime map is the mean over both, the last the final map
+    both = tmp_path / "both"
+    assert main(["detect", str(scene_file), "-o", str(both), "--anytime", "3", "--samples", "2",
+                 *common_args(tiny_model_dir)]) == 0
+    np.testing.assert_allclose(np.load(both / "anytime" / "step_003.npy"), np.load(both / "anomaly.npy"), atol=1e-6)
+    assert (both / "uncertainty.npy").is_file() and len(list((both / "samples").glob("anomaly_*.npy"))) == 2
+    assert not np.allclose(np.load(both / "anytime" / "step_001.npy"), np.load(out / "anytime" / "step_001.npy"),
+                           atol=1e-4)
 
 
 def test_compare_command_and_recording(tiny_model_dir, tmp_path, scene_file):
@@ -216,7 +222,7 @@ def test_compare_command_and_recording(tiny_model_dir, tmp_path, scene_file):
     out = tmp_path / "cmp"
     rrd = tmp_path / "cmp.rrd"
     assert main(["compare", str(scene_file), "-o", str(out), "--guidance", "reverse,forward", "--seed", "3",
-                 "--rerun", str(rrd), *common_args(tiny_model_dir)]) == 0
+                 "--samples", "1", "--rerun", str(rrd), *common_args(tiny_model_dir)]) == 0
     div = json.loads((out / "divergence.json").read_text())
     assert set(div["pairs"]) == {"reverse vs forward"} and len(div["pairs"]["reverse vs forward"]["x_t"]) == 3
     for mode in ("reverse", "forward"):

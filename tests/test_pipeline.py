@@ -73,6 +73,7 @@ def test_detect_records_every_step_to_rerun(tiny_model_dir, tmp_path):
     Image.fromarray(render_scene(6, size=(40, 50), n_anomalies=1).image).save(source)
     rrd = tmp_path / "steps.rrd"
     assert main(["detect", str(source), "-o", str(tmp_path / "out"), "--model", str(tiny_model_dir), "--steps", "3",
-                 "--t-start", "300", "--embedding", "none", "--weights", str(tiny_model_dir), "--rerun", str(rrd)]) == 0
+                 "--t-start", "300", "--embedding", "none", "--weights", str(tiny_model_dir), "--rerun", str(rrd),
+                 "--samples", "1"]) == 0
     assert rrd.is_file() and rrd.stat().st_size > 1000
     assert len(read_scalars(rrd, "guidance_norm")) == 3

@@ -14,6 +14,7 @@ accumulated over chunks of channels, so full-resolution features are never held 
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -77,6 +78,28 @@ class AnalysisResult:
     edited_aligned: torch.Tensor  # (3, H, W) the edit resized to the input
     timings: dict[str, float]  # seconds per stage
     space_scores: dict[str, np.ndarray] = field(default_factory=dict)  # (H, W) raw score per space (before calibration)
+
+
+def mean_analysis(results: list[AnalysisResult]) -> AnalysisResult:
+    """One input's analyses of several edits (the same segments) -> their mean: the maps, raw
+    scores, RGB differences and per-space scores averaged; the feature view and aligned edit of
+    the first; timings summed. Each map is linear in its raw score, so the mean of the maps is the
+    map of the mean raw score."""
+    if len(results) == 1:
+        return results[0]
+    first = results[0]
+
+    def mean(arrays):
+        return np.mean(np.stack(arrays), axis=0).astype(np.float32)
+
+    timings: dict[str, float] = {}
+    for r in results:
+        for stage, seconds in r.timings.items():
+            timings[stage] = timings.get(stage, 0.0) + seconds
+    return dataclasses.replace(
+        first, anomaly=mean([r.anomaly for r in results]), raw_score=mean([r.raw_score for r in results]),
+        rgb_difference=mean([r.rgb_difference for r in results]), timings=timings,
+        space_scores={space: mean([r.space_scores[space] for r in results]) for space in first.space_scores})
 
 
 def orthonormal_span(feats: torch.Tensor, rank: int | None = None) -> torch.Tensor:

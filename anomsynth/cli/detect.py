@@ -1,12 +1,14 @@
 """``python -m anomsynth detect INPUT -o OUTDIR``: edit + analyze in one call (the whole method).
 
-Defaults: the built-in model, reverse timestep matching, the model's own (unet) features, JBU,
-superpixel segments; nothing is downloaded. Writes ``edited.png`` and the analysis outputs.
+Defaults: the built-in model, reverse timestep matching from t = 600, 6 samples of 8 DDIM steps,
+CIELAB + texture calibrated and fused, bilateral upsampling, superpixel segments; nothing is
+downloaded. Writes ``edited.png`` (sample 0) and the analysis outputs.
 
-``--samples N``: N seeds (seed .. seed+N-1) in one batch; ``anomaly.npy`` is the mean of the N
-maps, ``uncertainty.npy`` their per-pixel standard deviation, ``samples/`` every edit and map,
-``samples.png`` the panel. ``--anytime K``: also the map after K evenly spaced numbers of steps
-(``anytime/step_NNN.npy``, NNN = steps done; the last is the final map) and ``anytime.png``.
+``--samples N`` (default 6): N seeds (seed .. seed+N-1) in one batch; ``anomaly.npy`` is the mean
+of the N maps; with N > 1 also ``uncertainty.npy`` their per-pixel standard deviation,
+``samples/`` every edit and map and ``samples.png`` the panel. ``--anytime K``: also the map after
+K evenly spaced numbers of steps (``anytime/step_NNN.npy``, NNN = steps done; the last is the
+final map) and ``anytime.png``.
 """
 
 from __future__ import annotations
@@ -22,8 +24,7 @@ import numpy as np
 from anomsynth.cli.analyze import add_analysis_args, write_outputs
 from anomsynth.cli.common import add_edit_args, add_model_args, detector_from_args, output_folder, step_observer
 from anomsynth.errors import AnomsynthError
-from anomsynth.imageio import load_image, save_image
-from anomsynth.pipeline import Detector
+from anomsynth.imageio import load_image, resize, save_image
 
 
 def add_parser(subparsers) -> None:
@@ -32,8 +33,6 @@ def add_parser(subparsers) -> None:
     parser.add_argument("input", metavar="INPUT")
     parser.add_argument("-o", "--out", required=True, help="output folder")
     parser.add_argument("--rerun", default=None, metavar="FILE.rrd", help="record every reverse step to a Rerun file")
-    parser.add_argument("--samples", type=int, default=1, metavar="N",
-                        help="edit with N seeds in one batch: mean map, per-pixel std (uncertainty.npy), panel figure")
     parser.add_argument("--anytime", type=int, default=0, metavar="K",
                         help="also write the map after K evenly spaced step counts (anytime/step_NNN.npy, strip figure)")
     parser.add_argument("--anytime-exact", action="store_true",
@@ -45,17 +44,11 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.samples < 1:
-        raise AnomsynthError(f"--samples must be at least 1, got {args.samples}")
     if args.anytime < 0:
         raise AnomsynthError(f"--anytime must be at least 1, got {args.anytime}")
-    if args.samples > 1 and args.anytime:
-        raise AnomsynthError("--samples and --anytime do not combine; run them separately")
     image = load_image(args.input)
     detector = detector_from_args(args)
     config = detector.config
-    if args.samples > 1:
-        return run_samples(args, detector, image)
     started = time.perf_counter()
     anytime = None
     with step_observer(config.edit, args.rerun, "anomsynth-detect") as (on_step, recorder):
@@ -72,13 +65,19 @@ def run(args: argparse.Namespace) -> int:
     if anytime is not None:
         write_anytime(out, anytime)
     save_image(detection.edited, out / "edited.png")
+    if len(detection.seeds) > 1:
+        write_samples(out, detection)
     if recorder is not None:
         recorder.log_images(inputs=detection.input[None], edited=detection.edited[None])
         recorder.log_maps(anomaly=detection.anomaly, rgbdiff=detection.analysis.rgb_difference,
                           segments=detection.analysis.segment_ids, image=detection.input)
+        for k, values in enumerate(detection.sample_maps if len(detection.seeds) > 1 else []):
+            recorder.log_maps(anomaly=values, segments=detection.analysis.segment_ids, image=detection.input,
+                              sample=k, batch=len(detection.seeds))
         recorder.close()
     (out / "detect.json").write_text(json.dumps({
-        "input": str(args.input), "model": str(args.model), "edit": asdict(config.edit),
+        "input": str(args.input), "model": str(args.model), "edit": asdict(config.edit), "seeds": detection.seeds,
+        "mean_std": float(detection.uncertainty.mean()),
         "analysis": {k: v for k, v in asdict(config.analysis).items() if k != "sam_settings"},
         "timings": detection.timings, "seconds": elapsed,
         **({"anytime": {"steps_done": anytime.steps_done, "t": anytime.timesteps, "exact": anytime.exact,
@@ -99,38 +98,20 @@ def write_anytime(out: Path, anytime) -> None:
     anytime_figure(anytime, out / "anytime.png")
 
 
-def run_samples(args: argparse.Namespace, detector: Detector, image) -> int:
-    """--samples N: one batch of N seeds, the mean map, the per-pixel std, every sample."""
+def write_samples(out: Path, detection) -> None:
+    """N > 1 samples: ``uncertainty.npy``/``.png`` (per-pixel std of the maps), ``samples/`` every
+    sample's edit and map, ``samples.png`` the panel."""
     from anomsynth import viz
     from anomsynth.explore.figures import samples_figure
-    from anomsynth.explore.uncertainty import detect_samples
+    from anomsynth.explore.uncertainty import SamplesResult
 
-    config = detector.config
-    started = time.perf_counter()
-    with step_observer(config.edit, args.rerun, "anomsynth-detect") as (on_step, recorder):
-        result = detect_samples(detector, image, args.samples, callback=on_step)
-    elapsed = time.perf_counter() - started
-    out = Path(args.out)
+    np.save(out / "uncertainty.npy", detection.uncertainty)
+    viz.save_png(viz.heatmap(detection.uncertainty, vmin=0.0, cmap="viridis"), out / "uncertainty.png")
     output_folder(out / "samples")
-    np.save(out / "anomaly.npy", result.mean)
-    np.save(out / "uncertainty.npy", result.std)
-    viz.save_png(viz.heatmap(result.mean), out / "anomaly.png")
-    viz.save_png(viz.heatmap(result.std, vmin=0.0, cmap="viridis"), out / "uncertainty.png")
-    save_image(result.edited[0], out / "edited.png")
-    for k, (edited, values) in enumerate(zip(result.edited, result.maps)):
-        save_image(edited, out / "samples" / f"edited_{k}.png")
+    size = tuple(detection.input.shape[-2:])
+    edited = [resize(e, size) for e in detection.sample_edits]
+    for k, (image, values) in enumerate(zip(edited, detection.sample_maps)):
+        save_image(image, out / "samples" / f"edited_{k}.png")
         np.save(out / "samples" / f"anomaly_{k}.npy", values)
-    samples_figure(result, out / "samples.png")
-    if recorder is not None:
-        n = len(result.edited)
-        recorder.log_images(inputs=image[None].expand(n, -1, -1, -1), edited=result.edited_stack())
-        for k, values in enumerate(result.maps):
-            recorder.log_maps(anomaly=values, segments=result.segment_ids, image=image, sample=k, batch=n)
-        recorder.close()
-    (out / "detect.json").write_text(json.dumps({
-        "input": str(args.input), "model": str(args.model), "edit": asdict(config.edit), "samples": args.samples,
-        "seeds": result.seeds, "analysis": {k: v for k, v in asdict(config.analysis).items() if k != "sam_settings"},
-        "mean_std": float(result.std.mean()), "timings": result.timings, "seconds": elapsed},
-        indent=2, default=str) + "\n")
-    print(f"mean of {args.samples} maps and their std, {image.shape[2]}x{image.shape[1]}, in {elapsed:.1f} s -> {out}")
-    return 0
+    samples_figure(SamplesResult(detection.input, detection.seeds, edited, list(detection.sample_maps),
+                                 detection.analysis.segment_ids), out / "samples.png")

@@ -8,8 +8,7 @@ import time
 from pathlib import Path
 
 from anomsynth.cli.common import add_edit_args, add_model_args, edit_config_from_args, model_from_args, step_observer
-from anomsynth.diffusion.edit import edit_images
-from anomsynth.errors import AnomsynthError
+from anomsynth.diffusion.edit import edit_images, sample_batch
 from anomsynth.imageio import load_image, save_image
 
 
@@ -18,11 +17,11 @@ def add_parser(subparsers) -> None:
                                    description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("inputs", nargs="+", metavar="INPUT", help="image files")
     parser.add_argument("-o", "--out", required=True, help="output folder")
-    parser.add_argument("--samples", type=int, default=1, help="edits per image, with seeds seed, seed+1, ...")
     parser.add_argument("--rerun", default=None, metavar="FILE.rrd", help="record every reverse step to a Rerun file")
     add_model_args(parser)
     add_edit_args(parser)
-    parser.set_defaults(func=run)
+    # one edit per image unless asked (detect's default of 6 serves its mean map)
+    parser.set_defaults(func=run, samples=1)
 
 
 def output_paths(out: Path, inputs: list[Path], samples: int) -> list[list[Path]]:
@@ -34,20 +33,17 @@ def output_paths(out: Path, inputs: list[Path], samples: int) -> list[list[Path]
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.samples < 1:
-        raise AnomsynthError("--samples must be at least 1")
     inputs = [Path(p) for p in args.inputs]
     images = [load_image(p) for p in inputs]
     config = edit_config_from_args(args)
     denoiser = model_from_args(args)
-    batch = [image for image in images for _ in range(args.samples)]
-    seeds = [config.seed + k for _ in images for k in range(args.samples)]
+    batch, seeds = sample_batch(images, [config.seed] * len(images), config.samples)
     started = time.perf_counter()
     with step_observer(config, args.rerun, "anomsynth-edit") as (on_step, recorder):
         result = edit_images(denoiser, batch, config, seeds, callback=on_step)
     elapsed = time.perf_counter() - started
     out = Path(args.out)
-    paths = [p for group in output_paths(out, inputs, args.samples) for p in group]
+    paths = [p for group in output_paths(out, inputs, config.samples) for p in group]
     composites = []
     for path, edited, composite in zip(paths, result.edited, result.composites):
         save_image(edited, path)

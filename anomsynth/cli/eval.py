@@ -15,7 +15,7 @@ import argparse
 from anomsynth.errors import AnomsynthError
 
 # the EditConfig fields eval takes as options (guidance comes with each method; seed is eval's own)
-EDIT_OPTIONS = ("strength", "sampler", "steps", "t_start", "eta", "evaluate_at")
+EDIT_OPTIONS = ("strength", "sampler", "steps", "t_start", "eta", "evaluate_at", "robust_scale")
 
 
 def add_parser(subparsers) -> None:
@@ -44,9 +44,9 @@ def add_parser(subparsers) -> None:
                       names=EDIT_OPTIONS)
     p.add_argument("--seed", type=int, default=0, help="image i of the list is edited with seed + i")
     i = p.add_argument_group("instruments (rows added to the table)")
-    i.add_argument("--samples", type=int, default=1, metavar="N",
+    i.add_argument("--samples", type=int, default=0, metavar="N",
                    help="add ours[samples=N]: the mean map of N seeds (image i: seeds seed+i ... seed+i+N-1), "
-                        "compared with one seed (paired bootstrap)")
+                        "compared with ours' own setting (paired bootstrap); 0: no such row")
     i.add_argument("--anytime", type=int, default=0, metavar="K",
                    help="add ours[anytime=k/K], k < K: the map from mu0(x_t) after k/K of the reverse steps; "
                         "AUC-PR against the steps in results.json, table.md and anytime.png")

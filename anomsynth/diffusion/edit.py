@@ -32,6 +32,16 @@ def detail_composite(image: torch.Tensor, input_model: torch.Tensor, edited_mode
     return (image.float() + change[0].to(image.device)).clamp(0.0, 1.0)
 
 
+def sample_batch(images: Sequence[torch.Tensor], seeds: Sequence[int], samples: int) -> tuple[list, list[int]]:
+    """``samples`` copies of each image, image-major, with seeds ``seed .. seed + samples - 1``:
+    image k's sample j is entry ``k * samples + j`` of the returned (images, seeds)."""
+    images, seeds = list(images), [int(s) for s in seeds]
+    if len(images) != len(seeds):
+        raise AnomsynthError(f"{len(images)} images but {len(seeds)} seeds")
+    return ([image for image in images for _ in range(samples)],
+            [seed + j for seed in seeds for j in range(samples)])
+
+
 @dataclass
 class EditResult:
     edited: list[torch.Tensor]  # each (3, H, W) in [0, 1] at its input's size: the edit upscaled
@@ -56,6 +66,7 @@ def edit_images(
     Each image is resized to the model's resolution, edited, and resized back. ``seeds``
     defaults to ``config.seed + k`` for image k, so one image's result does not depend on the
     others in the batch. ``callback(record)`` sees every step; returning True stops the run.
+    One edit per image: ``config.samples`` is the detector's business (:func:`sample_batch`).
     """
     images = list(images)
     if not images:

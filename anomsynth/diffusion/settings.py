@@ -6,8 +6,11 @@ are derived from its fields (each field's metadata carries its help text and cho
 :class:`SamplerConfig` is the same settings in the sampler's units (lam instead of strength),
 made by :meth:`EditConfig.sampler_config`.
 
-Steps, resolved per sampler when ``steps`` is None (:func:`resolve_steps`): DDIM takes 50
-evenly spaced steps, DDPM every timestep from the start (T = 1000 for the built-in model).
+Steps, resolved per sampler when ``steps`` is None (:func:`resolve_steps`): an edit takes 8
+evenly spaced DDIM steps -- for each of its 6 samples (seeds), whose maps are averaged: the
+denoiser calls of one run of 50, chosen on validation scenes (README) -- or DDPM every timestep
+from the start (T = 1000 for the built-in model). The sampler alone (:class:`SamplerConfig`, the
+toy) takes 50 DDIM steps for None.
 
 Which sampler x evaluation point x timestep spacing is allowed is the table
 :data:`COMBINATIONS`; every guidance mode works with every allowed row (``ideal`` needs the
@@ -26,7 +29,11 @@ from anomsynth.errors import AnomsynthError
 
 SAMPLERS = ("ddim", "ddpm")
 EVALUATION_POINTS = ("x_t", "mean")
-DEFAULT_STEPS = {"ddim": 50, "ddpm": None}  # None: every timestep
+DEFAULT_STEPS = {"ddim": 50, "ddpm": None}  # the sampler's, for steps=None (None: every timestep)
+# an edit's, for steps=None: 6 samples x 8 DDIM steps, the denoiser calls of one run of 50 (README, validation)
+DEFAULT_EDIT_STEPS = {"ddim": 8, "ddpm": None}
+DEFAULT_SAMPLES = 6
+MAX_SAMPLES = 64
 MAX_STRENGTH = 1e9
 
 
@@ -68,9 +75,10 @@ def check_combination(sampler: str, evaluate_at: str, every_timestep: bool) -> C
                          f"valid: {valid_combinations()}")
 
 
-def resolve_steps(sampler: str, steps: int | None) -> int | None:
-    """The number of reverse steps a run takes (None: every timestep)."""
-    return DEFAULT_STEPS.get(sampler) if steps is None else steps
+def resolve_steps(sampler: str, steps: int | None, defaults: dict = DEFAULT_STEPS) -> int | None:
+    """The number of reverse steps a run takes (None: every timestep); ``defaults`` per sampler
+    for ``steps`` None (the sampler's :data:`DEFAULT_STEPS`, an edit's :data:`DEFAULT_EDIT_STEPS`)."""
+    return defaults.get(sampler) if steps is None else steps
 
 
 def setting(default, help: str, parse=None, choices=None):
@@ -95,13 +103,17 @@ class EditConfig:
                                    "(default chosen on validation scenes with t_start 600; the authors' figures: 1e4-3e4 "
                                    "from pure noise)", float)
     sampler: str = setting("ddim", "reverse sampler", str, SAMPLERS)
-    steps: int | None = setting(None, "reverse steps; None: 50 for DDIM, every timestep for DDPM", optional_int)
+    steps: int | None = setting(None, "reverse steps; None: 8 for DDIM (with 6 samples: chosen on validation scenes), "
+                                      "every timestep for DDPM", optional_int)
     t_start: int | None = setting(600, "start from the input noised to this t (1..T); None: from pure noise at T "
                                        "(the paper); default 600, chosen on validation scenes", optional_int)
     eta: float = setting(0.0, "DDIM eta (0 deterministic, 1 DDPM-like)", float)
     evaluate_at: str = setting("x_t", "where g is evaluated: x_t (any sampler), or the step's mean (the authors; "
                                       "DDPM over every timestep only)", str, EVALUATION_POINTS)
     seed: int = setting(0, "seed of the first sample; sample k uses seed + k", int)
+    samples: int = setting(DEFAULT_SAMPLES, "edits per image (seeds seed .. seed + N - 1, one sampler batch); the anomaly "
+                                            "map is the mean of their maps (default 6 x 8 steps, the denoiser calls of "
+                                            "1 x 50, chosen on validation scenes)", int)
     robust_scale: float | None = setting(None, "None: the paper's squared difference; c > 0 ([-1, 1] units): a robust "
                                                "(Geman-McClure) similarity that stops pulling pixels differing from the "
                                                "input by much more than c", optional_float)
@@ -117,6 +129,8 @@ class EditConfig:
             raise AnomsynthError(f"strength must be between 0 and {MAX_STRENGTH:g}, got {self.strength}")
         if self.steps is not None and self.steps < 1:
             raise AnomsynthError(f"steps must be at least 1, got {self.steps}")
+        if not 1 <= int(self.samples) <= MAX_SAMPLES:
+            raise AnomsynthError(f"samples must be between 1 and {MAX_SAMPLES}, got {self.samples}")
         if not 0.0 <= self.eta <= 1.0:
             raise AnomsynthError(f"eta must be in [0, 1], got {self.eta}")
         if self.robust_scale is not None and not 0.0 < float(self.robust_scale) <= 10.0:
@@ -124,13 +138,13 @@ class EditConfig:
 
     @property
     def resolved_steps(self) -> int | None:
-        return resolve_steps(self.sampler, self.steps)
+        return resolve_steps(self.sampler, self.steps, DEFAULT_EDIT_STEPS)
 
     def sampler_config(self, values_per_sample: int) -> "SamplerConfig":
         """The same settings in the sampler's units: lam = strength / values per sample."""
         self.validate()
         return SamplerConfig(guidance=self.guidance, lam=lam_from_strength(self.strength, values_per_sample),
-                             sampler=self.sampler, steps=self.steps, t_start=self.t_start, eta=self.eta,
+                             sampler=self.sampler, steps=self.resolved_steps, t_start=self.t_start, eta=self.eta,
                              evaluate_at=self.evaluate_at, robust_scale=self.robust_scale)
 
     def to_dict(self) -> dict:

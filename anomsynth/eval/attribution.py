@@ -42,12 +42,14 @@ FAILURES_PER_CAUSE = 3
 
 def rgb_change(image: torch.Tensor, edited) -> np.ndarray:
     """``(H, W)`` per-pixel RGB distance in [0, 1] between ``image (3, H, W)`` and ``edited
-    (3, h, w)`` (resized bilinearly to the image)."""
+    (3, h, w)`` (resized bilinearly to the image); for ``(N, 3, h, w)`` (N samples) the mean
+    over the samples."""
     edited = torch.as_tensor(np.asarray(edited), dtype=torch.float32)
+    edited = edited[None] if edited.ndim == 3 else edited
     if tuple(edited.shape[-2:]) != tuple(image.shape[-2:]):
-        edited = F.interpolate(edited[None], size=tuple(image.shape[-2:]), mode="bilinear", align_corners=False)[0]
-    d = (image.float() - edited).square().sum(0).sqrt() / np.sqrt(3.0)
-    return d.clamp(0, 1).numpy()
+        edited = F.interpolate(edited, size=tuple(image.shape[-2:]), mode="bilinear", align_corners=False)
+    d = (image.float()[None] - edited).square().sum(1).sqrt() / np.sqrt(3.0)
+    return d.clamp(0, 1).mean(0).numpy()
 
 
 def classify(change_ratio: float, raw_mean: float, final_mean: float, threshold: float) -> str:
@@ -134,6 +136,7 @@ def write_crop(path: Path, image: torch.Tensor, edited, raw: np.ndarray, final: 
 
     rows, cols = _crop(bbox, gt.shape)
     edited = torch.as_tensor(np.asarray(edited), dtype=torch.float32)
+    edited = edited[0] if edited.ndim == 4 else edited  # the first sample's edit
     if tuple(edited.shape[-2:]) != tuple(image.shape[-2:]):
         edited = F.interpolate(edited[None], size=tuple(image.shape[-2:]), mode="bilinear", align_corners=False)[0]
     gt_view = np.where(component, 1.0, np.where(gt, 0.45, 0.0))

@@ -3,7 +3,7 @@
 Layout under ``OUT/cache``::
 
     labels/<image>.npy             uint8 class ids (H, W)
-    edits/<key>/<image>.npy        edited image at the model's size, float32 (3, h, w)
+    edits/<key>/<image>.npy        edited images at the model's size, float32 (N, 3, h, w), N samples
     edits/<key>/<image>.json       {"seconds": edit time} (so a resumed run still knows it)
     maps/<method>/<image>.npz      anomaly (H, W) float32, raw (H, W) float32 = the score before
                                    the segment mean (detector methods), meta: min/max + timings
@@ -88,15 +88,19 @@ class Cache:
         return np.load(self.label_path(name)).astype(np.int64)
 
     def load_edit(self, key: str, name: str) -> np.ndarray | None:
+        """(N, 3, h, w) every sample's edit (a (3, h, w) file from an older run: N = 1)."""
         path = self.edit_path(key, name)
-        return np.load(path) if path.is_file() else None
+        if not path.is_file():
+            return None
+        edited = np.load(path)
+        return edited[None] if edited.ndim == 3 else edited
 
     def edit_seconds(self, key: str, name: str) -> float | None:
         path = self.edit_path(key, name).with_suffix(".json")
         return float(json.loads(path.read_text())["seconds"]) if path.is_file() else None
 
     def known_edits(self, keys, name: str) -> dict:
-        """{edit key: {"edited": (3, h, w) float32, "seconds": edit time or None}} of cached edits."""
+        """{edit key: {"edited": (N, 3, h, w) float32, "seconds": edit time or None}} of cached edits."""
         found = {}
         for key in keys:
             edited = self.load_edit(key, name)

@@ -54,7 +54,7 @@ class EvalConfig:
     bootstrap: int = 1000
     bootstrap_seed: int = 0
     attribution: bool = True
-    samples: int = 1
+    samples: int = 0  # > 0: add ours[samples=N]
     anytime: int = 0
     weight_frames: int | None = 2000
     fit_images: int = 200

@@ -13,7 +13,7 @@ import time
 import numpy as np
 import torch
 
-from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig
+from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig, mean_analysis
 from anomsynth.diffusion.edit import EditConfig
 from anomsynth.errors import AnomsynthError
 from anomsynth.eval.datasets import Item, Source
@@ -103,7 +103,7 @@ class Engine:
     def process(self, index: int, item, method_names: list[str], known_edits: dict | None = None) -> dict:
         """Maps of ``method_names`` for evaluation image ``index`` (its seed is seed + index).
 
-        ``known_edits``: {edit key: {"edited": (3, h, w) float32, "seconds": float | None}} from the
+        ``known_edits``: {edit key: {"edited": (N, 3, h, w) float32 (N samples), "seconds": float | None}} from the
         cache (a bare array is accepted too). Returns the label, the maps, the raw (pre-segment)
         scores of detector methods, per-method timings, and the edits made here with their times.
         """
@@ -116,7 +116,8 @@ class Engine:
         edits, edit_seconds = {}, {}
         for key, known in (known_edits or {}).items():
             known = known if isinstance(known, dict) else {"edited": known, "seconds": None}
-            edits[key] = torch.from_numpy(np.asarray(known["edited"]))
+            edited = torch.from_numpy(np.asarray(known["edited"]))
+            edits[key] = edited[None] if edited.ndim == 3 else edited  # (N, 3, h, w): every sample
             edit_seconds[key] = known["seconds"]
         new_edits, raw_by_analysis, maps, raws, timings = {}, {}, {}, {}, {}
         anytime_runs: dict[tuple, object] = {}
@@ -132,14 +133,6 @@ class Engine:
             analysis = method.analysis_config(self.analysis_base)
             ekey = config_key(edit)
             raw_key = (ekey, config_key(dataclasses.replace(analysis, segments="none")))
-            if method.samples > 1:
-                from anomsynth.explore.uncertainty import detect_samples
-
-                result = detect_samples(self.detector(edit, analysis), image, method.samples, seed=seed)
-                maps[name] = _finite(result.mean)
-                # its own N edits (not cached: the key only groups the timings of this row)
-                timings[name] = {**result.timings, "edit_key": f"{ekey}+samples{method.samples}", "seeds": result.seeds}
-                continue
             if method.anytime is not None and method.anytime[0] < method.anytime[1]:
                 from anomsynth.explore.anytime import detect_anytime
 
@@ -148,8 +141,8 @@ class Engine:
                 if run_key not in anytime_runs:
                     anytime_runs[run_key] = run = detect_anytime(self.detector(edit, analysis), image, total, seed=seed)
                     if ekey not in edits:
-                        edits[ekey] = run.detection.edited_model
-                        new_edits[ekey] = run.detection.edited_model.numpy().astype(np.float32)
+                        edits[ekey] = run.detection.sample_edits
+                        new_edits[ekey] = run.detection.sample_edits.numpy().astype(np.float32)
                         edit_seconds[ekey] = float(run.detection.timings["edit"])
                     raw_by_analysis.setdefault(raw_key, run.detection.analysis.raw_score)
                 run = anytime_runs[run_key]
@@ -162,10 +155,11 @@ class Engine:
                                  "steps_done": int(run.steps_done[k - 1]), "total_steps": int(run.steps_done[-1]),
                                  "t": int(run.timesteps[k - 1])}
                 continue
+            seeds_meta = {"seeds": [seed + j for j in range(edit.samples)]} if edit.samples > 1 else {}
             if ekey not in edits:  # the whole pipeline, once per edit setting
                 detection = self.detector(edit, analysis).detect(image, seed=seed)
-                edits[ekey] = detection.edited_model
-                new_edits[ekey] = detection.edited_model.numpy().astype(np.float32)
+                edits[ekey] = detection.sample_edits
+                new_edits[ekey] = detection.sample_edits.numpy().astype(np.float32)
                 edit_seconds[ekey] = float(detection.timings["edit"])
                 result_map, raw = detection.anomaly, detection.analysis.raw_score
                 analysis_seconds = detection.timings["analysis"]
@@ -175,8 +169,10 @@ class Engine:
                 if raw_key in raw_by_analysis:  # same analysis up to the segments: reuse the raw score
                     raw = raw_by_analysis[raw_key]
                     result_map = segment_mean(raw, analyzer.segments(image)).astype(np.float32)
-                else:
-                    result = analyzer(image, edits[ekey])
+                else:  # every sample's edit of this setting, the mean as the detector takes it
+                    first = analyzer(image, edits[ekey][0], embedding="none")
+                    result = mean_analysis([first] + [analyzer(image, e, segment_ids=first.segment_ids, embedding="none")
+                                                      for e in edits[ekey][1:]])
                     result_map, raw = result.anomaly, result.raw_score
                 analysis_seconds = time.perf_counter() - t0
             raw_by_analysis[raw_key] = raw
@@ -184,7 +180,7 @@ class Engine:
             raws[name] = _finite(raw)
             seconds = edit_seconds.get(ekey)
             timings[name] = {"edit": float("nan") if seconds is None else float(seconds),
-                             "analysis": float(analysis_seconds), "edit_key": ekey}
+                             "analysis": float(analysis_seconds), "edit_key": ekey, **seeds_meta}
         return {"index": int(index), "name": item.name, "label": label.astype(np.uint8), "maps": maps,
                 "raws": raws, "timings": timings, "edits": new_edits,
                 "edit_seconds": {k: edit_seconds[k] for k in new_edits}}

@@ -1,4 +1,5 @@
-"""The instruments in ``eval``: ``--samples N`` (the N-seed mean map against one seed) and
+"""The instruments in ``eval``: ``--samples N`` (the N-seed mean map against the target's own
+number of samples, 6 by default) and
 ``--anytime K`` (AUC-PR against the number of reverse steps done), read from the report's rows.
 
 Both are ordinary methods of the run (``ours[samples=N]``, ``ours[anytime=k/K]``, see
@@ -19,20 +20,23 @@ def _row_figure(row: dict, kind: str = "weighted", key: str = "ap"):
     return block.get(key), (block.get("ci95") or {}).get(key)
 
 
-def summarize(methods: list[Method], rows: list[dict], cache, names: list[str], target: str = "ours") -> dict:
-    """``{"samples": {...}, "anytime": {...}}`` (keys only for instruments present in the run)."""
+def summarize(methods: list[Method], rows: list[dict], cache, names: list[str], target: str = "ours",
+              target_samples: int | None = None) -> dict:
+    """``{"samples": {...}, "anytime": {...}}`` (keys only for instruments present in the run);
+    ``target_samples``: the samples of the target's edit (the run's setting)."""
     rows_by_name = {r["method"]: r for r in rows}
     if target not in rows_by_name or not names:
         return {}
     base = rows_by_name[target]
     out: dict = {}
     for m in methods:
-        if m.samples > 1 and m.name in rows_by_name:
+        if m.samples is not None and m.name != target and m.anytime is None and m.name in rows_by_name:
             row = rows_by_name[m.name]
             (va, ca), (vb, cb) = _row_figure(row), _row_figure(base)
             sa, sb = row["_samples"].get("weighted.ap"), base["_samples"].get("weighted.ap")
-            entry = {"method": m.name, "n": m.samples, "ap": va, "ci95": ca, "single_seed_ap": vb,
-                     "single_seed_ci95": cb, "seeds_of_first_image": cache.load_meta(m, names[0]).get("seeds")}
+            entry = {"method": m.name, "n": m.samples, "ap": va, "ci95": ca, "target_samples": target_samples,
+                     "target_ap": vb, "target_ci95": cb,
+                     "seeds_of_first_image": cache.load_meta(m, names[0]).get("seeds")}
             if sa is not None and sb is not None and len(sa):
                 entry["difference"] = {**B.paired_difference(va, vb, sa, sb),
                                        "intervals_separate": B.intervals_separate(ca, cb)}
@@ -59,11 +63,13 @@ def markdown(summary: dict, with_ci) -> list[str]:
     lines: list[str] = []
     s = summary.get("samples")
     if s:
-        lines += ["", f"Uncertainty over seeds (`--samples {s['n']}`): AUC-PR of the {s['n']}-seed mean map "
-                  f"{with_ci(s['ap'], s['ci95'])} against one seed {with_ci(s['single_seed_ap'], s['single_seed_ci95'])}"]
+        n_target = s.get("target_samples")
+        theirs = f"{n_target} seed{'s' if n_target != 1 else ''}" if n_target else "the target's setting"
+        lines += ["", f"Seeds averaged (`--samples {s['n']}`): AUC-PR of the {s['n']}-seed mean map "
+                  f"{with_ci(s['ap'], s['ci95'])} against {theirs} {with_ci(s['target_ap'], s['target_ci95'])}"]
         d = s.get("difference")
         if d:
-            lines[-1] += (f"; paired difference (mean − one seed) {with_ci(d['difference'], d['ci95'])}, "
+            lines[-1] += (f"; paired difference ({s['n']} − {theirs}) {with_ci(d['difference'], d['ci95'])}, "
                           f"interval excludes 0: {'yes' if d['excludes_zero'] else 'no'}.")
     a = summary.get("anytime")
     if a:

@@ -10,8 +10,8 @@ flow) are an estimator of :mod:`anomsynth.eval.baselines` on a feature space, "+
 
 Names may carry overrides: ``ours[features=rgb,segments=none]``, ``forward[strength=2e4]``,
 ``gmm[features=maskclip,pca=64]``. Keys are EditConfig / AnalyzerConfig fields for detector
-methods, the instruments ``samples=N`` (the mean map of N seeds, sample 0 = the method's own
-seed) and ``anytime=k/K`` (the map after the k-th of K evenly spaced reverse steps, from
+methods (``samples=N``: the mean map of N seeds, sample 0 = the method's own seed), the
+instrument ``anytime=k/K`` (the map after the k-th of K evenly spaced reverse steps, from
 mu0(x_t); k = K is the final map), and for baselines ``features``, ``segments``,
 ``superpixels``, ``min_segment_area`` or estimator parameters. Offline, the paper's MaskCLIP is
 replaced by the diffusion model's own ``unet`` features and SAM by superpixels; the ``maskclip``-based rows run when its weights are
@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 
 from anomsynth.analysis.analyze import AnalyzerConfig
 from anomsynth.diffusion.edit import EditConfig
+from anomsynth.diffusion.settings import MAX_SAMPLES
 from anomsynth.errors import AnomsynthError
 
 # Table I of the paper: (RUGD AUC-PR, RUGD F1*, RELLIS AUC-PR, RELLIS F1*)
@@ -53,7 +54,7 @@ GROUPS = ("baseline", "guidance", "ablation", "ours")
 EDIT_KEYS = {f.name for f in dataclasses.fields(EditConfig)} - {"seed"}
 ANALYSIS_KEYS = {f.name for f in dataclasses.fields(AnalyzerConfig)} - {"sam_settings", "device"}
 BASELINE_KEYS = {"features", "weights", "segments", "superpixels", "min_segment_area"}
-INSTRUMENT_KEYS = {"samples", "anytime"}
+INSTRUMENT_KEYS = {"anytime"}  # samples=N is an edit setting (EditConfig.samples)
 
 
 @dataclass(frozen=True)
@@ -66,11 +67,15 @@ class Method:
     analysis: dict = field(default_factory=dict)  # AnalyzerConfig overrides (detector methods)
     baseline: str | None = None  # estimator name (baseline methods)
     baseline_options: dict = field(default_factory=dict)  # features, segments, estimator params
-    samples: int = 1  # > 1: the mean map of this many seeds (detector methods)
     anytime: tuple[int, int] | None = None  # (k, K): the map at the k-th of K evenly spaced steps
 
     def __hash__(self):
         return hash(self.name)
+
+    @property
+    def samples(self) -> int | None:
+        """The samples this method sets (None: the run's edit setting)."""
+        return self.edit.get("samples")
 
     @property
     def is_baseline(self) -> bool:
@@ -197,7 +202,7 @@ def resolve(name: str) -> Method:
     if not overrides:
         return base
     edit, analysis, options = dict(base.edit), dict(base.analysis), dict(base.baseline_options)
-    instruments = {"samples": base.samples, "anytime": base.anytime}
+    instruments = {"anytime": base.anytime}
     pairs = {}
     for part in split_names(overrides):
         if "=" not in part:
@@ -206,6 +211,8 @@ def resolve(name: str) -> Method:
         key = key.replace("-", "_")
         if key in INSTRUMENT_KEYS and not base.is_baseline:
             instruments[key] = _parse_instrument(key, value, name)
+        elif key == "samples" and not base.is_baseline:
+            edit[key] = _parse_samples(value, name)
         elif base.is_baseline:
             options[key] = _parse_value(key, value, AnalyzerConfig if key in BASELINE_KEYS else None)
         elif key in EDIT_KEYS:
@@ -221,29 +228,34 @@ def resolve(name: str) -> Method:
                   baseline=base.baseline, baseline_options=options, **instruments)
 
 
-def _parse_instrument(key: str, value: str, name: str):
-    """``samples=N`` -> N >= 1; ``anytime=k/K`` -> (k, K) with 1 <= k <= K."""
+def _parse_samples(value: str, name: str) -> int:
+    """``samples=N`` -> N in 1..MAX_SAMPLES."""
     try:
-        if key == "samples":
-            n = int(value)
-            if n >= 1:
-                return n
-        else:
-            k, total = (int(v) for v in value.split("/"))
-            if 1 <= k <= total:
-                return (k, total)
+        n = int(value)
+    except ValueError:
+        n = 0
+    if not 1 <= n <= MAX_SAMPLES:
+        raise AnomsynthError(f"samples={value!r} in method {name!r}: write a whole number from 1 to {MAX_SAMPLES}")
+    return n
+
+
+def _parse_instrument(key: str, value: str, name: str):
+    """``anytime=k/K`` -> (k, K) with 1 <= k <= K."""
+    try:
+        k, total = (int(v) for v in value.split("/"))
+        if 1 <= k <= total:
+            return (k, total)
     except ValueError:
         pass
-    want = "a whole number >= 1" if key == "samples" else "k/K with 1 <= k <= K"
-    raise AnomsynthError(f"{key}={value!r} in method {name!r}: write {want}")
+    raise AnomsynthError(f"{key}={value!r} in method {name!r}: write k/K with 1 <= k <= K")
 
 
-def with_instruments(methods: list[Method], samples: int = 1, anytime: int = 0, target: str = "ours") -> list[Method]:
-    """``methods`` plus ``target[samples=N]`` (``eval --samples N``) and ``target[anytime=k/K]``
-    for k = 1..K-1 (``eval --anytime K``; k = K is ``target`` itself)."""
-    if samples < 1 or anytime < 0:
-        raise AnomsynthError(f"--samples must be >= 1 and --anytime >= 0, got {samples} and {anytime}")
-    extra = ([f"{target}[samples={samples}]"] if samples > 1 else []) + \
+def with_instruments(methods: list[Method], samples: int = 0, anytime: int = 0, target: str = "ours") -> list[Method]:
+    """``methods`` plus ``target[samples=N]`` (``eval --samples N``, N >= 1; 0: none) and
+    ``target[anytime=k/K]`` for k = 1..K-1 (``eval --anytime K``; k = K is ``target`` itself)."""
+    if not 0 <= samples <= MAX_SAMPLES or anytime < 0:
+        raise AnomsynthError(f"--samples must be in 0..{MAX_SAMPLES} and --anytime >= 0, got {samples} and {anytime}")
+    extra = ([f"{target}[samples={samples}]"] if samples else []) + \
         [f"{target}[anytime={k}/{anytime}]" for k in range(1, anytime)]
     if extra and target not in {m.name for m in methods}:
         methods = methods + [resolve(target)]

@@ -254,7 +254,8 @@ def write_report(config, methods: list[Method], items, frequencies: dict, cache,
         "model": config.model, "n_images": len(names), "images": names, "metric_variant": config.metric_variant,
         "bootstrap": {"resamples": int(len(draws)), "seed": config.bootstrap_seed, "level": B.LEVEL,
                       "coarse_bins": B.COARSE_BINS, "method": "percentile, images resampled with replacement"},
-        "edit": {k: getattr(config.edit, k) for k in ("guidance", "strength", "sampler", "steps", "t_start", "eta")},
+        "edit": {k: getattr(config.edit, k) for k in ("guidance", "strength", "sampler", "steps", "t_start", "eta",
+                                                      "samples", "robust_scale")},
         "class_weights": {class_names.get(i, str(i)): float(table[i]) for i in range(len(table))
                           if i in class_names and counts[i] > 0 or i in source.ood_ids},
         "class_frequency_frames": frequencies.get("frames"),
@@ -263,7 +264,9 @@ def write_report(config, methods: list[Method], items, frequencies: dict, cache,
         "methods": [{k: v for k, v in r.items() if k != "_samples"} for r in rows],
         "comparisons": comparisons,
     }
-    results["instruments"] = INS.summarize(methods, rows, cache, names, target.name if target else "ours")
+    ours = next((m for m in methods if m.name == "ours"), None)
+    results["instruments"] = INS.summarize(methods, rows, cache, names, "ours",
+                                           ours.edit_config(config.edit).samples if ours else None)
     if collector is not None:
         target_row = next(r for r in rows if r["method"] == target.name)
         results["failure_attribution"] = collector.finish(out, target_row["score_range"][0], config.plots)

@@ -21,7 +21,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from anomsynth.diffusion.edit import edit_images
+from anomsynth.diffusion.edit import edit_images, sample_batch
 from anomsynth.diffusion.guidance import get_guidance
 from anomsynth.diffusion.sampler import StepRecord
 from anomsynth.errors import AnomsynthError
@@ -112,7 +112,8 @@ def compare_modes(detector: Detector, image: torch.Tensor, modes: Sequence[str],
             return callback(mode, record) if callback is not None else None
 
         config = replace(detector.config.edit, guidance=mode)
-        result = edit_images(detector.denoiser, [image], config, [seed], on_step)
+        batch, seeds = sample_batch([image], [seed], config.samples)
+        result = edit_images(detector.denoiser, batch, config, seeds, on_step)
         edits[mode] = result
         trajectories[mode] = (torch.stack(x_t), torch.stack(mu0), ts, norms)
         if result.stopped:
@@ -120,7 +121,7 @@ def compare_modes(detector: Detector, image: torch.Tensor, modes: Sequence[str],
             break
     edited_at = time.perf_counter()
     shared = InputAnalysis(detector.analyzer, image)
-    maps = shared.maps([edits[m].edited_model[0] for m in edits])
+    maps = [shared.mean_map(list(edits[m].edited_model)) for m in edits]  # over the samples, as detect
     runs = {m: ModeRun(m, edits[m].edited[0], edits[m].edited_model[0], maps[k], *trajectories[m])
             for k, m in enumerate(edits)}
     timings = {"edit": edited_at - started, "analysis": time.perf_counter() - edited_at}

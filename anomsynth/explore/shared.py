@@ -37,6 +37,11 @@ class InputAnalysis:
         """Anomaly maps (H, W) float32 of each edit, equal to ``Analyzer(input, edit).anomaly``."""
         return [self.analyzer(self.image, e, segment_ids=self.segment_ids, embedding="none").anomaly for e in edits]
 
+    def mean_map(self, edits: list[torch.Tensor]) -> np.ndarray:
+        """(H, W) float32: the mean of :meth:`maps` -- one input's map from several samples' edits,
+        equal to the detector's map when ``edits`` are its samples."""
+        return np.mean(np.stack(self.maps(edits)), axis=0).astype(np.float32)
+
     def preview_maps(self, edits: list[torch.Tensor]) -> list[np.ndarray]:
         """The maps of intermediate predictions (the same scoring as :meth:`maps`)."""
         return self.maps(edits)

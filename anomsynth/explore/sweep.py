@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from anomsynth.analysis.score import rgb_difference
-from anomsynth.diffusion.edit import edit_images
+from anomsynth.diffusion.edit import edit_images, sample_batch
 from anomsynth.diffusion.sampler import StepRecord
 from anomsynth.errors import AnomsynthError
 from anomsynth.explore.shared import InputAnalysis, change_outside_inside
@@ -92,12 +92,15 @@ def sweep(detector: Detector, image: torch.Tensor, strengths: Sequence[float], t
     for strength in strengths:
         for t in t_starts:
             config = replace(detector.config.edit, strength=float(strength), t_start=int(t) or None)
-            edits.append(edit_images(detector.denoiser, [image], config, [seed], callback))
+            batch, seeds = sample_batch([image], [seed], config.samples)
+            edits.append(edit_images(detector.denoiser, batch, config, seeds, callback))
     edited_at = time.perf_counter()
     shared = InputAnalysis(detector.analyzer, image)
-    maps = shared.maps([e.edited_model[0] for e in edits])
-    aligned = shared.aligned([e.edited_model[0] for e in edits])
-    rgb = rgb_difference(shared.image[None].expand_as(aligned), aligned).numpy().astype(np.float32)
+    maps = [shared.mean_map(list(e.edited_model)) for e in edits]  # over the samples, as detect
+    rgb = []
+    for e in edits:
+        aligned = shared.aligned(list(e.edited_model))
+        rgb.append(rgb_difference(shared.image[None].expand_as(aligned), aligned).numpy().mean(0).astype(np.float32))
     cells, k = [], 0
     for strength in strengths:
         for t in t_starts:

@@ -2,8 +2,8 @@
 
 The N edits run as one sampler batch (the image N times, seeds ``seed .. seed + N - 1``; noise
 is drawn per sample from its own seed, so sample k equals a single run with seed ``seed + k``).
-The maps are scored against the input with everything that depends only on the input (its
-features, segments, upsampling kernels) computed once.
+It is the detector's own samples path (``EditConfig.samples``, 6 by default) with every sample
+kept; the input's segments are computed once.
 """
 
 from __future__ import annotations
@@ -15,10 +15,10 @@ from typing import Callable
 import numpy as np
 import torch
 
-from anomsynth.diffusion.edit import edit_images
 from anomsynth.diffusion.sampler import StepRecord
+from anomsynth.diffusion.settings import MAX_SAMPLES
 from anomsynth.errors import AnomsynthError
-from anomsynth.explore.shared import InputAnalysis
+from anomsynth.imageio import resize
 from anomsynth.pipeline import Detector
 
 
@@ -51,15 +51,14 @@ class SamplesResult:
 
 def detect_samples(detector: Detector, image: torch.Tensor, n: int, seed: int | None = None,
                    callback: Callable[[StepRecord], bool | None] | None = None) -> SamplesResult:
-    """Edit ``image`` (3, H, W) in [0, 1] with seeds seed..seed+n-1 in one batch and analyse each edit."""
-    if n < 1:
-        raise AnomsynthError(f"--samples must be at least 1, got {n}")
-    seed = detector.config.edit.seed if seed is None else int(seed)
-    seeds = [seed + k for k in range(n)]
+    """Edit ``image`` (3, H, W) in [0, 1] with seeds seed..seed+n-1 in one batch and analyse each
+    edit: the detector's own samples path (``EditConfig.samples = n``), every sample kept."""
+    if not 1 <= n <= MAX_SAMPLES:
+        raise AnomsynthError(f"--samples must be between 1 and {MAX_SAMPLES}, got {n}")
     started = time.perf_counter()
-    result = edit_images(detector.denoiser, [image] * n, detector.config.edit, seeds, callback)
-    edited_at = time.perf_counter()
-    shared = InputAnalysis(detector.analyzer, image)
-    maps = shared.maps(list(result.edited_model))
-    timings = {"edit": edited_at - started, "analysis": time.perf_counter() - edited_at}
-    return SamplesResult(image, seeds, result.edited, maps, shared.segment_ids, timings, result.stopped)
+    detection = detector.with_edit(samples=int(n)).detect(image, seed=seed, callback=callback)
+    edit_seconds = detection.timings["edit"]
+    timings = {"edit": edit_seconds, "analysis": time.perf_counter() - started - edit_seconds}
+    edited = [resize(e, tuple(image.shape[-2:])) for e in detection.sample_edits]
+    return SamplesResult(image, list(detection.seeds), edited, list(detection.sample_maps),
+                         detection.analysis.segment_ids, timings, detection.stopped)

@@ -1,7 +1,7 @@
 """The app's settings, by name, derived from the library's configs; input checks; the CLI command.
 
 The controls of the page are named after the fields of :class:`EditConfig` (``guidance``,
-``strength``, ``sampler``, ``steps``, ``t_start``, ``eta``, ``evaluate_at``, ``seed``) and of the
+``strength``, ``sampler``, ``steps``, ``t_start``, ``eta``, ``evaluate_at``, ``seed``, ``samples``, ``robust_scale``) and of the
 analysis (``features``, ``upsample``, ``segments``, ``embedding``). Values arrive as a
 ``{name: value}`` dict; :func:`detector_config` turns them into the library's
 :class:`DetectorConfig`. A field the engine adds to ``EditConfig`` later keeps its library
@@ -69,6 +69,8 @@ TO_LIBRARY: dict[str, Callable[[Any], Any]] = {
     "steps": lambda v: _whole(v or 0, "steps", 0) or None,  # 0 on the page: the sampler's default
     "t_start": lambda v: _whole(v or 0, "t_start", 0) or None,  # 0 on the page: from pure noise at T
     "seed": lambda v: _whole(v or 0, "seed", 0),
+    "samples": lambda v: _whole(v, "samples", 1),
+    "robust_scale": lambda v: _number(v or 0, "robust similarity scale") or None,  # 0 on the page: squared difference
     "eta": lambda v: _number(v, "DDIM eta"),
     "guidance": str, "sampler": str, "evaluate_at": str,
     "features": str, "upsample": str, "embedding": str,
@@ -79,6 +81,7 @@ TO_PAGE: dict[str, Callable[[Any], Any]] = {
     "strength": lambda v: round(math.log10(v), 4),
     "t_start": lambda v: v or 0,
     "steps": lambda v: v or 0,
+    "robust_scale": lambda v: v or 0,
     "segments": lambda v: v != "none",
 }
 
