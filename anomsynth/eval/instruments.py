@@ -30,7 +30,7 @@ def summarize(methods: list[Method], rows: list[dict], cache, names: list[str], 
     base = rows_by_name[target]
     out: dict = {}
     for m in methods:
-        if m.samples is not None and m.name != target and m.anytime is None and m.name in rows_by_name:
+        if m.samples is not None and m.name == f"{target}[samples={m.samples}]" and m.name in rows_by_name:
             row = rows_by_name[m.name]
             (va, ca), (vb, cb) = _row_figure(row), _row_figure(base)
             sa, sb = row["_samples"].get("weighted.ap"), base["_samples"].get("weighted.ap")
