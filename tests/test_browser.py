@@ -110,7 +110,7 @@ def test_threshold_slider_updates_mask_and_f1(page):
 def test_step_scrubber_shows_earlier_steps(page):
     before = _src(page, "live-xt")
     _set_number(page, "scrub", 1)
-    page.wait_for_selector("text=step 1/50: t = 600")
+    page.wait_for_selector("text=step 1/8: t = 600")  # the default: 8 steps (each of 6 samples)
     page.wait_for_function("s => { const i = document.querySelector('#live-xt img'); return i && i.src !== s; }",
                            arg=before)
     assert _src(page, "live-grad") is not None

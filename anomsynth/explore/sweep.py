@@ -1,8 +1,11 @@
 """Strength x start sweep: one edit per (strength, t_start) cell, same seed, same analysis.
 
+Each cell's edit has the detector's samples (6 by default): its map is their mean, as ``detect``
+computes it, its RGB change the mean of theirs; the edit shown is sample 0's.
+
 ``t_start = 0`` means "from pure noise at T" (the sampler's ``t_start=None``); otherwise the
-input is noised to t_start (paper units 1..T) and denoised from there. Each cell is exactly an
-``edit`` run with those settings and the seed; its map is scored against the input with the
+input is noised to t_start (paper units 1..T) and denoised from there. Each cell's sample 0 is
+exactly an ``edit`` run with those settings and the seed; its map is scored against the input with the
 input's features and segments computed once. Per cell: the anomaly map's and the RGB change's
 mean over the image, and inside / outside a ground-truth mask when one is given, with the map's
 average precision against the mask (scikit-learn's ``average_precision_score``).
