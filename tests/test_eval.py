@@ -148,8 +148,6 @@ def test_ray_two_workers_give_the_numbers_of_one(single, world, tiny_model_dir, 
 def test_samples_and_anytime_rows(world, tiny_model_dir, tmp_path, single):
     """eval --samples 2 --anytime 3: the 2-seed row is the mean of two single-seed detections;
     the anytime rows come from the run that also gives ours (whose map is unchanged)."""
-    import dataclasses
-
     from anomsynth.eval.config import eval_analysis_base
     from anomsynth.pipeline import Detector, DetectorConfig
 

@@ -1,7 +1,8 @@
 """The app's settings, by name, derived from the library's configs; input checks; the CLI command.
 
 The controls of the page are named after the fields of :class:`EditConfig` (``guidance``,
-``strength``, ``sampler``, ``steps``, ``t_start``, ``eta``, ``evaluate_at``, ``seed``, ``samples``, ``robust_scale``) and of the
+``strength``, ``sampler``, ``steps``, ``t_start``, ``eta``, ``evaluate_at``, ``seed``, ``samples``,
+``robust_scale``) and of the
 analysis (``features``, ``upsample``, ``segments``, ``embedding``). Values arrive as a
 ``{name: value}`` dict; :func:`detector_config` turns them into the library's
 :class:`DetectorConfig`. A field the engine adds to ``EditConfig`` later keeps its library
