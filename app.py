@@ -165,12 +165,11 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
                         c["stop"] = gr.Button("Stop", variant="stop", elem_id="stop-button", interactive=False)
                     c["strength"] = gr.Slider(2.0, 6.0, value=defaults["strength"], step=0.1, elem_id="strength",
                                               label="guidance strength, log10 (authors' scale: 4 = 1e4)")
-                    with gr.Row():
-                        c["steps"] = gr.Slider(0, 1000, value=defaults["steps"], step=1,
-                                               label="reverse steps (0: the default, DDIM 8 per sample / DDPM all)",
-                                               elem_id="steps")
-                        c["samples"] = gr.Slider(1, 16, value=defaults["samples"], step=1, elem_id="samples",
-                                                 label="samples (seeds; the map is their mean, the edit shown is the first)")
+                    c["steps"] = gr.Slider(0, 1000, value=defaults["steps"], step=1,
+                                           label="reverse steps (0: the default, DDIM 8 per sample / DDPM all)",
+                                           elem_id="steps")
+                    c["samples"] = gr.Slider(1, 16, value=defaults["samples"], step=1, elem_id="samples",
+                                             label="samples (seeds; the map is their mean, the edit shown is the first)")
                     with gr.Row():
                         c["guidance"] = gr.Dropdown(GUIDANCE_CHOICES, value=defaults["guidance"], label="guidance mode")
                         c["sampler"] = gr.Dropdown(list(SAMPLERS), value=defaults["sampler"], label="sampler")
