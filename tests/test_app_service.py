@@ -42,9 +42,16 @@ def test_settings_are_named_after_the_library_fields():
     with pytest.raises(AnomsynthError, match="unknown settings: bogus"):
         settings(bogus=1)
     for overrides, message in (({"strength": 12}, "between -3 and 9"), ({"steps": 2.5}, "whole number"),
-                               ({"seed": -1}, "at least 0"), ({"strength": "x"}, "must be a number")):
+                               ({"seed": -1}, "at least 0"), ({"strength": "x"}, "must be a number"),
+                               ({"samples": 0}, "samples must be at least 1"),
+                               ({"robust_scale": "x"}, "robust similarity scale must be a number")):
         with pytest.raises(AnomsynthError, match=message):
             detector_config(settings(**overrides))
+    config = detector_config(settings(samples=3, robust_scale=0.25))
+    assert (config.edit.samples, config.edit.robust_scale) == (3, 0.25)
+    assert detector_config(settings(robust_scale=0)).edit.robust_scale is None  # 0 on the page: squared difference
+    with pytest.raises(AnomsynthError, match="robust_scale must be in"):  # the run refuses it in one line
+        detector_config(settings(robust_scale=-1)).edit.validate()
 
 
 def test_the_equivalent_command_parses_to_the_same_config():
@@ -53,7 +60,8 @@ def test_the_equivalent_command_parses_to_the_same_config():
     from anomsynth.cli.common import edit_config_from_args
 
     config = detector_config(settings(guidance="mismatched", strength=3.7, sampler="ddpm", steps=20, t_start=400,
-                                      seed=5, features="rgb", segments=False, embedding="pca"))
+                                      seed=5, samples=2, robust_scale=0.3, features="rgb", segments=False,
+                                      embedding="pca"))
     command = command_line(config, image="my scene.png")
     words = shlex.split(command)
     assert words[:5] == ["python", "-m", "anomsynth", "detect", "my scene.png"]
@@ -61,6 +69,7 @@ def test_the_equivalent_command_parses_to_the_same_config():
     edit = edit_config_from_args(args)
     assert edit.guidance == "mismatched" and edit.steps == 20 and edit.t_start == 400 and edit.seed == 5
     assert edit.strength == pytest.approx(10 ** 3.7, rel=1e-5) and edit.sampler == "ddpm"
+    assert (edit.samples, edit.robust_scale) == (2, 0.3)
     analysis = analyzer_config_from_args(args, "cpu")
     assert (analysis.features, analysis.segments, analysis.embedding) == ("rgb", "none", "pca")
 
