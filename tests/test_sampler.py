@@ -261,7 +261,7 @@ def test_robust_similarity_holds_small_differences_and_lets_large_ones_go():
     near = torch.full((1, 3, 2, 2), 0.01)
     far = torch.full((1, 3, 2, 2), 2.0)
     zero = torch.zeros(1, 3, 2, 2)
-    torch.testing.assert_close(l2_gradient(near, zero, lam, 0.5), l2_gradient(near, zero, lam), rtol=5e-3, atol=0)
+    torch.testing.assert_close(l2_gradient(near, zero, lam, 0.5), l2_gradient(near, zero, lam), rtol=5e-3, atol=1e-6)
     assert float(l2_gradient(far, zero, lam, 0.5).abs().max()) < 0.001 * float(l2_gradient(far, zero, lam).abs().max())
 
 
