@@ -16,7 +16,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from anomsynth.analysis.analyze import AnalysisResult, Analyzer, AnalyzerConfig, mean_analysis
+from anomsynth.analysis.analyze import AnalysisResult, Analyzer, AnalyzerConfig, analyze_samples, mean_analysis
 from anomsynth.diffusion.edit import EditConfig, edit_images, sample_batch
 from anomsynth.diffusion.models import Denoiser, load_model
 from anomsynth.diffusion.sampler import StepRecord
@@ -57,7 +57,8 @@ class Detection:
 
     With N samples (``EditConfig.samples``) the edit shown (``edited``, ``composite``) is sample
     0's; ``analysis`` is the mean of the N analyses (its ``anomaly`` the mean map);
-    ``sample_edits`` (N, 3, h, w) and ``sample_maps`` (N, H, W) hold every sample.
+    ``sample_edits`` (N, 3, h, w), ``sample_edited`` (N x (3, H, W)) and ``sample_maps`` (N, H, W)
+    hold every sample.
     """
 
     input: torch.Tensor
@@ -68,6 +69,7 @@ class Detection:
     stopped: bool = False
     composite: torch.Tensor | None = None  # (3, H, W) the input plus the upsampled change (detail kept)
     sample_edits: torch.Tensor | None = None  # (N, 3, h, w) every sample's edit at the model's resolution
+    sample_edited: list[torch.Tensor] = field(default_factory=list)  # each (3, H, W): every sample's edit resized
     sample_maps: np.ndarray | None = None  # (N, H, W) float32 every sample's map
     seeds: list[int] = field(default_factory=list)  # the N samples' seeds
 
@@ -135,17 +137,16 @@ class Detector:
         detections = []
         for k, image in enumerate(tensors):
             analysis_started = time.perf_counter()
-            rows = range(k * n, (k + 1) * n)
-            first = self.analyzer(image, result.edited_model[rows[0]])
-            analyses = [first] + [self.analyzer(image, result.edited_model[r], segment_ids=first.segment_ids,
-                                                embedding="none") for r in rows[1:]]
+            rows = slice(k * n, (k + 1) * n)
+            analyses = analyze_samples(self.analyzer, image, result.edited_model[rows])
             analysis = mean_analysis(analyses)
             timings = {"load_model": loaded - started, "edit": (edited_at - loaded) / len(tensors),
                        **analysis.timings, "analysis": time.perf_counter() - analysis_started}
+            first = k * n
             detections.append(Detection(
-                image, result.edited[rows[0]], result.edited_model[rows[0]], analysis, timings, result.stopped,
-                result.composites[rows[0]], sample_edits=result.edited_model[rows[0]:rows[-1] + 1],
-                sample_maps=np.stack([a.anomaly for a in analyses]), seeds=batch_seeds[rows[0]:rows[-1] + 1]))
+                image, result.edited[first], result.edited_model[first], analysis, timings, result.stopped,
+                result.composites[first], sample_edits=result.edited_model[rows], sample_edited=result.edited[rows],
+                sample_maps=np.stack([a.anomaly for a in analyses]), seeds=batch_seeds[rows]))
         return detections
 
     def with_edit(self, **changes) -> "Detector":

@@ -64,7 +64,6 @@ def main() -> None:
     cases = {
         "detect": lambda: base.detect(image),
         "default": lambda: default.detect(image),
-        "samples_1": lambda: detect_samples(base, image, 1),
         "samples_4": lambda: detect_samples(base, image, 4),
         "compare_3": lambda: compare_modes(base, image, ["reverse", "forward", "mismatched"]),
         "anytime_10": lambda: detect_anytime(base, image, 10),
@@ -87,9 +86,8 @@ def main() -> None:
     def ratio(a, b):
         return raw[a] / raw[b]
 
-    rows.append(("the default detect (6 samples x 8 steps) vs one sample of 50 steps", ratio("default", "detect"), ""))
+    rows.append((f"the default detect (6 samples x 8 steps) vs one sample of {args.steps} steps", ratio("default", "detect"), ""))
     rows.append(("`--samples 4` vs one detect (same analysis, no t-SNE)", ratio("samples_4", "detect"), "<= 3x"))
-    rows.append(("`--samples 4` vs `--samples 1`", ratio("samples_4", "samples_1"), ""))
     rows.append(("`compare` of reverse, forward, mismatched vs one (reverse) detect", ratio("compare_3", "detect"), "<= 3.2x"))
     rows.append(("`--anytime 10` vs detect, no t-SNE", ratio("anytime_10", "detect"), "<= 1.15x"))
     rows.append(("`--anytime 10` vs detect, defaults (t-SNE)", ratio("anytime_10_tsne", "detect_tsne"), "<= 1.15x"))
@@ -99,7 +97,7 @@ def main() -> None:
           f"{raw['detect_tsne']:.2f} CPU s ({wall_dt:.2f} s wall) with\n")
     print("| case | CPU seconds | ratio | target |")
     print("|---|---:|---:|---:|")
-    seconds = [raw["default"], raw["samples_4"], raw["samples_4"], raw["compare_3"], raw["anytime_10"], raw["anytime_10_tsne"]]
+    seconds = [raw["default"], raw["samples_4"], raw["compare_3"], raw["anytime_10"], raw["anytime_10_tsne"]]
     for (name, r, target), s in zip(rows, seconds):
         print(f"| {name} | {s:.2f} | {r:.2f}x | {target} |")
     print(f"\npreview scoring vs exact on the final edit: correlation {agreement:.3f}")

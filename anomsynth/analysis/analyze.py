@@ -80,6 +80,14 @@ class AnalysisResult:
     space_scores: dict[str, np.ndarray] = field(default_factory=dict)  # (H, W) raw score per space (before calibration)
 
 
+def analyze_samples(analyzer: "Analyzer", image: torch.Tensor, edits, embedding: str | None = None) -> list[AnalysisResult]:
+    """Each of several edits ``(3, h, w)`` of one ``image`` analysed: the input's segments computed
+    once (by the first), the feature view (``embedding``; None: the config's) only for the first."""
+    edits = list(edits)
+    first = analyzer(image, edits[0], embedding=embedding)
+    return [first] + [analyzer(image, e, segment_ids=first.segment_ids, embedding="none") for e in edits[1:]]
+
+
 def mean_analysis(results: list[AnalysisResult]) -> AnalysisResult:
     """One input's analyses of several edits (the same segments) -> their mean: the maps, raw
     scores, RGB differences and per-space scores averaged; the feature view and aligned edit of

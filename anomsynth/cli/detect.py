@@ -24,7 +24,7 @@ import numpy as np
 from anomsynth.cli.analyze import add_analysis_args, write_outputs
 from anomsynth.cli.common import add_edit_args, add_model_args, detector_from_args, output_folder, step_observer
 from anomsynth.errors import AnomsynthError
-from anomsynth.imageio import load_image, resize, save_image
+from anomsynth.imageio import load_image, save_image
 
 
 def add_parser(subparsers) -> None:
@@ -108,10 +108,8 @@ def write_samples(out: Path, detection) -> None:
     np.save(out / "uncertainty.npy", detection.uncertainty)
     viz.save_png(viz.heatmap(detection.uncertainty, vmin=0.0, cmap="viridis"), out / "uncertainty.png")
     output_folder(out / "samples")
-    size = tuple(detection.input.shape[-2:])
-    edited = [resize(e, size) for e in detection.sample_edits]
-    for k, (image, values) in enumerate(zip(edited, detection.sample_maps)):
+    for k, (image, values) in enumerate(zip(detection.sample_edited, detection.sample_maps)):
         save_image(image, out / "samples" / f"edited_{k}.png")
         np.save(out / "samples" / f"anomaly_{k}.npy", values)
-    samples_figure(SamplesResult(detection.input, detection.seeds, edited, list(detection.sample_maps),
+    samples_figure(SamplesResult(detection.input, detection.seeds, detection.sample_edited, list(detection.sample_maps),
                                  detection.analysis.segment_ids), out / "samples.png")

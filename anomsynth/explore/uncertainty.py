@@ -18,7 +18,6 @@ import torch
 from anomsynth.diffusion.sampler import StepRecord
 from anomsynth.diffusion.settings import MAX_SAMPLES
 from anomsynth.errors import AnomsynthError
-from anomsynth.imageio import resize
 from anomsynth.pipeline import Detector
 
 
@@ -59,6 +58,5 @@ def detect_samples(detector: Detector, image: torch.Tensor, n: int, seed: int | 
     detection = detector.with_edit(samples=int(n)).detect(image, seed=seed, callback=callback)
     edit_seconds = detection.timings["edit"]
     timings = {"edit": edit_seconds, "analysis": time.perf_counter() - started - edit_seconds}
-    edited = [resize(e, tuple(image.shape[-2:])) for e in detection.sample_edits]
-    return SamplesResult(image, list(detection.seeds), edited, list(detection.sample_maps),
+    return SamplesResult(image, list(detection.seeds), detection.sample_edited, list(detection.sample_maps),
                          detection.analysis.segment_ids, timings, detection.stopped)
