@@ -3,12 +3,17 @@
 Run:  python benchmarks/edit_quality.py --root data/world [--n 50] [--model default]
           [--modes reverse,reverse-approx,forward,mismatched,none] [--strengths 3e3,1e4,3e4]
           [--steps 50] [--t-start 600 | --t-starts 600,800] [--robust-scales none,0.2]
-          [--evaluate-at x_t]
+          [--evaluate-at x_t] [--resample 4]
 
 For each OOD scene of the world (``world-ood``) the clean twin is the ideal edit. A good edit
 changes a lot inside the anomaly mask (error to the twin small there, and far from the input) and
 little outside (error to the twin small, i.e. the scene is kept). Errors are mean absolute
 differences in [0, 1] at the model's resolution. Prints a markdown table and writes JSON.
+
+Mode ``inpaint-oracle`` is no edit a user can run on an unlabelled image: the model inpaints each
+scene's true anomaly mask (grown by one model pixel; ``anomsynth/diffusion/inpaint.py``, DDIM
+``--steps`` from pure noise, RePaint resampling ``--resample``), i.e. fills the anomaly without
+being shown it. It measures how well the model *could* remove an anomaly when it knows where.
 """
 
 from __future__ import annotations
@@ -28,9 +33,14 @@ import torch.nn.functional as F  # noqa: E402
 from anomsynth.data.classes import ood_mask  # noqa: E402
 from anomsynth.data.rugd import RUGDDataset  # noqa: E402
 from anomsynth.diffusion.edit import EditConfig, edit_images  # noqa: E402
+from anomsynth.diffusion.inpaint import InpaintConfig, inpaint_images  # noqa: E402
 from anomsynth.diffusion.settings import optional_float, optional_int  # noqa: E402
 from anomsynth.diffusion.models import load_model  # noqa: E402
 from anomsynth.imageio import load_image, resize  # noqa: E402
+
+
+ORACLE = "inpaint-oracle"  # the model fills each scene's true anomaly mask (see the docstring)
+UNGUIDED = ("none", ORACLE)
 
 
 def load_ood_scenes(root: Path, n: int):
@@ -66,6 +76,7 @@ def main() -> None:
     parser.add_argument("--t-starts", default=None, help="several starts, comma-separated ('none': pure noise)")
     parser.add_argument("--robust-scales", default="none", help="robust similarity scales, comma-separated ('none': squared)")
     parser.add_argument("--evaluate-at", default=EditConfig.evaluate_at, help="x_t (DDIM allows only x_t)")
+    parser.add_argument("--resample", type=int, default=InpaintConfig.resample, help="RePaint resampling (inpaint-oracle)")
     parser.add_argument("--batch", type=int, default=25)
     parser.add_argument("--json", default=None, help="write all figures here")
     args = parser.parse_args()
@@ -82,18 +93,24 @@ def main() -> None:
     scales = [optional_float(c) for c in args.robust_scales.split(",")]
     settings = [(mode, strength, t_start, scale)
                 for mode in args.modes.split(",")
-                for strength in ([0.0] if mode == "none" else [float(s) for s in args.strengths.split(",")])
-                for t_start in starts for scale in (scales if mode != "none" else [None])]
+                for strength in ([0.0] if mode in UNGUIDED else [float(s) for s in args.strengths.split(",")])
+                for t_start in ([None] if mode == ORACLE else starts)
+                for scale in (scales if mode not in UNGUIDED else [None])]
     rows = []
     for mode, strength, t_start, scale in settings:
-        config = EditConfig(guidance=mode, strength=strength, steps=args.steps, t_start=t_start,
-                            evaluate_at=args.evaluate_at, seed=0, robust_scale=scale)
         started = time.perf_counter()
         edited = []
         for start in range(0, len(keep), args.batch):
-            chunk = [small_inputs[k] for k in keep[start:start + args.batch]]
+            chunk = keep[start:start + args.batch]
+            if mode == ORACLE:
+                config = InpaintConfig(steps=args.steps, resample=args.resample, seed=start)
+                edited += list(inpaint_images(denoiser, [small_inputs[k] for k in chunk],
+                                              [torch.from_numpy(small_masks[k]) for k in chunk], config).inpainted_model)
+                continue
+            config = EditConfig(guidance=mode, strength=strength, steps=args.steps, t_start=t_start,
+                                evaluate_at=args.evaluate_at, seed=0, robust_scale=scale)
             with torch.no_grad():
-                edited += list(edit_images(denoiser, chunk, config).edited_model)
+                edited += list(edit_images(denoiser, [small_inputs[k] for k in chunk], config).edited_model)
         seconds = time.perf_counter() - started
         errors = [region_errors(e, small_twins[k], small_inputs[k], small_masks[k]) for e, k in zip(edited, keep)]
         row = {"mode": mode, "strength": strength, "t_start": t_start, "robust_scale": scale,

@@ -97,6 +97,9 @@ def test_example_with_mask_and_ap_next_to_the_upload_runs(page):
 
 
 def test_threshold_slider_updates_mask_and_f1(page):
+    # a run re-ranges the slider to its map's values; that update may land after 'done in' shows
+    page.wait_for_function("""() => { const r = document.querySelector('#threshold input[type=range]');
+                                      return r && (r.min !== '0' || r.max !== '1'); }""")
     before_scores, before_mask = page.inner_text("#scores"), _src(page, "panel-mask")
     lowest = page.locator("#threshold input[type=range]").get_attribute("min")  # the map's lowest value
     _set_number(page, "threshold", lowest)

@@ -13,7 +13,7 @@ import sys
 
 from anomsynth.errors import AnomsynthError
 
-COMMANDS = ("edit", "toy", "world", "novel", "train", "analyze", "detect", "compare", "sweep", "calibrate", "eval",
+COMMANDS = ("edit", "inpaint", "toy", "world", "novel", "train", "analyze", "detect", "compare", "sweep", "calibrate", "eval",
             "prepare")
 
 

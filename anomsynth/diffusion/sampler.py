@@ -90,7 +90,7 @@ def guide_at_mean(scheduler: DDPMStep, guidance: Guidance, denoiser: Denoiser, x
 GUIDED_UPDATES = {"x_t": guide_at_x_t, "mean": guide_at_mean}
 
 
-def _noise(shape: Sequence[int], generators: list[torch.Generator], like: torch.Tensor) -> torch.Tensor:
+def draw_noise(shape: Sequence[int], generators: list[torch.Generator], like: torch.Tensor) -> torch.Tensor:
     """(B, ...) standard normal noise: sample k from generator k (so a sample does not depend on
     the batch it is in), or the whole batch from one generator when there is one."""
     if len(generators) == 1:
@@ -128,11 +128,11 @@ def guided_steps(
     guidance = Guidance(get_guidance(config.guidance), denoiser, x_input, lam, config.robust_scale)
     update = GUIDED_UPDATES[config.evaluate_at] if guidance.active else guide_at_x_t
     generators = make_generators(seeds, x_input.shape[0])
-    noise = _noise(x_input.shape, generators, x_input)
+    noise = draw_noise(x_input.shape, generators, x_input)
     x = noise if config.t_start is None else q_sample(x_input, noise, alpha_bar_at(schedule, start))
     for step, i in enumerate(indices):
         j = indices[step + 1] if step + 1 < len(indices) else -1
-        noise = _noise(x.shape, generators, x) if scheduler.noise_std(i, j) > 0 else None
+        noise = draw_noise(x.shape, generators, x) if scheduler.noise_std(i, j) > 0 else None
         x0_hat, grad, x_next, shift = update(scheduler, guidance, denoiser, x, i, j, noise)
         if not (torch.isfinite(x_next).all() and torch.isfinite(grad).all()):
             raise AnomsynthError(
