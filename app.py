@@ -47,7 +47,7 @@ INPUT_NAMES = ("image", *SETTING_NAMES, "compare", "record", "source", "model_pa
                "ddpm_objective", "ddpm_schedule", "ddpm_timesteps", "ddpm_size")
 OUTPUT_NAMES = ("status", "stop", "live", "results", "x_t", "mu0", "grad", "scrub", "scrub_caption", "input", "edited",
                 "tsne", "anomaly", "anomaly_bar", "threshold", "mask", "scores", "comparison", "rgb", "rgb_bar",
-                "segment_view", "download", "command", "rrd", "viewer", "state")
+                "segment_view", "download", "command", "rrd", "viewer", "inpainted", "inpaint_status", "state")
 API_OUTPUT_NAMES = tuple(n for n in OUTPUT_NAMES if n not in ("stop", "live", "results", "state"))  # what /detect returns
 
 INTRO = """# anomsynth — anomalies by synthesis
@@ -73,6 +73,8 @@ CAPTIONS = {
     "anomaly": "anomaly map: how much input and edit differ in the chosen feature space (default: CIELAB colour and "
                "texture, each calibrated on in-distribution edits, then averaged), per segment. Bright = changed.",
     "mask": "the map thresholded (red) and, for examples, the ground-truth outline (green).",
+    "inpainted": "What would the model put there? **Inpaint** re-synthesises the flagged (red) pixels without showing "
+                 "them to the model and keeps the rest: an anomaly the map found turns into scene.",
     "rgb": "plain RGB difference, for contrast: colour changes that are not anomalies show here too.",
     "segments": "the superpixel segments the map is averaged over.",
 }
@@ -236,6 +238,12 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
                                                            label="threshold (anomaly score)")
                                 c["scores"] = gr.Markdown(elem_id="scores")
                                 _caption(CAPTIONS["mask"])
+                            with gr.Column(min_width=240):
+                                c["inpainted"] = _image("the flagged pixels inpainted", "panel-inpainted", 250)
+                                inpaint_button = gr.Button("Inpaint the flagged pixels", elem_id="inpaint-button",
+                                                           size="sm")
+                                c["inpaint_status"] = gr.Markdown(elem_id="inpaint-status")
+                                _caption(CAPTIONS["inpainted"])
                         with gr.Row():
                             pin_button = gr.Button("Pin this result (compare it with the next run)",
                                                    elem_id="pin-button", size="sm")
@@ -292,6 +300,9 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
         c["scrub"].change(lambda k, s: named(handlers.scrub_outputs(k, s)), [c["scrub"], c["state"]],
                           [c["x_t"], c["mu0"], c["grad"], c["scrub_caption"]], trigger_mode="always_last",
                           api_visibility="private")
+        inpaint_button.click(lambda s: named(handlers.inpaint_flagged(pool, s)), [c["state"]],
+                             [c["inpainted"], c["inpaint_status"]], api_name="inpaint", concurrency_id="detect",
+                             concurrency_limit=concurrency)
         pin_outputs = [c["mask"], c["scores"], c["comparison"], c["pins"]]
         pin_button.click(lambda s: named(handlers.pin(s)), [c["state"]], pin_outputs, api_name="pin")
         clear_button.click(lambda s: named(handlers.clear_pins(s)), [c["state"]], pin_outputs, api_visibility="private")

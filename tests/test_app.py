@@ -119,6 +119,27 @@ def test_other_settings_change_the_result(server, scene_png, tiny_model_dir):
     np.testing.assert_allclose(a, d, atol=1e-6)
 
 
+def test_inpaint_fills_the_flagged_pixels_and_keeps_the_rest(server, scene_png):
+    from scipy.ndimage import binary_dilation
+
+    url, _ = server
+    client = Client(url, verbose=False)
+    image, status = client.predict(api_name="/inpaint")  # nothing run yet in this session
+    assert not isinstance(image, str) and status.startswith("⚠ run first")  # no picture, a message
+    out = call(client, scene_png, seed=3)
+    assert out["inpainted"] is None and out["inpaint_status"] == ""
+    image, status = client.predict(api_name="/inpaint")
+    filled = np.asarray(Image.open(image)).astype(int)
+    source = np.asarray(Image.open(out["input"])).astype(int)
+    assert filled.shape == source.shape == (48, 60, 3)
+    anomaly = anomaly_of(out)
+    flagged = anomaly >= out["threshold"]["value"]
+    assert 0 < flagged.mean() < 0.9 and f"{100 * flagged.mean():.1f}% of the pixels" in status
+    far = ~binary_dilation(flagged, np.ones((3, 3)), iterations=9)  # a model pixel is 3 input pixels: grown + soft edge
+    assert far.sum() > 100 and np.abs(filled - source)[far].max() <= 1  # the input itself there
+    assert np.abs(filled - source)[flagged].mean() > 5  # the flagged pixels were re-synthesised
+
+
 def _expect_message(client, image, match, **overrides):
     out = call(client, image, **overrides)
     assert out["status"].startswith("⚠") and match in out["status"], out["status"]

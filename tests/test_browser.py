@@ -110,6 +110,14 @@ def test_threshold_slider_updates_mask_and_f1(page):
                            arg=before_mask)
 
 
+def test_inpaint_button_fills_the_flagged_pixels(page):
+    page.click("#inpaint-button")  # the threshold is at the map's lowest value now: every pixel flagged
+    page.wait_for_function("() => document.querySelector('#inpaint-status').innerText.includes('re-synthesised')",
+                           timeout=60_000)
+    assert "100.0% of the pixels" in page.inner_text("#inpaint-status")
+    _wait_for_panels(page, ["panel-inpainted"])
+
+
 def test_step_scrubber_shows_earlier_steps(page):
     before = _src(page, "live-xt")
     _set_number(page, "scrub", 1)

@@ -44,6 +44,7 @@ class Session:
     pinned: list[Result] = field(default_factory=list)
     pinned_from: set[int] = field(default_factory=set)  # ids of the results that were pinned
     threshold: float = 0.0
+    model: ModelChoice | None = None  # the model of the last run (the Inpaint button uses it)
 
     def shown(self) -> list[Result]:
         """What the comparison shows: the pins, then this run's results not pinned already."""
@@ -188,7 +189,7 @@ def _run(pool, device, ground_truths, stream_every, values, s: Session, stop, pr
     finally:
         if recorder is not None:
             _finish_recording(recorder, outcomes)
-    s.results = results
+    s.results, s.model = results, choice
     out = _map_outputs(s, results[0])
     out.update(_final_outputs(s, results[0], outcomes[0], run_dir, recorder, notes, device))
     yield out
@@ -273,6 +274,7 @@ def _final_outputs(s: Session, result: Result, outcome: Outcome, run_dir: Path, 
            "download": str(result_zip(result, run_dir / "anomsynth-result.zip", frames)),
            "command": f"Equivalent command: `{result.command}`",
            "stop": gr.update(interactive=False), "state": s,
+           "inpainted": None, "inpaint_status": "",  # an earlier run's inpainting is not this one's
            "status": _summary(s, outcome, device, notes)}
     if recorder is not None:
         out["rrd"] = str(recorder.path) if hasattr(recorder, "path") else str(run_dir / "steps.rrd")
@@ -309,6 +311,38 @@ def threshold_outputs(threshold, state) -> dict:
     else:
         out["comparison"] = gr.update(value=None, visible=False)
     return out
+
+
+def inpaint_flagged(pool: ModelPool, state) -> dict:
+    """The Inpaint button: the last run's model re-synthesises the pixels the threshold flags
+    without being shown them (``anomsynth.diffusion.inpaint``): what would it put there?"""
+    from anomsynth.diffusion.inpaint import InpaintConfig, inpaint_images
+
+    s = session(state)
+    if not s.results or s.model is None:
+        message = "run first: the flagged pixels come from the anomaly map and the threshold"
+        gr.Warning(message)
+        return {"inpaint_status": f"⚠ {message}"}
+    main = s.results[0]
+    mask = main.anomaly >= s.threshold
+    if not mask.any():
+        message = f"no pixel is at or above the threshold {s.threshold:.3f}; lower it"
+        gr.Warning(message)
+        return {"inpaint_status": f"⚠ {message}"}
+    config = InpaintConfig(seed=int(main.settings.get("seed", 0)))
+    image = torch.from_numpy(main.input).permute(2, 0, 1).float() / 255.0
+    try:
+        with pool.lease(s.model) as denoiser:
+            result = inpaint_images(denoiser, [image], [torch.from_numpy(mask)], config)
+    except AnomsynthError as error:
+        message = page_message(error)
+        gr.Warning(message)
+        return {"inpaint_status": f"⚠ {message}"}
+    return {"inpainted": to_uint8(result.inpainted[0]),
+            "inpaint_status": f"{100 * mask.mean():.1f}% of the pixels (score ≥ {s.threshold:.3f}) re-synthesised "
+                               f"in {result.seconds:.1f} s: {config.steps} DDIM steps from noise, each resampled "
+                               f"{config.resample}×, seed {config.seed}; the rest is the input. "
+                               "`python -m anomsynth inpaint IMAGE --mask MASK` does the same."}
 
 
 def pin(state) -> dict:
