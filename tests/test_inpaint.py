@@ -98,3 +98,23 @@ def test_inpaint_command_writes_the_fill_at_the_input_size(tiny_model_dir, tmp_p
     Image.fromarray(np.zeros((20, 25), np.uint8)).save(tmp_path / "empty.png")
     assert main(["inpaint", str(tmp_path / "in.png"), "--mask", str(tmp_path / "empty.png"), "-o", str(tmp_path / "x"),
                  "--model", str(tiny_model_dir)]) == 2
+
+
+def test_inpaint_command_takes_an_anomaly_map_and_a_threshold(tiny_model_dir, tmp_path):
+    Image.fromarray(np.full((32, 40, 3), 90, np.uint8)).save(tmp_path / "in.png")
+    anomaly = np.zeros((32, 40), np.float32)
+    anomaly[4:12, 8:20] = 1.0  # above half the maximum: the default threshold
+    anomaly[20:24, 0:4] = 0.4  # below it
+    np.save(tmp_path / "anomaly.npy", anomaly)
+    args = ["inpaint", str(tmp_path / "in.png"), "--mask", str(tmp_path / "anomaly.npy"), "--model", str(tiny_model_dir),
+            "--steps", "2", "--resample", "1"]
+    assert main(args + ["-o", str(tmp_path / "a")]) == 0
+    summary = json.loads((tmp_path / "a" / "inpaint.json").read_text())
+    assert summary["threshold"] == pytest.approx(0.5) and summary["masked_fraction"] == pytest.approx(96 / 1280)
+    assert main(args + ["-o", str(tmp_path / "b"), "--threshold", "0.3"]) == 0
+    assert json.loads((tmp_path / "b" / "inpaint.json").read_text())["masked_fraction"] == pytest.approx(112 / 1280)
+    assert main(args + ["-o", str(tmp_path / "c"), "--threshold", "2"]) == 2  # nothing at or above it
+    np.save(tmp_path / "cube.npy", np.zeros((2, 3, 4)))
+    with pytest.raises(AnomsynthError, match=r"must be a finite \(H, W\) array"):
+        from anomsynth.cli.inpaint import mask_from_map
+        mask_from_map(str(tmp_path / "cube.npy"), (32, 40), None)

@@ -342,7 +342,8 @@ def inpaint_flagged(pool: ModelPool, state) -> dict:
             "inpaint_status": f"{100 * mask.mean():.1f}% of the pixels (score ≥ {s.threshold:.3f}) re-synthesised "
                                f"in {result.seconds:.1f} s: {config.steps} DDIM steps from noise, each resampled "
                                f"{config.resample}×, seed {config.seed}; the rest is the input. "
-                               "`python -m anomsynth inpaint IMAGE --mask MASK` does the same."}
+                               f"`python -m anomsynth inpaint IMAGE --mask anomaly.npy --threshold {s.threshold:.4g}` "
+                               "(the map from the zip) does the same."}
 
 
 def pin(state) -> dict:
