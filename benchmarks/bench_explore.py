@@ -28,6 +28,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from anomsynth.diffusion.edit import EditConfig  # noqa: E402
+from anomsynth.diffusion.inpaint import inpaint_images  # noqa: E402
 from anomsynth.explore.anytime import detect_anytime  # noqa: E402
 from anomsynth.explore.compare import compare_modes  # noqa: E402
 from anomsynth.explore.shared import InputAnalysis  # noqa: E402
@@ -60,6 +61,8 @@ def main() -> None:
     default = Detector(DetectorConfig(analysis=no_tsne), denoiser=base.denoiser)  # 6 samples x 8 steps
     base.detect(image)  # warm-up: model load, first calls
     full.detect(image)
+    flagged = default.detect(image).anomaly  # the app's Inpaint button: the pixels >= half the map's maximum
+    flagged = torch.from_numpy(flagged >= 0.5 * flagged.max())
 
     cases = {
         "detect": lambda: base.detect(image),
@@ -69,6 +72,7 @@ def main() -> None:
         "anytime_10": lambda: detect_anytime(base, image, 10),
         "detect_tsne": lambda: full.detect(image),
         "anytime_10_tsne": lambda: detect_anytime(full, image, 10),
+        "inpaint": lambda: inpaint_images(base.denoiser, [image], [flagged]),
     }
     rows, raw, walls, outputs = [], {}, {}, {}
     for _ in range(args.repeats):  # rounds over all cases; each case's fastest round counts
@@ -91,13 +95,15 @@ def main() -> None:
     rows.append(("`compare` of reverse, forward, mismatched vs one (reverse) detect", ratio("compare_3", "detect"), "<= 3.2x"))
     rows.append(("`--anytime 10` vs detect, no t-SNE", ratio("anytime_10", "detect"), "<= 1.15x"))
     rows.append(("`--anytime 10` vs detect, defaults (t-SNE)", ratio("anytime_10_tsne", "detect_tsne"), "<= 1.15x"))
+    rows.append((f"inpainting the flagged {100 * float(flagged.float().mean()):.1f}% (10 steps x 4 resamples) vs the "
+                 "default detect", ratio("inpaint", "default"), ""))
     print(f"256x320 input, one sample of {args.steps} DDIM steps (unless said), reverse guidance, the default analysis "
           f"({DetectorConfig().analysis.features}); one thread")
     print(f"one detect: {raw['detect']:.2f} CPU s ({wall_detect:.2f} s wall) without t-SNE, "
           f"{raw['detect_tsne']:.2f} CPU s ({wall_dt:.2f} s wall) with\n")
     print("| case | CPU seconds | ratio | target |")
     print("|---|---:|---:|---:|")
-    seconds = [raw["default"], raw["samples_4"], raw["compare_3"], raw["anytime_10"], raw["anytime_10_tsne"]]
+    seconds = [raw["default"], raw["samples_4"], raw["compare_3"], raw["anytime_10"], raw["anytime_10_tsne"], raw["inpaint"]]
     for (name, r, target), s in zip(rows, seconds):
         print(f"| {name} | {s:.2f} | {r:.2f}x | {target} |")
     print(f"\npreview scoring vs exact on the final edit: correlation {agreement:.3f}")
