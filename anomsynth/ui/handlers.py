@@ -338,6 +338,10 @@ def inpaint_flagged(pool: ModelPool, state) -> dict:
         message = page_message(error)
         gr.Warning(message)
         return {"inpaint_status": f"⚠ {message}"}
+    except Exception as error:  # a bug: keep the server and the page, log the traceback
+        log.error("inpainting failed:\n%s", traceback.format_exc())
+        gr.Warning(f"internal error ({type(error).__name__})")
+        return {"inpaint_status": f"⚠ internal error ({type(error).__name__}); see the server log"}
     return {"inpainted": to_uint8(result.inpainted[0]),
             "inpaint_status": f"{100 * mask.mean():.1f}% of the pixels (score ≥ {s.threshold:.3f}) re-synthesised "
                                f"in {result.seconds:.1f} s: {config.steps} DDIM steps from noise, each resampled "
