@@ -113,11 +113,11 @@ def main() -> None:
         small = resize(image, size)
         twin = resize(load_image(root / "RUGD_clean-twins" / "world-ood" / f"{sample.name}.png"), size)
         inside = F.interpolate(torch.from_numpy(truth)[None, None].float(), size=size, mode="nearest")[0, 0] > 0
-        base = abs(small - twin).mean(0)[inside].mean()
+        base = (small - twin).abs().mean(0)[inside].mean()
 
-        def error(edit):  # (inside ratio, outside) of an edit at the model's size
+        def error(edit):  # (inside, the input's inside, outside) errors to the twin at the model's size
             to_twin = (edit - twin).abs().mean(0)
-            return float(to_twin[inside].mean() / base), float(to_twin[~inside].mean())
+            return float(to_twin[inside].mean()), float(base), float(to_twin[~inside].mean())
 
         detection = detector.detect(image, seed=k)
         first = detection.anomaly
@@ -149,9 +149,13 @@ def main() -> None:
     print("| map | pooled AP | per-image AP |\n|---|---:|---:|")
     for name, (pooled, per_image) in figures.items():
         print(f"| {name} | {pooled:.3f} | {per_image:.3f} |")
-    quality = {name: np.mean(values, axis=0).tolist() for name, values in edit_errors.items() if values}
-    for name, (ratio, outside) in quality.items():
-        print(f"edit ({name}): error to the twin inside {ratio:.2f} x the input's, outside {outside:.4f}")
+    quality = {}  # as benchmarks/edit_quality.py: the mean inside error over the input's mean inside error
+    for name, values in edit_errors.items():
+        if values:
+            inside, base, outside = np.mean(values, axis=0)
+            quality[name] = {"inside": inside, "input_inside": base, "ratio": inside / base, "outside": outside}
+            print(f"edit ({name}): error to the twin inside {inside:.3f} = {inside / base:.2f} x the input's, "
+                  f"outside {outside:.4f}")
     print(json.dumps({"n": len(truths), "ap": figures, "edit_error": quality, "args": vars(args)}))
 
 
