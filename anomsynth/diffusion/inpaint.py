@@ -26,6 +26,7 @@ from anomsynth.diffusion.denoiser import Denoiser
 from anomsynth.diffusion.sampler import draw_noise, make_generators, timestep_indices
 from anomsynth.diffusion.schedule import alpha_bar_at, q_sample
 from anomsynth.diffusion.schedulers import make_step
+from anomsynth.diffusion.settings import check_t_start
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import from_model_range, resize, to_model_range
 
@@ -49,8 +50,8 @@ class InpaintConfig:
             raise AnomsynthError(f"resample must be between 1 and {MAX_RESAMPLE}, got {self.resample}")
         if not 0.0 <= self.eta <= 1.0:
             raise AnomsynthError(f"eta must be in [0, 1], got {self.eta}")
-        if self.t_start is not None and timesteps is not None and not 1 <= self.t_start <= timesteps:
-            raise AnomsynthError(f"t_start must be between 1 and T = {timesteps}, got {self.t_start}")
+        if timesteps is not None:
+            check_t_start(self.t_start, timesteps)
 
 
 def keep_outside(x_model: torch.Tensor, x_known: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -132,7 +133,7 @@ def inpaint_images(denoiser: Denoiser, images: Sequence[torch.Tensor], masks: Se
         if tuple(mask.shape) != tuple(image.shape[-2:]):
             raise AnomsynthError(f"mask is {tuple(mask.shape)} but its image is {tuple(image.shape[-2:])}")
         small.append(resize(image.float(), size))
-        small_masks.append(F.adaptive_max_pool2d(mask[None, None], size)[0] if mask.shape != size else mask[None])
+        small_masks.append(F.adaptive_max_pool2d(mask[None, None], size)[0])  # the identity at the model's size
     batch = torch.stack(small).to(denoiser.device)
     mask_model = torch.stack(small_masks).to(batch)
     if dilate:

@@ -81,6 +81,12 @@ def resolve_steps(sampler: str, steps: int | None, defaults: dict = DEFAULT_STEP
     return defaults.get(sampler) if steps is None else steps
 
 
+def check_t_start(t_start: int | None, timesteps: int) -> None:
+    """A start t in paper units 1..T (None: pure noise), or a one-line AnomsynthError."""
+    if t_start is not None and not 1 <= t_start <= timesteps:
+        raise AnomsynthError(f"t_start must be between 1 and T = {timesteps}, got {t_start}")
+
+
 def setting(default, help: str, parse=None, choices=None):
     """A dataclass field carrying its CLI help, value parser and choices."""
     return field(default=default, metadata={"help": help, "parse": parse or type(default), "choices": choices})
@@ -197,7 +203,6 @@ class SamplerConfig:
     def validate(self, timesteps: int) -> None:
         EditConfig(guidance=self.guidance, sampler=self.sampler, steps=self.steps, eta=self.eta,
                    evaluate_at=self.evaluate_at, robust_scale=self.robust_scale).validate()
-        if self.t_start is not None and not 1 <= self.t_start <= timesteps:
-            raise AnomsynthError(f"t_start must be between 1 and T = {timesteps}, got {self.t_start}")
+        check_t_start(self.t_start, timesteps)
         if not np.isfinite(self.lam) or self.lam < 0:
             raise AnomsynthError(f"guidance strength must be a finite number >= 0, got lam = {self.lam}")
