@@ -15,13 +15,14 @@ from typing import Callable, Sequence
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from anomsynth.analysis.analyze import AnalysisResult, Analyzer, AnalyzerConfig, analyze_samples, mean_analysis
 from anomsynth.diffusion.edit import EditConfig, edit_images, sample_batch
 from anomsynth.diffusion.models import Denoiser, load_model
 from anomsynth.diffusion.sampler import StepRecord
 from anomsynth.errors import AnomsynthError
-from anomsynth.imageio import load_image
+from anomsynth.imageio import load_image, resize
 
 
 def default_analysis() -> AnalyzerConfig:
@@ -156,25 +157,48 @@ class Detector:
 
 
 def calibrate(detector: Detector, images: Sequence[torch.Tensor | str | Path], seeds: Sequence[int] | None = None,
-              source: dict | None = None, callback: Callable[[int, int], None] | None = None):
+              source: dict | None = None, callback: Callable[[int, int], None] | None = None,
+              content_pixels: int = 30000, neighbours: int = 16):
     """Null statistics of every space the detector fuses, from *in-distribution* images and
-    their edits (nothing to find there): a :class:`~anomsynth.analysis.fusion.Calibration`.
+    their edits (nothing to find there): a :class:`~anomsynth.analysis.fusion.Calibration`, with
+    a content null of ``content_pixels`` null pixels (0: none; see
+    :mod:`anomsynth.analysis.content_null`) measured at the resolution the spaces compare at.
 
     The images are edited one by one with the detector's settings (seed k for image k by
     default); ``callback(done, total)`` reports progress.
     """
+    from anomsynth.analysis.content_null import ContentNull
     from anomsynth.analysis.fusion import Calibration, null_stats
 
-    images = list(images)
+    images = [image if isinstance(image, torch.Tensor) else load_image(image) for image in images]
     if not images:
         raise AnomsynthError("calibration needs at least one in-distribution image")
     maps: dict[str, list[np.ndarray]] = {}
+    compared_images, compared_maps = [], {}
     for k, image in enumerate(images):
         detection = detector.detect(image, seed=k if seeds is None else seeds[k])
+        compared = image
+        if detector.analyzer.config.compare_at == "edit":
+            compared = resize(image, tuple(detection.edited_model.shape[-2:]))
+        compared_images.append(compared)
         for space, raw in detection.analysis.space_scores.items():
             maps.setdefault(space, []).append(raw)
+            compared_maps.setdefault(space, []).append(resize_map(raw, tuple(compared.shape[-2:])))
         if callback is not None:
             callback(k + 1, len(images))
     edit = detector.config.edit
+    content = None
+    if content_pixels > 0:
+        content = ContentNull.fit(compared_images, compared_maps, content_pixels, neighbours)
     info = {"images": len(images), "edit": dataclasses.asdict(edit), **(source or {})}
-    return Calibration({space: null_stats(raw) for space, raw in maps.items()}, info)
+    if content is not None:
+        info["content_null"] = {"pixels": len(content.descriptors), "neighbours": content.neighbours}
+    return Calibration({space: null_stats(raw) for space, raw in maps.items()}, info, content)
+
+
+def resize_map(score: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``(H, W)`` score map -> ``(h, w)`` (bilinear, antialiased, unclamped)."""
+    if tuple(score.shape) == tuple(size):
+        return np.asarray(score, np.float32)
+    t = torch.from_numpy(np.asarray(score, np.float32))[None, None]
+    return F.interpolate(t, size=size, mode="bilinear", antialias=True, align_corners=False)[0, 0].numpy()

@@ -1,14 +1,16 @@
 """The app's bundled examples with the shipped defaults: where is the hottest segment?
 
 Issue 11 asks that the hottest segment of the default map lie on the anomaly in at least 5 of the
-6 examples; the shipped defaults reach 2 (README, "The app"). This test pins that level and the
+6 examples; the shipped defaults reach 3 (README, "The app"). This test pins that level and the
 examples' mean AP, so a change that makes the examples worse fails it. The examples were never
 used to choose a default (validation scenes were): the built-in model v2 was chosen over v1 on
 validation scenes, and with it the park example's hottest segment moved from the bridge to a false
 alarm on the trail (4 of 6 with v1 -> 3); the default of 6 samples x 8 steps was chosen over one
 sample of 50 on validation scenes (AP +0.009 world, +0.031 novel), and with it the examples' mean
 AP rose from 0.404 to 0.416 (five of six rose) while the house example's hottest segment moved off
-the house (3 of 6 -> 2; its AP fell from 0.43 to 0.23).
+the house (3 of 6 -> 2; its AP fell from 0.43 to 0.23). The content null was chosen on validation
+scenes (AP +0.044 world, +0.061 novel); with it the fourth meadow's hottest segment moved onto its
+anomaly (2 of 6 -> 3) and the mean AP stayed (0.413 against 0.416).
 """
 
 from pathlib import Path
@@ -45,6 +47,6 @@ def test_hottest_segment_lies_on_the_anomaly_in_most_examples(seed):
         shares[path.stem] = hottest_segment_on_anomaly(detection, mask)
         precision[path.stem] = average_precision_score(mask.ravel(), detection.anomaly.ravel())
     hits = [name for name, share in shares.items() if share > 0.5]
-    assert len(hits) >= 2, shares
-    assert {"world-023-meadow", "world-037-meadow"} <= set(hits), shares
-    assert np.mean(list(precision.values())) > 0.40, precision  # 0.416 measured (0.404 with one sample of 50)
+    assert len(hits) >= 3, shares
+    assert {"world-023-meadow", "world-037-meadow", "world-068-meadow"} <= set(hits), shares
+    assert np.mean(list(precision.values())) > 0.40, precision  # 0.413 measured (0.416 with the global null)

@@ -171,11 +171,18 @@ def test_detector_calibration_and_the_calibrate_command(tiny_model_dir, tmp_path
                  "--steps", "2", "--t-start", "300", "--device", "cpu"]) == 0
     payload = json.loads(out.read_text())
     assert set(payload["spaces"]) == {"lab", "texture"} and payload["source"]["images"] == 2
-    # a detector whose model folder has the file uses it; the caller's config is left alone
-    (tiny_model_dir / "calibration.json").write_text(out.read_text())
+    assert payload["content_null"] == "calibration-content.safetensors"
+    content = Calibration.load(out).content  # 2 images at the edit's resolution, every pixel kept
+    h, w = detector.detect(images[0]).edited_model.shape[-2:]
+    assert content.spaces == ("lab", "texture") and content.descriptors.shape == (2 * h * w, 15)
+    # a detector whose model folder has the files uses them; the caller's config is left alone
+    for name in ("calibration.json", "calibration-content.safetensors"):
+        (tiny_model_dir / name).write_bytes((tmp_path / name).read_bytes())
     try:
         detector = Detector(config)
         assert detector.analysis_config().calibration == str(tiny_model_dir / "calibration.json")
         assert config.analysis.calibration is None
+        assert detector.analyzer.expected(images[0])  # the content null is in use
     finally:
-        (tiny_model_dir / "calibration.json").unlink()
+        for name in ("calibration.json", "calibration-content.safetensors"):
+            (tiny_model_dir / name).unlink()

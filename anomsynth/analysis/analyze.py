@@ -4,7 +4,8 @@ Stages (each timed): align (both images at the edit's resolution, ``compare_at="
 edit resized to the input's, ``"input"``) -> features of both images in each feature space ->
 upsample to the input's size, guided by the input -> score (1 - cosine; Euclidean for ``lab`` and
 ``texture``; 1 - SSIM for ``ssim``) -> with several spaces (``features="fused"``), each space's
-map calibrated against its null and fused (:mod:`anomsynth.analysis.fusion`) -> segments of the
+map calibrated against its null (the content null's expected score where the calibration has one,
+:mod:`anomsynth.analysis.content_null`) and fused (:mod:`anomsynth.analysis.fusion`) -> segments of the
 input (SAM / superpixels / none), made disjoint -> segment mean -> anomaly map. Also returned:
 the RGB difference and a joint t-SNE/PCA picture of both images' features.
 
@@ -34,6 +35,7 @@ from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import resize
 
 SEGMENTERS = ("sam", "superpixel", "none")
+NULLS = ("content", "global")
 COMPARE_AT = ("edit", "input")
 FUSED = "fused"
 
@@ -48,6 +50,7 @@ class AnalyzerConfig:
     fusion: tuple[str, ...] = ("lab", "texture")  # chosen on validation scenes (README)
     fusion_rule: str = "mean"
     calibration: str | None = None  # calibration JSON (see fusion.py)
+    null: str = "content"  # "content": the calibration's content null where it has one; "global": its medians
     compare_at: str = "edit"  # "edit": both images at the edit's resolution; "input": the edit upscaled
     weights: str | None = None  # local weights file for the feature network
     upsample: str = "bilateral"  # "bilateral" (parameter-free) | "bilinear" | "jbu" (FeatUp weights)
@@ -166,6 +169,8 @@ class Analyzer:
                                  "the parameter-free filter is 'bilateral'")
         if c.compare_at not in COMPARE_AT:
             raise AnomsynthError(f"compare_at must be one of {', '.join(COMPARE_AT)}, got {c.compare_at!r}")
+        if c.null not in NULLS:
+            raise AnomsynthError(f"null must be one of {', '.join(NULLS)}, got {c.null!r}")
         if c.fusion_rule not in FUSION_RULES:
             raise AnomsynthError(f"unknown fusion rule {c.fusion_rule!r}; choose one of {', '.join(FUSION_RULES)}")
         if c.features == FUSED and (not c.fusion or FUSED in c.fusion):
@@ -175,6 +180,7 @@ class Analyzer:
             self._extractors[extractor.name if c.features == FUSED else c.features] = extractor
         self._sam, self._jbu = sam, jbu
         self._calibration = Calibration.load(c.calibration) if c.calibration else None
+        self._expected_for: tuple[bytes, dict[str, np.ndarray]] | None = None  # the last input's (see expected)
 
     @property
     def spaces(self) -> tuple[str, ...]:
@@ -252,6 +258,19 @@ class Analyzer:
             return sums[0].sqrt()
         return cosine_from_sums(*sums)
 
+    def expected(self, compared: torch.Tensor) -> dict[str, np.ndarray]:
+        """The content null's expected raw score per space ``(h, w)`` for the input as compared
+        ``(3, h, w)``; empty without a content null (or with ``null="global"``). The last input's
+        result is kept, so the N samples of one input ask once."""
+        content = self._calibration.content if self._calibration is not None else None
+        if content is None or self.config.null != "content" or self.config.features != FUSED:
+            return {}
+        key = compared.float().contiguous().numpy().tobytes()
+        if self._expected_for is None or self._expected_for[0] != key:
+            predicted = content.expected(compared)
+            self._expected_for = (key, {s: predicted[s] for s in self.spaces if s in predicted})
+        return self._expected_for[1]
+
     def to_input_size(self, scores: torch.Tensor, image: torch.Tensor) -> np.ndarray:
         """Score maps ``(S, h, w)`` at the pair's resolution -> ``(S, H, W)`` float32 at the
         input's, by the bilateral filter guided by the input (one kernel for all maps; bilinear
@@ -300,11 +319,17 @@ class Analyzer:
                 raw_maps[space] = self.score(feats, guide.to(feats.device), extractor).float().cpu()
             lap(f"upsample+score {space}")
             shown[space] = feats
-        raw_maps = dict(zip(raw_maps, self.to_input_size(torch.stack(list(raw_maps.values())), image)))
+        expected = self.expected(guide)
+        lap("content null")
+        maps = list(raw_maps.values()) + [torch.from_numpy(v) for v in expected.values()]
+        upsampled = self.to_input_size(torch.stack(maps), image)
+        raw_maps = dict(zip(raw_maps, upsampled[:len(raw_maps)]))
+        expected = dict(zip(expected, upsampled[len(raw_maps):]))
         lap("upsample maps")
         if c.features == FUSED:
             calibration = self._calibration
-            calibrated = [calibrate(v, calibration.stats(k) if calibration else None) for k, v in raw_maps.items()]
+            calibrated = [calibrate(v, calibration.stats(k) if calibration else None, expected.get(k))
+                          for k, v in raw_maps.items()]
             raw = fuse(calibrated, c.fusion_rule)
             lap("calibrate+fuse")
         else:

@@ -4,12 +4,16 @@ Distances in different spaces have different scales (Delta E / 100, log texture 
 of U-Net features). Each space's raw map is calibrated by its *null*: the distribution of that
 space's raw scores between in-distribution images and their edits (nothing to find there), as
 ``z = (raw - median) / (q99 - median)``: 0 is a typical in-distribution change, 1 the top 1% of
-them. The fused score is a combination of the calibrated maps (``mean`` by default; ``max``).
+them. With a *content null* (:mod:`anomsynth.analysis.content_null`) the median is replaced at
+each pixel by the score expected of in-distribution content that looks like the input there:
+``z = (raw - expected) / (q99 - median)``. The fused score is a combination of the calibrated maps
+(``mean`` by default; ``max``).
 Without a calibration file each map is calibrated by its own image (median and 99th percentile
 over the image's pixels), which ranks pixels within an image but not across images.
 
 A calibration is stored as JSON beside a model (``calibration.json`` in its folder, see
-:func:`calibration_path`) or anywhere (``--calibration FILE``).
+:func:`calibration_path`) or anywhere (``--calibration FILE``); its content null, if any, in a
+safetensors file beside it that the JSON names.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from anomsynth.analysis.content_null import ContentNull
 from anomsynth.errors import AnomsynthError
 
 FUSION_RULES = ("mean", "max")
@@ -46,11 +51,13 @@ def null_stats(raw_maps: list[np.ndarray]) -> NullStats:
     return NullStats(float(np.median(values)), float(np.quantile(values, 0.99)))
 
 
-def calibrate(raw: np.ndarray, stats: NullStats | None) -> np.ndarray:
-    """``(H, W)`` raw map -> calibrated map; ``stats=None`` calibrates by the map's own pixels."""
+def calibrate(raw: np.ndarray, stats: NullStats | None, expected: np.ndarray | None = None) -> np.ndarray:
+    """``(H, W)`` raw map -> calibrated map; ``stats=None`` calibrates by the map's own pixels;
+    ``expected`` ``(H, W)``, the content null's expected score, replaces the median."""
     raw = np.asarray(raw, dtype=np.float32)
     stats = stats or null_stats([raw])
-    return ((raw - stats.median) / stats.scale).astype(np.float32)
+    center = stats.median if expected is None else np.asarray(expected, dtype=np.float32)
+    return ((raw - center) / stats.scale).astype(np.float32)
 
 
 def fuse(calibrated: list[np.ndarray], rule: str = "mean") -> np.ndarray:
@@ -69,14 +76,20 @@ class Calibration:
 
     spaces: dict[str, NullStats]
     source: dict = field(default_factory=dict)  # data, number of images, edit settings
+    content: ContentNull | None = None  # the expected score given the input's content, if measured
 
     def stats(self, space: str) -> NullStats | None:
         return self.spaces.get(space)
 
     def save(self, path: str | Path) -> Path:
+        """Write the JSON at ``path`` (and the content null beside it, ``<stem>-content.safetensors``)."""
         path = Path(path)
         payload = {"format": "anomsynth-calibration/1", "source": self.source,
                    "spaces": {k: asdict(v) for k, v in self.spaces.items()}}
+        if self.content is not None:
+            content_file = path.with_name(f"{path.stem}-content.safetensors")
+            self.content.save(content_file)
+            payload["content_null"] = content_file.name
         path.write_text(json.dumps(payload, indent=1))
         return path
 
@@ -88,9 +101,11 @@ class Calibration:
             spaces = {k: NullStats(float(v["median"]), float(v["q99"])) for k, v in payload["spaces"].items()}
         except FileNotFoundError:
             raise AnomsynthError(f"no calibration file {path}") from None
-        except (ValueError, KeyError, TypeError):
+        except (ValueError, KeyError, TypeError, AttributeError):
             raise AnomsynthError(f"{path} is not an anomsynth calibration file") from None
-        return cls(spaces, payload.get("source", {}))
+        content_file = payload.get("content_null")
+        content = ContentNull.load(path.with_name(Path(str(content_file)).name)) if content_file else None
+        return cls(spaces, payload.get("source", {}), content)
 
 
 def calibration_path(model_spec: str | Path) -> Path | None:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from anomsynth.analysis.analyze import COMPARE_AT, FUSED, SEGMENTERS, Analyzer, AnalyzerConfig
+from anomsynth.analysis.analyze import COMPARE_AT, FUSED, NULLS, SEGMENTERS, Analyzer, AnalyzerConfig
 from anomsynth.analysis.fusion import FUSION_RULES, calibration_path
 from anomsynth.analysis.segments import SAM_KINDS, SamSettings
 from anomsynth.analysis.upsample import UPSAMPLERS
@@ -33,6 +33,9 @@ def add_analysis_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--fusion-rule", choices=FUSION_RULES, default=DEFAULTS.fusion_rule)
     g.add_argument("--calibration", default=None, metavar="FILE",
                    help="null statistics per space (default: calibration.json beside the model; else each image by itself)")
+    g.add_argument("--null", choices=NULLS, default=DEFAULTS.null,
+                   help="content: subtract the score expected of ID content like each pixel's (the calibration's "
+                        "content null, where it has one); global: the calibration's median")
     g.add_argument("--compare-at", choices=COMPARE_AT, default=DEFAULTS.compare_at,
                    help="edit: compare both images at the edit's resolution; input: the edit upscaled to the input")
     g.add_argument("--weights", help="weights for the feature network (for unet: a model spec, default the built-in)")
@@ -64,7 +67,7 @@ def add_parser(subparsers) -> None:
 def analyzer_config_from_args(args: argparse.Namespace, device: str) -> AnalyzerConfig:
     fusion = tuple(name.strip() for name in args.fusion.split(",") if name.strip())
     return AnalyzerConfig(
-        features=args.features, fusion=fusion, fusion_rule=args.fusion_rule, calibration=args.calibration,
+        features=args.features, fusion=fusion, fusion_rule=args.fusion_rule, calibration=args.calibration, null=args.null,
         compare_at=args.compare_at, weights=args.weights, upsample=args.upsample,
         jbu_checkpoint=args.jbu_checkpoint, segments=args.segments,
         sam_checkpoint=args.sam_checkpoint, sam_kind=args.sam_kind,

@@ -2,7 +2,8 @@
 
 DATA holds *in-distribution* images: a folder of images, or a world dataset (its validation
 scene ``world-val`` is used). Each is edited with the given settings and analysed; the median and
-99th percentile of every fused space's raw scores are written to a calibration file. Put it beside
+99th percentile of every fused space's raw scores are written to a calibration file, and a content
+null (the score expected of ID content like each pixel's, ``--content-pixels``) beside it. Put it beside
 the model as ``calibration.json`` (then ``detect`` and the app use it) or pass ``--calibration``.
 """
 
@@ -24,7 +25,10 @@ def add_parser(subparsers) -> None:
                                    description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("data", metavar="DATA", help="folder of in-distribution images, or a world dataset root")
     parser.add_argument("-o", "--out", required=True, metavar="FILE", help="calibration JSON to write")
-    parser.add_argument("--n", type=int, default=24, help="number of images (evenly spaced)")
+    parser.add_argument("--n", type=int, default=80, help="number of images (evenly spaced)")
+    parser.add_argument("--content-pixels", type=int, default=30000, metavar="N",
+                        help="null pixels kept for the content null (0: only the global medians)")
+    parser.add_argument("--neighbours", type=int, default=16, help="nearest null pixels averaged by the content null")
     add_model_args(parser)
     add_edit_args(parser)
     add_analysis_args(parser)
@@ -50,8 +54,11 @@ def run(args: argparse.Namespace) -> int:
     detector = detector_from_args(args)
     files = in_distribution_images(Path(args.data), args.n)
     bar = tqdm(total=len(files), desc="calibrating")
+    if args.content_pixels < 0 or args.neighbours < 1:
+        raise AnomsynthError("--content-pixels must be >= 0 and --neighbours >= 1")
     calibration = calibrate(detector, files, callback=lambda done, total: bar.update(1),
-                            source={"data": str(args.data), "model": str(args.model)})
+                            source={"data": str(args.data), "model": str(args.model)},
+                            content_pixels=args.content_pixels, neighbours=args.neighbours)
     bar.close()
     path = calibration.save(args.out)
     print(", ".join(f"{k}: median {v.median:.4g}, q99 {v.q99:.4g}" for k, v in calibration.spaces.items()) + f" -> {path}")

@@ -144,7 +144,7 @@ BUILTIN: dict[str, Method] = {m.name: m for m in (
     _m("clip", "Ours w/ CLIP", "ablation", "Ours w/ CLIP", analysis={"features": "clip"}),
     _m("dino", "Ours w/ DINOv1", "ablation", "Ours w/ DINOv1", analysis={"features": "dino"}),
     _m("maskclip", "Ours w/ MaskCLIP (paper's features)", "ours", "Ours w/ FeatUp", analysis={"features": "maskclip"}),
-    _m("ours", "Ours (reverse matching; CIELAB + texture, calibrated; superpixels)", "ours", "Ours w/ FeatUp"),
+    _m("ours", "Ours (reverse matching; CIELAB + texture, content-null calibrated; superpixels)", "ours", "Ours w/ FeatUp"),
 )}
 
 DEFAULT_METHODS = ("ssim", "gmm", "nn", "flow", "mismatched", "forward", "rgb", "rgbdiff", "lab", "texture", "unet",
