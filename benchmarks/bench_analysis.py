@@ -22,9 +22,11 @@ import torch  # noqa: E402
 
 from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig  # noqa: E402
 from anomsynth.analysis.embed import joint_embedding  # noqa: E402
+from anomsynth.analysis.fusion import CALIBRATION_FILE, Calibration  # noqa: E402
 from anomsynth.analysis.registry import load_features  # noqa: E402
 from anomsynth.analysis.segments import (SamArch, SamSettings, build_sam, disjoint_masks, sam_masks,  # noqa: E402
                                          superpixel_masks)
+from anomsynth.diffusion.models import DEFAULT_MODEL_DIR  # noqa: E402
 
 SIZES = [(64, 80), (550, 688)]
 TINY = SamArch(embed_dim=64, depth=2, num_heads=2, global_attn_indexes=(1,), img_size=256, window_size=4)
@@ -66,6 +68,11 @@ def main() -> None:
     tiny = build_sam(TINY)
     vit_b = build_sam("vit_b") if args.sam_vit_b else None
     rows = [("load maskclip weights (600 MB file)", f"{load_s:.2f}", "")]
+    content = Calibration.load(DEFAULT_MODEL_DIR / CALIBRATION_FILE).content  # the built-in model's
+    t = time.perf_counter()
+    content.expected(scene(*SIZES[0]))
+    rows.append((f"content null: load + first query ({len(content.descriptors)} null pixels, k = {content.neighbours})",
+                 f"{time.perf_counter() - t:.2f}", ""))
     results = {}
     for h, w in SIZES:
         image, edited = scene(h, w), scene(h, w).flip(-1)
@@ -75,14 +82,15 @@ def main() -> None:
         r["features maskclip (2 images, 224^2)"] = timed(lambda: maskclip(pair), args.repeat)
         r["features unet (built-in model, 2 images)"] = timed(lambda: unet(pair), args.repeat)
         unet_feats = unet(pair)
-        an = Analyzer(AnalyzerConfig(upsample="jbu"), extractor=unet)
-        r["upsample jbu + cosine (unet, 256 ch)"] = timed(lambda: an.score(unet_feats, image), args.repeat)
+        an = Analyzer(AnalyzerConfig(upsample="bilateral"), extractor=unet)
+        r["upsample bilateral + cosine (unet, 256 ch)"] = timed(lambda: an.score(unet_feats, image), args.repeat)
         feats = maskclip(pair)
-        for method in ("bilinear", "jbu"):
+        for method in ("bilinear", "bilateral"):
             an = Analyzer(AnalyzerConfig(upsample=method), extractor=maskclip)
             r[f"upsample {method} + cosine (512 ch, exact)"] = timed(lambda: an.score(feats, image), args.repeat)
-        an = Analyzer(AnalyzerConfig(upsample="jbu", upsample_rank=64), extractor=maskclip)
-        r["upsample jbu + cosine (top 64 directions)"] = timed(lambda: an.score(feats, image), args.repeat)
+        an = Analyzer(AnalyzerConfig(upsample="bilateral", upsample_rank=64), extractor=maskclip)
+        r["upsample bilateral + cosine (top 64 directions)"] = timed(lambda: an.score(feats, image), args.repeat)
+        r["content null: expected score of every pixel (k nearest)"] = timed(lambda: content.expected(image), args.repeat)
         r["segments superpixel (SLIC, size-aware default) + disjoint"] = timed(
             lambda: Analyzer(AnalyzerConfig(segments="superpixel")).segments(image), args.repeat)
         tiny_settings = SamSettings(points_per_side=8, pred_iou_thresh=0, stability_score_thresh=0)

@@ -104,3 +104,36 @@ def test_fused_analysis_subtracts_the_expected_score(tmp_path):
     assert not np.allclose(plain.anomaly, with_content.anomaly, atol=1e-3)
     with pytest.raises(AnomsynthError, match="null must be one of"):
         Analyzer(AnalyzerConfig(null="local"))
+
+
+def test_analyze_command_uses_the_built_in_content_null(tmp_path):
+    """``analyze`` on the built-in model's calibration: ``--null content`` (the default) subtracts
+    the shipped content null's expectation, ``--null global`` the medians."""
+    from PIL import Image
+
+    from anomsynth.analysis.fusion import CALIBRATION_FILE
+    from anomsynth.cli import main
+    from anomsynth.diffusion.models import DEFAULT_MODEL_DIR
+
+    image, edit = _halves(RED, GREEN, 32, 40, 0.03, 3), _halves(RED, GREEN, 32, 40, 0.03, 4)
+    paths = []
+    for name, t in (("in.png", image), ("ed.png", edit)):
+        Image.fromarray((t.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)).save(tmp_path / name)
+        paths.append(str(tmp_path / name))
+    maps = {}
+    for null in ("content", "global"):
+        assert main(["analyze", *paths, "-o", str(tmp_path / null), "--null", null, "--segments", "none",
+                     "--embedding", "none"]) == 0
+        maps[null] = np.load(tmp_path / null / "anomaly.npy")
+    calibration = Calibration.load(DEFAULT_MODEL_DIR / CALIBRATION_FILE)
+    assert calibration.content is not None and calibration.content.descriptors.shape == (30000, DESCRIPTOR_SIZE)
+    from anomsynth.imageio import load_image
+
+    loaded = load_image(paths[0])
+    plain = Analyzer(AnalyzerConfig(calibration=str(DEFAULT_MODEL_DIR / CALIBRATION_FILE), null="global",
+                                    segments="none", embedding="none"))(loaded, load_image(paths[1]))
+    expected = calibration.content.expected(loaded)
+    by_hand = fuse([(plain.space_scores[s] - expected[s]) / calibration.stats(s).scale for s in ("lab", "texture")])
+    np.testing.assert_allclose(maps["content"], by_hand, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(maps["global"], plain.anomaly, rtol=1e-4, atol=1e-4)
+    assert np.abs(maps["content"] - maps["global"]).max() > 0.05
