@@ -64,7 +64,7 @@ def result_from_detection(detection: Detection, label: str, settings: dict, comm
 
 def shared_scale(maps) -> tuple[float, float]:
     """One colour scale for several anomaly maps: from min(0, the lowest value) to the largest
-    (calibrated fused scores go below 0 where a pixel changed less than a typical ID pixel)."""
+    (calibrated fused scores go below 0 where a pixel changed less than ID content like it is expected to)."""
     maps = list(maps)
     top = max((float(np.max(m)) for m in maps), default=1.0)
     low = min([0.0] + [float(np.min(m)) for m in maps])
