@@ -13,11 +13,13 @@ from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig
 from anomsynth.analysis.embed import joint_embedding
 from anomsynth.analysis.registry import load_features
 from anomsynth.analysis.score import cosine_distance_map, rgb_difference, ssim_map
-from anomsynth.analysis.segments import disjoint_masks, segment_mean, superpixel_masks
+from anomsynth.analysis.segments import (disjoint_masks, partition_ids, segment_mean, superpixel_labels,
+                                         superpixel_masks)
 from anomsynth.analysis.analyze import orthonormal_span
 from anomsynth.analysis.upsample import JBUStack, bilinear, jbu_from_featup_state_dict, stage_sizes, upsample
 from anomsynth.cli import main
 from anomsynth import viz
+from anomsynth.errors import AnomsynthError
 
 # ----------------------------------------------------------------------------- scores
 
@@ -82,12 +84,51 @@ def test_segment_mean_exact_and_uncovered_keep_raw():
     assert isinstance(t, torch.Tensor) and torch.allclose(t, torch.from_numpy(out))
 
 
+def test_segment_mean_over_levels_is_the_mean_of_each_levels_mean():
+    score = np.arange(24, dtype=np.float32).reshape(4, 6)
+    halves = np.repeat([[0, 0, 0, 1, 1, 1]], 4, axis=0)  # left / right
+    rows = np.repeat([[0], [0], [1], [-1]], 6, axis=1)  # top two rows / third row / last row uncovered
+    both = segment_mean(score, np.stack([halves, rows]))
+    np.testing.assert_allclose(both, (segment_mean(score, halves) + segment_mean(score, rows)) / 2, rtol=1e-6)
+    np.testing.assert_allclose(both[0, 0], (10.0 + 5.5) / 2)  # left half mean 10, top rows mean 5.5
+    np.testing.assert_allclose(both[3, 5], (13.0 + 23.0) / 2)  # right half 13; uncovered keeps 23
+    with pytest.raises(ValueError, match="differ in shape"):
+        segment_mean(score, np.stack([halves, rows])[:, :3])
+
+
+def test_multiscale_superpixels_pool_over_levels_and_show_scale_one():
+    img = torch.zeros(3, 40, 48); img[:, :, 24:] = 1.0; img[0, 10:20, 5:15] = 1.0
+    analyzer = Analyzer(AnalyzerConfig(superpixels=20, embedding="none"))
+    assert analyzer.config.superpixel_scales == (0.5, 1.0, 2.0, 4.0)
+    levels = analyzer.segment_levels(img)
+    assert levels.shape == (4, 40, 48)
+    counts = [len(np.unique(level[level >= 0])) for level in levels]
+    assert counts[0] < counts[1] < counts[2] < counts[3]  # coarser to finer
+    single = Analyzer(AnalyzerConfig(superpixels=20, superpixel_scales=(1.0,), embedding="none"))
+    np.testing.assert_array_equal(single.segment_levels(img)[0], levels[1])  # the same SLIC run at scale 1
+    edit = img.clone(); edit[0, 10:20, 5:15] = 0.0
+    result = analyzer(img, edit)
+    assert result.segment_levels.shape == (4, 40, 48)
+    np.testing.assert_array_equal(result.segment_ids, levels[1])  # the level shown
+    np.testing.assert_allclose(result.anomaly, segment_mean(result.raw_score, levels), rtol=1e-5, atol=1e-6)
+    with pytest.raises(AnomsynthError, match="superpixel_scales"):
+        Analyzer(AnalyzerConfig(superpixel_scales=()))
+    from anomsynth.eval.methods import resolve
+
+    assert resolve("ours[superpixel_scales=1+2]").analysis["superpixel_scales"] == (1.0, 2.0)
+    with pytest.raises(AnomsynthError, match="joined by"):
+        resolve("ours[superpixel_scales=a+b]")
+
+
 def test_superpixels_tile_a_structured_image():
     img = torch.zeros(3, 40, 48); img[:, :, 24:] = 1.0; img[0, 10:20, 5:15] = 1.0
     masks = superpixel_masks(img, n_segments=20)
     assert masks.shape[1:] == (40, 48) and len(masks) >= 3
     assert (masks.sum(0) == 1).all()  # a partition
     ids = disjoint_masks(masks)
+    np.testing.assert_array_equal(partition_ids(superpixel_labels(img, n_segments=20)), ids)  # the fast path
+    np.testing.assert_array_equal(partition_ids(superpixel_labels(img, n_segments=20), min_area=60),
+                                  disjoint_masks(masks, min_area=60))
     # no segment straddles the vertical edge at column 24
     for k in np.unique(ids):
         cols = np.nonzero(ids == k)[1]
@@ -268,6 +309,10 @@ def test_analyze_cli_bad_input_exit_2_one_line(tmp_path, capsys):
     assert rc == 2
     assert err.startswith("error:") and err.count("\n") == 1 and "bad.png" in err
     assert not (tmp_path / "o" / "anomaly.npy").exists()
+    rc = main(["analyze", str(tmp_path / "ok.png"), str(tmp_path / "ok.png"), "-o", str(tmp_path / "o"),
+               "--superpixel-scales", "1,x"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--superpixel-scales takes numbers" in err and err.count("\n") == 1
 
 
 def test_analyze_cli_missing_weights_exit_2(tmp_path, capsys):

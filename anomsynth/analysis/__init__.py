@@ -1,7 +1,9 @@
 """Analysis: where did the edit change the image?
 
 features (registry of dense extractors) -> upsample (bilinear / joint bilateral) -> score
-(1 - cosine) -> segments (SAM / superpixels, disjoint, segment mean) -> anomaly map; embed gives a
+(1 - cosine; Euclidean for CIELAB / texture) -> fused spaces calibrated against their null (the
+content null: the change expected of in-distribution content like each pixel's) -> segments
+(SAM / superpixels at several scales, disjoint, segment mean) -> anomaly map; embed gives a
 t-SNE/PCA colour picture of the features. :class:`Analyzer` runs the whole chain.
 """
 

@@ -6,7 +6,8 @@ upsample to the input's size, guided by the input -> score (1 - cosine; Euclidea
 ``texture``; 1 - SSIM for ``ssim``) -> with several spaces (``features="fused"``), each space's
 map calibrated against its null (the content null's expected score where the calibration has one,
 :mod:`anomsynth.analysis.content_null`) and fused (:mod:`anomsynth.analysis.fusion`) -> segments of the
-input (SAM / superpixels / none), made disjoint -> segment mean -> anomaly map. Also returned:
+input (SAM / superpixels at several scales / none), made disjoint -> segment mean (superpixels:
+the mean over the scales of each scale's segment mean) -> anomaly map. Also returned:
 the RGB difference and a joint t-SNE/PCA picture of both images' features.
 
 Memory: for channel-separable upsamplers (bilinear, parameter-free JBU) the cosine distance is
@@ -28,8 +29,8 @@ from anomsynth.analysis.fusion import FUSION_RULES, Calibration, calibrate, fuse
 from anomsynth.analysis.extractor import FeatureExtractor
 from anomsynth.analysis.registry import load_features
 from anomsynth.analysis.score import cosine_from_sums, feature_distance, rgb_difference
-from anomsynth.analysis.segments import (SamArch, SamSettings, disjoint_masks, load_sam, sam_masks,
-                                         segment_mean, superpixel_masks)
+from anomsynth.analysis.segments import (SamArch, SamSettings, disjoint_masks, load_sam, partition_ids, sam_masks,
+                                         segment_mean, superpixel_labels)
 from anomsynth.analysis.upsample import UPSAMPLERS, JBUStack, load_featup_jbu, upsample
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import resize
@@ -60,6 +61,8 @@ class AnalyzerConfig:
     sam_kind: str | SamArch = "vit_b"
     sam_settings: SamSettings = field(default_factory=SamSettings)
     superpixels: int | None = None  # None: about one per 120 pixels, 24 to 300 (see superpixel_count)
+    superpixel_scales: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)  # the map is the mean of the segment
+    # means of superpixels at these multiples of ``superpixels`` (chosen on validation scenes, README)
     min_segment_area: int | None = None  # pixels; smaller segments are dropped (their pixels keep raw
     # scores); None: H*W / 2500, at least 4
     embedding: str = "tsne"  # "tsne" | "pca" | "none"
@@ -74,13 +77,14 @@ class AnalysisResult:
 
     anomaly: np.ndarray  # (H, W) float32, after the segment mean
     raw_score: np.ndarray  # (H, W) float32, before segments (fused: the calibrated, fused map)
-    segment_ids: np.ndarray  # (H, W) int64, -1 = not in any segment
+    segment_ids: np.ndarray  # (H, W) int64, -1 = not in any segment: the level at scale 1 (shown)
     rgb_difference: np.ndarray  # (H, W) float32 in [0, 1]
     embedding_input: np.ndarray | None  # (h, w, 3) float32 in [0, 1], feature-grid size (fused: of all its spaces)
     embedding_edited: np.ndarray | None  # (h, w, 3), same colour scale as embedding_input
     edited_aligned: torch.Tensor  # (3, H, W) the edit resized to the input
     timings: dict[str, float]  # seconds per stage
     space_scores: dict[str, np.ndarray] = field(default_factory=dict)  # (H, W) raw score per space (before calibration)
+    segment_levels: np.ndarray | None = None  # (L, H, W) every segmentation the map is pooled over
 
 
 def analyze_samples(analyzer: "Analyzer", image: torch.Tensor, edits, embedding: str | None = None) -> list[AnalysisResult]:
@@ -88,7 +92,7 @@ def analyze_samples(analyzer: "Analyzer", image: torch.Tensor, edits, embedding:
     once (by the first), the feature view (``embedding``; None: the config's) only for the first."""
     edits = list(edits)
     first = analyzer(image, edits[0], embedding=embedding)
-    return [first] + [analyzer(image, e, segment_ids=first.segment_ids, embedding="none") for e in edits[1:]]
+    return [first] + [analyzer(image, e, segment_ids=first.segment_levels, embedding="none") for e in edits[1:]]
 
 
 def mean_analysis(results: list[AnalysisResult]) -> AnalysisResult:
@@ -171,6 +175,8 @@ class Analyzer:
             raise AnomsynthError(f"compare_at must be one of {', '.join(COMPARE_AT)}, got {c.compare_at!r}")
         if c.null not in NULLS:
             raise AnomsynthError(f"null must be one of {', '.join(NULLS)}, got {c.null!r}")
+        if not c.superpixel_scales or any(not (0 < float(x) <= 64) for x in c.superpixel_scales):
+            raise AnomsynthError(f"superpixel_scales must be one or more numbers in (0, 64], got {c.superpixel_scales!r}")
         if c.fusion_rule not in FUSION_RULES:
             raise AnomsynthError(f"unknown fusion rule {c.fusion_rule!r}; choose one of {', '.join(FUSION_RULES)}")
         if c.features == FUSED and (not c.fusion or FUSED in c.fusion):
@@ -214,18 +220,24 @@ class Analyzer:
             self._sam = load_sam(c.sam_checkpoint, c.sam_kind, c.device)
         return self._sam
 
-    def segments(self, image: torch.Tensor) -> np.ndarray:
-        """Disjoint segment ids ``(H, W)`` of ``image (3, H, W)``."""
+    def segment_levels(self, image: torch.Tensor) -> np.ndarray:
+        """Disjoint segment ids ``(L, H, W)`` of ``image (3, H, W)``: superpixels at each of the
+        ``superpixel_scales`` (L of them), or one level of SAM masks (or of none)."""
         c = self.config
         h, w = image.shape[-2:]
         if c.segments == "none":
-            return np.full((h, w), -1, dtype=np.int64)
-        if c.segments == "sam":
-            masks = sam_masks(image, self.sam, c.sam_settings)
-        else:
-            masks = superpixel_masks(image, n_segments=c.superpixels or superpixel_count(h, w))
+            return np.full((1, h, w), -1, dtype=np.int64)
         min_area = c.min_segment_area if c.min_segment_area is not None else max(4, h * w // 2500)
-        return disjoint_masks(masks, min_area)
+        if c.segments == "sam":
+            return disjoint_masks(sam_masks(image, self.sam, c.sam_settings), min_area)[None]
+        count = c.superpixels or superpixel_count(h, w)
+        return np.stack([partition_ids(superpixel_labels(image, n_segments=max(2, round(count * scale))), min_area)
+                         for scale in c.superpixel_scales])
+
+    def shown_level(self, levels: np.ndarray) -> np.ndarray:
+        """``(L, H, W)`` levels -> the ``(H, W)`` one shown: superpixels at the scale nearest 1."""
+        scales = self.config.superpixel_scales if len(levels) == len(self.config.superpixel_scales) else (1.0,) * len(levels)
+        return levels[int(np.argmin([abs(np.log(s)) for s in scales]))]
 
     def score(self, feats: torch.Tensor, guide: torch.Tensor, extractor: FeatureExtractor | None = None) -> torch.Tensor:
         """Features of both images ``(2, C, h, w)``, guide ``(3, H, W)`` -> raw score ``(H, W)``."""
@@ -289,7 +301,8 @@ class Analyzer:
 
     def __call__(self, image: torch.Tensor, edited: torch.Tensor, segment_ids: np.ndarray | None = None,
                  embedding: str | None = None) -> AnalysisResult:
-        """``segment_ids`` (H, W) of this input, when already computed, are reused;
+        """``segment_ids`` of this input, ``(L, H, W)`` levels (``AnalysisResult.segment_levels``) or
+        one ``(H, W)`` segmentation, when already computed, are reused;
         ``embedding`` overrides the config's feature view (e.g. ``"none"`` for many edits)."""
         for name, t in (("input", image), ("edited", edited)):
             if t.ndim != 3 or t.shape[0] != 3:
@@ -334,9 +347,10 @@ class Analyzer:
             lap("calibrate+fuse")
         else:
             raw = raw_maps[c.features]
-        ids = self.segments(image) if segment_ids is None else np.asarray(segment_ids)
+        levels = self.segment_levels(image) if segment_ids is None else np.asarray(segment_ids)
+        levels = levels[None] if levels.ndim == 2 else levels
         lap("segments")
-        anomaly = segment_mean(raw, ids).astype(np.float32)
+        anomaly = segment_mean(raw, levels).astype(np.float32)
         lap("segment_mean")
         rgb = rgb_difference(image[None], edited_aligned[None])[0].numpy().astype(np.float32)
         lap("rgb_difference")
@@ -346,6 +360,7 @@ class Analyzer:
             both = joint_features(shown, tuple(pair.shape[-2:]))
             emb_a, emb_b = joint_embedding(both[0], both[1], method=method)
         lap("embedding")
-        return AnalysisResult(anomaly=anomaly, raw_score=raw.astype(np.float32), segment_ids=ids,
+        return AnalysisResult(anomaly=anomaly, raw_score=raw.astype(np.float32), segment_ids=self.shown_level(levels),
                               rgb_difference=rgb, embedding_input=emb_a, embedding_edited=emb_b,
-                              edited_aligned=edited_aligned, timings=times, space_scores=raw_maps)
+                              edited_aligned=edited_aligned, timings=times, space_scores=raw_maps,
+                              segment_levels=levels)

@@ -145,20 +145,37 @@ def sam_masks(image: torch.Tensor, sam, settings: SamSettings | None = None) -> 
     return _upscale_masks(masks, tuple(image.shape[-2:]))
 
 
-def superpixel_masks(image: torch.Tensor, method: str = "slic", n_segments: int = 150,
-                     compactness: float = 10.0, scale: float = 100.0) -> np.ndarray:
-    """Superpixels of ``image (3, H, W)`` in [0, 1] as ``(N, H, W)`` bool masks (they tile the image)."""
+def superpixel_labels(image: torch.Tensor, method: str = "slic", n_segments: int = 150,
+                      compactness: float = 10.0, scale: float = 100.0) -> np.ndarray:
+    """Superpixels of ``image (3, H, W)`` in [0, 1] as one ``(H, W)`` label image (a partition)."""
     from skimage.segmentation import felzenszwalb, slic
 
     rgb = image.detach().float().clamp(0, 1).permute(1, 2, 0).cpu().numpy().astype(np.float64)
     if method == "slic":
-        labels = slic(rgb, n_segments=n_segments, compactness=compactness, start_label=0, channel_axis=-1)
-    elif method == "felzenszwalb":
-        labels = felzenszwalb(rgb, scale=scale, sigma=0.8, min_size=20)
-    else:
-        raise AnomsynthError(f"unknown superpixel method {method!r}; choose slic or felzenszwalb")
+        return slic(rgb, n_segments=n_segments, compactness=compactness, start_label=0, channel_axis=-1)
+    if method == "felzenszwalb":
+        return felzenszwalb(rgb, scale=scale, sigma=0.8, min_size=20)
+    raise AnomsynthError(f"unknown superpixel method {method!r}; choose slic or felzenszwalb")
+
+
+def superpixel_masks(image: torch.Tensor, method: str = "slic", n_segments: int = 150,
+                     compactness: float = 10.0, scale: float = 100.0) -> np.ndarray:
+    """Superpixels of ``image (3, H, W)`` in [0, 1] as ``(N, H, W)`` bool masks (they tile the image)."""
+    labels = superpixel_labels(image, method, n_segments, compactness, scale)
     ids = np.unique(labels)
     return labels[None] == ids[:, None, None]
+
+
+def partition_ids(labels: np.ndarray, min_area: int = 0) -> np.ndarray:
+    """A label image ``(H, W)`` (a partition) -> segment ids as :func:`disjoint_masks` gives for
+    its masks (ranked by area, largest first, ties by label; smaller than ``min_area`` -> -1),
+    without building one mask per label."""
+    values, inverse, areas = np.unique(labels, return_inverse=True, return_counts=True)
+    order = np.argsort(-areas, kind="stable")
+    keep = areas[order] >= max(min_area, 1)
+    relabel = np.full(len(values), -1, dtype=np.int64)
+    relabel[order[keep]] = np.arange(int(keep.sum()))
+    return relabel[inverse.reshape(labels.shape)]
 
 
 def disjoint_masks(masks: np.ndarray | torch.Tensor, min_area: int = 0) -> np.ndarray:
@@ -189,21 +206,29 @@ def disjoint_masks(masks: np.ndarray | torch.Tensor, min_area: int = 0) -> np.nd
 
 def segment_mean(score: np.ndarray | torch.Tensor, segment_ids: np.ndarray | torch.Tensor):
     """Each segment's pixels get the segment's mean score: ``(H, W)``, ``(H, W)`` ids -> ``(H, W)``.
+    With ``(L, H, W)`` ids (L segmentations of the same image, e.g. superpixels at several
+    scales) the result is the mean over the L levels of each level's segment mean.
 
     Pixels with id -1 keep their raw score. Returns the type (numpy/torch) of ``score``.
     """
     is_torch = isinstance(score, torch.Tensor)
     s = score.detach().cpu().numpy() if is_torch else np.asarray(score)
     ids = segment_ids.cpu().numpy() if isinstance(segment_ids, torch.Tensor) else np.asarray(segment_ids)
-    if s.shape != ids.shape:
+    levels = ids if ids.ndim == s.ndim + 1 else ids[None]
+    if levels.shape[1:] != s.shape:
         raise ValueError(f"score {s.shape} and segment ids {ids.shape} differ in shape")
-    out = s.astype(np.float64).copy()
+    out = np.mean([_level_mean(s, level) for level in levels], axis=0)
+    out = out.astype(s.dtype if np.issubdtype(s.dtype, np.floating) else np.float32)
+    return torch.from_numpy(out).to(score.device) if is_torch else out
+
+
+def _level_mean(score: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """``(H, W)`` scores, one ``(H, W)`` segmentation -> float64 segment means (-1: raw score)."""
+    out = score.astype(np.float64).copy()
     valid = ids >= 0
     if valid.any():
         k = int(ids.max()) + 1
-        sums = np.bincount(ids[valid], weights=s[valid].astype(np.float64), minlength=k)
+        sums = np.bincount(ids[valid], weights=score[valid].astype(np.float64), minlength=k)
         counts = np.bincount(ids[valid], minlength=k)
-        means = sums / np.maximum(counts, 1)
-        out[valid] = means[ids[valid]]
-    out = out.astype(s.dtype if np.issubdtype(s.dtype, np.floating) else np.float32)
-    return torch.from_numpy(out).to(score.device) if is_torch else out
+        out[valid] = (sums / np.maximum(counts, 1))[ids[valid]]
+    return out

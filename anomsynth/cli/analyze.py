@@ -18,6 +18,7 @@ from anomsynth.analysis.fusion import FUSION_RULES, calibration_path
 from anomsynth.analysis.segments import SAM_KINDS, SamSettings
 from anomsynth.analysis.upsample import UPSAMPLERS
 from anomsynth.cli.common import output_folder
+from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import load_image
 
 DEFAULTS = AnalyzerConfig()
@@ -49,6 +50,9 @@ def add_analysis_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--sam-kind", choices=SAM_KINDS, default="vit_b")
     g.add_argument("--sam-points", type=int, default=16, help="SAM points per side (default 16)")
     g.add_argument("--superpixels", type=int, default=None, help="number of superpixels (default: by image size)")
+    g.add_argument("--superpixel-scales", default=",".join(f"{x:g}" for x in DEFAULTS.superpixel_scales),
+                   help="the map is the mean of the segment means of superpixels at these multiples of --superpixels "
+                        "(1: one segmentation)")
     g.add_argument("--min-segment-area", type=int, default=None, help="drop smaller segments (default: by image size)")
     g.add_argument("--embedding", choices=("tsne", "pca", "none"), default="tsne")
 
@@ -64,6 +68,17 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+def superpixel_scales(text: str) -> tuple[float, ...]:
+    """``"0.5,1,2,4"`` -> ``(0.5, 1.0, 2.0, 4.0)``; one clear error otherwise."""
+    try:
+        scales = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise AnomsynthError(f"--superpixel-scales takes numbers joined by commas, got {text!r}") from None
+    if not scales:
+        raise AnomsynthError("--superpixel-scales needs at least one number")
+    return scales
+
+
 def analyzer_config_from_args(args: argparse.Namespace, device: str) -> AnalyzerConfig:
     fusion = tuple(name.strip() for name in args.fusion.split(",") if name.strip())
     return AnalyzerConfig(
@@ -72,7 +87,8 @@ def analyzer_config_from_args(args: argparse.Namespace, device: str) -> Analyzer
         jbu_checkpoint=args.jbu_checkpoint, segments=args.segments,
         sam_checkpoint=args.sam_checkpoint, sam_kind=args.sam_kind,
         sam_settings=SamSettings(points_per_side=args.sam_points),
-        superpixels=args.superpixels, min_segment_area=args.min_segment_area, upsample_rank=args.upsample_rank, embedding=args.embedding,
+        superpixels=args.superpixels, superpixel_scales=superpixel_scales(args.superpixel_scales),
+        min_segment_area=args.min_segment_area, upsample_rank=args.upsample_rank, embedding=args.embedding,
         device=device)
 
 

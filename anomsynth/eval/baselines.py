@@ -262,18 +262,19 @@ class FeatureMapBaseline:
         up = F.interpolate(torch.from_numpy(scores), size=tuple(image.shape[-2:]), mode="bilinear", align_corners=False)
         return up[0, 0].numpy().astype(np.float32)
 
-    def segment_ids(self, image: torch.Tensor) -> np.ndarray:
+    def segment_levels(self, image: torch.Tensor) -> np.ndarray:
+        """``(L, H, W)`` segmentations of ``image``, as the default analysis makes them."""
         from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig
 
         config = AnalyzerConfig(segments=self.segments, superpixels=self.superpixels,
                                 min_segment_area=self.min_segment_area, embedding="none")
-        return Analyzer(config).segments(image)
+        return Analyzer(config).segment_levels(image)
 
     def anomaly_map(self, image: torch.Tensor) -> np.ndarray:
         from anomsynth.analysis.segments import segment_mean
 
         raw = self.raw_map(image)
-        return segment_mean(raw, self.segment_ids(image)).astype(np.float32)
+        return segment_mean(raw, self.segment_levels(image)).astype(np.float32)
 
 
 __all__ = ["GMMBaseline", "NearestNeighbourBaseline", "FlowBaseline", "FeatureMapBaseline", "ESTIMATORS",

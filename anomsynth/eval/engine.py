@@ -168,7 +168,7 @@ class Engine:
                 t0 = time.perf_counter()
                 if raw_key in raw_by_analysis:  # same analysis up to the segments: reuse the raw score
                     raw = raw_by_analysis[raw_key]
-                    result_map = segment_mean(raw, analyzer.segments(image)).astype(np.float32)
+                    result_map = segment_mean(raw, analyzer.segment_levels(image)).astype(np.float32)
                 else:  # every sample's edit of this setting, the mean as the detector takes it
                     result = mean_analysis(analyze_samples(analyzer, image, edits[ekey], embedding="none"))
                     result_map, raw = result.anomaly, result.raw_score

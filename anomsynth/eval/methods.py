@@ -176,6 +176,14 @@ def _parse_value(key: str, text: str, target):
             kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
     if text.lower() == "none" and (kind is None or "None" in kind):
         return None
+    if kind and kind.startswith("tuple["):  # several values joined by "+" (commas separate overrides)
+        parts = [p.strip() for p in text.split("+") if p.strip()]
+        if kind.startswith("tuple[float"):
+            try:
+                return tuple(float(p) for p in parts)
+            except ValueError:
+                raise AnomsynthError(f"{key} takes numbers joined by '+', got {text!r}") from None
+        return tuple(parts)
     for caster in ((int,) if kind and kind.startswith("int") else ()) + ((float,) if kind and ("float" in kind or "int" in kind) else ()):
         try:
             return caster(text)

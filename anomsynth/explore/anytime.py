@@ -79,7 +79,7 @@ def detect_anytime(detector: Detector, image: torch.Tensor, k: int, seed: int | 
     detection = detector.detect(image, seed=seed, callback=on_step)
     started = time.perf_counter()
     points = sorted(kept)
-    shared = InputAnalysis(detector.analyzer, detection.input, segment_ids=detection.analysis.segment_ids)
+    shared = InputAnalysis(detector.analyzer, detection.input, segment_levels=detection.analysis.segment_levels)
     previews = [kept[n][1][0] for n in points]  # sample 0's
     # every sample's mu0 scored like the final edits (``exact`` changes nothing), then averaged
     maps = [shared.mean_map(list(kept[n][1])) for n in points]

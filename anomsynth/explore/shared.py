@@ -18,16 +18,18 @@ from anomsynth.imageio import resize
 
 
 class InputAnalysis:
-    """``InputAnalysis(analyzer, image (3, H, W) in [0, 1])``; ``segment_ids`` may be passed when
-    already computed for this image (``AnalysisResult.segment_ids``)."""
+    """``InputAnalysis(analyzer, image (3, H, W) in [0, 1])``; ``segment_levels`` may be passed when
+    already computed for this image (``AnalysisResult.segment_levels``); ``segment_ids`` is the
+    ``(H, W)`` level shown."""
 
-    def __init__(self, analyzer: Analyzer, image: torch.Tensor, segment_ids: np.ndarray | None = None):
+    def __init__(self, analyzer: Analyzer, image: torch.Tensor, segment_levels: np.ndarray | None = None):
         if image.ndim != 3 or image.shape[0] != 3:
             raise AnomsynthError(f"input image must be (3, H, W), got {tuple(image.shape)}")
         self.analyzer = analyzer
         self.image = image.float().clamp(0, 1)
         self.size = tuple(self.image.shape[-2:])
-        self.segment_ids = analyzer.segments(self.image) if segment_ids is None else np.asarray(segment_ids)
+        self.segment_levels = analyzer.segment_levels(self.image) if segment_levels is None else np.asarray(segment_levels)
+        self.segment_ids = analyzer.shown_level(self.segment_levels)
 
     def aligned(self, edits: list[torch.Tensor]) -> torch.Tensor:
         """Edits (3, h, w) in [0, 1], any size -> (N, 3, H, W) at the input's size."""
@@ -35,7 +37,7 @@ class InputAnalysis:
 
     def maps(self, edits: list[torch.Tensor]) -> list[np.ndarray]:
         """Anomaly maps (H, W) float32 of each edit, equal to ``Analyzer(input, edit).anomaly``."""
-        return [self.analyzer(self.image, e, segment_ids=self.segment_ids, embedding="none").anomaly for e in edits]
+        return [self.analyzer(self.image, e, segment_ids=self.segment_levels, embedding="none").anomaly for e in edits]
 
     def mean_map(self, edits: list[torch.Tensor]) -> np.ndarray:
         """(H, W) float32: the mean of :meth:`maps` -- one input's map from several samples' edits,
