@@ -71,7 +71,8 @@ CAPTIONS = {
     "tsne": "input | edited features in one joint t-SNE (PCA) embedding: equal colours mean similar features; "
             "colours that change mark what the edit changed.",
     "anomaly": "anomaly map: how much input and edit differ in the chosen feature space (default: CIELAB colour and "
-               "texture, each calibrated on in-distribution edits, then averaged), per segment. Bright = changed.",
+               "texture, each minus the change expected of in-distribution content like the pixel's, then averaged), "
+               "averaged over segments at four scales. Bright = changed more than such content is.",
     "mask": "the map thresholded (red) and, for examples, the ground-truth outline (green).",
     "inpainted": "What would the model put there? **Inpaint** re-synthesises the flagged (red) pixels without showing "
                  "them to the model and keeps the rest: an anomaly the map found turns into scene.",

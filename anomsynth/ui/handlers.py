@@ -223,7 +223,7 @@ def default_threshold(maps) -> float:
 
 
 SCORE_NAMES = {
-    "fused": "calibrated distance (0 = the change expected of ID content like this pixel's; 1 = the spread of the top 1% of ID changes)",
+    "fused": "calibrated distance (0 = as expected of ID content)",
     "lab": "CIELAB colour difference", "rgbdiff": "RGB difference", "texture": "texture distance", "ssim": "1 − SSIM",
 }
 

@@ -86,8 +86,13 @@ def _colourbar(scale: tuple[float, float], label: str, width_px: int, cmap: str)
     from matplotlib.colors import Normalize
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(width_px / 100, 0.62), dpi=100)
-    ax = fig.add_axes((0.04, 0.55, 0.92, 0.3))
+    import textwrap
+
+    lines = textwrap.wrap(label, max(20, width_px // 6)) or [""]  # the title wraps instead of being cut
+    height = 0.62 + 0.2 * (len(lines) - 1)  # inches
+    fig = Figure(figsize=(width_px / 100, height), dpi=100)
+    ax = fig.add_axes((0.04, 0.55 * 0.62 / height, 0.92, 0.3 * 0.62 / height))
+    label = "\n".join(lines)
     from matplotlib.colorbar import ColorbarBase
 
     ColorbarBase(ax, cmap=colormaps[cmap], norm=Normalize(*scale), orientation="horizontal")
