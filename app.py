@@ -70,8 +70,8 @@ CAPTIONS = {
               "upsampled), so what it left alone stays sharp; the zip also has the raw edit resized, which the analysis compares.",
     "tsne": "input | edited features in one joint t-SNE (PCA) embedding: equal colours mean similar features; "
             "colours that change mark what the edit changed.",
-    "anomaly": "anomaly map: how much input and edit differ in the chosen feature space (default: CIELAB colour and "
-               "texture, each minus the change expected of in-distribution content like the pixel's, then averaged), "
+    "anomaly": "anomaly map: how much input and edit differ in the chosen feature space (default: CIELAB colour, "
+               "texture and RGB, each minus the change expected of in-distribution content like the pixel's, then averaged), "
                "averaged over segments at four scales. Bright = changed more than such content is.",
     "mask": "the map thresholded (red) and, for examples, the ground-truth outline (green).",
     "inpainted": "What would the model put there? **Inpaint** re-synthesises the flagged (red) pixels without showing "
@@ -185,7 +185,7 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
                         c["seed"] = gr.Number(defaults["seed"], precision=0, minimum=0, label="seed")
                     with gr.Row():
                         c["features"] = gr.Dropdown(feature_choices, value=defaults["features"], label="feature space",
-                                                    elem_id="features", info="fused (CIELAB + texture, the default), lab, texture, unet, rgb, rgbdiff and ssim always run here")
+                                                    elem_id="features", info="fused (CIELAB + texture + RGB difference, the default), lab, texture, unet, rgb, rgbdiff and ssim always run here")
                         c["upsample"] = gr.Dropdown(["bilateral", "bilinear"], value=defaults["upsample"],
                                                     label="upsampler (bilateral: parameter-free, not FeatUp)")
                     with gr.Row():

@@ -26,9 +26,10 @@ from anomsynth.imageio import load_image, resize
 
 
 def default_analysis() -> AnalyzerConfig:
-    """Offline defaults (chosen on validation scenes, README): CIELAB colour and texture, compared
-    at the edit's resolution, each calibrated against its null and averaged; parameter-free
-    bilateral upsampling of the map; superpixel segments. The same as ``AnalyzerConfig()``."""
+    """Offline defaults (chosen on validation scenes, README): CIELAB colour, texture and the RGB
+    difference, compared at the edit's resolution, each calibrated against its content null and
+    averaged; parameter-free bilateral upsampling of the map; superpixel segments at four scales.
+    The same as ``AnalyzerConfig()``."""
     return AnalyzerConfig()
 
 

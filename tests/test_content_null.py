@@ -93,7 +93,8 @@ def test_fused_analysis_subtracts_the_expected_score(tmp_path):
     stats = {"lab": NullStats(0.05, 0.25), "texture": NullStats(0.1, 0.5)}
     null = _null()
     Calibration(stats, {}, null).save(tmp_path / "cal.json")
-    config = AnalyzerConfig(calibration=str(tmp_path / "cal.json"), segments="none", embedding="none")
+    config = AnalyzerConfig(fusion=("lab", "texture"), calibration=str(tmp_path / "cal.json"), segments="none",
+                            embedding="none")
     with_content = Analyzer(config)(image, edit)
     expected = null.expected(image)
     by_hand = fuse([(with_content.space_scores[s] - expected[s]) / stats[s].scale for s in ("lab", "texture")])
@@ -127,13 +128,15 @@ def test_analyze_command_uses_the_built_in_content_null(tmp_path):
         maps[null] = np.load(tmp_path / null / "anomaly.npy")
     calibration = Calibration.load(DEFAULT_MODEL_DIR / CALIBRATION_FILE)
     assert calibration.content is not None and calibration.content.descriptors.shape == (30000, DESCRIPTOR_SIZE)
+    spaces = AnalyzerConfig().fusion
+    assert set(spaces) <= set(calibration.content.spaces) and set(spaces) <= set(calibration.spaces)
     from anomsynth.imageio import load_image
 
     loaded = load_image(paths[0])
     plain = Analyzer(AnalyzerConfig(calibration=str(DEFAULT_MODEL_DIR / CALIBRATION_FILE), null="global",
                                     segments="none", embedding="none"))(loaded, load_image(paths[1]))
     expected = calibration.content.expected(loaded)
-    by_hand = fuse([(plain.space_scores[s] - expected[s]) / calibration.stats(s).scale for s in ("lab", "texture")])
+    by_hand = fuse([(plain.space_scores[s] - expected[s]) / calibration.stats(s).scale for s in spaces])
     np.testing.assert_allclose(maps["content"], by_hand, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(maps["global"], plain.anomaly, rtol=1e-4, atol=1e-4)
     assert np.abs(maps["content"] - maps["global"]).max() > 0.05

@@ -12,7 +12,9 @@ the house (3 of 6 -> 2; its AP fell from 0.43 to 0.23). The content null was cho
 scenes (AP +0.044 world, +0.061 novel); with it the fourth meadow's hottest segment moved onto its
 anomaly (2 of 6 -> 3) and the mean AP stayed (0.413 against 0.416). Segments at four scales
 were chosen on validation scenes (AP +0.033 world, +0.069 novel); with them the same three hit
-and the mean AP rose to 0.465 (the half-hidden bridge's from 0.27 to 0.55).
+and the mean AP rose to 0.465 (the half-hidden bridge's from 0.27 to 0.55). The RGB difference as a
+third fused space (chosen on validation: AP +0.021 world, +0.013 novel, F1* higher on both) keeps
+the same three and the mean AP (0.463).
 """
 
 from pathlib import Path
@@ -51,4 +53,4 @@ def test_hottest_segment_lies_on_the_anomaly_in_most_examples(seed):
     hits = [name for name, share in shares.items() if share > 0.5]
     assert len(hits) >= 3, shares
     assert {"world-023-meadow", "world-037-meadow", "world-068-meadow"} <= set(hits), shares
-    assert np.mean(list(precision.values())) > 0.44, precision  # 0.465 measured (0.413 with one segment scale)
+    assert np.mean(list(precision.values())) > 0.44, precision  # 0.463 measured (0.413 with one segment scale)

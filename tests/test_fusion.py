@@ -89,7 +89,7 @@ def _scene_with_patch(h=48, w=60, seed=0):
 def test_fused_analysis_finds_a_pasted_object_and_keeps_raw_space_scores():
     image, clean, mask = _scene_with_patch()
     result = Analyzer(AnalyzerConfig(embedding="pca"))(image, clean)
-    assert AnalyzerConfig().features == "fused" and set(result.space_scores) == {"lab", "texture"}
+    assert AnalyzerConfig().features == "fused" and set(result.space_scores) == {"lab", "texture", "rgbdiff"}
     assert result.anomaly.shape == mask.shape and result.raw_score.shape == mask.shape
     inside, outside = result.anomaly[mask].mean(), result.anomaly[~mask].mean()
     assert inside > 0.5 and outside < 0.1  # no calibration file: each image by its own median / q99
@@ -155,7 +155,7 @@ def test_detector_calibration_and_the_calibrate_command(tiny_model_dir, tmp_path
     detector = Detector(config)
     images = [torch.rand(3, 20, 24, generator=torch.Generator().manual_seed(k)) for k in range(3)]
     calibration = calibrate_detector(detector, images)
-    assert set(calibration.spaces) == {"lab", "texture"} and calibration.source["images"] == 3
+    assert set(calibration.spaces) == {"lab", "texture", "rgbdiff"} and calibration.source["images"] == 3
     lab_maps = [detector.detect(image, seed=k).analysis.space_scores["lab"] for k, image in enumerate(images)]
     expected = null_stats(lab_maps)
     assert calibration.spaces["lab"].median == pytest.approx(expected.median, rel=1e-4, abs=1e-6)
@@ -170,11 +170,11 @@ def test_detector_calibration_and_the_calibrate_command(tiny_model_dir, tmp_path
     assert main(["calibrate", str(folder), "-o", str(out), "--n", "2", "--model", str(tiny_model_dir),
                  "--steps", "2", "--t-start", "300", "--device", "cpu"]) == 0
     payload = json.loads(out.read_text())
-    assert set(payload["spaces"]) == {"lab", "texture"} and payload["source"]["images"] == 2
+    assert set(payload["spaces"]) == {"lab", "texture", "rgbdiff"} and payload["source"]["images"] == 2
     assert payload["content_null"] == "calibration-content.safetensors"
     content = Calibration.load(out).content  # 2 images at the edit's resolution, every pixel kept
     h, w = detector.detect(images[0]).edited_model.shape[-2:]
-    assert content.spaces == ("lab", "texture") and content.descriptors.shape == (2 * h * w, 15)
+    assert content.spaces == ("lab", "texture", "rgbdiff") and content.descriptors.shape == (2 * h * w, 15)
     # a detector whose model folder has the files uses them; the caller's config is left alone
     for name in ("calibration.json", "calibration-content.safetensors"):
         (tiny_model_dir / name).write_bytes((tmp_path / name).read_bytes())

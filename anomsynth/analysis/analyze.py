@@ -48,7 +48,7 @@ class AnalyzerConfig:
     by itself), combined by ``fusion_rule``."""
 
     features: str = FUSED
-    fusion: tuple[str, ...] = ("lab", "texture")  # chosen on validation scenes (README)
+    fusion: tuple[str, ...] = ("lab", "texture", "rgbdiff")  # chosen on validation scenes (README)
     fusion_rule: str = "mean"
     calibration: str | None = None  # calibration JSON (see fusion.py)
     null: str = "content"  # "content": the calibration's content null where it has one; "global": its medians

@@ -49,7 +49,7 @@ def content_descriptor(image: torch.Tensor) -> np.ndarray:
     return np.concatenate([p.reshape(p.shape[0], -1) for p in parts]).T.astype(np.float32)
 
 
-@dataclass
+@dataclass(eq=False)
 class ContentNull:
     """Null pixels: ``descriptors (N, 15)`` of in-distribution inputs and their raw ``scores (N, S)``
     in each of ``spaces``; :meth:`expected` is the mean score of the ``neighbours`` nearest."""

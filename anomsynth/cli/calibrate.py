@@ -51,11 +51,11 @@ def in_distribution_images(root: Path, n: int) -> list[Path]:
 def run(args: argparse.Namespace) -> int:
     if args.features != "fused":
         raise AnomsynthError("calibration is for --features fused (a single space needs none)")
+    if args.content_pixels < 0 or args.neighbours < 1:
+        raise AnomsynthError("--content-pixels must be >= 0 and --neighbours >= 1")
     detector = detector_from_args(args)
     files = in_distribution_images(Path(args.data), args.n)
     bar = tqdm(total=len(files), desc="calibrating")
-    if args.content_pixels < 0 or args.neighbours < 1:
-        raise AnomsynthError("--content-pixels must be >= 0 and --neighbours >= 1")
     calibration = calibrate(detector, files, callback=lambda done, total: bar.update(1),
                             source={"data": str(args.data), "model": str(args.model)},
                             content_pixels=args.content_pixels, neighbours=args.neighbours)

@@ -1,8 +1,8 @@
 """``python -m anomsynth detect INPUT -o OUTDIR``: edit + analyze in one call (the whole method).
 
 Defaults: the built-in model, reverse timestep matching from t = 600, 6 samples of 8 DDIM steps,
-CIELAB + texture calibrated and fused, bilateral upsampling, superpixel segments; nothing is
-downloaded. Writes ``edited.png`` (sample 0) and the analysis outputs.
+CIELAB + texture + RGB difference, each calibrated against the content null and fused, bilateral
+upsampling, superpixel segments at four scales; nothing is downloaded. Writes ``edited.png`` (sample 0) and the analysis outputs.
 
 ``--samples N`` (default 6): N seeds (seed .. seed+N-1) in one batch; ``anomaly.npy`` is the mean
 of the N maps; with N > 1 also ``uncertainty.npy`` their per-pixel standard deviation,

@@ -3,7 +3,7 @@
 A :class:`Method` is data. Detector methods (ours, guidance baselines, analysis ablations, SSIM)
 are an :class:`~anomsynth.diffusion.edit.EditConfig` and an
 :class:`~anomsynth.analysis.analyze.AnalyzerConfig`, both given as overrides of the run's base
-settings (the base is "ours": reverse timestep matching, the fused CIELAB + texture analysis, superpixels);
+settings (the base is "ours": reverse timestep matching, the fused CIELAB + texture + RGB-difference analysis, superpixels at 4 scales);
 methods whose edit settings agree share one edit per image and seed, methods whose analysis
 differs only in ``segments`` share the raw score. Baseline methods (GMM, nearest neighbour,
 flow) are an estimator of :mod:`anomsynth.eval.baselines` on a feature space, "+ segments".
@@ -144,7 +144,7 @@ BUILTIN: dict[str, Method] = {m.name: m for m in (
     _m("clip", "Ours w/ CLIP", "ablation", "Ours w/ CLIP", analysis={"features": "clip"}),
     _m("dino", "Ours w/ DINOv1", "ablation", "Ours w/ DINOv1", analysis={"features": "dino"}),
     _m("maskclip", "Ours w/ MaskCLIP (paper's features)", "ours", "Ours w/ FeatUp", analysis={"features": "maskclip"}),
-    _m("ours", "Ours (reverse matching; CIELAB + texture, content-null calibrated; superpixels)", "ours", "Ours w/ FeatUp"),
+    _m("ours", "Ours (reverse matching; CIELAB + texture + RGB diff., content-null calibrated; superpixels at 4 scales)", "ours", "Ours w/ FeatUp"),
 )}
 
 DEFAULT_METHODS = ("ssim", "gmm", "nn", "flow", "mismatched", "forward", "rgb", "rgbdiff", "lab", "texture", "unet",
