@@ -79,6 +79,7 @@ def test_calibration_with_content_null_round_trip(tmp_path):
     image = _halves(RED, GREEN)
     for space in null.spaces:
         np.testing.assert_allclose(loaded.expected(image)[space], null.expected(image)[space], rtol=1e-5, atol=1e-6)
+    assert Calibration.load(path).content is Calibration.load(path).content  # one index per file
     (tmp_path / "cal-content.safetensors").write_bytes(b"not a safetensors file")
     with pytest.raises(AnomsynthError, match="not a readable content null"):
         Calibration.load(path)

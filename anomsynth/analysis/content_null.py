@@ -34,6 +34,7 @@ from anomsynth.errors import AnomsynthError
 
 DESCRIPTOR_SIZE = 15
 FORMAT = "anomsynth-content-null/1"
+_LOADED: dict[tuple, "ContentNull"] = {}  # (resolved path, mtime, size) -> the loaded content null
 
 
 def content_descriptor(image: torch.Tensor) -> np.ndarray:
@@ -119,11 +120,21 @@ class ContentNull:
 
     @classmethod
     def load(cls, path: str | Path) -> "ContentNull":
-        from safetensors import SafetensorError, safe_open
-
+        """Read a saved content null; the same unchanged file gives the same object (its
+        nearest-neighbour index is built once per process, not once per detector)."""
         path = Path(path)
         if not path.is_file():
             raise AnomsynthError(f"no content null file {path}")
+        stat = path.stat()
+        key = (str(path.resolve()), stat.st_mtime_ns, stat.st_size)
+        if key not in _LOADED:
+            _LOADED[key] = cls._read(path)
+        return _LOADED[key]
+
+    @classmethod
+    def _read(cls, path: Path) -> "ContentNull":
+        from safetensors import SafetensorError, safe_open
+
         try:
             with safe_open(str(path), framework="numpy") as f:
                 meta = f.metadata() or {}
