@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 
 from anomsynth.cli.common import add_model_args, model_from_args, output_folder
-from anomsynth.diffusion.settings import MAX_SAMPLES
+from anomsynth.diffusion.settings import check_samples
 from anomsynth.diffusion.inpaint import InpaintConfig, inpaint_images
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import load_image, save_image
@@ -64,8 +64,7 @@ def mask_from_map(path: str, size: tuple[int, int], threshold: float | None) -> 
 def run(args: argparse.Namespace) -> int:
     from anomsynth.cli.sweep import load_mask
 
-    if not 1 <= args.samples <= MAX_SAMPLES:
-        raise AnomsynthError(f"--samples must be between 1 and {MAX_SAMPLES}, got {args.samples}")
+    check_samples(args.samples, "--samples")
     image = load_image(args.input)
     size = tuple(image.shape[-2:])
     threshold = None

@@ -26,7 +26,7 @@ from anomsynth.diffusion.denoiser import Denoiser
 from anomsynth.diffusion.sampler import draw_noise, make_generators, timestep_indices
 from anomsynth.diffusion.schedule import alpha_bar_at, q_sample
 from anomsynth.diffusion.schedulers import make_step
-from anomsynth.diffusion.settings import check_t_start
+from anomsynth.diffusion.settings import check_eta, check_t_start
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import from_model_range, resize, to_model_range
 
@@ -48,8 +48,7 @@ class InpaintConfig:
             raise AnomsynthError(f"inpainting steps must be at least 1, got {self.steps}")
         if not 1 <= self.resample <= MAX_RESAMPLE:
             raise AnomsynthError(f"resample must be between 1 and {MAX_RESAMPLE}, got {self.resample}")
-        if not 0.0 <= self.eta <= 1.0:
-            raise AnomsynthError(f"eta must be in [0, 1], got {self.eta}")
+        check_eta(self.eta)
         if timesteps is not None:
             check_t_start(self.t_start, timesteps)
 

@@ -87,6 +87,18 @@ def check_t_start(t_start: int | None, timesteps: int) -> None:
         raise AnomsynthError(f"t_start must be between 1 and T = {timesteps}, got {t_start}")
 
 
+def check_eta(eta: float) -> None:
+    """DDIM eta in [0, 1], or a one-line AnomsynthError."""
+    if not 0.0 <= eta <= 1.0:
+        raise AnomsynthError(f"eta must be in [0, 1], got {eta}")
+
+
+def check_samples(samples: int, name: str = "samples") -> None:
+    """A number of samples (seeds) in 1..MAX_SAMPLES, or a one-line AnomsynthError naming ``name``."""
+    if not 1 <= int(samples) <= MAX_SAMPLES:
+        raise AnomsynthError(f"{name} must be between 1 and {MAX_SAMPLES}, got {samples}")
+
+
 def setting(default, help: str, parse=None, choices=None):
     """A dataclass field carrying its CLI help, value parser and choices."""
     return field(default=default, metadata={"help": help, "parse": parse or type(default), "choices": choices})
@@ -135,10 +147,8 @@ class EditConfig:
             raise AnomsynthError(f"strength must be between 0 and {MAX_STRENGTH:g}, got {self.strength}")
         if self.steps is not None and self.steps < 1:
             raise AnomsynthError(f"steps must be at least 1, got {self.steps}")
-        if not 1 <= int(self.samples) <= MAX_SAMPLES:
-            raise AnomsynthError(f"samples must be between 1 and {MAX_SAMPLES}, got {self.samples}")
-        if not 0.0 <= self.eta <= 1.0:
-            raise AnomsynthError(f"eta must be in [0, 1], got {self.eta}")
+        check_samples(self.samples)
+        check_eta(self.eta)
         if self.robust_scale is not None and not 0.0 < float(self.robust_scale) <= 10.0:
             raise AnomsynthError(f"robust_scale must be in (0, 10] or None, got {self.robust_scale}")
 
