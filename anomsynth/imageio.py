@@ -130,13 +130,14 @@ def save_image(image: torch.Tensor, path: str | Path) -> Path:
     return path
 
 
-def resize(images: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """Resize ``(B, 3, H, W)`` or ``(3, H, W)`` to ``size = (h, w)`` (bilinear, antialiased)."""
+def resize(images: torch.Tensor, size: tuple[int, int], clamp: bool = True) -> torch.Tensor:
+    """Resize ``(B, C, H, W)`` or ``(C, H, W)`` to ``size = (h, w)`` (bilinear, antialiased);
+    ``clamp``: into [0, 1] (images; off for score maps)."""
     single = images.ndim == 3
     batch = images[None] if single else images
     if tuple(batch.shape[-2:]) != tuple(size):
         batch = F.interpolate(batch, size=tuple(size), mode="bilinear", antialias=True, align_corners=False)
-        batch = batch.clamp(0, 1)
+        batch = batch.clamp(0, 1) if clamp else batch
     return batch[0] if single else batch
 
 

@@ -15,7 +15,6 @@ from typing import Callable, Sequence
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from anomsynth.analysis.analyze import AnalysisResult, Analyzer, AnalyzerConfig, analyze_samples, mean_analysis
 from anomsynth.diffusion.edit import EditConfig, edit_images, sample_batch
@@ -184,7 +183,8 @@ def calibrate(detector: Detector, images: Sequence[torch.Tensor | str | Path], s
         compared_images.append(compared)
         for space, raw in detection.analysis.space_scores.items():
             maps.setdefault(space, []).append(raw)
-            compared_maps.setdefault(space, []).append(resize_map(raw, tuple(compared.shape[-2:])))
+            raw_compared = resize(torch.from_numpy(np.asarray(raw, np.float32))[None], tuple(compared.shape[-2:]), clamp=False)
+            compared_maps.setdefault(space, []).append(raw_compared[0].numpy())
         if callback is not None:
             callback(k + 1, len(images))
     edit = detector.config.edit
@@ -195,11 +195,3 @@ def calibrate(detector: Detector, images: Sequence[torch.Tensor | str | Path], s
     if content is not None:
         info["content_null"] = {"pixels": len(content.descriptors), "neighbours": content.neighbours}
     return Calibration({space: null_stats(raw) for space, raw in maps.items()}, info, content)
-
-
-def resize_map(score: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """``(H, W)`` score map -> ``(h, w)`` (bilinear, antialiased, unclamped)."""
-    if tuple(score.shape) == tuple(size):
-        return np.asarray(score, np.float32)
-    t = torch.from_numpy(np.asarray(score, np.float32))[None, None]
-    return F.interpolate(t, size=size, mode="bilinear", antialias=True, align_corners=False)[0, 0].numpy()
