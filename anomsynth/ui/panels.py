@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import json
+import textwrap
 import zipfile
 from functools import lru_cache
 from dataclasses import dataclass, field
@@ -85,8 +86,6 @@ def _colourbar(scale: tuple[float, float], label: str, width_px: int, cmap: str)
     from matplotlib import colormaps
     from matplotlib.colors import Normalize
     from matplotlib.figure import Figure
-
-    import textwrap
 
     lines = textwrap.wrap(label, max(20, width_px // 6)) or [""]  # the title wraps instead of being cut
     height = 0.62 + 0.2 * (len(lines) - 1)  # inches
