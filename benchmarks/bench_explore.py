@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from anomsynth.analysis.score import flag_threshold  # noqa: E402
 from anomsynth.diffusion.edit import EditConfig  # noqa: E402
 from anomsynth.diffusion.inpaint import inpaint_images  # noqa: E402
 from anomsynth.explore.anytime import detect_anytime  # noqa: E402
@@ -61,8 +62,8 @@ def main() -> None:
     default = Detector(DetectorConfig(analysis=no_tsne), denoiser=base.denoiser)  # 6 samples x 8 steps
     base.detect(image)  # warm-up: model load, first calls
     full.detect(image)
-    flagged = default.detect(image).anomaly  # the app's Inpaint button: the pixels >= half the map's maximum
-    flagged = torch.from_numpy(flagged >= 0.5 * flagged.max())
+    flagged = default.detect(image).anomaly  # the app's Inpaint button: the pixels >= the flag threshold
+    flagged = torch.from_numpy(flagged >= flag_threshold(flagged))
 
     cases = {
         "detect": lambda: base.detect(image),

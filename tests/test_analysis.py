@@ -336,3 +336,11 @@ def test_upsample_rank_truncation_is_close_to_exact_for_low_rank_features():
     assert (exact - approx).abs().max() < 1e-3
     assert (Analyzer(AnalyzerConfig(features="rgb", upsample="bilateral", upsample_rank=1), extractor=rgb).score(feats, guide)
             - exact).abs().max() > 1e-2
+
+
+def test_flag_threshold_is_half_the_maximum_also_for_calibrated_maps_with_negative_scores():
+    from anomsynth.analysis.score import flag_threshold
+
+    anomaly = np.array([[-0.4, 0.1], [0.9, 0.3]], dtype=np.float32)
+    assert flag_threshold(anomaly) == pytest.approx(0.45)
+    assert (anomaly >= flag_threshold(anomaly)).sum() == 1

@@ -59,6 +59,12 @@ def feature_distance(feat_a: torch.Tensor, feat_b: torch.Tensor, kind: str = "co
     return DISTANCES[kind](feat_a, feat_b)
 
 
+def flag_threshold(anomaly: np.ndarray) -> float:
+    """The default threshold for *flagged* pixels of an anomaly map ``(H, W)`` (the pixels the app's
+    Inpaint button and ``inpaint --mask MAP.npy`` fill): half the map's maximum."""
+    return 0.5 * float(np.max(anomaly))
+
+
 def cosine_from_sums(dot: torch.Tensor, norm_a_sq: torch.Tensor, norm_b_sq: torch.Tensor,
                      eps: float = 1e-8) -> torch.Tensor:
     """``1 - cos`` from per-pixel sums accumulated over channel chunks: ``sum a*b``, ``sum a^2``,

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from anomsynth.analysis.score import flag_threshold
 from anomsynth.cli.common import add_model_args, model_from_args, output_folder
 from anomsynth.diffusion.settings import check_samples
 from anomsynth.diffusion.inpaint import InpaintConfig, inpaint_images
@@ -56,7 +57,7 @@ def mask_from_map(path: str, size: tuple[int, int], threshold: float | None) -> 
         raise AnomsynthError(f"cannot read anomaly map {path} ({error.__class__.__name__})") from None
     if values.ndim != 2 or not np.issubdtype(values.dtype, np.number) or not np.isfinite(values).all():
         raise AnomsynthError(f"anomaly map {path} must be a finite (H, W) array, got {values.dtype} {values.shape}")
-    threshold = 0.5 * float(values.max()) if threshold is None else float(threshold)
+    threshold = flag_threshold(values) if threshold is None else float(threshold)
     mask = torch.from_numpy(np.ascontiguousarray(values >= threshold).astype(np.float32))[None, None]
     return F.interpolate(mask, size=size, mode="nearest")[0, 0].numpy() > 0, threshold
 

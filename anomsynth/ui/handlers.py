@@ -20,6 +20,7 @@ import gradio as gr
 import numpy as np
 import torch
 
+from anomsynth.analysis.score import flag_threshold
 from anomsynth.errors import AnomsynthError
 from anomsynth.pipeline import Detector
 from anomsynth.ui.examples import image_key
@@ -219,7 +220,9 @@ def _finish_recording(recorder, outcomes) -> None:
 
 
 def default_threshold(maps) -> float:
-    return round(0.5 * shared_scale(maps)[1], 4)
+    """The flag threshold (:func:`~anomsynth.analysis.score.flag_threshold`) of the maps' shared
+    colour scale, rounded for the slider."""
+    return round(flag_threshold(shared_scale(maps)[1]), 4)
 
 
 SCORE_NAMES = {
