@@ -120,6 +120,19 @@ def test_multiscale_superpixels_pool_over_levels_and_show_scale_one():
         resolve("ours[superpixel_scales=a+b]")
 
 
+def test_superpixel_compactness_reaches_slic_and_is_checked():
+    rng = np.random.default_rng(0)
+    img = torch.from_numpy(rng.random((3, 40, 48), dtype=np.float32))
+    img[:, 8:30, 6:20] = torch.tensor([0.9, 0.1, 0.1])[:, None, None]
+    loose, default = (Analyzer(AnalyzerConfig(superpixels=20, superpixel_scales=(1.0,), superpixel_compactness=c,
+                                              embedding="none")).segment_levels(img)[0] for c in (0.5, 10.0))
+    assert not np.array_equal(loose, default)
+    expected = partition_ids(superpixel_labels(img, n_segments=20, compactness=0.5), max(4, 40 * 48 // 2500))
+    np.testing.assert_array_equal(loose, expected)
+    with pytest.raises(AnomsynthError, match="superpixel_compactness"):
+        Analyzer(AnalyzerConfig(superpixel_compactness=0))
+
+
 def test_superpixels_tile_a_structured_image():
     img = torch.zeros(3, 40, 48); img[:, :, 24:] = 1.0; img[0, 10:20, 5:15] = 1.0
     masks = superpixel_masks(img, n_segments=20)

@@ -63,6 +63,7 @@ class AnalyzerConfig:
     superpixels: int | None = None  # None: about one per 120 pixels, 24 to 300 (see superpixel_count)
     superpixel_scales: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)  # the map is the mean of the segment
     # means of superpixels at these multiples of ``superpixels`` (chosen on validation scenes, README)
+    superpixel_compactness: float = 10.0  # SLIC's colour / space trade-off (lower: segments follow colour edges)
     min_segment_area: int | None = None  # pixels; smaller segments are dropped (their pixels keep raw
     # scores); None: H*W / 2500, at least 4
     embedding: str = "tsne"  # "tsne" | "pca" | "none"
@@ -175,6 +176,8 @@ class Analyzer:
             raise AnomsynthError(f"compare_at must be one of {', '.join(COMPARE_AT)}, got {c.compare_at!r}")
         if c.null not in NULLS:
             raise AnomsynthError(f"null must be one of {', '.join(NULLS)}, got {c.null!r}")
+        if not 0 < c.superpixel_compactness <= 1000:
+            raise AnomsynthError(f"superpixel_compactness must be in (0, 1000], got {c.superpixel_compactness!r}")
         if not c.superpixel_scales or any(not (0 < float(x) <= 64) for x in c.superpixel_scales):
             raise AnomsynthError(f"superpixel_scales must be one or more numbers in (0, 64], got {c.superpixel_scales!r}")
         if c.fusion_rule not in FUSION_RULES:
@@ -231,7 +234,8 @@ class Analyzer:
         if c.segments == "sam":
             return disjoint_masks(sam_masks(image, self.sam, c.sam_settings), min_area)[None]
         count = c.superpixels or superpixel_count(h, w)
-        return np.stack([partition_ids(superpixel_labels(image, n_segments=max(2, round(count * scale))), min_area)
+        return np.stack([partition_ids(superpixel_labels(image, n_segments=max(2, round(count * scale)),
+                                                         compactness=c.superpixel_compactness), min_area)
                          for scale in c.superpixel_scales])
 
     def shown_level(self, levels: np.ndarray) -> np.ndarray:

@@ -53,6 +53,8 @@ def add_analysis_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--superpixel-scales", default=",".join(f"{x:g}" for x in DEFAULTS.superpixel_scales),
                    help="the map is the mean of the segment means of superpixels at these multiples of --superpixels "
                         "(1: one segmentation)")
+    g.add_argument("--superpixel-compactness", type=float, default=DEFAULTS.superpixel_compactness,
+                   help="SLIC compactness: lower makes superpixels follow colour edges, higher makes them square")
     g.add_argument("--min-segment-area", type=int, default=None, help="drop smaller segments (default: by image size)")
     g.add_argument("--embedding", choices=("tsne", "pca", "none"), default="tsne")
 
@@ -88,6 +90,7 @@ def analyzer_config_from_args(args: argparse.Namespace, device: str) -> Analyzer
         sam_checkpoint=args.sam_checkpoint, sam_kind=args.sam_kind,
         sam_settings=SamSettings(points_per_side=args.sam_points),
         superpixels=args.superpixels, superpixel_scales=superpixel_scales(args.superpixel_scales),
+        superpixel_compactness=args.superpixel_compactness,
         min_segment_area=args.min_segment_area, upsample_rank=args.upsample_rank, embedding=args.embedding,
         device=device)
 
