@@ -16,7 +16,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from anomsynth.analysis.analyze import AnalysisResult, Analyzer, AnalyzerConfig, analyze_samples, mean_analysis
+from anomsynth.analysis.analyze import AnalysisResult, Analyzer, AnalyzerConfig, analyze_samples, combine_analyses
 from anomsynth.diffusion.edit import EditConfig, edit_images, sample_batch
 from anomsynth.diffusion.models import Denoiser, load_model
 from anomsynth.diffusion.sampler import StepRecord
@@ -140,7 +140,7 @@ class Detector:
             analysis_started = time.perf_counter()
             rows = slice(k * n, (k + 1) * n)
             analyses = analyze_samples(self.analyzer, image, result.edited_model[rows])
-            analysis = mean_analysis(analyses)
+            analysis = combine_analyses(analyses, self.analyzer.config.sample_rule)
             timings = {"load_model": loaded - started, "edit": (edited_at - loaded) / len(tensors),
                        **analysis.timings, "analysis": time.perf_counter() - analysis_started}
             first = k * n

@@ -37,7 +37,7 @@ from scipy.ndimage import gaussian_filter  # noqa: E402
 from skimage.color import rgb2lab  # noqa: E402
 from sklearn.metrics import average_precision_score  # noqa: E402
 
-from anomsynth.analysis.analyze import AnalyzerConfig, analyze_samples, mean_analysis  # noqa: E402
+from anomsynth.analysis.analyze import AnalyzerConfig, analyze_samples, combine_analyses  # noqa: E402
 from anomsynth.analysis.segments import segment_mean  # noqa: E402
 from anomsynth.data.classes import ood_mask  # noqa: E402
 from anomsynth.data.rugd import RUGDDataset  # noqa: E402
@@ -128,7 +128,7 @@ def main() -> None:
             hot = first >= np.quantile(first, 1.0 - args.fraction)
             fills = inpaint_images(denoiser, [image] * 3, [torch.from_numpy(hot)] * 3, FILL,
                                    seeds=[100 * k + j for j in range(3)]).inpainted_model
-            refined = mean_analysis(analyze_samples(analyzer, image, fills)).anomaly
+            refined = combine_analyses(analyze_samples(analyzer, image, fills), analyzer.config.sample_rule).anomaly
             maps.setdefault("refine", []).append(refined)
             maps.setdefault("first + refine", []).append(first + refined)
             edit_errors["refine"].append(error(fills[0]))

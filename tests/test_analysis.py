@@ -357,3 +357,31 @@ def test_flag_threshold_is_half_the_maximum_also_for_calibrated_maps_with_negati
     anomaly = np.array([[-0.4, 0.1], [0.9, 0.3]], dtype=np.float32)
     assert flag_threshold(anomaly) == pytest.approx(0.45)
     assert (anomaly >= flag_threshold(anomaly)).sum() == 1
+
+
+def test_sample_rules_combine_the_raw_scores_of_several_edits():
+    from anomsynth.analysis.analyze import analyze_samples, combine_analyses
+
+    img = torch.zeros(3, 40, 48); img[:, :, 24:] = 1.0; img[1, 10:20, 5:15] = 1.0
+    edits = [img.clone() for _ in range(3)]
+    edits[0][1, 10:20, 5:15] = 0.0  # the square changed in two of three edits, the band in one
+    edits[1][1, 10:20, 5:15] = 0.0
+    edits[2][:, 30:36, 30:44] = 0.5
+    analyzer = Analyzer(AnalyzerConfig(superpixels=20, embedding="none"))
+    results = analyze_samples(analyzer, img, edits)
+    raws = np.stack([r.raw_score for r in results])
+    mean = combine_analyses(results, "mean")
+    np.testing.assert_allclose(mean.raw_score, raws.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(mean.anomaly, np.mean([r.anomaly for r in results], 0), rtol=1e-5, atol=1e-6)
+    median = combine_analyses(results, "median")
+    np.testing.assert_allclose(median.raw_score, np.median(raws, 0), rtol=1e-6)
+    np.testing.assert_allclose(median.anomaly, segment_mean(median.raw_score, results[0].segment_levels), rtol=1e-5, atol=1e-6)
+    lowest = combine_analyses(results, "min")
+    np.testing.assert_allclose(lowest.raw_score, raws.min(0), rtol=1e-6)
+    assert median.raw_score[15, 10] > median.raw_score[33, 37]  # kept where most edits agree
+    assert mean.raw_score[33, 37] > median.raw_score[33, 37]
+    np.testing.assert_allclose(combine_analyses(results, "trimmed").raw_score, np.sort(raws, 0)[1], rtol=1e-6)
+    with pytest.raises(AnomsynthError, match="sample rule"):
+        combine_analyses(results, "mode")
+    with pytest.raises(AnomsynthError, match="sample rule"):
+        Analyzer(AnalyzerConfig(sample_rule="mode"))

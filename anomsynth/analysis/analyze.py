@@ -66,6 +66,7 @@ class AnalyzerConfig:
     superpixel_compactness: float = 10.0  # SLIC's colour / space trade-off (lower: segments follow colour edges)
     min_segment_area: int | None = None  # pixels; smaller segments are dropped (their pixels keep raw
     # scores); None: H*W / 2500, at least 4
+    sample_rule: str = "mean"  # how the raw maps of several edits combine (SAMPLE_RULES)
     embedding: str = "tsne"  # "tsne" | "pca" | "none"
     channel_chunk: int = 64
     upsample_rank: int | None = None  # keep the top-r feature directions before upsampling (faster JBU)
@@ -96,26 +97,45 @@ def analyze_samples(analyzer: "Analyzer", image: torch.Tensor, edits, embedding:
     return [first] + [analyzer(image, e, segment_ids=first.segment_levels, embedding="none") for e in edits[1:]]
 
 
-def mean_analysis(results: list[AnalysisResult]) -> AnalysisResult:
-    """One input's analyses of several edits (the same segments) -> their mean: the maps, raw
-    scores, RGB differences and per-space scores averaged; the feature view and aligned edit of
-    the first; timings summed. Each map is linear in its raw score, so the mean of the maps is the
-    map of the mean raw score."""
+SAMPLE_RULES = {  # how the raw maps of one input's several edits combine, (N, H, W) -> (H, W)
+    "mean": lambda stack: stack.mean(0),
+    "median": lambda stack: np.median(stack, axis=0),
+    "trimmed": lambda stack: np.sort(stack, axis=0)[1:-1].mean(0) if len(stack) > 2 else stack.mean(0),
+    "min": lambda stack: stack.min(0),
+}
+
+
+def combine_analyses(results: list[AnalysisResult], rule: str = "mean") -> AnalysisResult:
+    """One input's analyses of several edits (the same segments) -> one: the raw scores and
+    per-space scores combined by ``rule`` (:data:`SAMPLE_RULES`: ``mean``; ``median``, ``trimmed``
+    = the mean without the lowest and highest, ``min`` = changed in every edit), the map the
+    segment mean of the combined raw score (for ``mean`` the mean of the maps: the segment mean is
+    linear); the RGB difference averaged; the feature view and aligned edit of the first;
+    timings summed."""
+    if rule not in SAMPLE_RULES:
+        raise AnomsynthError(f"unknown sample rule {rule!r}; choose one of {', '.join(SAMPLE_RULES)}")
     if len(results) == 1:
         return results[0]
-    first = results[0]
+    first, reduce = results[0], SAMPLE_RULES[rule]
 
-    def mean(arrays):
-        return np.mean(np.stack(arrays), axis=0).astype(np.float32)
+    def combine(arrays, how=reduce):
+        return how(np.stack(arrays)).astype(np.float32)
 
     timings: dict[str, float] = {}
     for r in results:
         for stage, seconds in r.timings.items():
             timings[stage] = timings.get(stage, 0.0) + seconds
+    raw = combine([r.raw_score for r in results])
+    if rule == "mean":
+        anomaly = combine([r.anomaly for r in results])
+    else:
+        from anomsynth.analysis.segments import segment_mean
+
+        anomaly = segment_mean(raw, first.segment_levels).astype(np.float32) if first.segment_levels is not None else raw
     return dataclasses.replace(
-        first, anomaly=mean([r.anomaly for r in results]), raw_score=mean([r.raw_score for r in results]),
-        rgb_difference=mean([r.rgb_difference for r in results]), timings=timings,
-        space_scores={space: mean([r.space_scores[space] for r in results]) for space in first.space_scores})
+        first, anomaly=anomaly, raw_score=raw, timings=timings,
+        rgb_difference=combine([r.rgb_difference for r in results], SAMPLE_RULES["mean"]),
+        space_scores={space: combine([r.space_scores[space] for r in results]) for space in first.space_scores})
 
 
 def orthonormal_span(feats: torch.Tensor, rank: int | None = None) -> torch.Tensor:
@@ -180,6 +200,8 @@ class Analyzer:
             raise AnomsynthError(f"superpixel_compactness must be in (0, 1000], got {c.superpixel_compactness!r}")
         if not c.superpixel_scales or any(not (0 < float(x) <= 64) for x in c.superpixel_scales):
             raise AnomsynthError(f"superpixel_scales must be one or more numbers in (0, 64], got {c.superpixel_scales!r}")
+        if c.sample_rule not in SAMPLE_RULES:
+            raise AnomsynthError(f"unknown sample rule {c.sample_rule!r}; choose one of {', '.join(SAMPLE_RULES)}")
         if c.fusion_rule not in FUSION_RULES:
             raise AnomsynthError(f"unknown fusion rule {c.fusion_rule!r}; choose one of {', '.join(FUSION_RULES)}")
         if c.features == FUSED and (not c.fusion or FUSED in c.fusion):

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from anomsynth.analysis.analyze import COMPARE_AT, FUSED, NULLS, SEGMENTERS, Analyzer, AnalyzerConfig
+from anomsynth.analysis.analyze import COMPARE_AT, FUSED, NULLS, SAMPLE_RULES, SEGMENTERS, Analyzer, AnalyzerConfig
 from anomsynth.analysis.fusion import FUSION_RULES, calibration_path
 from anomsynth.analysis.segments import SAM_KINDS, SamSettings
 from anomsynth.analysis.upsample import UPSAMPLERS
@@ -56,6 +56,9 @@ def add_analysis_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--superpixel-compactness", type=float, default=DEFAULTS.superpixel_compactness,
                    help="SLIC compactness: lower makes superpixels follow colour edges, higher makes them square")
     g.add_argument("--min-segment-area", type=int, default=None, help="drop smaller segments (default: by image size)")
+    g.add_argument("--sample-rule", choices=tuple(SAMPLE_RULES), default=DEFAULTS.sample_rule,
+                   help="how the raw maps of several edits (--samples) combine: mean; median; trimmed (without the "
+                        "lowest and highest); min (changed in every edit)")
     g.add_argument("--embedding", choices=("tsne", "pca", "none"), default="tsne")
 
 
@@ -90,7 +93,7 @@ def analyzer_config_from_args(args: argparse.Namespace, device: str) -> Analyzer
         sam_checkpoint=args.sam_checkpoint, sam_kind=args.sam_kind,
         sam_settings=SamSettings(points_per_side=args.sam_points),
         superpixels=args.superpixels, superpixel_scales=superpixel_scales(args.superpixel_scales),
-        superpixel_compactness=args.superpixel_compactness,
+        superpixel_compactness=args.superpixel_compactness, sample_rule=args.sample_rule,
         min_segment_area=args.min_segment_area, upsample_rank=args.upsample_rank, embedding=args.embedding,
         device=device)
 

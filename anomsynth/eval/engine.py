@@ -13,7 +13,7 @@ import time
 import numpy as np
 import torch
 
-from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig, analyze_samples, mean_analysis
+from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig, analyze_samples, combine_analyses
 from anomsynth.diffusion.edit import EditConfig
 from anomsynth.errors import AnomsynthError
 from anomsynth.eval.datasets import Item, Source
@@ -170,7 +170,8 @@ class Engine:
                     raw = raw_by_analysis[raw_key]
                     result_map = segment_mean(raw, analyzer.segment_levels(image)).astype(np.float32)
                 else:  # every sample's edit of this setting, the mean as the detector takes it
-                    result = mean_analysis(analyze_samples(analyzer, image, edits[ekey], embedding="none"))
+                    result = combine_analyses(analyze_samples(analyzer, image, edits[ekey], embedding="none"),
+                                              analysis.sample_rule)
                     result_map, raw = result.anomaly, result.raw_score
                 analysis_seconds = time.perf_counter() - t0
             raw_by_analysis[raw_key] = raw
