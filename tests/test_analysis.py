@@ -381,6 +381,7 @@ def test_sample_rules_combine_the_raw_scores_of_several_edits():
     assert median.raw_score[15, 10] > median.raw_score[33, 37]  # kept where most edits agree
     assert mean.raw_score[33, 37] > median.raw_score[33, 37]
     np.testing.assert_allclose(combine_analyses(results, "trimmed").raw_score, np.sort(raws, 0)[1], rtol=1e-6)
+    np.testing.assert_allclose(combine_analyses(results, "lcb").raw_score, raws.mean(0) - raws.std(0), rtol=1e-5, atol=1e-6)
     with pytest.raises(AnomsynthError, match="sample rule"):
         combine_analyses(results, "mode")
     with pytest.raises(AnomsynthError, match="sample rule"):

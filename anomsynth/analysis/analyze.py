@@ -102,13 +102,15 @@ SAMPLE_RULES = {  # how the raw maps of one input's several edits combine, (N, H
     "median": lambda stack: np.median(stack, axis=0),
     "trimmed": lambda stack: np.sort(stack, axis=0)[1:-1].mean(0) if len(stack) > 2 else stack.mean(0),
     "min": lambda stack: stack.min(0),
+    "lcb": lambda stack: stack.mean(0) - stack.std(0),
 }
 
 
 def combine_analyses(results: list[AnalysisResult], rule: str = "mean") -> AnalysisResult:
     """One input's analyses of several edits (the same segments) -> one: the raw scores and
     per-space scores combined by ``rule`` (:data:`SAMPLE_RULES`: ``mean``; ``median``, ``trimmed``
-    = the mean without the lowest and highest, ``min`` = changed in every edit), the map the
+    = the mean without the lowest and highest, ``min`` = changed in every edit, ``lcb`` = the mean
+    less the standard deviation over the edits: a change the edits agree on), the map the
     segment mean of the combined raw score (for ``mean`` the mean of the maps: the segment mean is
     linear); the RGB difference averaged; the feature view and aligned edit of the first;
     timings summed."""

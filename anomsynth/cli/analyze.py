@@ -58,7 +58,7 @@ def add_analysis_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--min-segment-area", type=int, default=None, help="drop smaller segments (default: by image size)")
     g.add_argument("--sample-rule", choices=tuple(SAMPLE_RULES), default=DEFAULTS.sample_rule,
                    help="how the raw maps of several edits (--samples) combine: mean; median; trimmed (without the "
-                        "lowest and highest); min (changed in every edit)")
+                        "lowest and highest); min (changed in every edit); lcb (mean - std over the edits)")
     g.add_argument("--embedding", choices=("tsne", "pca", "none"), default="tsne")
 
 
