@@ -141,3 +141,27 @@ def test_analyze_command_uses_the_built_in_content_null(tmp_path):
     np.testing.assert_allclose(maps["content"], by_hand, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(maps["global"], plain.anomaly, rtol=1e-4, atol=1e-4)
     assert np.abs(maps["content"] - maps["global"]).max() > 0.05
+
+
+def test_relative_spread_is_the_neighbours_score_deviation_over_its_typical_value():
+    from anomsynth.analysis.content_null import ContentNull, content_descriptor
+    from anomsynth.analysis.fusion import SPREAD_FLOOR, NullStats, calibrate
+
+    rng = np.random.default_rng(0)
+    green, red = _halves(GREEN, GREEN), _halves(RED, RED)
+    # stored null pixels: flat green content scored alike, red content scored 0 or 1 at random
+    descriptors = np.concatenate([content_descriptor(green), content_descriptor(red)])
+    n = len(descriptors) // 2
+    scores = np.concatenate([np.full(n, 0.2), rng.integers(0, 2, n).astype(float)])[:, None]
+    null = ContentNull(("lab",), descriptors, scores, neighbours=8)
+    expected, spread = null.expected_and_spread(red)
+    assert expected["lab"].mean() == pytest.approx(0.5, abs=0.15)
+    # typical spread: the mean neighbour deviation over every 10th stored pixel, half of which are red
+    assert null.typical_spread()[0] == pytest.approx(0.5 * 0.5, rel=0.3)
+    assert spread["lab"].mean() == pytest.approx(0.5 / null.typical_spread()[0], rel=0.2)
+    assert null.expected_and_spread(green)[1]["lab"].max() < 1e-3  # alike neighbours: no spread
+    assert null.expected_and_spread(green, spread=False)[1] == {}
+    raw = np.full((2, 2), 1.0, np.float32)
+    stats = NullStats(0.0, 0.5)
+    np.testing.assert_allclose(calibrate(raw, stats, np.zeros((2, 2)), np.full((2, 2), 2.0)), 1.0)  # 1 / (0.5 * 2)
+    np.testing.assert_allclose(calibrate(raw, stats, np.zeros((2, 2)), np.zeros((2, 2))), 1.0 / (0.5 * SPREAD_FLOOR))

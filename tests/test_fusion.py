@@ -182,7 +182,7 @@ def test_detector_calibration_and_the_calibrate_command(tiny_model_dir, tmp_path
         detector = Detector(config)
         assert detector.analysis_config().calibration == str(tiny_model_dir / "calibration.json")
         assert config.analysis.calibration is None
-        assert detector.analyzer.expected(images[0])  # the content null is in use
+        assert detector.analyzer.expected(images[0])[0]  # the content null is in use
     finally:
         for name in ("calibration.json", "calibration-content.safetensors"):
             (tiny_model_dir / name).unlink()

@@ -36,7 +36,7 @@ from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import resize
 
 SEGMENTERS = ("sam", "superpixel", "none")
-NULLS = ("content", "global")
+NULLS = ("content", "content-spread", "global")
 COMPARE_AT = ("edit", "input")
 FUSED = "fused"
 
@@ -51,7 +51,8 @@ class AnalyzerConfig:
     fusion: tuple[str, ...] = ("lab", "texture", "rgbdiff")  # chosen on validation scenes (README)
     fusion_rule: str = "mean"
     calibration: str | None = None  # calibration JSON (see fusion.py)
-    null: str = "content"  # "content": the calibration's content null where it has one; "global": its medians
+    null: str = "content"  # "content": the calibration's content null where it has one; "global": its medians;
+    # "content-spread": the content null's expectation, and its neighbours' spread scaling the null's scale
     compare_at: str = "edit"  # "edit": both images at the edit's resolution; "input": the edit upscaled
     weights: str | None = None  # local weights file for the feature network
     upsample: str = "bilateral"  # "bilateral" (parameter-free) | "bilinear" | "jbu" (FeatUp weights)
@@ -213,7 +214,7 @@ class Analyzer:
             self._extractors[extractor.name if c.features == FUSED else c.features] = extractor
         self._sam, self._jbu = sam, jbu
         self._calibration = Calibration.load(c.calibration) if c.calibration else None
-        self._expected_for: tuple[bytes, dict[str, np.ndarray]] | None = None  # the last input's (see expected)
+        self._expected_for: tuple[bytes, tuple[dict, dict]] | None = None  # the last input's (see expected)
 
     @property
     def spaces(self) -> tuple[str, ...]:
@@ -298,17 +299,19 @@ class Analyzer:
             return sums[0].sqrt()
         return cosine_from_sums(*sums)
 
-    def expected(self, compared: torch.Tensor) -> dict[str, np.ndarray]:
+    def expected(self, compared: torch.Tensor) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         """The content null's expected raw score per space ``(h, w)`` for the input as compared
-        ``(3, h, w)``; empty without a content null (or with ``null="global"``). The last input's
-        result is kept, so the N samples of one input ask once."""
+        ``(3, h, w)``, and (``null="content-spread"``) its relative spread; empty without a content
+        null (or with ``null="global"``). The last input's result is kept, so the N samples of one
+        input ask once."""
         content = self._calibration.content if self._calibration is not None else None
-        if content is None or self.config.null != "content" or self.config.features != FUSED:
-            return {}
+        if content is None or self.config.null == "global" or self.config.features != FUSED:
+            return {}, {}
         key = compared.float().contiguous().numpy().tobytes()
         if self._expected_for is None or self._expected_for[0] != key:
-            predicted = content.expected(compared)
-            self._expected_for = (key, {s: predicted[s] for s in self.spaces if s in predicted})
+            expected, spread = content.expected_and_spread(compared, spread=self.config.null == "content-spread")
+            self._expected_for = (key, ({s: expected[s] for s in self.spaces if s in expected},
+                                        {s: spread[s] for s in self.spaces if s in spread}))
         return self._expected_for[1]
 
     def to_input_size(self, scores: torch.Tensor, image: torch.Tensor) -> np.ndarray:
@@ -360,16 +363,17 @@ class Analyzer:
                 raw_maps[space] = self.score(feats, guide.to(feats.device), extractor).float().cpu()
             lap(f"upsample+score {space}")
             shown[space] = feats
-        expected = self.expected(guide)
+        expected, spread = self.expected(guide)
         lap("content null")
-        maps = list(raw_maps.values()) + [torch.from_numpy(v) for v in expected.values()]
-        upsampled = self.to_input_size(torch.stack(maps), image)
+        maps = list(raw_maps.values()) + [torch.from_numpy(v) for v in (*expected.values(), *spread.values())]
+        upsampled = list(self.to_input_size(torch.stack(maps), image))
         raw_maps = dict(zip(raw_maps, upsampled[:len(raw_maps)]))
-        expected = dict(zip(expected, upsampled[len(raw_maps):]))
+        expected = dict(zip(expected, upsampled[len(raw_maps):len(raw_maps) + len(expected)]))
+        spread = dict(zip(spread, upsampled[len(raw_maps) + len(expected):]))
         lap("upsample maps")
         if c.features == FUSED:
             calibration = self._calibration
-            calibrated = [calibrate(v, calibration.stats(k) if calibration else None, expected.get(k))
+            calibrated = [calibrate(v, calibration.stats(k) if calibration else None, expected.get(k), spread.get(k))
                           for k, v in raw_maps.items()]
             raw = fuse(calibrated, c.fusion_rule)
             lap("calibrate+fuse")

@@ -60,6 +60,7 @@ class ContentNull:
     scores: np.ndarray
     neighbours: int = 16
     _index: object = field(default=None, repr=False, compare=False)
+    _typical: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
         self.spaces = tuple(self.spaces)
@@ -75,21 +76,47 @@ class ContentNull:
         if not (np.isfinite(self.descriptors).all() and np.isfinite(self.scores).all()):
             raise AnomsynthError("content null holds non-finite values")
 
-    def _regressor(self):
+    def _neighbours(self):
+        """The nearest-neighbour index over the standardised stored descriptors (built once)."""
         if self._index is None:
-            from sklearn.neighbors import KNeighborsRegressor
+            from sklearn.neighbors import NearestNeighbors
 
             self._mean = self.descriptors.mean(0)
             self._std = self.descriptors.std(0) + 1e-6
-            self._index = KNeighborsRegressor(self.neighbours).fit((self.descriptors - self._mean) / self._std, self.scores)
+            self._index = NearestNeighbors(n_neighbors=self.neighbours).fit((self.descriptors - self._mean) / self._std)
         return self._index
+
+    def _neighbour_scores(self, descriptors: np.ndarray) -> np.ndarray:
+        """``(P, 15)`` descriptors -> the stored scores of each one's ``neighbours`` nearest, ``(P, k, S)``."""
+        index = self._neighbours()
+        _, nearest = index.kneighbors((descriptors - self._mean) / self._std)
+        return self.scores[nearest]
 
     def expected(self, image: torch.Tensor) -> dict[str, np.ndarray]:
         """``(3, h, w)`` input (at the compared resolution) -> the expected raw score per space, ``(h, w)``."""
+        return self.expected_and_spread(image, spread=False)[0]
+
+    def expected_and_spread(self, image: torch.Tensor, spread: bool = True
+                            ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """``(3, h, w)`` input -> per space the expected raw score ``(h, w)`` and (``spread``) the
+        *relative spread*: the standard deviation of the neighbours' scores over its mean across
+        the stored pixels (1 = as variable as in-distribution content usually is), ``(h, w)``."""
         h, w = image.shape[-2:]
-        regressor = self._regressor()
-        predicted = regressor.predict((content_descriptor(image) - self._mean) / self._std).reshape(h, w, -1)
-        return {space: predicted[..., j].astype(np.float32) for j, space in enumerate(self.spaces)}
+        near = self._neighbour_scores(content_descriptor(image))  # (h*w, k, S)
+        expected = near.mean(1).reshape(h, w, -1)
+        spreads = {}
+        if spread:
+            relative = (near.std(1) / self.typical_spread()).reshape(h, w, -1)
+            spreads = {space: relative[..., j].astype(np.float32) for j, space in enumerate(self.spaces)}
+        return {space: expected[..., j].astype(np.float32) for j, space in enumerate(self.spaces)}, spreads
+
+    def typical_spread(self) -> np.ndarray:
+        """``(S,)``: the mean over stored pixels (every 10th) of their neighbours' score standard
+        deviation, per space (the stored pixel itself among its neighbours)."""
+        if self._typical is None:
+            near = self._neighbour_scores(self.descriptors[::10])
+            self._typical = np.maximum(near.std(1).mean(0), 1e-12)
+        return self._typical
 
     @classmethod
     def fit(cls, images: list[torch.Tensor], raw_maps: dict[str, list[np.ndarray]], pixels: int = 30000,

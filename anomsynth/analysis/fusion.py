@@ -51,13 +51,19 @@ def null_stats(raw_maps: list[np.ndarray]) -> NullStats:
     return NullStats(float(np.median(values)), float(np.quantile(values, 0.99)))
 
 
-def calibrate(raw: np.ndarray, stats: NullStats | None, expected: np.ndarray | None = None) -> np.ndarray:
+SPREAD_FLOOR = 0.25  # a relative spread below this counts as this (few neighbours, all alike)
+
+
+def calibrate(raw: np.ndarray, stats: NullStats | None, expected: np.ndarray | None = None,
+              spread: np.ndarray | None = None) -> np.ndarray:
     """``(H, W)`` raw map -> calibrated map; ``stats=None`` calibrates by the map's own pixels;
-    ``expected`` ``(H, W)``, the content null's expected score, replaces the median."""
+    ``expected`` ``(H, W)``, the content null's expected score, replaces the median; ``spread``
+    ``(H, W)``, its relative spread (1 = typical), scales the null's scale at each pixel."""
     raw = np.asarray(raw, dtype=np.float32)
     stats = stats or null_stats([raw])
     center = stats.median if expected is None else np.asarray(expected, dtype=np.float32)
-    return ((raw - center) / stats.scale).astype(np.float32)
+    scale = stats.scale if spread is None else stats.scale * np.maximum(np.asarray(spread, np.float32), SPREAD_FLOOR)
+    return ((raw - center) / scale).astype(np.float32)
 
 
 def fuse(calibrated: list[np.ndarray], rule: str = "mean") -> np.ndarray:
