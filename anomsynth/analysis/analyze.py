@@ -132,8 +132,6 @@ def combine_analyses(results: list[AnalysisResult], rule: str = "mean") -> Analy
     if rule == "mean":
         anomaly = combine([r.anomaly for r in results])
     else:
-        from anomsynth.analysis.segments import segment_mean
-
         anomaly = segment_mean(raw, first.segment_levels).astype(np.float32) if first.segment_levels is not None else raw
     return dataclasses.replace(
         first, anomaly=anomaly, raw_score=raw, timings=timings,
