@@ -177,9 +177,7 @@ def calibrate(detector: Detector, images: Sequence[torch.Tensor | str | Path], s
     compared_images, compared_maps = [], {}
     for k, image in enumerate(images):
         detection = detector.detect(image, seed=k if seeds is None else seeds[k])
-        compared = image
-        if detector.analyzer.config.compare_at == "edit":
-            compared = resize(image, tuple(detection.edited_model.shape[-2:]))
+        compared = detector.analyzer.compared_pair(image, detection.edited_model)[0]  # the input as the spaces see it
         compared_images.append(compared)
         for space, raw in detection.analysis.space_scores.items():
             maps.setdefault(space, []).append(raw)

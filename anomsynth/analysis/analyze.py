@@ -322,7 +322,7 @@ class Analyzer:
             scores = upsample(scores[None].float(), image[None].float(), method)[0]
         return scores.numpy().astype(np.float32)
 
-    def _pair(self, image: torch.Tensor, edited: torch.Tensor) -> torch.Tensor:
+    def compared_pair(self, image: torch.Tensor, edited: torch.Tensor) -> torch.Tensor:
         """The two images the spaces compare, ``(2, 3, h, w)``: at the edit's size or the input's."""
         if self.config.compare_at == "edit":
             return torch.stack([resize(image, tuple(edited.shape[-2:])), edited])
@@ -347,7 +347,7 @@ class Analyzer:
 
         image = image.float().clamp(0, 1)
         edited = edited.float().clamp(0, 1)
-        pair = self._pair(image, edited)
+        pair = self.compared_pair(image, edited)
         edited_aligned = pair[1] if c.compare_at == "input" else resize(edited, tuple(image.shape[-2:]))
         lap("align")
         raw_maps, shown = {}, {}
