@@ -220,6 +220,37 @@ def test_rows_sharing_an_edit_average_its_samples(world, tiny_model_dir, tmp_pat
         assert np.abs(lab(image, torch.from_numpy(edits[0])).anomaly - expected).max() > 1e-4  # both samples count
 
 
+def test_oracle_row_analyses_the_clean_twin(world, tiny_model_dir, tmp_path):
+    """``oracle`` is the run's analysis with the world's clean twin as the edit: its map equals the
+    analyzer's of (input, twin), it makes and caches no edit, and it takes no edit settings."""
+    from anomsynth.analysis.analyze import Analyzer
+    from anomsynth.data.world import WorldDataset
+    from anomsynth.eval.config import eval_analysis_base
+    from anomsynth.eval.datasets import Item, Source
+    from anomsynth.pipeline import resolve_analysis
+
+    out = tmp_path / "oracle"
+    results = run(_config(world, tiny_model_dir, out, methods="oracle,oracle[features=lab]", n=2))
+    assert [r["method"] for r in results["methods"]] == ["oracle", "oracle[features=lab]"]
+    assert not (out / "cache" / "edits").exists() or not any((out / "cache" / "edits").rglob("*.npz"))
+    cache, items = Cache(out), json.loads((out / "items.json").read_text())
+    analyzer = Analyzer(resolve_analysis(eval_analysis_base(), str(tiny_model_dir), "cpu"))
+    by_name = {item["name"]: Item(**item) for item in items}
+    for name in results["images"]:
+        image, _ = Source("world", str(world)).load(by_name[name])
+        twin = WorldDataset(world).clean_twin(name).image
+        got, _ = cache.load_map(resolve("oracle"), name)
+        np.testing.assert_allclose(got, analyzer(image, twin, embedding="none").anomaly, rtol=1e-4, atol=1e-5)
+        lab, _ = cache.load_map(resolve("oracle[features=lab]"), name)
+        assert np.abs(lab - got).max() > 1e-3  # the override reaches the analysis
+    assert results["methods"][0]["weighted"]["ap"] > 0.5  # a perfect edit changes the anomalies only
+    for bad in ("oracle[samples=2]", "oracle[strength=1e3]", "oracle[anytime=1/2]"):
+        with pytest.raises(AnomsynthError, match="makes no edit"):
+            resolve(bad)
+    with pytest.raises(AnomsynthError, match="only world datasets"):
+        Source("rugd", str(tmp_path)).clean_twin(Item("x", "x.png", "x.png"))
+
+
 def test_baselines_fit_on_training_data_and_flag_outliers():
     rng = np.random.default_rng(0)
     train = rng.normal(size=(600, 6))

@@ -139,6 +139,13 @@ class Source:
                                  f"{image.shape[2]}x{image.shape[1]}")
         return image, label
 
+    def clean_twin(self, item: Item) -> torch.Tensor:
+        """The frame without its anomalies, ``(3, H, W)`` in [0, 1]: a perfect edit, which only the
+        world's generator can give (``RUGD_clean-twins``); AnomsynthError for other datasets."""
+        if self.kind != "world":
+            raise AnomsynthError(f"the oracle needs clean twins, which only world datasets have (this is {self.kind})")
+        return world_data.WorldDataset(self.root).clean_twin(item.name).image
+
 
 def evenly_spaced(items: list, n: int | None) -> list:
     """``n`` items spread evenly over the list (all of them when n is None or >= len)."""

@@ -129,6 +129,12 @@ class Engine:
                 maps[name] = self.baseline(method).anomaly_map(image)
                 timings[name] = {"edit": 0.0, "analysis": time.perf_counter() - started}
                 continue
+            if method.is_oracle:  # the clean twin as the edit: what the analysis does given a perfect edit
+                result = self.analyzer(method.analysis_config(self.analysis_base))(
+                    image, self.source.clean_twin(item), embedding="none")
+                maps[name], raws[name] = _finite(result.anomaly), _finite(result.raw_score)
+                timings[name] = {"edit": 0.0, "analysis": time.perf_counter() - started}
+                continue
             edit = method.edit_config(self.edit_base)
             analysis = method.analysis_config(self.analysis_base)
             ekey = config_key(edit)

@@ -50,7 +50,8 @@ PAPER = {
     "Ours w/ FeatUp": (0.709, 0.599, 0.568, 0.540),
 }
 
-GROUPS = ("baseline", "guidance", "ablation", "ours")
+GROUPS = ("baseline", "guidance", "ablation", "ours", "oracle")
+EDIT_SOURCES = ("model", "twin")  # twin: the world's clean twin stands in for the edit (an oracle)
 EDIT_KEYS = {f.name for f in dataclasses.fields(EditConfig)} - {"seed"}
 ANALYSIS_KEYS = {f.name for f in dataclasses.fields(AnalyzerConfig)} - {"sam_settings", "device"}
 BASELINE_KEYS = {"features", "weights", "segments", "superpixels", "min_segment_area"}
@@ -68,6 +69,7 @@ class Method:
     baseline: str | None = None  # estimator name (baseline methods)
     baseline_options: dict = field(default_factory=dict)  # features, segments, estimator params
     anytime: tuple[int, int] | None = None  # (k, K): the map at the k-th of K evenly spaced steps
+    edit_source: str = "model"  # one of EDIT_SOURCES
 
     def __hash__(self):
         return hash(self.name)
@@ -76,6 +78,10 @@ class Method:
     def samples(self) -> int | None:
         """The samples this method sets (None: the run's edit setting)."""
         return self.edit.get("samples")
+
+    @property
+    def is_oracle(self) -> bool:
+        return self.edit_source == "twin"
 
     @property
     def is_baseline(self) -> bool:
@@ -144,6 +150,8 @@ BUILTIN: dict[str, Method] = {m.name: m for m in (
     _m("clip", "Ours w/ CLIP", "ablation", "Ours w/ CLIP", analysis={"features": "clip"}),
     _m("dino", "Ours w/ DINOv1", "ablation", "Ours w/ DINOv1", analysis={"features": "dino"}),
     _m("maskclip", "Ours w/ MaskCLIP (paper's features)", "ours", "Ours w/ FeatUp", analysis={"features": "maskclip"}),
+    _m("oracle", "Ours given the clean twin as its edit (an oracle: a perfect edit; world datasets only)", "oracle",
+       edit_source="twin"),
     _m("ours", "Ours (reverse matching; CIELAB + texture + RGB diff., content-null calibrated; superpixels at 4 scales)", "ours", "Ours w/ FeatUp"),
 )}
 
@@ -217,6 +225,8 @@ def resolve(name: str) -> Method:
             raise AnomsynthError(f"method override {part!r} in {name!r} is not key=value")
         key, value = (s.strip() for s in part.split("=", 1))
         key = key.replace("-", "_")
+        if base.edit_source == "twin" and (key in EDIT_KEYS or key in INSTRUMENT_KEYS or key == "samples"):
+            raise AnomsynthError(f"{base_name!r} makes no edit (its edit is the clean twin): {key!r} does not apply")
         if key in INSTRUMENT_KEYS and not base.is_baseline:
             instruments[key] = _parse_instrument(key, value, name)
         elif key == "samples" and not base.is_baseline:
@@ -233,7 +243,7 @@ def resolve(name: str) -> Method:
     canonical = f"{base_name}[{','.join(f'{k}={v}' for k, v in sorted(pairs.items()))}]"
     label = f"{base.label} [{', '.join(f'{k}={v}' for k, v in sorted(pairs.items()))}]"
     return Method(canonical, label, base.group, base.paper_row, edit=edit, analysis=analysis,
-                  baseline=base.baseline, baseline_options=options, **instruments)
+                  baseline=base.baseline, baseline_options=options, edit_source=base.edit_source, **instruments)
 
 
 def _parse_samples(value: str, name: str) -> int:

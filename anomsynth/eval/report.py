@@ -219,7 +219,7 @@ class _Attribution:
 
 
 def _attribution_target(methods: list[Method]) -> Method | None:
-    detectors = [m for m in methods if not m.is_baseline]
+    detectors = [m for m in methods if not (m.is_baseline or m.is_oracle)]
     return next((m for m in detectors if m.name == "ours"), detectors[0] if detectors else None)
 
 

@@ -108,7 +108,7 @@ def run(config: EvalConfig) -> dict:
     spec = engine_spec(config, names, baselines)
     by_name = {m.name: m for m in methods}
     cache = Cache(out)
-    edit_keys = sorted({config_key(m.edit_config(config.edit)) for m in methods if not m.is_baseline})
+    edit_keys = sorted({config_key(m.edit_config(config.edit)) for m in methods if not (m.is_baseline or m.is_oracle)})
     tasks = []
     for index, item in chosen:
         todo = [m.name for m in methods if not cache.has_map(m, item.name)]
