@@ -30,10 +30,12 @@ from anomsynth.pipeline import Detector
 EXAMPLES = Path(__file__).resolve().parents[1] / "assets" / "examples"
 
 
-def hottest_segment_on_anomaly(detection, mask: np.ndarray) -> float:
-    """Share of the hottest segment's pixels that are anomalous."""
-    ids = detection.analysis.segment_ids
-    score = np.where(ids >= 0, detection.anomaly, -np.inf)
+def hottest_segment_on_anomaly(result, mask: np.ndarray) -> float:
+    """Share of the hottest segment's pixels that are anomalous (``result``: a Detection or an
+    AnalysisResult)."""
+    analysis = getattr(result, "analysis", result)
+    ids = analysis.segment_ids
+    score = np.where(ids >= 0, analysis.anomaly, -np.inf)
     hottest = ids == ids[np.unravel_index(np.argmax(score), score.shape)]
     return float((mask & hottest).sum() / hottest.sum())
 
@@ -54,3 +56,27 @@ def test_hottest_segment_lies_on_the_anomaly_in_most_examples(seed):
     assert len(hits) >= 3, shares
     assert {"world-023-meadow", "world-037-meadow", "world-068-meadow"} <= set(hits), shares
     assert np.mean(list(precision.values())) > 0.44, precision  # 0.463 measured (0.413 with one segment scale)
+
+
+def test_given_perfect_edits_the_analysis_finds_five_of_six():
+    """The same analysis with each example's clean twin (rendered from its seed) as the edit: the
+    misses of the test above are the edit's. 5 of 6 hit (the half-hidden bridge's hottest
+    segment is 43% on it), mean AP 0.94 measured."""
+    import torch
+
+    from anomsynth.ui.examples import SCENES, SIZE
+    from anomsynth.world import render_scene
+
+    analyzer = Detector().analyzer
+    shares, precision = {}, {}
+    for scene in SCENES:
+        rendered = render_scene(scene.seed, SIZE, n_anomalies=scene.n_anomalies)
+        image = load_image(EXAMPLES / f"{scene.name}.png")
+        assert np.array_equal((image.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8), rendered.image)
+        mask = np.asarray(Image.open(EXAMPLES / f"{scene.name}_mask.png")) > 127
+        twin = torch.from_numpy(rendered.clean_image).permute(2, 0, 1).float() / 255
+        result = analyzer(image, twin, embedding="none")
+        shares[scene.name] = hottest_segment_on_anomaly(result, mask)
+        precision[scene.name] = average_precision_score(mask.ravel(), result.anomaly.ravel())
+    assert sum(share > 0.5 for share in shares.values()) >= 5, shares
+    assert np.mean(list(precision.values())) > 0.85, precision
