@@ -247,6 +247,9 @@ def test_oracle_row_analyses_the_clean_twin(world, tiny_model_dir, tmp_path):
     for bad in ("oracle[samples=2]", "oracle[strength=1e3]", "oracle[anytime=1/2]"):
         with pytest.raises(AnomsynthError, match="makes no edit"):
             resolve(bad)
+    source = Source("world", str(world), subset="all")
+    in_distribution = next(item for item in source.eval_items() if not WorldDataset(world).has_twin(item.name))
+    assert torch.equal(source.clean_twin(in_distribution), source.load(in_distribution)[0])  # its own twin
     with pytest.raises(AnomsynthError, match="only world datasets"):
         Source("rugd", str(tmp_path)).clean_twin(Item("x", "x.png", "x.png"))
 

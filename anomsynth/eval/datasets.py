@@ -7,7 +7,7 @@ are OOD and which are void. Items are plain tuples of strings so they travel to 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +41,7 @@ class Source:
     subset: str = "ood"
     split: str | None = None
     include_water: bool = False
+    _world: object = field(default=None, init=False, repr=False, compare=False)  # the twins' reader, once
 
     def __post_init__(self):
         if self.kind not in DATASETS:
@@ -141,10 +142,15 @@ class Source:
 
     def clean_twin(self, item: Item) -> torch.Tensor:
         """The frame without its anomalies, ``(3, H, W)`` in [0, 1]: a perfect edit, which only the
-        world's generator can give (``RUGD_clean-twins``); AnomsynthError for other datasets."""
+        world's generator can give (``RUGD_clean-twins``; an in-distribution frame is its own
+        twin); AnomsynthError for other datasets."""
         if self.kind != "world":
             raise AnomsynthError(f"the oracle needs clean twins, which only world datasets have (this is {self.kind})")
-        return world_data.WorldDataset(self.root).clean_twin(item.name).image
+        if self._world is None:
+            self._world = world_data.WorldDataset(self.root)
+        if not self._world.has_twin(item.name) and not self.masks(self.load_label(item))[0].any():
+            return load_image(item.image)
+        return self._world.clean_twin(item.name).image
 
 
 def evenly_spaced(items: list, n: int | None) -> list:

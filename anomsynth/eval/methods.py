@@ -7,6 +7,8 @@ settings (the base is "ours": reverse timestep matching, the fused CIELAB + text
 methods whose edit settings agree share one edit per image and seed, methods whose analysis
 differs only in ``segments`` share the raw score. Baseline methods (GMM, nearest neighbour,
 flow) are an estimator of :mod:`anomsynth.eval.baselines` on a feature space, "+ segments".
+``oracle`` is the base analysis given a perfect edit, the world's clean twin of each frame: the
+ceiling of the analysis, not a method one can run on an unlabelled image.
 
 Names may carry overrides: ``ours[features=rgb,segments=none]``, ``forward[strength=2e4]``,
 ``gmm[features=maskclip,pca=64]``. Keys are EditConfig / AnalyzerConfig fields for detector
@@ -225,7 +227,7 @@ def resolve(name: str) -> Method:
             raise AnomsynthError(f"method override {part!r} in {name!r} is not key=value")
         key, value = (s.strip() for s in part.split("=", 1))
         key = key.replace("-", "_")
-        if base.edit_source == "twin" and (key in EDIT_KEYS or key in INSTRUMENT_KEYS or key == "samples"):
+        if base.is_oracle and (key in EDIT_KEYS or key in INSTRUMENT_KEYS or key == "samples"):
             raise AnomsynthError(f"{base_name!r} makes no edit (its edit is the clean twin): {key!r} does not apply")
         if key in INSTRUMENT_KEYS and not base.is_baseline:
             instruments[key] = _parse_instrument(key, value, name)
