@@ -30,7 +30,7 @@ from anomsynth.diffusion.guidance import GUIDANCE_MODES  # noqa: E402
 from anomsynth.diffusion.sampler import EVALUATION_POINTS, SAMPLERS  # noqa: E402
 from anomsynth.errors import AnomsynthError  # noqa: E402
 from anomsynth.ui import handlers  # noqa: E402
-from anomsynth.ui.examples import ground_truth_table, load_examples  # noqa: E402
+from anomsynth.ui.examples import ground_truth_table, load_examples, twin_table  # noqa: E402
 from anomsynth.ui.models import SOURCES, ModelPool, auto_device, env_flag  # noqa: E402
 from anomsynth.ui.settings import default_values, feature_availability  # noqa: E402
 from anomsynth.viz import resize_nearest, side_by_side  # noqa: E402
@@ -47,7 +47,8 @@ INPUT_NAMES = ("image", *SETTING_NAMES, "compare", "record", "source", "model_pa
                "ddpm_objective", "ddpm_schedule", "ddpm_timesteps", "ddpm_size")
 OUTPUT_NAMES = ("status", "stop", "live", "results", "x_t", "mu0", "grad", "scrub", "scrub_caption", "input", "edited",
                 "tsne", "anomaly", "anomaly_bar", "threshold", "mask", "scores", "comparison", "rgb", "rgb_bar",
-                "segment_view", "download", "command", "rrd", "viewer", "inpainted", "inpaint_status", "state")
+                "segment_view", "download", "command", "rrd", "viewer", "inpainted", "inpaint_status", "perfect",
+                "perfect_status", "state")
 API_OUTPUT_NAMES = tuple(n for n in OUTPUT_NAMES if n not in ("stop", "live", "results", "state"))  # what /detect returns
 
 INTRO = """# anomsynth — anomalies by synthesis
@@ -76,6 +77,9 @@ CAPTIONS = {
     "mask": "the map thresholded (red) and, for examples, the ground-truth outline (green).",
     "inpainted": "What would the model put there? **Inpaint** re-synthesises the flagged (red) pixels without showing "
                  "them to the model and keeps the rest: an anomaly the map found turns into scene.",
+    "perfect": "A bundled example's **clean twin** is the scene without its anomalies: the perfect edit. The same "
+               "analysis given it, beside the map given the model's edit: where they differ, the edit is to blame, "
+               "not the analysis.",
     "rgb": "plain RGB difference, for contrast: colour changes that are not anomalies show here too.",
     "segments": "the superpixel segments the map is averaged over.",
 }
@@ -142,7 +146,7 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
             startup_note = f"⚠ {error}"
             log.warning("built-in model not loaded: %s", error)
     examples = load_examples(examples_dir) if examples_dir and Path(examples_dir).is_dir() else []
-    ground_truths = ground_truth_table(examples)
+    ground_truths, twins = ground_truth_table(examples), twin_table(examples)
     unavailable = {name: why for name, why in feature_availability().items() if why}
     feature_choices = [(name if name not in unavailable else f"{name} — {unavailable[name]}", name)
                        for name in feature_availability()]
@@ -254,6 +258,15 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
                                                    elem_id="comparison", visible=False, interactive=False,
                                                    format="png")
                         with gr.Row():
+                            with gr.Column(scale=1, min_width=200):
+                                perfect_button = gr.Button("Compare with a perfect edit (examples)",
+                                                           elem_id="perfect-button", size="sm")
+                                c["perfect_status"] = gr.Markdown(elem_id="perfect-status")
+                                _caption(CAPTIONS["perfect"])
+                            with gr.Column(scale=3, min_width=400):
+                                c["perfect"] = _image("clean twin | map given it | map given the model's edit",
+                                                      "panel-perfect", 200)
+                        with gr.Row():
                             for key, label in (("input", "input"), ("edited", "edited"), ("tsne", "feature view")):
                                 with gr.Column(min_width=160):
                                     c[key] = _image(label, f"panel-{key}", 180)
@@ -303,6 +316,9 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
                           api_visibility="private")
         inpaint_button.click(lambda s: named(handlers.inpaint_flagged(pool, s)), [c["state"]],
                              [c["inpainted"], c["inpaint_status"]], api_name="inpaint", concurrency_id="detect",
+                             concurrency_limit=concurrency)
+        perfect_button.click(lambda s: named(handlers.perfect_edit(pool, device, twins, s)), [c["state"]],
+                             [c["perfect"], c["perfect_status"]], api_name="perfect_edit", concurrency_id="detect",
                              concurrency_limit=concurrency)
         pin_outputs = [c["mask"], c["scores"], c["comparison"], c["pins"]]
         pin_button.click(lambda s: named(handlers.pin(s)), [c["state"]], pin_outputs, api_name="pin")

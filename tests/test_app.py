@@ -140,6 +140,33 @@ def test_inpaint_fills_the_flagged_pixels_and_keeps_the_rest(server, scene_png):
     assert np.abs(filled - source)[flagged].mean() > 5  # the flagged pixels were re-synthesised
 
 
+def test_perfect_edit_compares_an_example_with_its_clean_twin(server, scene_png, tiny_model_dir):
+    """The button analyses the example's shipped clean twin with the last run's settings; the AP
+    it reports is the library's for (input, twin); a non-example gets a message, not a picture."""
+    from sklearn.metrics import average_precision_score
+
+    url, _ = server
+    client = Client(url, verbose=False)
+    picture, status = client.predict(api_name="/perfect_edit")
+    assert not isinstance(picture, str) and status.startswith("⚠ run first")
+    call(client, scene_png, seed=3)
+    picture, status = client.predict(api_name="/perfect_edit")
+    assert not isinstance(picture, str) and status.startswith("⚠ only the bundled examples")
+    example = Path(__file__).resolve().parents[1] / "assets" / "examples" / "world-037-meadow.png"
+    out = call(client, example, seed=0)
+    assert out["perfect"] is None and out["perfect_status"] == ""  # a new run clears the comparison
+    picture, status = client.predict(api_name="/perfect_edit")
+    shown = np.asarray(Image.open(picture))
+    assert shown.shape == (256, 3 * 320 + 2 * 6, 3)
+    twin = load_image(example.with_name("world-037-meadow_twin.png"))
+    assert np.abs(shown[:, :320].astype(int) - np.asarray(Image.open(example.with_name("world-037-meadow_twin.png")))).max() <= 1
+    config = detector_config(dict(default_values(), steps=4), model=str(tiny_model_dir), device="cpu")
+    ideal = Detector(config).analyzer(load_image(example), twin, embedding="none")
+    mask = np.asarray(Image.open(example.with_name("world-037-meadow_mask.png"))) > 127
+    assert f"AP **{average_precision_score(mask.ravel(), ideal.anomaly.ravel()):.2f}** given the twin" in status
+    assert f"{average_precision_score(mask.ravel(), anomaly_of(out).ravel()):.2f} given the model's edit" in status
+
+
 def _expect_message(client, image, match, **overrides):
     out = call(client, image, **overrides)
     assert out["status"].startswith("⚠") and match in out["status"], out["status"]

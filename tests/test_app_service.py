@@ -188,8 +188,11 @@ def test_result_zip_holds_maps_settings_and_command(tiny_model_dir, tmp_path):
 @pytest.mark.parametrize("scene", [SCENES[0], SCENES[1]], ids=lambda s: s.name)
 def test_example_masks_are_regenerated_from_their_scenes(scene):
     shipped = np.asarray(Image.open(ROOT / "assets" / "examples" / f"{scene.name}.png").convert("RGB"))
-    image, mask = render_example(scene)
+    image, mask, twin = render_example(scene)
     assert np.abs(image.astype(int) - shipped).max() <= 2  # the same scene, the same seed
+    shipped_twin = np.asarray(Image.open(ROOT / "assets" / "examples" / f"{scene.name}_twin.png").convert("RGB"))
+    assert np.abs(twin.astype(int) - shipped_twin).max() <= 2
+    assert (np.abs(shipped_twin.astype(int) - shipped).max(2) > 5)[mask].mean() > 0.5  # the anomaly is gone
     stored = np.asarray(Image.open(ROOT / "assets" / "examples" / f"{scene.name}_mask.png"))
     assert stored.dtype == np.uint8 and set(np.unique(stored)) <= {0, 255}
     assert ((stored == 255) != mask).mean() < 1e-3 and mask.any()

@@ -1,7 +1,7 @@
 """A real browser (Debian's headless Chromium via Playwright) drives the app at 1440x1000.
 
 The tests run in order on one page: an example with its mask and AP, the threshold slider, the
-step scrubber, the zip download, a comparison of two modes on one colour scale, an error that keeps
+Inpaint and perfect-edit buttons, the step scrubber, the zip download, a comparison of two modes on one colour scale, an error that keeps
 the previous result, the teaching tab updating on a change. Screenshots land in
 ``test-artifacts/``. Skipped when Playwright or Chromium is missing.
 """
@@ -44,6 +44,7 @@ def page(tiny_model_dir, tmp_path_factory):
         scene = render_scene(seed, (48, 60), n_anomalies=2)
         Image.fromarray(scene.image).save(examples / f"world-{seed}.png")
         Image.fromarray(ood_mask(scene.label).astype(np.uint8) * 255).save(examples / f"world-{seed}_mask.png")
+        Image.fromarray(scene.clean_image).save(examples / f"world-{seed}_twin.png")
         meta[f"world-{seed}"] = {"ap": 0.5, "caption": f"scene {seed}"}
     (examples / "examples.json").write_text(json.dumps(meta))
     demo = app.build_app(model=tiny_model_dir, device="cpu", concurrency=2, examples_dir=examples, stream_every=0.5)
@@ -116,6 +117,16 @@ def test_inpaint_button_fills_the_flagged_pixels(page):
                            timeout=60_000)
     assert "100.0% of the pixels" in page.inner_text("#inpaint-status")
     _wait_for_panels(page, ["panel-inpainted"])
+
+
+def test_perfect_edit_button_shows_the_twin_and_its_map(page):
+    page.click("#perfect-button")
+    page.wait_for_function("() => document.querySelector('#perfect-status').innerText.includes('given the twin')",
+                           timeout=60_000)
+    assert "given the model's edit" in page.inner_text("#perfect-status")
+    _wait_for_panels(page, ["panel-perfect"])
+    page.locator("#panel-perfect").scroll_into_view_if_needed()
+    page.screenshot(path=str(ARTIFACTS / "app-perfect-edit.png"), full_page=False)
 
 
 def test_step_scrubber_shows_earlier_steps(page):

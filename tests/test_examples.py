@@ -24,6 +24,7 @@ import pytest
 from PIL import Image
 from sklearn.metrics import average_precision_score
 
+from anomsynth.analysis.score import hottest_segment_share
 from anomsynth.imageio import load_image
 from anomsynth.pipeline import Detector
 
@@ -34,16 +35,13 @@ def hottest_segment_on_anomaly(result, mask: np.ndarray) -> float:
     """Share of the hottest segment's pixels that are anomalous (``result``: a Detection or an
     AnalysisResult)."""
     analysis = getattr(result, "analysis", result)
-    ids = analysis.segment_ids
-    score = np.where(ids >= 0, analysis.anomaly, -np.inf)
-    hottest = ids == ids[np.unravel_index(np.argmax(score), score.shape)]
-    return float((mask & hottest).sum() / hottest.sum())
+    return hottest_segment_share(analysis.anomaly, analysis.segment_ids, mask)
 
 
 @pytest.mark.parametrize("seed", [0])
 def test_hottest_segment_lies_on_the_anomaly_in_most_examples(seed):
     detector = Detector()
-    images = sorted(p for p in EXAMPLES.glob("*.png") if not p.stem.endswith("_mask"))
+    images = sorted(p for p in EXAMPLES.glob("*.png") if not p.stem.endswith(("_mask", "_twin")))
     assert len(images) == 6
     shares, precision = {}, {}
     for path in images:
@@ -59,24 +57,17 @@ def test_hottest_segment_lies_on_the_anomaly_in_most_examples(seed):
 
 
 def test_given_perfect_edits_the_analysis_finds_five_of_six():
-    """The same analysis with each example's clean twin (rendered from its seed) as the edit: the
-    misses of the test above are the edit's. 5 of 6 hit (the half-hidden bridge's hottest
-    segment is 43% on it), mean AP 0.94 measured."""
-    import torch
-
-    from anomsynth.ui.examples import SCENES, SIZE
-    from anomsynth.world import render_scene
-
+    """The same analysis with each example's clean twin (``NAME_twin.png``, the scene rendered
+    without its anomalies) as the edit: the misses of the test above are the edit's. 5 of 6 hit
+    (the half-hidden bridge's hottest segment is 43% on it), mean AP 0.94 measured."""
     analyzer = Detector().analyzer
     shares, precision = {}, {}
-    for scene in SCENES:
-        rendered = render_scene(scene.seed, SIZE, n_anomalies=scene.n_anomalies)
-        image = load_image(EXAMPLES / f"{scene.name}.png")
-        assert np.array_equal((image.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8), rendered.image)
-        mask = np.asarray(Image.open(EXAMPLES / f"{scene.name}_mask.png")) > 127
-        twin = torch.from_numpy(rendered.clean_image).permute(2, 0, 1).float() / 255
+    for path in sorted(p for p in EXAMPLES.glob("*.png") if not p.stem.endswith(("_mask", "_twin"))):
+        image, twin = load_image(path), load_image(path.with_name(path.stem + "_twin.png"))
+        mask = np.asarray(Image.open(path.with_name(path.stem + "_mask.png"))) > 127
+        assert (image - twin).abs().amax(0).gt(0.02).numpy()[~mask].mean() < 0.01  # the twin differs at the anomaly only
         result = analyzer(image, twin, embedding="none")
-        shares[scene.name] = hottest_segment_on_anomaly(result, mask)
-        precision[scene.name] = average_precision_score(mask.ravel(), result.anomaly.ravel())
-    assert sum(share > 0.5 for share in shares.values()) >= 5, shares
+        shares[path.stem] = hottest_segment_on_anomaly(result, mask)
+        precision[path.stem] = average_precision_score(mask.ravel(), result.anomaly.ravel())
+    assert len(shares) == 6 and sum(share > 0.5 for share in shares.values()) >= 5, shares
     assert np.mean(list(precision.values())) > 0.85, precision

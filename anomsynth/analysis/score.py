@@ -65,6 +65,15 @@ def flag_threshold(anomaly: np.ndarray) -> float:
     return 0.5 * float(np.max(anomaly))
 
 
+def hottest_segment_share(anomaly: np.ndarray, segment_ids: np.ndarray, mask: np.ndarray) -> float:
+    """Share of anomalous pixels (``mask (H, W)`` bool) in the segment where ``anomaly (H, W)``
+    peaks (``segment_ids (H, W)`` int, -1 = no segment): issue 11's "is the hottest segment on the
+    anomaly" (a hit when above 0.5)."""
+    score = np.where(segment_ids >= 0, anomaly, -np.inf)
+    hottest = segment_ids == segment_ids[np.unravel_index(np.argmax(score), score.shape)]
+    return float((mask & hottest).sum() / hottest.sum())
+
+
 def cosine_from_sums(dot: torch.Tensor, norm_a_sq: torch.Tensor, norm_b_sq: torch.Tensor,
                      eps: float = 1e-8) -> torch.Tensor:
     """``1 - cos`` from per-pixel sums accumulated over channel chunks: ``sum a*b``, ``sum a^2``,

@@ -1,10 +1,11 @@
 """The app's examples: world scenes at 256x320 with their ground-truth OOD masks and their AP.
 
 Each example is ``render_scene(seed, (256, 320), n_anomalies=n)`` of the procedural world;
-``NAME_mask.png`` is its OOD mask (uint8, 255 = anomaly, RUGD's OOD classes). ``examples.json``
+``NAME_mask.png`` is its OOD mask (uint8, 255 = anomaly, RUGD's OOD classes), ``NAME_twin.png`` its
+clean twin (the same scene without its anomalies: the perfect edit the app compares with). ``examples.json``
 holds each one's AP with the app's defaults and the built-in model, and a caption.
 
-    python -m anomsynth.ui.examples            # check the images, (re)write the masks
+    python -m anomsynth.ui.examples            # check the images, (re)write the masks and twins
     python -m anomsynth.ui.examples --score    # also re-measure the AP (about 10 s per example)
 """
 
@@ -41,15 +42,17 @@ class Example:
     mask: np.ndarray  # (H, W) bool
     ap: float | None
     caption: str
+    twin_path: Path | None = None  # the scene without its anomalies (NAME_twin.png), if shipped
 
 
-def render_example(scene: ExampleScene, size=SIZE) -> tuple[np.ndarray, np.ndarray]:
-    """``(H, W, 3)`` uint8 image and ``(H, W)`` bool OOD mask of one example scene."""
+def render_example(scene: ExampleScene, size=SIZE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(H, W, 3)`` uint8 image, ``(H, W)`` bool OOD mask and ``(H, W, 3)`` uint8 clean twin of
+    one example scene."""
     from anomsynth.data.classes import ood_mask
     from anomsynth.world import render_scene
 
     rendered = render_scene(scene.seed, size, n_anomalies=scene.n_anomalies)
-    return rendered.image, ood_mask(rendered.label)
+    return rendered.image, ood_mask(rendered.label), rendered.clean_image
 
 
 def image_key(image: np.ndarray) -> str:
@@ -67,17 +70,24 @@ def load_examples(folder: str | Path) -> list[Example]:
     found = []
     for path in sorted(folder.glob("*.png")):
         mask_path = folder / f"{path.stem}_mask.png"
-        if path.stem.endswith("_mask") or not mask_path.is_file():
+        if path.stem.endswith(("_mask", "_twin")) or not mask_path.is_file():
             continue
         info = meta.get(path.stem, {})
+        twin_path = folder / f"{path.stem}_twin.png"
         found.append(Example(path.stem, path, np.asarray(Image.open(mask_path).convert("L")) > 127,
-                             info.get("ap"), info.get("caption", "")))
+                             info.get("ap"), info.get("caption", ""), twin_path if twin_path.is_file() else None))
     return found
 
 
 def ground_truth_table(examples: list[Example]) -> dict[str, np.ndarray]:
     """``{image_key(example image): mask}``."""
     return {image_key(np.asarray(Image.open(e.image_path).convert("RGB"))): e.mask for e in examples}
+
+
+def twin_table(examples: list[Example]) -> dict[str, Path]:
+    """``{image_key(example image): its clean twin's file}`` for the examples that ship one."""
+    return {image_key(np.asarray(Image.open(e.image_path).convert("RGB"))): e.twin_path
+            for e in examples if e.twin_path is not None}
 
 
 def main(argv=None) -> int:
@@ -93,7 +103,7 @@ def main(argv=None) -> int:
 
         detector = Detector()  # one model load for all the examples
     for scene in SCENES:
-        image, mask = render_example(scene)
+        image, mask, twin = render_example(scene)
         shipped_path = folder / f"{scene.name}.png"
         if shipped_path.is_file():
             shipped = np.asarray(Image.open(shipped_path).convert("RGB")).astype(int)
@@ -105,6 +115,7 @@ def main(argv=None) -> int:
         else:
             Image.fromarray(image).save(shipped_path)
         Image.fromarray(mask.astype(np.uint8) * 255).save(folder / f"{scene.name}_mask.png")
+        Image.fromarray(twin).save(folder / f"{scene.name}_twin.png")
         if args.score:
             detection = detector.detect(shipped_path)
             ap = scores(detection.anomaly, mask, float(detection.anomaly.max()) / 2)["ap"]

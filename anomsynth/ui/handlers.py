@@ -131,10 +131,15 @@ def run(pool: ModelPool, device: str, ground_truths: dict, stream_every: float, 
         stop.set()
 
 
+def _model_spec(pool: ModelPool, choice: ModelChoice):
+    """What a DetectorConfig names as its model (where a calibration file may lie)."""
+    return pool.builtin if choice.source == "default" else choice.path
+
+
 def _run(pool, device, ground_truths, stream_every, values, s: Session, stop, progress) -> Iterator[dict]:
     choice, model_args = _model_choice(values)
     settings = {name: values[name] for name in EDIT_FIELDS + ANALYSIS_FIELDS if name in values}
-    model_spec = pool.builtin if choice.source == "default" else choice.path  # where a calibration file may lie
+    model_spec = _model_spec(pool, choice)
     configs = [detector_config(dict(settings, guidance=mode), model=model_spec, device=device) for mode in _modes(values)]
     tensor, notes = prepare_input(values["image"])
     for note in notes:
@@ -278,6 +283,7 @@ def _final_outputs(s: Session, result: Result, outcome: Outcome, run_dir: Path, 
            "command": f"Equivalent command: `{result.command}`",
            "stop": gr.update(interactive=False), "state": s,
            "inpainted": None, "inpaint_status": "",  # an earlier run's inpainting is not this one's
+           "perfect": None, "perfect_status": "",  # nor its perfect-edit comparison
            "status": _summary(s, outcome, device, notes)}
     if recorder is not None:
         out["rrd"] = str(recorder.path) if hasattr(recorder, "path") else str(run_dir / "steps.rrd")
@@ -351,6 +357,57 @@ def inpaint_flagged(pool: ModelPool, state) -> dict:
                                f"{config.resample}×, seed {config.seed}; the rest is the input. "
                                f"`python -m anomsynth inpaint IMAGE --mask anomaly.npy --threshold {s.threshold:.4g}` "
                                "(the map from the zip) does the same."}
+
+
+def perfect_edit(pool: ModelPool, device: str, twins: dict, state) -> dict:
+    """The *Compare with a perfect edit* button (bundled examples): the last run's analysis with
+    the example's clean twin (the scene without its anomalies) as the edit, beside the model's map
+    on one colour scale: what the map would be if the model removed the anomaly and nothing else."""
+    from anomsynth.analysis.score import hottest_segment_share
+    from anomsynth.imageio import load_image
+
+    s = session(state)
+    if not s.results or s.model is None:
+        message = "run first: the perfect edit is compared with the last run's map"
+        gr.Warning(message)
+        return {"perfect_status": f"⚠ {message}"}
+    main = s.results[0]
+    twin_path = twins.get(image_key(main.input))
+    if twin_path is None:
+        message = "only the bundled examples have a clean twin (the scene without its anomalies); click one and run"
+        gr.Warning(message)
+        return {"perfect_status": f"⚠ {message}"}
+    image = torch.from_numpy(main.input).permute(2, 0, 1).float() / 255.0
+    config = detector_config(main.settings, model=_model_spec(pool, s.model), device=device)
+    try:
+        with pool.lease(s.model) as denoiser:
+            ideal = Detector(config, denoiser=denoiser).analyzer(image, load_image(twin_path), embedding="none")
+    except AnomsynthError as error:
+        message = page_message(error)
+        gr.Warning(message)
+        return {"perfect_status": f"⚠ {message}"}
+    except Exception as error:  # a bug: keep the server and the page, log the traceback
+        log.error("perfect edit failed:\n%s", traceback.format_exc())
+        gr.Warning(f"internal error ({type(error).__name__})")
+        return {"perfect_status": f"⚠ internal error ({type(error).__name__}); see the server log"}
+    scale = shared_scale([ideal.anomaly, main.anomaly])
+    picture = side_by_side(to_uint8(load_image(twin_path)), map_picture(ideal.anomaly, scale),
+                           map_picture(main.anomaly, scale), gap=6)
+    text = (f"Left to right: the clean twin, the map given it as the edit, the map given the model's edit "
+            f"(one colour scale, {scale[0]:.3g} to {scale[1]:.3g}). ")
+    truth = main.ground_truth
+    if truth is not None and truth.any():
+        from sklearn.metrics import average_precision_score
+
+        share = {name: hottest_segment_share(m, ideal.segment_ids, truth)
+                 for name, m in (("ideal", ideal.anomaly), ("model", main.anomaly))}
+        ap = {name: average_precision_score(truth.ravel(), m.ravel())
+              for name, m in (("ideal", ideal.anomaly), ("model", main.anomaly))}
+        text += (f"AP **{ap['ideal']:.2f}** given the twin, {ap['model']:.2f} given the model's edit; the hottest "
+                 f"segment is {100 * share['ideal']:.0f}% on the anomaly given the twin, "
+                 f"{100 * share['model']:.0f}% given the model's edit. Where the twin's map is hot and the model's "
+                 "is not, the edit kept the anomaly.")
+    return {"perfect": picture, "perfect_status": text}
 
 
 def pin(state) -> dict:
