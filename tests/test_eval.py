@@ -252,6 +252,9 @@ def test_oracle_row_analyses_the_clean_twin(world, tiny_model_dir, tmp_path):
     assert torch.equal(source.clean_twin(in_distribution), source.load(in_distribution)[0])  # its own twin
     with pytest.raises(AnomsynthError, match="only world datasets"):
         Source("rugd", str(tmp_path)).clean_twin(Item("x", "x.png", "x.png"))
+    with pytest.raises(AnomsynthError, match="oracle needs the clean twins"):  # refused before any work
+        run(_config(world, tiny_model_dir, tmp_path / "rugd-out", methods="ours,oracle", dataset="rugd"))
+    assert not (tmp_path / "rugd-out").exists()
 
 
 def test_baselines_fit_on_training_data_and_flag_outliers():

@@ -95,9 +95,13 @@ def run(config: EvalConfig) -> dict:
     from anomsynth.eval.report import write_report
 
     _check(config)
+    methods = with_instruments(resolve_all(config.methods), config.samples, config.anytime)
+    oracles = [m.name for m in methods if m.is_oracle]
+    if oracles and config.dataset != "world":
+        raise AnomsynthError(f"{', '.join(oracles)} needs the clean twins that only world datasets have, "
+                             f"not {config.dataset}")
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    methods = with_instruments(resolve_all(config.methods), config.samples, config.anytime)
     _check_run_file(out, config.fingerprint())
     all_items = load_items(config, out)
     chosen = evenly_spaced(list(enumerate(all_items)), config.n)
