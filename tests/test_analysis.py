@@ -351,6 +351,20 @@ def test_upsample_rank_truncation_is_close_to_exact_for_low_rank_features():
             - exact).abs().max() > 1e-2
 
 
+def test_hottest_segment_share_counts_the_segment_where_the_map_peaks():
+    from anomsynth.analysis.score import hottest_segment_share
+
+    ids = np.repeat(np.arange(4), 4).reshape(4, 4)  # four rows, one segment each
+    ids[0, 0] = -1  # a pixel in no segment, hotter than all: ignored
+    anomaly = np.zeros((4, 4), np.float32)
+    anomaly[0, 0], anomaly[2, 1] = 9.0, 1.0
+    mask = np.zeros((4, 4), bool)
+    mask[2, :3] = True
+    assert hottest_segment_share(anomaly, ids, mask) == pytest.approx(0.75)  # row 2: 3 of its 4 pixels
+    assert hottest_segment_share(anomaly, np.full((4, 4), -1), mask) == 0.0  # no segments: the hottest pixel
+    assert hottest_segment_share(anomaly * 0 + mask, np.full((4, 4), -1), mask) == 1.0
+
+
 def test_flag_threshold_is_half_the_maximum_also_for_calibrated_maps_with_negative_scores():
     from anomsynth.analysis.score import flag_threshold
 
