@@ -15,6 +15,7 @@ import argparse
 import hashlib
 import json
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +44,11 @@ class Example:
     ap: float | None
     caption: str
     twin_path: Path | None = None  # the scene without its anomalies (NAME_twin.png), if shipped
+
+    @cached_property
+    def key(self) -> str:
+        """:func:`image_key` of the image file (read once)."""
+        return image_key(np.asarray(Image.open(self.image_path).convert("RGB")))
 
 
 def render_example(scene: ExampleScene, size=SIZE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -81,13 +87,12 @@ def load_examples(folder: str | Path) -> list[Example]:
 
 def ground_truth_table(examples: list[Example]) -> dict[str, np.ndarray]:
     """``{image_key(example image): mask}``."""
-    return {image_key(np.asarray(Image.open(e.image_path).convert("RGB"))): e.mask for e in examples}
+    return {e.key: e.mask for e in examples}
 
 
 def twin_table(examples: list[Example]) -> dict[str, Path]:
     """``{image_key(example image): its clean twin's file}`` for the examples that ship one."""
-    return {image_key(np.asarray(Image.open(e.image_path).convert("RGB"))): e.twin_path
-            for e in examples if e.twin_path is not None}
+    return {e.key: e.twin_path for e in examples if e.twin_path is not None}
 
 
 def main(argv=None) -> int:

@@ -20,8 +20,9 @@ import gradio as gr
 import numpy as np
 import torch
 
-from anomsynth.analysis.score import flag_threshold
+from anomsynth.analysis.score import flag_threshold, hottest_segment_share
 from anomsynth.errors import AnomsynthError
+from anomsynth.imageio import array_to_tensor, load_image
 from anomsynth.pipeline import Detector
 from anomsynth.ui.examples import image_key
 from anomsynth.ui.models import SOURCES, ModelChoice, ModelPool, parse_ddpm_settings
@@ -95,9 +96,7 @@ def check_upload(value) -> dict:
     try:
         _, notes = prepare_input(value)
     except AnomsynthError as error:
-        message = page_message(error)
-        gr.Warning(message)
-        return {"status": f"⚠ {message}"}
+        return _warned("status", page_message(error))
     return {"status": "  \n".join(["Ready: press **Run**."] + [f"*{n}*" for n in notes])}
 
 
@@ -322,6 +321,25 @@ def threshold_outputs(threshold, state) -> dict:
     return out
 
 
+def _warned(status: str, message: str) -> dict:
+    """A problem for the user: a warning and the status line ``status``; every other output stays."""
+    gr.Warning(message)
+    return {status: f"⚠ {message}"}
+
+
+def _guarded(status: str, what: str, compute) -> dict:
+    """``compute()``'s outputs; a user error becomes its page message in the status line
+    ``status``, a bug a logged traceback and a one-line note there (the server and page stay)."""
+    try:
+        return compute()
+    except AnomsynthError as error:
+        return _warned(status, page_message(error))
+    except Exception as error:
+        log.error("%s failed:\n%s", what, traceback.format_exc())
+        gr.Warning(f"internal error ({type(error).__name__})")
+        return {status: f"⚠ internal error ({type(error).__name__}); see the server log"}
+
+
 def inpaint_flagged(pool: ModelPool, state) -> dict:
     """The Inpaint button: the last run's model re-synthesises the pixels the threshold flags
     without being shown them (``anomsynth.diffusion.inpaint``): what would it put there?"""
@@ -329,84 +347,65 @@ def inpaint_flagged(pool: ModelPool, state) -> dict:
 
     s = session(state)
     if not s.results or s.model is None:
-        message = "run first: the flagged pixels come from the anomaly map and the threshold"
-        gr.Warning(message)
-        return {"inpaint_status": f"⚠ {message}"}
+        return _warned("inpaint_status", "run first: the flagged pixels come from the anomaly map and the threshold")
     main = s.results[0]
     mask = main.anomaly >= s.threshold
     if not mask.any():
-        message = f"no pixel is at or above the threshold {s.threshold:.3f}; lower it"
-        gr.Warning(message)
-        return {"inpaint_status": f"⚠ {message}"}
+        return _warned("inpaint_status", f"no pixel is at or above the threshold {s.threshold:.3f}; lower it")
     config = InpaintConfig(seed=int(main.settings.get("seed", 0)))
-    image = torch.from_numpy(main.input).permute(2, 0, 1).float() / 255.0
-    try:
+
+    def fill() -> dict:
         with pool.lease(s.model) as denoiser:
-            result = inpaint_images(denoiser, [image], [torch.from_numpy(mask)], config)
-    except AnomsynthError as error:
-        message = page_message(error)
-        gr.Warning(message)
-        return {"inpaint_status": f"⚠ {message}"}
-    except Exception as error:  # a bug: keep the server and the page, log the traceback
-        log.error("inpainting failed:\n%s", traceback.format_exc())
-        gr.Warning(f"internal error ({type(error).__name__})")
-        return {"inpaint_status": f"⚠ internal error ({type(error).__name__}); see the server log"}
-    return {"inpainted": to_uint8(result.inpainted[0]),
-            "inpaint_status": f"{100 * mask.mean():.1f}% of the pixels (score ≥ {s.threshold:.3f}) re-synthesised "
-                               f"in {result.seconds:.1f} s: {config.steps} DDIM steps from noise, each resampled "
-                               f"{config.resample}×, seed {config.seed}; the rest is the input. "
-                               f"`python -m anomsynth inpaint IMAGE --mask anomaly.npy --threshold {s.threshold:.4g}` "
-                               "(the map from the zip) does the same."}
+            result = inpaint_images(denoiser, [array_to_tensor(main.input)], [torch.from_numpy(mask)], config)
+        return {"inpainted": to_uint8(result.inpainted[0]),
+                "inpaint_status": f"{100 * mask.mean():.1f}% of the pixels (score ≥ {s.threshold:.3f}) re-synthesised "
+                                   f"in {result.seconds:.1f} s: {config.steps} DDIM steps from noise, each resampled "
+                                   f"{config.resample}×, seed {config.seed}; the rest is the input. "
+                                   f"`python -m anomsynth inpaint IMAGE --mask anomaly.npy --threshold {s.threshold:.4g}` "
+                                   "(the map from the zip) does the same."}
+
+    return _guarded("inpaint_status", "inpainting", fill)
 
 
 def perfect_edit(pool: ModelPool, device: str, twins: dict, state) -> dict:
     """The *Compare with a perfect edit* button (bundled examples): the last run's analysis with
     the example's clean twin (the scene without its anomalies) as the edit, beside the model's map
     on one colour scale: what the map would be if the model removed the anomaly and nothing else."""
-    from anomsynth.analysis.score import hottest_segment_share
-    from anomsynth.imageio import load_image
-
     s = session(state)
     if not s.results or s.model is None:
-        message = "run first: the perfect edit is compared with the last run's map"
-        gr.Warning(message)
-        return {"perfect_status": f"⚠ {message}"}
+        return _warned("perfect_status", "run first: the perfect edit is compared with the last run's map")
     main = s.results[0]
     twin_path = twins.get(image_key(main.input))
     if twin_path is None:
-        message = "only the bundled examples have a clean twin (the scene without its anomalies); click one and run"
-        gr.Warning(message)
-        return {"perfect_status": f"⚠ {message}"}
-    image = torch.from_numpy(main.input).permute(2, 0, 1).float() / 255.0
+        return _warned("perfect_status", "only the bundled examples have a clean twin (the scene without its "
+                                         "anomalies); click one and run")
     config = detector_config(main.settings, model=_model_spec(pool, s.model), device=device)
-    try:
+
+    def compare() -> dict:
+        twin = load_image(twin_path)
         with pool.lease(s.model) as denoiser:
-            ideal = Detector(config, denoiser=denoiser).analyzer(image, load_image(twin_path), embedding="none")
-    except AnomsynthError as error:
-        message = page_message(error)
-        gr.Warning(message)
-        return {"perfect_status": f"⚠ {message}"}
-    except Exception as error:  # a bug: keep the server and the page, log the traceback
-        log.error("perfect edit failed:\n%s", traceback.format_exc())
-        gr.Warning(f"internal error ({type(error).__name__})")
-        return {"perfect_status": f"⚠ internal error ({type(error).__name__}); see the server log"}
+            ideal = Detector(config, denoiser=denoiser).analyzer(array_to_tensor(main.input), twin, embedding="none")
+        return _perfect_outputs(twin, ideal, main)
+
+    return _guarded("perfect_status", "perfect edit", compare)
+
+
+def _perfect_outputs(twin: torch.Tensor, ideal, main: Result) -> dict:
+    """The perfect-edit panel (twin | map given it | the model's map, one colour scale) and its text."""
     scale = shared_scale([ideal.anomaly, main.anomaly])
-    picture = side_by_side(to_uint8(load_image(twin_path)), map_picture(ideal.anomaly, scale),
-                           map_picture(main.anomaly, scale), gap=6)
+    picture = side_by_side(to_uint8(twin), map_picture(ideal.anomaly, scale), map_picture(main.anomaly, scale), gap=6)
     text = (f"Left to right: the clean twin, the map given it as the edit, the map given the model's edit "
             f"(one colour scale, {scale[0]:.3g} to {scale[1]:.3g}). ")
     truth = main.ground_truth
     if truth is not None and truth.any():
         from sklearn.metrics import average_precision_score
 
-        share = {name: hottest_segment_share(m, ideal.segment_ids, truth)
-                 for name, m in (("ideal", ideal.anomaly), ("model", main.anomaly))}
-        ap = {name: average_precision_score(truth.ravel(), m.ravel())
-              for name, m in (("ideal", ideal.anomaly), ("model", main.anomaly))}
-        text += (f"AP **{ap['ideal']:.2f}** given the twin, {ap['model']:.2f} given the model's edit; the hottest "
-                 f"segment is {100 * share['ideal']:.0f}% on the anomaly given the twin, "
-                 f"{100 * share['model']:.0f}% given the model's edit. Where the twin's map is hot and the model's "
-                 "is not, the edit kept the anomaly.")
+        (ap_ideal, share_ideal), (ap_model, share_model) = (
+            (average_precision_score(truth.ravel(), m.ravel()), hottest_segment_share(m, ideal.segment_ids, truth))
+            for m in (ideal.anomaly, main.anomaly))
+        text += (f"AP **{ap_ideal:.2f}** given the twin, {ap_model:.2f} given the model's edit; the hottest "
+                 f"segment is {100 * share_ideal:.0f}% on the anomaly given the twin, {100 * share_model:.0f}% "
+                 "given the model's edit. Where the twin's map is hot and the model's is not, the edit kept the anomaly.")
     return {"perfect": picture, "perfect_status": text}
 
 
