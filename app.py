@@ -9,7 +9,7 @@ Environment: ``ANOMSYNTH_MODEL`` (what "built-in default" loads; default ``defau
 ``ANOMSYNTH_DEVICE`` (auto | cpu | cuda), ``ANOMSYNTH_CONCURRENCY`` (requests run at once;
 default 1 on CPU, 2 on a GPU), ``ANOMSYNTH_ALLOW_MODEL_PATHS`` (0 refuses user-given model paths),
 ``GRADIO_SERVER_NAME`` / ``GRADIO_SERVER_PORT``. The page is a thin layer: the controls are named
-after the library's settings (:mod:`anomsynth.ui.settings`), the events are in
+after the library's settings (:mod:`anomsynth.ui.controls`), the events are in
 :mod:`anomsynth.ui.handlers`, and everything computed comes from :class:`anomsynth.pipeline.Detector`.
 """
 
@@ -30,9 +30,9 @@ from anomsynth.diffusion.guidance import GUIDANCE_MODES  # noqa: E402
 from anomsynth.diffusion.sampler import EVALUATION_POINTS, SAMPLERS  # noqa: E402
 from anomsynth.errors import AnomsynthError  # noqa: E402
 from anomsynth.ui import handlers  # noqa: E402
+from anomsynth.ui.controls import default_values, feature_availability  # noqa: E402
 from anomsynth.ui.examples import ground_truth_table, load_examples, twin_table  # noqa: E402
-from anomsynth.ui.models import SOURCES, ModelPool, auto_device, env_flag  # noqa: E402
-from anomsynth.ui.settings import default_values, feature_availability  # noqa: E402
+from anomsynth.ui.model_pool import SOURCES, ModelPool, auto_device, env_flag  # noqa: E402
 from anomsynth.viz import resize_nearest, side_by_side  # noqa: E402
 
 log = logging.getLogger("anomsynth.app")

@@ -9,16 +9,16 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 import torch
 
 from anomsynth.analysis.analyze import AnalysisResult, Analyzer, AnalyzerConfig, analyze_samples, combine_analyses
 from anomsynth.diffusion.edit import EditConfig, edit_images, sample_batch
-from anomsynth.diffusion.models import Denoiser, load_model
+from anomsynth.diffusion.loaders import Denoiser, load_model
 from anomsynth.diffusion.sampler import StepRecord
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import load_image, resize
@@ -150,7 +150,7 @@ class Detector:
                 sample_maps=np.stack([a.anomaly for a in analyses]), seeds=batch_seeds[rows]))
         return detections
 
-    def with_edit(self, **changes) -> "Detector":
+    def with_edit(self, **changes) -> Detector:
         """A detector sharing this one's loaded models, with some edit settings changed."""
         config = dataclasses.replace(self.config, edit=dataclasses.replace(self.config.edit, **changes))
         return Detector(config, denoiser=self._denoiser or self.denoiser, analyzer=self._analyzer)

@@ -173,7 +173,7 @@ class StepRecorder:
             self._closed = True
         return self.path
 
-    def __enter__(self) -> "StepRecorder":
+    def __enter__(self) -> StepRecorder:
         return self
 
     def __exit__(self, *exc) -> None:

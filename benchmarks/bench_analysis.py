@@ -24,9 +24,8 @@ from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig  # noqa: E402
 from anomsynth.analysis.embed import joint_embedding  # noqa: E402
 from anomsynth.analysis.fusion import CALIBRATION_FILE, Calibration  # noqa: E402
 from anomsynth.analysis.registry import load_features  # noqa: E402
-from anomsynth.analysis.segments import (SamArch, SamSettings, build_sam, disjoint_masks, sam_masks,  # noqa: E402
-                                         superpixel_masks)
-from anomsynth.diffusion.models import DEFAULT_MODEL_DIR  # noqa: E402
+from anomsynth.analysis.segments import SamArch, SamSettings, build_sam, sam_masks  # noqa: E402
+from anomsynth.diffusion.loaders import DEFAULT_MODEL_DIR  # noqa: E402
 
 SIZES = [(64, 80), (550, 688)]
 TINY = SamArch(embed_dim=64, depth=2, num_heads=2, global_attn_indexes=(1,), img_size=256, window_size=4)

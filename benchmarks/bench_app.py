@@ -39,7 +39,7 @@ def app_run(client, image) -> tuple[float, float, float]:
     from gradio_client import handle_file
 
     import app
-    from anomsynth.ui.settings import default_values
+    from anomsynth.ui.controls import default_values
 
     values = dict(default_values(), compare=[], record=False, image=handle_file(str(image)), **MODEL_DEFAULTS)
     anomaly = app.API_OUTPUT_NAMES.index("anomaly")
@@ -91,8 +91,8 @@ def main() -> int:
 
     from anomsynth.imageio import load_image
     from anomsynth.pipeline import Detector
+    from anomsynth.ui.controls import default_values, detector_config
     from anomsynth.ui.server import free_port
-    from anomsynth.ui.settings import default_values, detector_config
 
     config = detector_config(default_values(), model=args.model)
     config.analysis.embedding = "none"

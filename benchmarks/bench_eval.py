@@ -38,9 +38,9 @@ def synthetic(rng, h, w):
 
 
 def per_image_overhead(h, w, repeats=50) -> float:
+    from anomsynth.eval.cache import Cache
     from anomsynth.eval.datasets import Source  # noqa: F401  (import cost not counted)
     from anomsynth.eval.methods import resolve
-    from anomsynth.eval.cache import Cache
 
     rng = np.random.default_rng(0)
     table = np.ones(256)
@@ -70,10 +70,11 @@ def per_image_overhead(h, w, repeats=50) -> float:
 
 
 def detection_time(model: str, h: int, w: int) -> float:
+    import dataclasses
+
     import torch
 
     from anomsynth.pipeline import Detector, DetectorConfig, default_analysis
-    import dataclasses
 
     detector = Detector(DetectorConfig(model=model, analysis=dataclasses.replace(default_analysis(), embedding="none")))
     image = torch.rand(3, h, w)

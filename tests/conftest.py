@@ -7,7 +7,7 @@ os.environ.setdefault("TQDM_DISABLE", "1")
 import pytest
 import torch
 
-from anomsynth.diffusion.models import save_model
+from anomsynth.diffusion.loaders import save_model
 from anomsynth.diffusion.train import TrainConfig, new_denoiser
 
 TINY = TrainConfig(image_size=(16, 20), channels=(16, 32), attention_levels=(False, True), batch_size=4,

@@ -9,16 +9,14 @@ import pytest
 import torch
 from PIL import Image
 
-from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig
+from anomsynth import viz
+from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig, orthonormal_span
 from anomsynth.analysis.embed import joint_embedding
 from anomsynth.analysis.registry import load_features
 from anomsynth.analysis.score import cosine_distance_map, rgb_difference, ssim_map
-from anomsynth.analysis.segments import (disjoint_masks, partition_ids, segment_mean, superpixel_labels,
-                                         superpixel_masks)
-from anomsynth.analysis.analyze import orthonormal_span
+from anomsynth.analysis.segments import disjoint_masks, partition_ids, segment_mean, superpixel_labels, superpixel_masks
 from anomsynth.analysis.upsample import JBUStack, bilinear, jbu_from_featup_state_dict, stage_sizes, upsample
 from anomsynth.cli import main
-from anomsynth import viz
 from anomsynth.errors import AnomsynthError
 
 # ----------------------------------------------------------------------------- scores

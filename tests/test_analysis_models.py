@@ -7,7 +7,6 @@ os.environ["HF_HUB_OFFLINE"] = "1"
 
 from functools import partial
 
-import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F

@@ -19,8 +19,8 @@ from gradio_client import Client, handle_file  # noqa: E402
 from anomsynth.imageio import load_image  # noqa: E402
 from anomsynth.pipeline import Detector  # noqa: E402
 from anomsynth.recording import read_recording  # noqa: E402
+from anomsynth.ui.controls import default_values, detector_config, settings  # noqa: E402
 from anomsynth.ui.server import serving  # noqa: E402
-from anomsynth.ui.settings import default_values, detector_config, settings  # noqa: E402
 from anomsynth.world import render_scene  # noqa: E402
 
 MODEL_DEFAULTS = dict(source="built-in default", model_path="", ddpm_dim=64, ddpm_mults="1,2,4,8",

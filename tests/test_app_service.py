@@ -18,11 +18,18 @@ from PIL import Image
 from anomsynth.diffusion.edit import EditConfig
 from anomsynth.errors import AnomsynthError
 from anomsynth.pipeline import Detector
+from anomsynth.ui.controls import (
+    EDIT_FIELDS,
+    command_line,
+    default_values,
+    detector_config,
+    page_message,
+    prepare_input,
+    settings,
+)
 from anomsynth.ui.examples import SCENES, image_key, load_examples, render_example
-from anomsynth.ui.models import ModelChoice, ModelPool, parse_ddpm_settings
+from anomsynth.ui.model_pool import ModelChoice, ModelPool, parse_ddpm_settings
 from anomsynth.ui.panels import result_from_detection, result_zip, scores, shared_scale
-from anomsynth.ui.settings import (EDIT_FIELDS, command_line, default_values, detector_config, page_message,
-                                   prepare_input, settings)
 from anomsynth.ui.streaming import Live, Outcome, stream_detection
 from anomsynth.viz import to_uint8
 

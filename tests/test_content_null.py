@@ -115,7 +115,7 @@ def test_analyze_command_uses_the_built_in_content_null(tmp_path):
 
     from anomsynth.analysis.fusion import CALIBRATION_FILE
     from anomsynth.cli import main
-    from anomsynth.diffusion.models import DEFAULT_MODEL_DIR
+    from anomsynth.diffusion.loaders import DEFAULT_MODEL_DIR
 
     image, edit = _halves(RED, GREEN, 32, 40, 0.03, 3), _halves(RED, GREEN, 32, 40, 0.03, 4)
     paths = []

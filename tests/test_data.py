@@ -7,11 +7,26 @@ import pytest
 from PIL import Image
 
 from anomsynth.data.classes import (
-    RELLIS_CLASSES, RELLIS_OOD_IDS, RUGD_CLASSES, RUGD_ID, RUGD_OOD_CLASSES, RUGD_PALETTE,
-    colors_to_labels, labels_to_colors, ood_class_ids, ood_mask, rellis_ood_mask,
+    RELLIS_CLASSES,
+    RELLIS_OOD_IDS,
+    RUGD_CLASSES,
+    RUGD_ID,
+    RUGD_OOD_CLASSES,
+    RUGD_PALETTE,
+    colors_to_labels,
+    labels_to_colors,
+    ood_class_ids,
+    ood_mask,
+    rellis_ood_mask,
 )
 from anomsynth.data.rugd import (
-    RUGDDataset, TEST_SCENES, TRAIN_SCENES, VAL_SCENES, is_ood_image, read_colormap, write_colormap,
+    TEST_SCENES,
+    TRAIN_SCENES,
+    VAL_SCENES,
+    RUGDDataset,
+    is_ood_image,
+    read_colormap,
+    write_colormap,
 )
 from anomsynth.errors import AnomsynthError
 

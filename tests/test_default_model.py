@@ -4,7 +4,7 @@ import json
 
 import torch
 
-from anomsynth.diffusion.models import DEFAULT_MODEL_DIR, load_model
+from anomsynth.diffusion.loaders import DEFAULT_MODEL_DIR, load_model
 from anomsynth.diffusion.sampler import sample_unguided
 
 

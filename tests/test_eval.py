@@ -11,8 +11,13 @@ from PIL import Image
 
 from anomsynth.diffusion.edit import EditConfig
 from anomsynth.errors import AnomsynthError
-from anomsynth.eval.baselines import (FeatureMapBaseline, FlowBaseline, GMMBaseline, NearestNeighbourBaseline,
-                                      collect_training_features)
+from anomsynth.eval.baselines import (
+    FeatureMapBaseline,
+    FlowBaseline,
+    GMMBaseline,
+    NearestNeighbourBaseline,
+    collect_training_features,
+)
 from anomsynth.eval.methods import resolve, resolve_all
 from anomsynth.eval.runner import Cache, EvalConfig, run
 from anomsynth.world.dataset import write_world_dataset
@@ -61,8 +66,8 @@ def test_end_to_end_on_four_world_images(single):
     assert saved["methods"][0]["weighted"]["ap"] == results["methods"][0]["weighted"]["ap"]
     assert (out / "pr_curves.png").stat().st_size > 1000
     # the cached maps reproduce the reported AP exactly (exact sklearn vs binned)
-    from anomsynth.eval.metrics import average_precision, pixel_weights, class_weights
     from anomsynth.eval.datasets import Source
+    from anomsynth.eval.metrics import average_precision, class_weights, pixel_weights
 
     cache, source = Cache(out), Source("world", saved["root"])
     table_w = class_weights(json.loads((out / "class_frequencies.json").read_text())["counts"], source.ood_ids)

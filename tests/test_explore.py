@@ -15,7 +15,7 @@ from anomsynth.diffusion.sampler import SamplerConfig, guided_steps
 from anomsynth.errors import AnomsynthError
 from anomsynth.explore.anytime import anytime_points, detect_anytime
 from anomsynth.explore.compare import compare_modes, parse_modes, rms_per_step
-from anomsynth.explore.shared import InputAnalysis
+from anomsynth.explore.input_analysis import InputAnalysis
 from anomsynth.explore.sweep import sweep
 from anomsynth.explore.uncertainty import detect_samples
 from anomsynth.imageio import to_model_range

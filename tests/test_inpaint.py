@@ -9,7 +9,7 @@ from PIL import Image
 
 from anomsynth.cli import main
 from anomsynth.diffusion.inpaint import InpaintConfig, inpaint_images, inpaint_model_range, keep_outside, renoise
-from anomsynth.diffusion.models import load_model
+from anomsynth.diffusion.loaders import load_model
 from anomsynth.errors import AnomsynthError
 
 

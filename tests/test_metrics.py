@@ -3,9 +3,19 @@
 import numpy as np
 import pytest
 
-from anomsynth.eval.metrics import (SIOU_THRESHOLDS, ComponentCounts, PixelHistogram, SizeRules, average_precision,
-                                    best_f1, class_weights, f1_star, frame_components, pixel_weights,
-                                    pr_auc_trapezoid)
+from anomsynth.eval.metrics import (
+    SIOU_THRESHOLDS,
+    ComponentCounts,
+    PixelHistogram,
+    SizeRules,
+    average_precision,
+    best_f1,
+    class_weights,
+    f1_star,
+    frame_components,
+    pixel_weights,
+    pr_auc_trapezoid,
+)
 
 # four pixels, a tie at 0.8 between an ID and an OOD pixel; the ID pixel of the tie weighs 2
 SCORES = np.array([[0.9, 0.8], [0.8, 0.3]])

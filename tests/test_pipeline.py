@@ -12,7 +12,7 @@ from anomsynth.analysis.registry import load_features
 from anomsynth.analysis.unet_features import UNetFeatures
 from anomsynth.cli import main
 from anomsynth.diffusion.edit import EditConfig
-from anomsynth.diffusion.models import load_model
+from anomsynth.diffusion.loaders import load_model
 from anomsynth.errors import AnomsynthError
 from anomsynth.pipeline import Detector, DetectorConfig
 from anomsynth.world import render_scene

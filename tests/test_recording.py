@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from anomsynth.diffusion.edit import EditConfig, edit_images
-from anomsynth.diffusion.models import load_model
+from anomsynth.diffusion.loaders import load_model
 from anomsynth.errors import AnomsynthError
 from anomsynth.recording import StepRecorder, read_blueprint, read_recording, read_scalars
 

@@ -7,12 +7,12 @@ import torch
 from diffusers import DDIMScheduler, DDPMScheduler
 
 from anomsynth.diffusion.analytic import gaussian_denoiser
-from anomsynth.diffusion.guidance import GUIDANCE_MODES, get_guidance, l2_gradient, lam_from_strength, penalty
-from anomsynth.diffusion.models import load_model
 from anomsynth.diffusion.denoiser import Prediction
+from anomsynth.diffusion.guidance import GUIDANCE_MODES, get_guidance, l2_gradient, lam_from_strength, penalty
+from anomsynth.diffusion.loaders import load_model
+from anomsynth.diffusion.noise_schedule import NoiseSchedule, alpha_bar_at
+from anomsynth.diffusion.reverse_steps import DDIMStep, DDPMStep, make_step
 from anomsynth.diffusion.sampler import SamplerConfig, guided_steps, run_sampler, timestep_indices
-from anomsynth.diffusion.schedulers import DDIMStep, DDPMStep, make_step
-from anomsynth.diffusion.schedule import NoiseSchedule, alpha_bar_at
 from anomsynth.diffusion.toy import ToyExperiment, run_toy
 from anomsynth.errors import AnomsynthError
 

@@ -1,11 +1,17 @@
+import pytest
 import torch
 from denoising_diffusion_pytorch import denoising_diffusion_pytorch as ddp
 
-from anomsynth.diffusion.schedule import (
-    NoiseSchedule, alpha_bar_at, eps_from_x0, make_betas, v_from_eps_x0, x0_from_eps, x0_from_v,
+from anomsynth.diffusion.noise_schedule import (
+    NoiseSchedule,
+    alpha_bar_at,
+    eps_from_x0,
+    make_betas,
+    v_from_eps_x0,
+    x0_from_eps,
+    x0_from_v,
 )
 from anomsynth.errors import AnomsynthError
-import pytest
 
 
 @pytest.mark.parametrize("kind, reference", [

@@ -4,16 +4,15 @@ import json
 
 import pytest
 import torch
+from conftest import TINY
 from safetensors.torch import load_file
 
 from anomsynth.cli import main
-from anomsynth.diffusion.models import load_model
+from anomsynth.diffusion.loaders import load_model
 from anomsynth.diffusion.sampler import sample_unguided
 from anomsynth.diffusion.train import TrainConfig, Trainer, find_images
 from anomsynth.errors import AnomsynthError
 from anomsynth.world.dataset import write_world_dataset
-
-from conftest import TINY
 
 
 def images(n=12):
@@ -86,7 +85,7 @@ def test_min_snr_weights_and_cosine_learning_rate_by_hand():
 
 
 def test_warm_start_copies_the_exported_weights(tiny_model_dir, tmp_path):
-    from anomsynth.diffusion.models import load_model
+    from anomsynth.diffusion.loaders import load_model
     from anomsynth.diffusion.train import Trainer
 
     config = TrainConfig(**{**TINY.__dict__, "init_from": str(tiny_model_dir)})
@@ -106,7 +105,7 @@ def test_device_training_script_runs_tiny_on_cpu(tmp_path):
 
     root = Path(__file__).resolve().parents[1]
     env = {**os.environ, "OUT": str(tmp_path / "out"), "TINY": "1", "TQDM_DISABLE": "1"}
-    subprocess.run(["bash", str(root / "benchmarks" / "train_on_device.sh")], env=env, check=True, cwd=root,
+    subprocess.run(["bash", str(root / "scripts" / "train_on_device.sh")], env=env, check=True, cwd=root,
                    capture_output=True, timeout=600)
     figures = json.loads((tmp_path / "out" / "figures.json").read_text())
     assert figures["steps"] == 2 and figures["image_size"] == [16, 20]

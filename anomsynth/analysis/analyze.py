@@ -25,12 +25,20 @@ import torch
 import torch.nn.functional as F
 
 from anomsynth.analysis.embed import joint_embedding
-from anomsynth.analysis.fusion import FUSION_RULES, Calibration, calibrate, fuse
 from anomsynth.analysis.extractor import FeatureExtractor
+from anomsynth.analysis.fusion import FUSION_RULES, Calibration, calibrate, fuse
 from anomsynth.analysis.registry import load_features
 from anomsynth.analysis.score import cosine_from_sums, feature_distance, rgb_difference
-from anomsynth.analysis.segments import (SamArch, SamSettings, disjoint_masks, load_sam, partition_ids, sam_masks,
-                                         segment_mean, superpixel_labels)
+from anomsynth.analysis.segments import (
+    SamArch,
+    SamSettings,
+    disjoint_masks,
+    load_sam,
+    partition_ids,
+    sam_masks,
+    segment_mean,
+    superpixel_labels,
+)
 from anomsynth.analysis.upsample import UPSAMPLERS, JBUStack, load_featup_jbu, upsample
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import resize
@@ -90,7 +98,7 @@ class AnalysisResult:
     segment_levels: np.ndarray | None = None  # (L, H, W) every segmentation the map is pooled over
 
 
-def analyze_samples(analyzer: "Analyzer", image: torch.Tensor, edits, embedding: str | None = None) -> list[AnalysisResult]:
+def analyze_samples(analyzer: Analyzer, image: torch.Tensor, edits, embedding: str | None = None) -> list[AnalysisResult]:
     """Each of several edits ``(3, h, w)`` of one ``image`` analysed: the input's segments computed
     once (by the first), the feature view (``embedding``; None: the config's) only for the first."""
     edits = list(edits)

@@ -37,7 +37,7 @@ from anomsynth.errors import AnomsynthError
 
 DESCRIPTOR_SIZE = 15
 FORMAT = "anomsynth-content-null/1"
-_LOADED: dict[tuple, "ContentNull"] = {}  # (resolved path, mtime, size) -> the loaded content null
+_LOADED: dict[tuple, ContentNull] = {}  # (resolved path, mtime, size) -> the loaded content null
 
 
 def content_descriptor(image: torch.Tensor) -> np.ndarray:
@@ -123,7 +123,7 @@ class ContentNull:
 
     @classmethod
     def fit(cls, images: list[torch.Tensor], raw_maps: dict[str, list[np.ndarray]], pixels: int = 30000,
-            neighbours: int = 16, seed: int = 0) -> "ContentNull":
+            neighbours: int = 16, seed: int = 0) -> ContentNull:
         """In-distribution inputs ``[(3, h, w), ...]`` and each space's raw maps of them ``[(h, w), ...]``
         (the same sizes) -> a content null keeping ``pixels`` randomly chosen null pixels."""
         if not images:
@@ -149,7 +149,7 @@ class ContentNull:
         return path
 
     @classmethod
-    def load(cls, path: str | Path) -> "ContentNull":
+    def load(cls, path: str | Path) -> ContentNull:
         """Read a saved content null; the same unchanged file gives the same object (its
         nearest-neighbour index is built once per process, not once per detector)."""
         path = Path(path)
@@ -162,7 +162,7 @@ class ContentNull:
         return _LOADED[key]
 
     @classmethod
-    def _read(cls, path: Path) -> "ContentNull":
+    def _read(cls, path: Path) -> ContentNull:
         from safetensors import SafetensorError, safe_open
 
         try:

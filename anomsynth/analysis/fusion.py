@@ -100,7 +100,7 @@ class Calibration:
         return path
 
     @classmethod
-    def load(cls, path: str | Path) -> "Calibration":
+    def load(cls, path: str | Path) -> Calibration:
         path = Path(path)
         try:
             payload = json.loads(path.read_text())
@@ -116,7 +116,7 @@ class Calibration:
 
 def calibration_path(model_spec: str | Path) -> Path | None:
     """The calibration file beside a model folder (``default`` = the built-in model), if any."""
-    from anomsynth.diffusion.models import DEFAULT_MODEL_DIR
+    from anomsynth.diffusion.loaders import DEFAULT_MODEL_DIR
 
     folder = DEFAULT_MODEL_DIR if str(model_spec) == "default" else Path(model_spec)
     path = folder / CALIBRATION_FILE

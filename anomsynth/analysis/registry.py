@@ -10,8 +10,8 @@ with :func:`register_features`.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from anomsynth.analysis import image_spaces, unet_features
 from anomsynth.analysis.extractor import FeatureExtractor

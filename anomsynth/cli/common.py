@@ -12,7 +12,7 @@ from tqdm.auto import tqdm
 
 from anomsynth.diffusion.edit import EditConfig
 from anomsynth.diffusion.guidance import GUIDANCE_MODES
-from anomsynth.diffusion.models import DDPMPytorchSettings, load_model
+from anomsynth.diffusion.loaders import DDPMPytorchSettings, load_model
 from anomsynth.errors import AnomsynthError
 
 

@@ -21,7 +21,7 @@ import torch.nn.functional as F
 
 from anomsynth.analysis.score import flag_threshold
 from anomsynth.cli.common import add_model_args, model_from_args, output_folder
-from anomsynth.diffusion.settings import check_samples
+from anomsynth.diffusion.edit_config import check_samples
 from anomsynth.diffusion.inpaint import InpaintConfig, inpaint_images
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import load_image, save_image

@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from anomsynth.diffusion.denoiser import Denoiser
-from anomsynth.diffusion.schedule import NoiseSchedule, broadcast
+from anomsynth.diffusion.noise_schedule import NoiseSchedule, broadcast
 
 
 class GaussianOptimalDenoiser(nn.Module):
@@ -34,7 +34,7 @@ class GaussianOptimalDenoiser(nn.Module):
         self.schedule_config = schedule.to_config()
 
     @classmethod
-    def from_spec(cls, spec: dict) -> "GaussianOptimalDenoiser":
+    def from_spec(cls, spec: dict) -> GaussianOptimalDenoiser:
         return cls(torch.tensor(spec["mean"]), torch.tensor(spec["std"]), NoiseSchedule.from_config(spec["schedule"]))
 
     def posterior(self, x: torch.Tensor, index) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -2,7 +2,7 @@
 
 A :class:`Denoiser` turns whatever the network predicts (epsilon, v or x0) into both the noise
 estimate and the clean-image estimate mu0(x_t) (:class:`Prediction`). Loaders live in
-``models.py``; the analytic Gaussian network in ``analytic.py``.
+``loaders.py``; the analytic Gaussian network in ``analytic.py``.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from anomsynth.diffusion.schedule import NoiseSchedule, alpha_bar_at, eps_from_x0, x0_from_eps, x0_from_v
+from anomsynth.diffusion.noise_schedule import NoiseSchedule, alpha_bar_at, eps_from_x0, x0_from_eps, x0_from_v
 from anomsynth.errors import AnomsynthError
 
 PREDICTIONS = ("epsilon", "v", "x0")
@@ -25,7 +25,7 @@ class Prediction:
     x0: torch.Tensor
     eps: torch.Tensor
 
-    def detached(self) -> "Prediction":
+    def detached(self) -> Prediction:
         return Prediction(self.x0.detach(), self.eps.detach())
 
 

@@ -6,15 +6,15 @@ detector pipeline and the app all use :func:`edit_images`.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
 
 import torch
 import torch.nn.functional as F
 
 from anomsynth.diffusion.denoiser import Denoiser
+from anomsynth.diffusion.edit_config import MAX_STRENGTH, EditConfig  # noqa: F401 (re-exported)
 from anomsynth.diffusion.sampler import StepRecord, run_sampler
-from anomsynth.diffusion.settings import MAX_STRENGTH, EditConfig  # noqa: F401 (re-exported)
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import from_model_range, resize, to_model_range
 

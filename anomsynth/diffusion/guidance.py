@@ -27,13 +27,13 @@ of its noise level (-1 = clean), the denoiser, the input ``y`` and ``lam`` (B,),
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import torch
 
 from anomsynth.diffusion.denoiser import Denoiser, Prediction
-from anomsynth.diffusion.schedule import alpha_bar_at, broadcast
+from anomsynth.diffusion.noise_schedule import alpha_bar_at, broadcast
 from anomsynth.errors import AnomsynthError
 
 

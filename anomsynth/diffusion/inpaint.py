@@ -7,7 +7,7 @@ each step is repeated ``resample`` times, the result re-noised from j back to i 
 new content agrees with the kept part (Lugmayr et al., "RePaint", CVPR 2022, the resampling
 schedule with jump length 1). DDIM steps; the region outside the mask comes back exactly.
 
-Uses: the edit-quality ceiling with the anomaly's true mask (``benchmarks/edit_quality.py
+Uses: the edit-quality ceiling with the anomaly's true mask (``experiments/edit_quality.py
 --modes inpaint-oracle``: how much of an anomaly the model removes when it is not shown it), and
 ``python -m anomsynth inpaint IMAGE --mask MASK``.
 """
@@ -16,17 +16,17 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import torch
 import torch.nn.functional as F
 
 from anomsynth.diffusion.denoiser import Denoiser
+from anomsynth.diffusion.edit_config import check_eta, check_t_start
+from anomsynth.diffusion.noise_schedule import alpha_bar_at, q_sample
+from anomsynth.diffusion.reverse_steps import make_step
 from anomsynth.diffusion.sampler import draw_noise, make_generators, timestep_indices
-from anomsynth.diffusion.schedule import alpha_bar_at, q_sample
-from anomsynth.diffusion.schedulers import make_step
-from anomsynth.diffusion.settings import check_eta, check_t_start
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import from_model_range, resize, to_model_range
 

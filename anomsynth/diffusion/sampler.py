@@ -4,9 +4,9 @@
 so callers (progress bars, the app's live view, Rerun) observe the loop without touching it, and
 stop it by not asking for the next step. :func:`run_sampler` drains it and returns the result.
 
-The step math lives in ``schedulers.py`` (DDPM / DDIM step objects), the guidance in the
+The step math lives in ``reverse_steps.py`` (DDPM / DDIM step objects), the guidance in the
 ``Guidance`` hook of ``guidance.py``, and which sampler x evaluation point x spacing is allowed
-in the table of ``settings.py``. One step from index i to j (j = -1: clean), by evaluation point:
+in the table of ``edit_config.py``. One step from index i to j (j = -1: clean), by evaluation point:
 
 * ``x_t``: g = grad log r at (x_i, i), reusing the step's own denoiser call, applied as a score
   correction eps' = eps - sqrt(1 - a_i) g before the ordinary step (any sampler, any spacing).
@@ -16,19 +16,22 @@ in the table of ``settings.py``. One step from index i to j (j = -1: clean), by 
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Iterator, Sequence
 
 import numpy as np
 import torch
 
 from anomsynth.diffusion.denoiser import Denoiser
-from anomsynth.diffusion.guidance import Guidance, get_guidance
-from anomsynth.diffusion.schedule import alpha_bar_at, q_sample
-from anomsynth.diffusion.schedulers import DDPMStep, ReverseStep, make_step
-from anomsynth.diffusion.settings import (  # noqa: F401 (re-exported: SAMPLERS, EVALUATION_POINTS, SamplerConfig)
-    EVALUATION_POINTS, SAMPLERS, SamplerConfig, check_combination,
+from anomsynth.diffusion.edit_config import (  # noqa: F401 (re-exported: SAMPLERS, EVALUATION_POINTS, SamplerConfig)
+    EVALUATION_POINTS,
+    SAMPLERS,
+    SamplerConfig,
+    check_combination,
 )
+from anomsynth.diffusion.guidance import Guidance, get_guidance
+from anomsynth.diffusion.noise_schedule import alpha_bar_at, q_sample
+from anomsynth.diffusion.reverse_steps import DDPMStep, ReverseStep, make_step
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import from_model_range
 

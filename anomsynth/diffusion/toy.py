@@ -10,9 +10,9 @@ from dataclasses import dataclass
 import torch
 
 from anomsynth.diffusion.analytic import gaussian_denoiser, guided_target
+from anomsynth.diffusion.edit_config import EditConfig, SamplerConfig
+from anomsynth.diffusion.noise_schedule import NoiseSchedule
 from anomsynth.diffusion.sampler import run_sampler
-from anomsynth.diffusion.schedule import NoiseSchedule
-from anomsynth.diffusion.settings import EditConfig, SamplerConfig
 from anomsynth.errors import AnomsynthError
 
 # the settings the toy shares with an edit; their defaults and CLI options are EditConfig's

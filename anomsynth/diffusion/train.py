@@ -11,15 +11,15 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
-from anomsynth.diffusion.models import Denoiser, build_network, load_model, save_model
-from anomsynth.diffusion.schedule import NoiseSchedule, alpha_bar_at, q_sample, v_from_eps_x0
+from anomsynth.diffusion.loaders import Denoiser, build_network, load_model, save_model
+from anomsynth.diffusion.noise_schedule import NoiseSchedule, alpha_bar_at, q_sample, v_from_eps_x0
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import load_image, resize, to_model_range
 

@@ -78,7 +78,7 @@ class GMMBaseline(_Projection):
         self.n_components, self.covariance_type, self.pca = n_components, covariance_type, pca
         self.reg_covar, self.max_iter, self.random_state = reg_covar, max_iter, random_state
 
-    def fit(self, X) -> "GMMBaseline":
+    def fit(self, X) -> GMMBaseline:
         from sklearn.mixture import GaussianMixture
 
         Z = self._fit_projection(X)
@@ -107,7 +107,7 @@ class NearestNeighbourBaseline(_Projection):
     def __init__(self, n_samples: int = 50_000, pca: int | None = None, random_state: int = 0):
         self.n_samples, self.pca, self.random_state = n_samples, pca, random_state
 
-    def fit(self, X) -> "NearestNeighbourBaseline":
+    def fit(self, X) -> NearestNeighbourBaseline:
         from sklearn.neighbors import NearestNeighbors
 
         Z = self._fit_projection(X)
@@ -143,7 +143,7 @@ class FlowBaseline(_Projection):
         maf = zuko.flows.MAF(features, transforms=self.transforms, hidden_features=self.hidden_features)
         return zuko.flows.Flow(maf.transform, zuko.flows.GMM(features, components=self.components))
 
-    def fit(self, X) -> "FlowBaseline":
+    def fit(self, X) -> FlowBaseline:
         Z = torch.as_tensor(self._fit_projection(X), dtype=torch.float32)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.random_state)

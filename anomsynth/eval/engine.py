@@ -46,7 +46,7 @@ class Engine:
     @property
     def denoiser(self):
         if self._denoiser is None:
-            from anomsynth.diffusion.models import load_model
+            from anomsynth.diffusion.loaders import load_model
 
             self._denoiser = load_model(self.spec["model"], self.device)
         return self._denoiser

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 from anomsynth.analysis.analyze import AnalyzerConfig
 from anomsynth.diffusion.edit import EditConfig
-from anomsynth.diffusion.settings import MAX_SAMPLES
+from anomsynth.diffusion.edit_config import MAX_SAMPLES
 from anomsynth.errors import AnomsynthError
 
 # Table I of the paper: (RUGD AUC-PR, RUGD F1*, RELLIS AUC-PR, RELLIS F1*)

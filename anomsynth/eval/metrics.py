@@ -54,10 +54,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from anomsynth.eval.components import (  # noqa: F401 (re-exported: the F1* half lives there)
-    AUTHORS_FRAME_PIXELS, AUTHORS_SEGMENT_SIZE, EIGHT_CONNECTED, MIN_COMPONENT_FLOOR, SIOU_THRESHOLDS,
-    SMIYC_FRAME_PIXELS, SMIYC_MIN_GT_SIZE, SMIYC_MIN_PRED_SIZE, ComponentCounts, FrameComponents, SizeRules,
-    f1_star, frame_components)
+from anomsynth.eval.component_f1 import (  # noqa: F401 (re-exported: the F1* half lives there)
+    AUTHORS_FRAME_PIXELS,
+    AUTHORS_SEGMENT_SIZE,
+    EIGHT_CONNECTED,
+    MIN_COMPONENT_FLOOR,
+    SIOU_THRESHOLDS,
+    SMIYC_FRAME_PIXELS,
+    SMIYC_MIN_GT_SIZE,
+    SMIYC_MIN_PRED_SIZE,
+    ComponentCounts,
+    FrameComponents,
+    SizeRules,
+    f1_star,
+    frame_components,
+)
 
 DEFAULT_BINS = 1 << 16
 
@@ -203,7 +214,7 @@ class PixelHistogram:
         self.pos += np.bincount(k[y], weights=w[y], minlength=self.bins)
         self.neg += np.bincount(k[~y], weights=w[~y], minlength=self.bins)
 
-    def merge(self, other: "PixelHistogram") -> "PixelHistogram":
+    def merge(self, other: PixelHistogram) -> PixelHistogram:
         if (other.lo, other.hi, other.bins) != (self.lo, self.hi, self.bins):
             raise ValueError("histograms with different bins cannot be merged")
         self.pos += other.pos

@@ -7,7 +7,7 @@ results.json, per method (``methods[i]``): ``weighted`` / ``unweighted`` hold ``
 and ``ci95: {figure: [lo, hi]}``; ``size_rules``; with ``--metric-variant authors`` also
 ``authors`` (their AUC-PR, its normalised form, their segment F1, with ``ci95``). Top level:
 ``comparisons`` (``ours`` minus each other method, paired bootstrap), ``failure_attribution`` and
-``instruments`` (``eval --samples`` / ``--anytime``: :mod:`anomsynth.eval.instruments`; anytime.png).
+``instruments`` (``eval --samples`` / ``--anytime``: :mod:`anomsynth.eval.sample_curves`; anytime.png).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import numpy as np
 
 from anomsynth.eval import attribution as FA
 from anomsynth.eval import bootstrap as B
-from anomsynth.eval import instruments as INS
+from anomsynth.eval import sample_curves as INS
 from anomsynth.eval.authors import image_frequency_labels
 from anomsynth.eval.methods import Method
 from anomsynth.eval.metrics import SizeRules, class_weights, frame_components

@@ -15,15 +15,15 @@ resolution (the flag is kept for callers that pass it).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 import torch
 
 from anomsynth.diffusion.sampler import StepRecord
 from anomsynth.errors import AnomsynthError
-from anomsynth.explore.shared import InputAnalysis
+from anomsynth.explore.input_analysis import InputAnalysis
 from anomsynth.imageio import from_model_range
 from anomsynth.pipeline import Detection, Detector
 

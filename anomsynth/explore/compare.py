@@ -14,9 +14,9 @@ Divergence: for every *pair* of modes (a, b), per step, the RMS over all values 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from itertools import combinations
-from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -25,7 +25,7 @@ from anomsynth.diffusion.edit import edit_images, sample_batch
 from anomsynth.diffusion.guidance import get_guidance
 from anomsynth.diffusion.sampler import StepRecord
 from anomsynth.errors import AnomsynthError
-from anomsynth.explore.shared import InputAnalysis
+from anomsynth.explore.input_analysis import InputAnalysis
 from anomsynth.pipeline import Detector
 
 ModeCallback = Callable[[str, StepRecord], "bool | None"]

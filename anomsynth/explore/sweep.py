@@ -14,8 +14,8 @@ average precision against the mask (scikit-learn's ``average_precision_score``).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -24,7 +24,7 @@ from anomsynth.analysis.score import rgb_difference
 from anomsynth.diffusion.edit import edit_images, sample_batch
 from anomsynth.diffusion.sampler import StepRecord
 from anomsynth.errors import AnomsynthError
-from anomsynth.explore.shared import InputAnalysis, change_outside_inside
+from anomsynth.explore.input_analysis import InputAnalysis, change_outside_inside
 from anomsynth.pipeline import Detector
 
 

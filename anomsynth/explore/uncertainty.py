@@ -9,14 +9,14 @@ kept; the input's segments are computed once.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 import torch
 
+from anomsynth.diffusion.edit_config import MAX_SAMPLES
 from anomsynth.diffusion.sampler import StepRecord
-from anomsynth.diffusion.settings import MAX_SAMPLES
 from anomsynth.errors import AnomsynthError
 from anomsynth.pipeline import Detector
 

@@ -12,9 +12,9 @@ import math
 import tempfile
 import threading
 import traceback
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
 
 import gradio as gr
 import numpy as np
@@ -24,13 +24,29 @@ from anomsynth.analysis.score import flag_threshold, hottest_segment_share
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import array_to_tensor, load_image
 from anomsynth.pipeline import Detector
+from anomsynth.ui.controls import (
+    ANALYSIS_FIELDS,
+    EDIT_FIELDS,
+    command_line,
+    detector_config,
+    page_message,
+    prepare_input,
+)
 from anomsynth.ui.examples import image_key
-from anomsynth.ui.models import SOURCES, ModelChoice, ModelPool, parse_ddpm_settings
-from anomsynth.ui.panels import (Result, colourbar, comparison_figure, map_picture, mask_picture,
-                                 result_from_detection, result_zip, scores_text, shared_scale)
-from anomsynth.ui.settings import EDIT_FIELDS, ANALYSIS_FIELDS, command_line, detector_config, page_message, prepare_input
+from anomsynth.ui.model_pool import SOURCES, ModelChoice, ModelPool, parse_ddpm_settings
+from anomsynth.ui.panels import (
+    Result,
+    colourbar,
+    comparison_figure,
+    map_picture,
+    mask_picture,
+    result_from_detection,
+    result_zip,
+    scores_text,
+    shared_scale,
+)
 from anomsynth.ui.streaming import Frames, Live, Outcome, stream_detection
-from anomsynth.viz import heatmap, side_by_side, resize_nearest, to_uint8
+from anomsynth.viz import heatmap, resize_nearest, side_by_side, to_uint8
 
 log = logging.getLogger("anomsynth.app")
 MAX_PINNED = 3

@@ -10,8 +10,8 @@ import io
 import json
 import textwrap
 import zipfile
-from functools import lru_cache
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np

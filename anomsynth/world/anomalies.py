@@ -12,8 +12,8 @@ import numpy as np
 from anomsynth.data.classes import RUGD_ID
 from anomsynth.world import canvas as shapes
 from anomsynth.world.layout import World
-from anomsynth.world.look import ARTIFICIAL, WOOD, jitter
 from anomsynth.world.objects import Item, stroke
+from anomsynth.world.palette import ARTIFICIAL, WOOD, jitter
 
 SKIN = [(0.86, 0.66, 0.52), (0.62, 0.44, 0.32), (0.4, 0.27, 0.2), (0.92, 0.76, 0.64)]
 GLASS = (0.12, 0.14, 0.17)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from anomsynth.data.classes import RUGD_ID
-from anomsynth.world.look import FOLIAGE, GROUND, jitter
 from anomsynth.world.layout import World
+from anomsynth.world.palette import FOLIAGE, GROUND, jitter
 
 
 def smoothstep(a: float, b: float, x: np.ndarray) -> np.ndarray:

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from anomsynth.world.canvas import Canvas, Region
-from anomsynth.world.look import Look
 from anomsynth.world.noise import Noise
+from anomsynth.world.palette import Look
 
 
 @dataclass

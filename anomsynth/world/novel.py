@@ -22,7 +22,14 @@ from anomsynth.world.novel_kinds import KINDS
 from anomsynth.world.novel_parts import GENERIC_OBJECT
 from anomsynth.world.objects import Item
 from anomsynth.world.scene import (
-    MIN_SIDE, Scene, finish, off_trail, paint_background, paint_foreground_grass, shown_items, start_scene,
+    MIN_SIDE,
+    Scene,
+    finish,
+    off_trail,
+    paint_background,
+    paint_foreground_grass,
+    shown_items,
+    start_scene,
 )
 
 NOVEL_KINDS = tuple(KINDS)

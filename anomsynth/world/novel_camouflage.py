@@ -11,9 +11,9 @@ import numpy as np
 
 from anomsynth.world import canvas as shapes
 from anomsynth.world.layout import World
-from anomsynth.world.look import jitter
 from anomsynth.world.novel_parts import ROCK_GREYS, Body, choose, described, ground_coordinates, scene_colours
 from anomsynth.world.objects import Item
+from anomsynth.world.palette import jitter
 
 
 def paint_checker_mat(world: World, item: Item) -> dict:

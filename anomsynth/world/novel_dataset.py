@@ -32,8 +32,15 @@ from pathlib import Path
 import numpy as np
 
 from anomsynth.errors import AnomsynthError
-from anomsynth.world.dataset import (CLEAN_TWINS_DIR, MANIFEST, OOD_SCENE, image_seed, prepare_folders, run_jobs,
-                                     write_frame)
+from anomsynth.world.dataset import (
+    CLEAN_TWINS_DIR,
+    MANIFEST,
+    OOD_SCENE,
+    image_seed,
+    prepare_folders,
+    run_jobs,
+    write_frame,
+)
 from anomsynth.world.novel import COUNT_WEIGHTS, NOVEL_KINDS, render_novel_scene
 from anomsynth.world.scene import render_scene
 

@@ -12,14 +12,29 @@ import numpy as np
 
 from anomsynth.world import canvas as shapes
 from anomsynth.world.layout import World
-from anomsynth.world.look import jitter
 from anomsynth.world.novel_camouflage import (
-    paint_checker_mat, paint_foam, paint_smoke, paint_star, paint_stone_cube,
+    paint_checker_mat,
+    paint_foam,
+    paint_smoke,
+    paint_star,
+    paint_stone_cube,
 )
 from anomsynth.world.novel_parts import (
-    BLACK, SATURATED, Body, cells, choose, described, highlight, lambert, mix, saturated, scene_colours, stripes,
+    BLACK,
+    SATURATED,
+    Body,
+    cells,
+    choose,
+    described,
+    highlight,
+    lambert,
+    mix,
+    saturated,
+    scene_colours,
+    stripes,
 )
 from anomsynth.world.objects import Item
+from anomsynth.world.palette import jitter
 
 
 def paint_ball(world: World, item: Item) -> dict:

@@ -15,8 +15,8 @@ from anomsynth.data.classes import RUGD_ID
 from anomsynth.world import canvas as shapes
 from anomsynth.world.canvas import Region
 from anomsynth.world.layout import World
-from anomsynth.world.look import FOLIAGE, GROUND, jitter
 from anomsynth.world.objects import Item
+from anomsynth.world.palette import FOLIAGE, GROUND, jitter
 
 GENERIC_OBJECT = RUGD_ID["container/generic-object"]
 

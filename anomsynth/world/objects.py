@@ -13,7 +13,7 @@ import numpy as np
 from anomsynth.data.classes import RUGD_ID
 from anomsynth.world import canvas as shapes
 from anomsynth.world.layout import World
-from anomsynth.world.look import FOLIAGE, WOOD, jitter
+from anomsynth.world.palette import FOLIAGE, WOOD, jitter
 
 
 @dataclass

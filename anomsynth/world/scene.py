@@ -19,9 +19,9 @@ from anomsynth.world import anomalies, objects
 from anomsynth.world.background import paint_ground, paint_sky, paint_tree_line, smoothstep
 from anomsynth.world.canvas import Canvas
 from anomsynth.world.layout import Trail, World
-from anomsynth.world.look import random_look
 from anomsynth.world.noise import Noise
 from anomsynth.world.objects import Item
+from anomsynth.world.palette import random_look
 
 MIN_SIDE = 8
 SCENE_KINDS = ("forest", "meadow", "park", "creek")

@@ -1,6 +1,6 @@
 """Choose the default analysis on validation scenes: every feature space alone and fused.
 
-Run:  python benchmarks/analysis_validation.py --root data/world [--n 40] [--model default]
+Run:  python experiments/analysis_validation.py --root data/world [--n 40] [--model default]
           [--strength 1e4] [--t-start N] [--cache runs/validation-edits.npz] [--json FILE]
 
 The first N ``world-ood`` scenes of the given world (a seed the report's test split does not use)
@@ -29,7 +29,7 @@ from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig  # noqa: E402
 from anomsynth.data.classes import ood_mask  # noqa: E402
 from anomsynth.data.world import WorldDataset  # noqa: E402
 from anomsynth.diffusion.edit import EditConfig, edit_images  # noqa: E402
-from anomsynth.diffusion.models import load_model  # noqa: E402
+from anomsynth.diffusion.loaders import load_model  # noqa: E402
 from anomsynth.pipeline import resolve_analysis  # noqa: E402
 
 SINGLE = ("lab", "texture", "unet", "rgb", "ssim")

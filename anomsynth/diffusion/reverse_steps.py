@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import torch
 
 from anomsynth.diffusion.denoiser import Prediction
-from anomsynth.diffusion.schedule import NoiseSchedule, alpha_bar_at, eps_from_x0
+from anomsynth.diffusion.noise_schedule import NoiseSchedule, alpha_bar_at, eps_from_x0
 from anomsynth.errors import AnomsynthError
 
 

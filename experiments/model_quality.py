@@ -1,6 +1,6 @@
 """Does the default model sample in-distribution scenes, without anomalies, without memorising?
 
-Run:  python benchmarks/model_quality.py --root data/world [--model default] [--n 64] [--grid FILE.png]
+Run:  python experiments/model_quality.py --root data/world [--model default] [--n 64] [--grid FILE.png]
 
 1. Anomaly check: a per-pixel OOD classifier (gradient boosting on colour and local texture),
    trained on labelled world OOD scenes, flags pixels of the model's unguided samples, of held-out
@@ -30,7 +30,7 @@ from torchvision.utils import save_image as save_grid  # noqa: E402
 
 from anomsynth.data.classes import ood_mask  # noqa: E402
 from anomsynth.data.rugd import RUGDDataset  # noqa: E402
-from anomsynth.diffusion.models import load_model  # noqa: E402
+from anomsynth.diffusion.loaders import load_model  # noqa: E402
 from anomsynth.diffusion.sampler import sample_unguided  # noqa: E402
 from anomsynth.diffusion.train import find_images, load_training_images  # noqa: E402
 from anomsynth.imageio import resize  # noqa: E402

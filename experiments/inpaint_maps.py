@@ -1,6 +1,6 @@
 """Anomaly maps from inpainting, against the default map: three ways to use the model's fills.
 
-    OMP_NUM_THREADS=1 python benchmarks/inpaint_maps.py --root data/world --n 30 [--variants refine,leaveout,plausible]
+    OMP_NUM_THREADS=1 python experiments/inpaint_maps.py --root data/world --n 30 [--variants refine,leaveout,plausible]
 
 For the first N ``world-ood`` scenes of ROOT (a validation split: the README's negative results
 come from ``data/world`` and ``data/novel/novel-val``), with the built-in model:
@@ -149,7 +149,7 @@ def main() -> None:
     print("| map | pooled AP | per-image AP |\n|---|---:|---:|")
     for name, (pooled, per_image) in figures.items():
         print(f"| {name} | {pooled:.3f} | {per_image:.3f} |")
-    quality = {}  # as benchmarks/edit_quality.py: the mean inside error over the input's mean inside error
+    quality = {}  # as experiments/edit_quality.py: the mean inside error over the input's mean inside error
     for name, values in edit_errors.items():
         if values:
             inside, base, outside = np.mean(values, axis=0)

@@ -1,6 +1,6 @@
 """What should the expected in-distribution change depend on, and how to predict it? (validation)
 
-    python benchmarks/content_null_variants.py --world data/world --runs runs/val-world-v3 runs/val-novel-v3
+    python experiments/content_null_variants.py --world data/world --runs runs/val-world-v3 runs/val-novel-v3
 
 1. Null pairs: ``--n-null`` evenly spaced ``world-val`` scenes (in-distribution) of ``--world``, each
    detected with the defaults (seed 1000 + k); their inputs and per-space raw maps are cached as
@@ -38,7 +38,7 @@ from anomsynth.analysis.content_null import content_descriptor  # noqa: E402
 from anomsynth.analysis.fusion import CALIBRATION_FILE, Calibration, calibrate, fuse  # noqa: E402
 from anomsynth.analysis.segments import segment_mean  # noqa: E402
 from anomsynth.data.world import VAL_SCENE  # noqa: E402
-from anomsynth.diffusion.models import DEFAULT_MODEL_DIR  # noqa: E402
+from anomsynth.diffusion.loaders import DEFAULT_MODEL_DIR  # noqa: E402
 from anomsynth.eval.datasets import Item, Source  # noqa: E402
 from anomsynth.imageio import load_image  # noqa: E402
 

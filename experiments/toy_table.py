@@ -1,6 +1,6 @@
 """Where each guidance mode lands against the exact target on the analytic Gaussian model.
 
-Run:  python benchmarks/toy_table.py [--samples 4000]
+Run:  python experiments/toy_table.py [--samples 4000]
 
 Prior N(0.5, 0.3^2), input y = -0.5, r_sim = exp(-lam (x - y)^2); target = the exact posterior.
 Prints markdown tables (sample mean / variance per mode, sampler and lam); for ``ideal`` also how

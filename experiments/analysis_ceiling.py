@@ -1,7 +1,7 @@
 """What the edit costs: the default analysis given the model's edits, and given a perfect edit.
 
-    python benchmarks/analysis_ceiling.py --run runs/val-world-final --root data/world
-    python benchmarks/analysis_ceiling.py --run runs/val-novel-final --root data/novel/novel-val
+    python experiments/analysis_ceiling.py --run runs/val-world-final --root data/world
+    python experiments/analysis_ceiling.py --run runs/val-novel-final --root data/novel/novel-val
 
 ``--run`` is an ``eval`` output folder (its ``items.json``, ``cache/labels`` and the cached map of
 ``--method``, the model's edits analysed as ``eval`` did); ``--root`` the world dataset it was run

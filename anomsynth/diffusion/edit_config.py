@@ -156,7 +156,7 @@ class EditConfig:
     def resolved_steps(self) -> int | None:
         return resolve_steps(self.sampler, self.steps, DEFAULT_EDIT_STEPS)
 
-    def sampler_config(self, values_per_sample: int) -> "SamplerConfig":
+    def sampler_config(self, values_per_sample: int) -> SamplerConfig:
         """The same settings in the sampler's units: lam = strength / values per sample."""
         self.validate()
         return SamplerConfig(guidance=self.guidance, lam=lam_from_strength(self.strength, values_per_sample),
@@ -168,7 +168,7 @@ class EditConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, values: dict) -> "EditConfig":
+    def from_dict(cls, values: dict) -> EditConfig:
         """Inverse of :meth:`to_dict`; values may be strings (parsed as the CLI parses them)."""
         fields = {f.name: f for f in dataclasses.fields(cls)}
         unknown = sorted(set(values) - set(fields))

@@ -32,14 +32,14 @@ class SizeRules:
     name: str = field(default="custom", compare=False)
 
     @classmethod
-    def scaled(cls, height: int, width: int, floor: int = MIN_COMPONENT_FLOOR) -> "SizeRules":
+    def scaled(cls, height: int, width: int, floor: int = MIN_COMPONENT_FLOOR) -> SizeRules:
         """SMIYC's anomaly-track rules (500 / 100 px on 2048x1024 frames) scaled by image area,
         never below ``floor`` px. At 2048x1024 exactly 500 / 100; at 64x80 the floor: 4 / 4."""
         area = height * width / SMIYC_FRAME_PIXELS
         return cls(max(floor, round(SMIYC_MIN_PRED_SIZE * area)), max(floor, round(SMIYC_MIN_GT_SIZE * area)), "smiyc")
 
     @classmethod
-    def paper(cls, height: int, width: int, floor: int = MIN_COMPONENT_FLOOR) -> "SizeRules":
+    def paper(cls, height: int, width: int, floor: int = MIN_COMPONENT_FLOOR) -> SizeRules:
         """The authors' rule (500 px segments, predicted and ground truth, on 550x688 RUGD frames)
         scaled by image area, never below ``floor`` px. At 64x80: 7 / 7."""
         size = max(floor, round(AUTHORS_SEGMENT_SIZE * height * width / AUTHORS_FRAME_PIXELS))
@@ -145,7 +145,7 @@ class ComponentCounts:
         self.ppv_sum += float(frame.ppv.sum())
         self.n_pred += len(frame.ppv)
 
-    def merge(self, other: "ComponentCounts") -> "ComponentCounts":
+    def merge(self, other: ComponentCounts) -> ComponentCounts:
         self.tp += other.tp
         self.fn += other.fn
         self.fp += other.fp

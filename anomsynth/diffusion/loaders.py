@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from anomsynth.diffusion.denoiser import PREDICTIONS, Denoiser, Prediction  # noqa: F401 (re-exported)
-from anomsynth.diffusion.schedule import NoiseSchedule
+from anomsynth.diffusion.noise_schedule import NoiseSchedule
 from anomsynth.errors import AnomsynthError
 
 ASSETS_DIR = Path(__file__).resolve().parents[2] / "assets"
@@ -185,7 +185,7 @@ def load_diffusers_model(path: str | Path, device: str | torch.device = "cpu") -
         raise AnomsynthError(f"{path} is not a diffusers model folder (no config.json or unet/config.json)")
     try:
         unet = UNet2DModel.from_pretrained(str(unet_dir))
-    except (OSError, ValueError, EnvironmentError) as error:
+    except (OSError, ValueError) as error:
         raise AnomsynthError(f"could not load a UNet2DModel from {unet_dir}: {str(error).splitlines()[0]}") from None
     scheduler_config = None
     for candidate in (path / "scheduler" / "scheduler_config.json", path / "scheduler_config.json"):

@@ -2,15 +2,15 @@
 # Train the built-in model's recipe at a higher resolution and batch on one GPU (an H100: about
 # 9 minutes in all), then export the model, its samples and a JSON of figures to $OUT.
 #
-#   OUT=/path/to/out bash benchmarks/train_on_device.sh
+#   OUT=/path/to/out bash scripts/train_on_device.sh
 #
 # Environment (defaults for one H100; TINY=1 runs a seconds-long CPU smoke test of the same path):
 #   OUT            output folder (required): model/, samples.png, figures.json, train.log
 #   SIZE=128x160   training resolution (H:W = 0.8, like RUGD)      N_TRAIN=10000 world ID scenes
 #   CHANNELS=64,128,256,256  ATTENTION=0,0,0,1   BATCH=64   STEPS=6000   MINUTES=7   LR=2e-4
 #   DEVICE=cuda    WORKERS=$(nproc)
-# A model trained this way ships only after the CPU quality checks pass (benchmarks/edit_quality.py,
-# benchmarks/model_quality.py on a world seed the model never saw; see the model card).
+# A model trained this way ships only after the CPU quality checks pass (experiments/edit_quality.py,
+# experiments/model_quality.py on a world seed the model never saw; see the model card).
 set -euo pipefail
 : "${OUT:?set OUT to the output folder}"
 cd "$(dirname "$0")/.."
@@ -36,7 +36,7 @@ python - "$OUT" "$SAMPLES" "$started" "$world_done" "$train_done" <<'PY'
 import json, sys, time
 from pathlib import Path
 from torchvision.utils import save_image
-from anomsynth.diffusion.models import load_model
+from anomsynth.diffusion.loaders import load_model
 from anomsynth.diffusion.sampler import sample_unguided
 out, n, started, world_done, train_done = Path(sys.argv[1]), int(sys.argv[2]), *map(float, sys.argv[3:])
 model = load_model(out / "model")

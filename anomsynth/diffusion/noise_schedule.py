@@ -76,7 +76,7 @@ class NoiseSchedule:
         object.__setattr__(self, "alpha_bar", torch.cumprod(1.0 - betas, dim=0))
 
     @classmethod
-    def named(cls, kind: str, timesteps: int = 1000, **kwargs) -> "NoiseSchedule":
+    def named(cls, kind: str, timesteps: int = 1000, **kwargs) -> NoiseSchedule:
         return cls(make_betas(kind, timesteps, **kwargs), name=kind)
 
     @property
@@ -89,7 +89,7 @@ class NoiseSchedule:
         return {"kind": "betas", "betas": self.betas.tolist()}
 
     @classmethod
-    def from_config(cls, config: dict) -> "NoiseSchedule":
+    def from_config(cls, config: dict) -> NoiseSchedule:
         kind = config.get("kind", "linear")
         if kind == "betas":
             return cls(torch.tensor(config["betas"], dtype=torch.float64))

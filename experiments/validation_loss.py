@@ -1,6 +1,6 @@
 """Validation loss of diffusion models on held-out in-distribution scenes (for the recipe table).
 
-    OMP_NUM_THREADS=1 python benchmarks/validation_loss.py --root data/world --models default,OTHER [--n 64]
+    OMP_NUM_THREADS=1 python experiments/validation_loss.py --root data/world --models default,OTHER [--n 64]
 
 The same images, noise levels and noise for every model: the first N frames of ``world-val``
 (never trained on), t = 50, 150, ..., 950, one fixed noise draw per (image, t). Reports the mean
@@ -21,8 +21,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torch  # noqa: E402
 
 from anomsynth.data.rugd import RUGDDataset  # noqa: E402
-from anomsynth.diffusion.models import load_model  # noqa: E402
-from anomsynth.diffusion.schedule import alpha_bar_at, q_sample  # noqa: E402
+from anomsynth.diffusion.loaders import load_model  # noqa: E402
+from anomsynth.diffusion.noise_schedule import alpha_bar_at, q_sample  # noqa: E402
 from anomsynth.imageio import resize, to_model_range  # noqa: E402
 
 TIMESTEPS = tuple(range(50, 1000, 100))

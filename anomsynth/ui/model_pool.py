@@ -11,14 +11,14 @@ from __future__ import annotations
 import copy
 import os
 import threading
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import torch
 
-from anomsynth.diffusion.models import DDPMPytorchSettings, Denoiser, load_model
+from anomsynth.diffusion.loaders import DDPMPytorchSettings, Denoiser, load_model
 from anomsynth.errors import AnomsynthError
 
 SOURCES = {"built-in default": "default", "diffusers folder": "folder",

@@ -1,6 +1,6 @@
 """How well do edits remove anomalies? Error to the clean twin inside and outside the anomaly masks.
 
-Run:  python benchmarks/edit_quality.py --root data/world [--n 50] [--model default]
+Run:  python experiments/edit_quality.py --root data/world [--n 50] [--model default]
           [--modes reverse,reverse-approx,forward,mismatched,none] [--strengths 3e3,1e4,3e4]
           [--steps 50] [--t-start 600 | --t-starts 600,800] [--robust-scales none,0.2]
           [--evaluate-at x_t] [--resample 4]
@@ -33,11 +33,10 @@ import torch.nn.functional as F  # noqa: E402
 from anomsynth.data.classes import ood_mask  # noqa: E402
 from anomsynth.data.rugd import RUGDDataset  # noqa: E402
 from anomsynth.diffusion.edit import EditConfig, edit_images  # noqa: E402
+from anomsynth.diffusion.edit_config import optional_float, optional_int  # noqa: E402
 from anomsynth.diffusion.inpaint import InpaintConfig, inpaint_images  # noqa: E402
-from anomsynth.diffusion.settings import optional_float, optional_int  # noqa: E402
-from anomsynth.diffusion.models import load_model  # noqa: E402
+from anomsynth.diffusion.loaders import load_model  # noqa: E402
 from anomsynth.imageio import load_image, resize  # noqa: E402
-
 
 ORACLE = "inpaint-oracle"  # the model fills each scene's true anomaly mask (see the docstring)
 UNGUIDED = ("none", ORACLE)

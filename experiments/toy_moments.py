@@ -1,11 +1,11 @@
 """Exact mean and variance of the guided samplers on the analytic Gaussian model, without sampling.
 
-Run:  python benchmarks/toy_moments.py [--timesteps 1000]
+Run:  python experiments/toy_moments.py [--timesteps 1000]
 
 With 1-D Gaussian data, the optimal denoiser and the ideal guidance, every reverse step is affine
 in x plus Gaussian noise, x_j = P x_i + Q + s z, so the mean and variance of the final sample
 follow exactly from m' = P m + Q, v' = P^2 v + s^2 (x_T ~ N(0, 1)). This is an independent
-(numpy, scalar) restatement of the step rules in anomsynth/diffusion/schedulers.py and sampler.py,
+(numpy, scalar) restatement of the step rules in anomsynth/diffusion/reverse_steps.py and sampler.py,
 including the two refused ones. Prior N(0.5, 0.3^2), y = -0.5, lam = 2 by default (the README's toy).
 """
 
@@ -18,8 +18,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from anomsynth.diffusion.noise_schedule import NoiseSchedule  # noqa: E402
 from anomsynth.diffusion.sampler import timestep_indices  # noqa: E402
-from anomsynth.diffusion.schedule import NoiseSchedule  # noqa: E402
 
 M, S, Y, LAM = 0.5, 0.3, -0.5, 2.0
 

@@ -15,9 +15,10 @@ import base64
 import dataclasses
 import math
 import shlex
+from collections.abc import Callable
 from dataclasses import fields
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
