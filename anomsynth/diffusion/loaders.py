@@ -5,7 +5,9 @@ Networks come from three places:
 1. the project's own format: ``model.json`` (network type and config, schedule, prediction,
    image size) + ``model.safetensors`` (weights), see :func:`save_model` / :func:`load_own_model`;
 2. a diffusers ``UNet2DModel`` directory with its scheduler config (:func:`load_diffusers_model`);
-3. a denoising-diffusion-pytorch Trainer checkpoint ``model-N.pt`` (:func:`load_ddpm_pytorch_checkpoint`).
+3. a denoising-diffusion-pytorch Trainer checkpoint ``model-N.pt``, 1.x (the authors' version) or 2.x
+   (:func:`~anomsynth.diffusion.ddpm_checkpoints.load_ddpm_pytorch_checkpoint`), also as the presets
+   ``authors-rugd:PATH`` and ``authors-rellis:PATH``.
 
 :func:`load_model` picks the right loader from a spec string.
 """
@@ -13,15 +15,22 @@ Networks come from three places:
 from __future__ import annotations
 
 import json
-import pickle
 import warnings
-import zipfile
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 from torch import nn
 
+from anomsynth.diffusion.ddpm_checkpoints import (  # noqa: F401 (re-exported)
+    AUTHORS_PRESETS,
+    DDPM_PYTORCH_OBJECTIVES,
+    V1_TYPE,
+    DDPMPytorchSettings,
+    load_ddpm_pytorch_checkpoint,
+    load_state,
+    read_torch_checkpoint,
+    split_preset,
+)
 from anomsynth.diffusion.denoiser import PREDICTIONS, Denoiser, Prediction  # noqa: F401 (re-exported)
 from anomsynth.diffusion.noise_schedule import NoiseSchedule
 from anomsynth.errors import AnomsynthError
@@ -58,6 +67,11 @@ def build_network(network_spec: dict) -> tuple[nn.Module, nn.Module]:
         from denoising_diffusion_pytorch import Unet
 
         unet = Unet(**network_spec["kwargs"])
+        return unet, unet
+    if kind == V1_TYPE:
+        from anomsynth.diffusion.ddpm_v1_unet import UnetV1
+
+        unet = UnetV1(**network_spec["kwargs"])
         return unet, unet
     if kind == "analytic.GaussianOptimalDenoiser":
         from anomsynth.diffusion.analytic import GaussianOptimalDenoiser
@@ -121,7 +135,7 @@ def load_own_model(path: str | Path, device: str | torch.device = "cpu") -> Deno
         state = load_file(str(weights_path))
     except (SafetensorError, OSError) as error:
         raise AnomsynthError(f"{weights_path} is not a readable safetensors file ({error})") from None
-    _load_state(module, state, weights_path)
+    load_state(module, state, weights_path)
     denoiser = Denoiser(
         network,
         NoiseSchedule.from_config(config["schedule"]),
@@ -132,24 +146,6 @@ def load_own_model(path: str | Path, device: str | torch.device = "cpu") -> Deno
         description=config.get("description", ""),
     )
     return denoiser.to(device).eval().requires_grad_(False)
-
-
-def _load_state(module: nn.Module, state: dict, source) -> None:
-    """Strict state-dict load with a one-line error naming the mismatch."""
-    try:
-        result = module.load_state_dict(state, strict=False)
-    except RuntimeError as error:  # shape mismatches
-        lines = [line.strip() for line in str(error).splitlines() if "size mismatch" in line]
-        raise AnomsynthError(
-            f"weights in {source} do not fit the network: {len(lines)} tensors have other shapes "
-            f"(first: {lines[0][:160] if lines else str(error)[:160]})"
-        ) from None
-    problems = [*result.missing_keys[:3], *result.unexpected_keys[:3]]
-    if result.missing_keys or result.unexpected_keys:
-        raise AnomsynthError(
-            f"weights in {source} do not fit the network: {len(result.missing_keys)} missing and "
-            f"{len(result.unexpected_keys)} unexpected tensors (e.g. {', '.join(problems)})"
-        )
 
 
 # --- diffusers --------------------------------------------------------------------------------
@@ -199,7 +195,8 @@ def load_diffusers_model(path: str | Path, device: str | torch.device = "cpu") -
     size = unet.config.sample_size
     image_size = (size, size) if isinstance(size, int) else tuple(size)
     spec = {"type": "diffusers.UNet2DModel", "config": dict(unet.config)}
-    denoiser = Denoiser(DiffusersUNet(unet), schedule, prediction, image_size, clip_x0, spec, f"diffusers model {path.name}")
+    denoiser = Denoiser(DiffusersUNet(unet), schedule, prediction, image_size, clip_x0, spec,
+                        f"diffusers model {path.name}")
     return denoiser.to(device).eval().requires_grad_(False)
 
 
@@ -219,92 +216,6 @@ def _download_hub_repo(repo_id: str) -> Path:
         raise AnomsynthError(f"could not download {repo_id!r} from the hub: {str(error).splitlines()[0]}") from None
 
 
-# --- denoising-diffusion-pytorch ----------------------------------------------------------------
-
-DDPM_PYTORCH_OBJECTIVES = {"pred_noise": "epsilon", "pred_v": "v", "pred_x0": "x0"}
-
-
-@dataclass
-class DDPMPytorchSettings:
-    """What a denoising-diffusion-pytorch checkpoint does not record; defaults are the authors'."""
-
-    dim: int = 64
-    dim_mults: tuple[int, ...] = (1, 2, 4, 8)
-    objective: str = "pred_v"
-    beta_schedule: str = "sigmoid"
-    timesteps: int = 1000
-    image_size: tuple[int, int] = (152, 240)
-    use_ema: bool = True
-    unet_kwargs: dict = field(default_factory=dict)
-
-
-def read_torch_checkpoint(path: Path) -> dict:
-    """torch.load(weights_only=True) with a one-line error for files that are not checkpoints."""
-    if not path.is_file():
-        raise AnomsynthError(f"no such checkpoint file: {path}")
-    try:
-        data = torch.load(str(path), map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, zipfile.BadZipFile, RuntimeError, EOFError, ValueError, OSError, IndexError,
-            KeyError, TypeError, AttributeError) as error:  # what the unpickler raises on junk varies
-        first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        raise AnomsynthError(f"{path} is not a loadable PyTorch checkpoint ({first[:200]})") from None
-    if not isinstance(data, dict):
-        raise AnomsynthError(f"{path} holds a {type(data).__name__}, not a checkpoint dictionary")
-    return data
-
-
-def _prefixed(state: dict, prefix: str) -> dict:
-    return {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
-
-
-def load_ddpm_pytorch_checkpoint(
-    path: str | Path, settings: DDPMPytorchSettings | None = None, device: str | torch.device = "cpu"
-) -> Denoiser:
-    """A denoising-diffusion-pytorch Trainer checkpoint -> Denoiser (EMA weights by default).
-
-    The Trainer stores ``{'step', 'model', 'opt', 'ema', 'scaler', 'version'}``; the EMA's
-    ``ema_model.model.*`` tensors are the Unet. The schedule buffers saved with the model
-    (``betas``) are used when present; they must agree with the stated schedule or a warning says so.
-    """
-    from denoising_diffusion_pytorch import Unet
-
-    settings = settings or DDPMPytorchSettings()
-    path = Path(path)
-    data = read_torch_checkpoint(path)
-    if "ema" not in data and "model" not in data:
-        raise AnomsynthError(f"{path} is not a denoising-diffusion-pytorch Trainer checkpoint (no 'ema' or 'model' entry)")
-    if settings.objective not in DDPM_PYTORCH_OBJECTIVES:
-        raise AnomsynthError(f"unknown objective {settings.objective!r}; choose one of {', '.join(DDPM_PYTORCH_OBJECTIVES)}")
-    if settings.use_ema and isinstance(data.get("ema"), dict):
-        diffusion_state = _prefixed(data["ema"], "ema_model.")
-    else:
-        if settings.use_ema:
-            warnings.warn(f"{path} has no EMA weights; using the online model", stacklevel=2)
-        diffusion_state = data["model"]
-    unet_state = _prefixed(diffusion_state, "model.")
-    if not unet_state:
-        raise AnomsynthError(f"{path} holds no Unet weights (no 'model.*' tensors)")
-    kwargs = {"dim": settings.dim, "dim_mults": tuple(settings.dim_mults), **settings.unet_kwargs}
-    unet = Unet(**kwargs)
-    _load_state(unet, unet_state, f"{path} (stated Unet dim={settings.dim}, dim_mults={tuple(settings.dim_mults)})")
-    schedule = NoiseSchedule.named(settings.beta_schedule, settings.timesteps)
-    if "betas" in diffusion_state:
-        stored = diffusion_state["betas"].double()
-        if stored.shape != schedule.betas.shape or not torch.allclose(stored, schedule.betas, atol=1e-6):
-            warnings.warn(
-                f"{path}: stored betas differ from the stated {settings.beta_schedule} schedule "
-                f"with {settings.timesteps} steps; using the stored ones",
-                stacklevel=2,
-            )
-            schedule = NoiseSchedule(stored, name="checkpoint")
-    spec = {"type": "denoising_diffusion_pytorch.Unet", "kwargs": {**kwargs, "dim_mults": list(kwargs["dim_mults"])}}
-    denoiser = Denoiser(
-        unet, schedule, DDPM_PYTORCH_OBJECTIVES[settings.objective], tuple(settings.image_size), True, spec,
-        f"denoising-diffusion-pytorch checkpoint {path.name} (step {data.get('step', '?')})",
-    )
-    return denoiser.to(device).eval().requires_grad_(False)
-
-
 # --- one entry point ----------------------------------------------------------------------------
 
 
@@ -317,13 +228,18 @@ def load_model(
 
     ``default`` (or None): the built-in model in assets/; a folder with model.json (or the file
     itself): our format; a folder with a diffusers UNet2DModel; a ``.pt``/``.pth``/``.ckpt`` file:
-    a denoising-diffusion-pytorch Trainer checkpoint; ``owner/name`` not on disk: a diffusers hub
-    repo (when online).
+    a denoising-diffusion-pytorch 1.x or 2.x Trainer checkpoint (architecture from ``ddpm_settings``);
+    ``authors-rugd:PATH`` / ``authors-rellis:PATH``: such a checkpoint at the authors' architecture
+    (:data:`AUTHORS_PRESETS`; ``ddpm_settings`` is ignored); ``owner/name`` not on disk: a diffusers
+    hub repo (when online).
     """
     if spec is None or str(spec) == "default":
         if not (DEFAULT_MODEL_DIR / CONFIG_NAME).is_file():
             raise AnomsynthError(f"the built-in model is missing: expected {DEFAULT_MODEL_DIR / CONFIG_NAME}")
         return load_own_model(DEFAULT_MODEL_DIR, device)
+    preset = split_preset(str(spec))
+    if preset is not None:
+        return load_ddpm_pytorch_checkpoint(preset[1], preset[0], device)
     path = Path(spec)
     if path.suffix in (".pt", ".pth", ".ckpt"):
         return load_ddpm_pytorch_checkpoint(path, ddpm_settings, device)
