@@ -1,2 +1,11 @@
-"""Helpers of the Gradio app (``app.py``): request handling and pictures, no Gradio imports
-except in :mod:`anomsynth.ui.teaching`'s callers. The app calls the library through these."""
+"""The Gradio app's page (``app.py`` starts it) and the request layer under it.
+
+Gradio is imported by the page and its handlers: :mod:`~anomsynth.ui.page` (build and wire),
+:mod:`~anomsynth.ui.layout`, :mod:`~anomsynth.ui.teaching_tab`, :mod:`~anomsynth.ui.run_events`
+(Run), :mod:`~anomsynth.ui.views` (threshold, pins, scrubber), :mod:`~anomsynth.ui.followups`
+(Inpaint, perfect edit) and :mod:`~anomsynth.ui.feedback` (messages). The rest is Gradio-free and
+testable without a server: :mod:`~anomsynth.ui.controls` (settings by name, input checks),
+:mod:`~anomsynth.ui.model_pool`, :mod:`~anomsynth.ui.panels` (pictures, the zip),
+:mod:`~anomsynth.ui.streaming`, :mod:`~anomsynth.ui.session`, :mod:`~anomsynth.ui.examples`,
+:mod:`~anomsynth.ui.teaching` and :mod:`~anomsynth.ui.server`. Everything computed comes from
+:class:`anomsynth.pipeline.Detector`; the UI never imports the CLI."""

@@ -45,7 +45,8 @@ class Frames:
         top = max((float(g.max()) for g in self.grad_maps), default=1.0)
         top = top if top > 0 else 1.0
         low = top * 1e-3
-        return heatmap(np.log10(np.maximum(self.grad_maps[k], low)), vmin=np.log10(low), vmax=np.log10(top), cmap="magma")
+        values = np.log10(np.maximum(self.grad_maps[k], low))
+        return heatmap(values, vmin=np.log10(low), vmax=np.log10(top), cmap="magma")
 
 
 @dataclass

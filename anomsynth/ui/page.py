@@ -1,0 +1,192 @@
+"""The app's page: :func:`build_app` lays out the Detect and Teaching tabs and wires each event
+to its handler (:mod:`~anomsynth.ui.run_events`, :mod:`~anomsynth.ui.views`,
+:mod:`~anomsynth.ui.followups`, :mod:`~anomsynth.ui.feedback`).
+
+Inputs and outputs are addressed by name: the API endpoint /detect takes :data:`INPUT_NAMES` in
+this order and returns :data:`API_OUTPUT_NAMES`.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gradio as gr
+
+from anomsynth.errors import AnomsynthError
+from anomsynth.ui import feedback, followups, run_events, views
+from anomsynth.ui.controls import default_values, feature_availability
+from anomsynth.ui.examples import ground_truth_table, load_examples, twin_table
+from anomsynth.ui.layout import CSS, INTRO, edit_controls, input_controls, model_controls, results_column
+from anomsynth.ui.model_pool import ModelPool, auto_device, env_flag
+from anomsynth.ui.session import Session
+from anomsynth.ui.teaching_tab import teaching_tab
+
+log = logging.getLogger("anomsynth.app")
+EXAMPLES_DIR = Path(__file__).resolve().parents[2] / "assets" / "examples"
+
+SETTING_NAMES = ("strength", "steps", "samples", "guidance", "sampler", "t_start", "seed", "eta", "robust_scale",
+                 "evaluate_at", "features", "upsample", "segments", "embedding")
+INPUT_NAMES = ("image", *SETTING_NAMES, "compare", "record", "source", "model_path", "ddpm_dim", "ddpm_mults",
+               "ddpm_objective", "ddpm_schedule", "ddpm_timesteps", "ddpm_size")
+OUTPUT_NAMES = ("status", "stop", "live", "results", "x_t", "mu0", "grad", "scrub", "scrub_caption", "input", "edited",
+                "tsne", "anomaly", "anomaly_bar", "threshold", "mask", "scores", "comparison", "rgb", "rgb_bar",
+                "segment_view", "download", "command", "rrd", "viewer", "inpainted", "inpaint_status", "perfect",
+                "perfect_status", "state")
+# what /detect returns: the outputs without the page-only ones
+API_OUTPUT_NAMES = tuple(n for n in OUTPUT_NAMES if n not in ("stop", "live", "results", "state"))
+
+
+@dataclass
+class Server:
+    """What the handlers share, built once per process: the model pool, the examples' tables."""
+
+    pool: ModelPool
+    device: str
+    concurrency: int
+    stream_every: float
+    allow_model_paths: bool
+    examples: list = field(default_factory=list)
+    ground_truths: dict = field(default_factory=dict)
+    twins: dict = field(default_factory=dict)
+    unavailable: dict = field(default_factory=dict)  # {feature space: why it cannot run here}
+    startup_note: str = ""
+    model_size: tuple | None = None
+
+
+def _stream_every(value) -> float:
+    try:
+        return float(value if value is not None else os.environ.get("ANOMSYNTH_STREAM_EVERY", "2"))
+    except ValueError:
+        value = os.environ.get("ANOMSYNTH_STREAM_EVERY")
+        raise SystemExit(f"ANOMSYNTH_STREAM_EVERY must be a number of seconds, got {value!r}") from None
+
+
+def make_server(model, device, concurrency, examples_dir, allow_model_paths, stream_every, preload) -> Server:
+    """The arguments of :func:`build_app`, with the environment's defaults, -> a :class:`Server`."""
+    model = str(model or os.environ.get("ANOMSYNTH_MODEL", "default"))
+    device = device or os.environ.get("ANOMSYNTH_DEVICE", "auto")
+    device = auto_device() if device == "auto" else device
+    if concurrency is None:
+        concurrency = int(os.environ.get("ANOMSYNTH_CONCURRENCY", "2" if device.startswith("cuda") else "1"))
+    if allow_model_paths is None:
+        allow_model_paths = env_flag("ANOMSYNTH_ALLOW_MODEL_PATHS", True)
+    server = Server(ModelPool(model, device, allow_paths=allow_model_paths), device, concurrency,
+                    _stream_every(stream_every), allow_model_paths)
+    if preload:
+        try:
+            server.model_size = server.pool.preload().image_size
+        except AnomsynthError as error:  # the app still starts; runs with this model report it
+            server.startup_note = f"⚠ {error}"
+            log.warning("built-in model not loaded: %s", error)
+    if examples_dir and Path(examples_dir).is_dir():
+        server.examples = load_examples(examples_dir)
+    server.ground_truths, server.twins = ground_truth_table(server.examples), twin_table(server.examples)
+    return server
+
+
+def build_app(model: str | Path | None = None, device: str | None = None, concurrency: int | None = None,
+              examples_dir: str | Path | None = EXAMPLES_DIR, allow_model_paths: bool | None = None,
+              stream_every: float | None = None, preload: bool = True) -> gr.Blocks:
+    """The app as a ``gr.Blocks`` with its queue configured (launch it with ``demo.launch_kwargs``).
+
+    ``model``: what "built-in default" loads (default ``$ANOMSYNTH_MODEL`` or ``"default"``);
+    ``device``: auto | cpu | cuda; ``concurrency``: requests computed at once (others wait in the
+    queue); ``stream_every``: seconds between streamed x_t/mu0 frames (default
+    ``$ANOMSYNTH_STREAM_EVERY`` or 2: each streamed update costs the sampler time, measured by
+    benchmarks/bench_app.py: 15 % overhead at 1 s, 6 % at 2 s).
+    """
+    server = make_server(model, device, concurrency, examples_dir, allow_model_paths, stream_every, preload)
+    with gr.Blocks(title="anomsynth — anomalies by synthesis") as demo:
+        c = detect_tab(server)
+        with gr.Tab("Teaching: 1-D Gaussian"):
+            teaching_tab(demo)
+        wire_events(c, server)
+    demo.queue(default_concurrency_limit=server.concurrency, max_size=64)
+    demo.pool = server.pool  # for tests and benchmarks
+    demo.server_state = server
+    demo.launch_kwargs = {"css": CSS, "run_history": False, "footer_links": ["api", "gradio"]}
+    return demo
+
+
+def _feature_choices() -> tuple[list, dict]:
+    unavailable = {name: why for name, why in feature_availability().items() if why}
+    choices = [(name if name not in unavailable else f"{name} — {unavailable[name]}", name)
+               for name in feature_availability()]
+    return choices, unavailable
+
+
+def detect_tab(server: Server) -> dict:
+    """The intro and the Detect tab; returns its components by name."""
+    choices, server.unavailable = _feature_choices()
+    size_text = "x".join(map(str, server.model_size)) if server.model_size else "its training size"
+    c: dict = {"state": gr.State(Session())}
+    gr.Markdown(INTRO)
+    if server.startup_note:
+        gr.Markdown(server.startup_note)
+    with gr.Tab("Detect anomalies"):
+        with gr.Row():
+            with gr.Column(scale=1, min_width=340):
+                input_controls(c, server.examples)
+                edit_controls(c, default_values(), choices)
+                model_controls(c, server.allow_model_paths)
+            with gr.Column(scale=2):
+                results_column(c, size_text)
+    return c
+
+
+def wire_events(c: dict, server: Server) -> None:
+    """Every event of the Detect tab, to its handler."""
+    inputs = [c[name] for name in INPUT_NAMES] + [c["state"]]
+    outputs = [c[name] for name in OUTPUT_NAMES if c.get(name) is not None]
+    pool, device, limit = server.pool, server.device, server.concurrency
+
+    def named(updates: dict) -> dict:
+        return {c[k]: v for k, v in updates.items() if c.get(k) is not None}
+
+    def run(*values, progress=gr.Progress()):  # noqa: B008 (Gradio's way)
+        by_name = dict(zip(INPUT_NAMES, values[:-1]))
+        for update in run_events.run(pool, device, server.ground_truths, server.stream_every, by_name, values[-1],
+                                     progress):
+            yield named(update)
+
+    # preprocess=False: the function sees the raw upload payload and checks it itself, so a bad
+    # file gets the library's one-line message instead of a generic processing error.
+    c["run_button"].click(run, inputs, outputs, api_name="detect", preprocess=False, concurrency_id="detect",
+                          concurrency_limit=limit, show_progress_on=[c["status"]])
+    c["stop"].click(feedback.stop_run, [c["state"]], None, api_name="stop", queue=False)
+    c["image"].upload(lambda v: named(feedback.check_upload(v)), [c["image"]], [c["status"]], preprocess=False,
+                      api_visibility="private")
+    c["threshold"].change(lambda t, s: named(views.threshold_outputs(t, s)), [c["threshold"], c["state"]],
+                          [c["mask"], c["scores"], c["comparison"]], trigger_mode="always_last", api_name="threshold")
+    c["scrub"].change(lambda k, s: named(views.scrub_outputs(k, s)), [c["scrub"], c["state"]],
+                      [c["x_t"], c["mu0"], c["grad"], c["scrub_caption"]], trigger_mode="always_last",
+                      api_visibility="private")
+    c["inpaint_button"].click(lambda s: named(followups.inpaint_flagged(pool, s)), [c["state"]],
+                              [c["inpainted"], c["inpaint_status"]], api_name="inpaint", concurrency_id="detect",
+                              concurrency_limit=limit)
+    c["perfect_button"].click(lambda s: named(followups.perfect_edit(pool, device, server.twins, s)), [c["state"]],
+                              [c["perfect"], c["perfect_status"]], api_name="perfect_edit", concurrency_id="detect",
+                              concurrency_limit=limit)
+    pin_outputs = [c["mask"], c["scores"], c["comparison"], c["pins"]]
+    c["pin_button"].click(lambda s: named(views.pin(s)), [c["state"]], pin_outputs, api_name="pin")
+    c["clear_button"].click(lambda s: named(views.clear_pins(s)), [c["state"]], pin_outputs, api_visibility="private")
+
+    def check_features(name):
+        if name in server.unavailable:
+            return named(feedback.warned("status", f"the {name} feature space cannot run here: "
+                                                   f"{server.unavailable[name]}; choose unet, rgb or ssim"))
+        return {}
+
+    c["features"].change(check_features, [c["features"]], [c["status"]], api_visibility="private")
+    if c.get("gallery") is not None:
+        paths = [str(e.image_path) for e in server.examples]
+
+        def pick(evt: gr.SelectData):
+            return paths[evt.index]
+
+        c["gallery"].select(pick, None, [c["image"]], api_visibility="private").then(
+            run, inputs, outputs, preprocess=False, concurrency_id="detect", concurrency_limit=limit,
+            api_visibility="private", show_progress_on=[c["status"]])

@@ -1,0 +1,222 @@
+"""The Run button: edit and analyse with every chosen guidance mode (one seed), streaming x_t and
+mu0(x_t) while sampling, the anomaly map as soon as it exists, then every other panel.
+
+Inputs and outputs are addressed by name: ``values`` is ``{input name: value}``, and :func:`run`
+yields ``{output name: value}`` dicts (the page maps names to components). A user error never
+replaces the results on the page: it becomes a warning and a status line.
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+import threading
+import traceback
+from collections.abc import Iterator
+from pathlib import Path
+
+import gradio as gr
+import numpy as np
+import torch
+
+from anomsynth.errors import AnomsynthError
+from anomsynth.pipeline import Detector
+from anomsynth.ui.controls import (
+    ANALYSIS_FIELDS,
+    EDIT_FIELDS,
+    command_line,
+    detector_config,
+    page_message,
+    prepare_input,
+)
+from anomsynth.ui.examples import image_key
+from anomsynth.ui.model_pool import SOURCES, ModelChoice, ModelPool, parse_ddpm_settings
+from anomsynth.ui.panels import colourbar, result_from_detection, result_zip
+from anomsynth.ui.session import Session, session
+from anomsynth.ui.streaming import Live, Outcome, stream_detection
+from anomsynth.ui.views import first_map, map_outputs, scrub_outputs
+from anomsynth.viz import heatmap, resize_nearest, side_by_side, to_uint8
+
+log = logging.getLogger("anomsynth.app")
+
+
+def model_choice(values: dict) -> tuple[ModelChoice, list[str]]:
+    """The model a request asked for, and its command-line arguments."""
+    kind = SOURCES.get(values.get("source"), "default")
+    ddpm = None
+    if kind == "ddpm-pytorch":
+        ddpm = parse_ddpm_settings(values["ddpm_dim"], values["ddpm_mults"], values["ddpm_objective"],
+                                   values["ddpm_schedule"], values["ddpm_timesteps"], values["ddpm_size"])
+    path = values.get("model_path") or ""
+    args = [] if kind == "default" else ["--model", path]
+    if ddpm is not None:
+        args += ["--ddpm-dim", str(ddpm.dim), "--ddpm-dim-mults", ",".join(map(str, ddpm.dim_mults)),
+                 "--ddpm-objective", ddpm.objective, "--ddpm-schedule", ddpm.beta_schedule,
+                 "--ddpm-timesteps", str(ddpm.timesteps), "--ddpm-image-size", "x".join(map(str, ddpm.image_size))]
+    return ModelChoice(kind, path, ddpm), args
+
+
+def model_spec(pool: ModelPool, choice: ModelChoice):
+    """What a DetectorConfig names as its model (where a calibration file may lie)."""
+    return pool.builtin if choice.source == "default" else choice.path
+
+
+def _file_name(value) -> str:
+    name = value.get("orig_name") if isinstance(value, dict) else None
+    return Path(str(name or (value.get("path") if isinstance(value, dict) else value) or "INPUT.png")).name
+
+
+def _modes(values: dict) -> list[str]:
+    modes = [str(values["guidance"])]
+    for mode in values.get("compare") or []:
+        if mode not in modes:
+            modes.append(mode)
+    return modes
+
+
+def _label(config) -> str:
+    return f"{config.edit.guidance} {config.edit.strength:.0e}".replace("e+0", "e")
+
+
+def run(pool: ModelPool, device: str, ground_truths: dict, stream_every: float, values: dict, state,
+        progress) -> Iterator[dict]:
+    """The Run button (see the module's docstring)."""
+    s = session(state)
+    stop = threading.Event()
+    s.stop = stop
+    try:
+        yield from _run(pool, device, ground_truths, stream_every, values, s, stop, progress)
+    except AnomsynthError as error:
+        message = page_message(error)
+        gr.Warning(message)
+        yield {"status": f"⚠ {message}" + (" — the results below are from the previous run." if s.results else ""),
+               "stop": gr.update(interactive=False), "state": s}
+    except Exception as error:  # a bug: keep the server and the page's results, log the traceback
+        log.error("run failed:\n%s", traceback.format_exc())
+        first = str(error).splitlines()[0][:200] if str(error) else ""
+        gr.Warning(f"internal error ({type(error).__name__}: {first})")
+        yield {"status": f"⚠ internal error ({type(error).__name__}: {first}); see the server log",
+               "stop": gr.update(interactive=False), "state": s}
+    finally:
+        stop.set()
+
+
+def _run(pool, device, ground_truths, stream_every, values, s: Session, stop, progress) -> Iterator[dict]:
+    choice, model_args = model_choice(values)
+    settings = {name: values[name] for name in EDIT_FIELDS + ANALYSIS_FIELDS if name in values}
+    spec = model_spec(pool, choice)
+    configs = [detector_config(dict(settings, guidance=mode), model=spec, device=device) for mode in _modes(values)]
+    tensor, notes = prepare_input(values["image"])
+    for note in notes:
+        gr.Warning(note)
+    truth = ground_truths.get(image_key(to_uint8(tensor)))
+    embedding = configs[0].analysis.embedding
+    for config in configs:  # the feature view is drawn after the map (the map comes first)
+        config.analysis.embedding = "none"
+    yield {"status": "loading the model …", "stop": gr.update(interactive=True), "live": gr.update(visible=True)}
+    record = bool(values.get("record"))
+    run_dir = Path(tempfile.mkdtemp(prefix="anomsynth-run-"))
+    recorder = None
+    if record:
+        from anomsynth.recording import StepRecorder
+
+        recorder = StepRecorder(run_dir / "steps.rrd", application="anomsynth-app")
+    results, frames, outcomes = [], None, []
+    try:
+        with pool.lease(choice) as denoiser:
+            for k, config in enumerate(configs):
+                detector = Detector(config, denoiser=denoiser)
+                _ = detector.analyzer.extractor  # loads the feature network now: missing weights fail before the edit
+                prefix = f"{config.edit.guidance} ({k + 1}/{len(configs)}): " if len(configs) > 1 else ""
+                outcome = None
+                for item in stream_detection(detector, tensor, config.edit.seed, stop,
+                                             recorder if k == 0 else None, every_s=stream_every):
+                    if isinstance(item, Outcome):
+                        outcome = item
+                    elif item == "analysis":
+                        progress(1.0, desc=f"{prefix}analysis: features, upsampling, segments")
+                        yield {"status": f"{prefix}sampling done; **analysis**: features, upsampling, segments …"}
+                    elif isinstance(item, Live):
+                        progress((item.step, item.total), desc=f"{prefix}step {item.step}/{item.total} (t = {item.t})")
+                        yield {"x_t": item.x_t, "mu0": item.mu0,
+                               "status": f"{prefix}sampling: step {item.step}/{item.total}, t = {item.t}, "
+                                         f"|g| = {item.grad_norm:.3g}, {item.elapsed:.1f} s"}
+                if stop.is_set() and outcome.detection.stopped:
+                    gr.Warning(f"stopped after {outcome.steps_done} steps; the result uses the last mu0 estimate")
+                config.analysis.embedding = embedding
+                command = command_line(config, image=_file_name(values["image"]), model_args=model_args)
+                result = result_from_detection(outcome.detection, _label(config),
+                                               dict(settings, guidance=config.edit.guidance), command, truth)
+                results.append(result)
+                outcomes.append(outcome)
+                if k == 0:
+                    frames = outcome.frames
+                    s.results, s.frames, s.pinned_from = [result], frames, set()
+                    yield first_map(s, result)  # the anomaly map as soon as it exists
+                    if embedding != "none":
+                        result.tsne = feature_view(detector, outcome.detection, embedding)
+                if stop.is_set():
+                    break
+    finally:
+        if recorder is not None:
+            _finish_recording(recorder, outcomes)
+    s.results, s.model = results, choice
+    out = map_outputs(s, results[0])
+    out.update(_final_outputs(s, results[0], outcomes[0], run_dir, recorder, notes, device))
+    yield out
+
+
+def feature_view(detector: Detector, detection, method: str) -> np.ndarray:
+    """The joint t-SNE/PCA picture (input | edited) of both images' features, at the input's size."""
+    from anomsynth.analysis.embed import joint_embedding
+
+    a = detection.analysis
+    with torch.inference_mode():
+        feats = detector.analyzer.extractor(torch.stack([detection.input.float(), a.edited_aligned.float()]))
+    emb_a, emb_b = joint_embedding(feats[0], feats[1], method=method)
+    h, w = detection.input.shape[-2:]
+    return side_by_side(resize_nearest(emb_a, (h, w)), resize_nearest(emb_b, (h, w)), gap=6)
+
+
+def _finish_recording(recorder, outcomes) -> None:
+    if outcomes:
+        from anomsynth.imageio import resize
+
+        d = outcomes[0].detection
+        recorder.log_images(inputs=resize(d.input, tuple(d.edited_model.shape[-2:]))[None], edited=d.edited_model[None])
+        recorder.log_maps(anomaly=d.anomaly, rgbdiff=d.analysis.rgb_difference, segments=d.analysis.segment_ids,
+                          image=d.input)
+    recorder.close()
+
+
+def _final_outputs(s: Session, result, outcome: Outcome, run_dir: Path, recorder, notes, device) -> dict:
+    frames = outcome.frames
+    n = len(frames)
+    out = {"tsne": result.tsne, "segment_view": result.segments,
+           "rgb": heatmap(result.rgb_difference, vmin=0.0, vmax=1.0, cmap="inferno"),
+           "rgb_bar": colourbar((0.0, 1.0), "RGB difference (mean absolute, 0..1)"),
+           "scrub": gr.update(minimum=1, maximum=max(n, 1), value=n, visible=n > 0, interactive=n > 1),
+           **scrub_outputs(n, s),
+           "download": str(result_zip(result, run_dir / "anomsynth-result.zip", frames)),
+           "command": f"Equivalent command: `{result.command}`",
+           "stop": gr.update(interactive=False), "state": s,
+           "inpainted": None, "inpaint_status": "",  # an earlier run's inpainting is not this one's
+           "perfect": None, "perfect_status": "",  # nor its perfect-edit comparison
+           "status": _summary(s, outcome, device, notes)}
+    if recorder is not None:
+        out["rrd"] = str(recorder.path) if hasattr(recorder, "path") else str(run_dir / "steps.rrd")
+        out["viewer"] = gr.update(value=out["rrd"], visible=True)
+    return out
+
+
+def _summary(s: Session, outcome: Outcome, device: str, notes) -> str:
+    d, result = outcome.detection, s.results[0]
+    t = d.timings
+    st = result.settings
+    modes = ", ".join(r.label for r in s.results)
+    parts = [f"**{'stopped' if d.stopped else 'done'}** in {outcome.elapsed:.1f} s on {device}: "
+             f"{outcome.steps_done} {str(st['sampler']).upper()} steps, {modes}, features {st['features']}, "
+             f"seed {st['seed']}; edit {t.get('edit', 0):.1f} s, analysis {t.get('analysis', 0):.1f} s; anomaly score "
+             f"range {float(np.min(result.anomaly)):.3f}–{float(np.max(result.anomaly)):.3f}."]
+    parts += [f"*{n}*" for n in notes]
+    return "  \n".join(parts)

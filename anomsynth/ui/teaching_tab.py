@@ -1,0 +1,49 @@
+"""The Teaching tab: every guidance mode on the analytic 1-D Gaussian (:mod:`anomsynth.ui.teaching`)."""
+
+from __future__ import annotations
+
+import gradio as gr
+
+from anomsynth.diffusion.sampler import SAMPLERS
+from anomsynth.errors import AnomsynthError
+from anomsynth.ui.teaching import EXPLANATION, toy_comparison
+
+TEACHING_INTRO = """### Guidance on a 1-D Gaussian, against the exact answer
+The prior is q(x) = N(m, s²) and the denoiser is its closed form, so the only error left is the
+guidance's. Every mode runs with the same noise; the red curve is the exact target
+q(x)·exp(−λ(x−y)²) and `ideal` the exact guidance (closed form, only possible here). Change
+anything: the plot and the table update."""
+
+
+def toy_outputs(lam, prior_mean, prior_std, y, sampler, steps, samples):
+    """The plot and the table, or (bad values) the plot left as it was and a one-line message."""
+    try:
+        fig, text, _ = toy_comparison(float(lam), float(prior_mean), float(prior_std), float(y), str(sampler),
+                                      int(steps), int(samples))
+    except (AnomsynthError, TypeError, ValueError) as error:
+        gr.Warning(str(error))
+        return gr.skip(), f"⚠ {error}"
+    return fig, text
+
+
+def teaching_tab(demo: gr.Blocks) -> None:
+    gr.Markdown(TEACHING_INTRO)
+    with gr.Row():
+        with gr.Column(scale=1, min_width=280):
+            lam = gr.Slider(0.0, 20.0, value=2.0, step=0.1, label="λ (guidance strength)", elem_id="toy-lam")
+            prior_mean = gr.Number(0.5, label="prior mean m")
+            prior_std = gr.Number(0.3, label="prior std s", minimum=0.01)
+            y = gr.Number(-0.5, label="input y")
+            sampler = gr.Dropdown(list(SAMPLERS), value="ddim", label="sampler")
+            steps = gr.Slider(10, 1000, value=50, step=10, label="steps")
+            samples = gr.Slider(200, 5000, value=1000, step=100, label="samples per mode")
+            gr.Markdown(EXPLANATION)
+        with gr.Column(scale=3):
+            plot = gr.Plot(label="all modes vs the exact target; |g| against t", elem_id="toy-plot", show_label=False)
+            table = gr.Markdown(elem_id="toy-table")
+
+    controls = [lam, prior_mean, prior_std, y, sampler, steps, samples]
+    for control in controls:  # every change redraws; a burst of changes runs only the last one
+        control.change(toy_outputs, controls, [plot, table], trigger_mode="always_last", api_visibility="private",
+                       concurrency_id="toy")
+    demo.load(toy_outputs, controls, [plot, table], api_name="toy")

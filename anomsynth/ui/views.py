@@ -1,0 +1,119 @@
+"""Events that redraw from the session's last run without computing anew: the main map and its
+colourbar, the threshold (mask, AP / F1, comparison), pins, the step scrubber."""
+
+from __future__ import annotations
+
+import math
+
+import gradio as gr
+
+from anomsynth.analysis.score import flag_threshold
+from anomsynth.ui.panels import (
+    Result,
+    colourbar,
+    comparison_figure,
+    map_picture,
+    mask_picture,
+    scores_text,
+    shared_scale,
+)
+from anomsynth.ui.session import MAX_PINNED, Session, session
+
+SCORE_NAMES = {
+    "fused": "calibrated distance (0 = as expected of ID content)",
+    "lab": "CIELAB colour difference", "rgbdiff": "RGB difference", "texture": "texture distance", "ssim": "1 − SSIM",
+}
+
+
+def default_threshold(maps) -> float:
+    """The flag threshold (:func:`~anomsynth.analysis.score.flag_threshold`) of the maps' shared
+    colour scale, rounded for the slider."""
+    return round(flag_threshold(shared_scale(maps)[1]), 4)
+
+
+def score_name(features: str | None) -> str:
+    """What the anomaly score of a feature space is, for colourbars (deep features: cosine)."""
+    if features is None:
+        return "score"
+    return SCORE_NAMES.get(features, "1 − cosine similarity of the features")
+
+
+def bar_label(shown: list[Result]) -> str:
+    features = {r.settings.get("features") for r in shown}
+    name = score_name(features.pop()) if len(features) == 1 else "anomaly score"
+    return f"anomaly score: {name}" + (", shared by the compared results" if len(shown) > 1 else "")
+
+
+def first_map(s: Session, result: Result) -> dict:
+    """Only the map and its colourbar (little to encode: the click-to-map time); the rest follows."""
+    scale = shared_scale([r.anomaly for r in s.shown()])
+    return {"results": gr.update(visible=True), "anomaly": map_picture(result.anomaly, scale),
+            "anomaly_bar": colourbar(scale, bar_label(s.shown())),
+            "status": "anomaly map ready; drawing the other panels …"}
+
+
+def map_outputs(s: Session, result: Result) -> dict:
+    """The main panels of ``result``: its map on the scale shared with the compared results."""
+    shown = s.shown()
+    scale = shared_scale([r.anomaly for r in shown])
+    s.threshold = default_threshold([result.anomaly])  # half the main map's maximum
+    return {"results": gr.update(visible=True), "input": result.input, "edited": result.shown_edit,
+            "anomaly": map_picture(result.anomaly, scale),
+            "anomaly_bar": colourbar(scale, bar_label(shown)),
+            "threshold": gr.update(minimum=math.floor(scale[0] * 1e4) / 1e4, maximum=math.ceil(scale[1] * 1e4) / 1e4,
+                                   value=s.threshold, step=max(1e-4, round((scale[1] - scale[0]) / 200, 4))),
+            **threshold_outputs(s.threshold, s)}
+
+
+def threshold_outputs(threshold, state) -> dict:
+    """The mask at ``threshold``, its AP / F1 where there is ground truth, and the comparison."""
+    s = session(state)
+    if not s.results:
+        return {}
+    threshold = float(threshold)
+    s.threshold = threshold
+    main = s.results[0]
+    out = {"mask": mask_picture(main.input, main.anomaly >= threshold, main.ground_truth),
+           "scores": scores_text(main, threshold)}
+    shown = s.shown()
+    if len(shown) > 1:
+        out["comparison"] = gr.update(value=comparison_figure(shown, threshold), visible=True)
+    else:
+        out["comparison"] = gr.update(value=None, visible=False)
+    return out
+
+
+def pin(state) -> dict:
+    s = session(state)
+    if not s.results:
+        gr.Warning("run first, then pin the result to compare it with the next run")
+        return {}
+    current = s.results[0]
+    if id(current) in s.pinned_from:
+        gr.Info("this result is pinned already")
+        return {}
+    s.pinned = (s.pinned + [Result(**{**current.__dict__, "label": current.label + " (pinned)"})])[-MAX_PINNED:]
+    s.pinned_from.add(id(current))
+    out = threshold_outputs(s.threshold, s)
+    out["pins"] = f"{len(s.pinned)} pinned: " + ", ".join(r.label for r in s.pinned)
+    return out
+
+
+def clear_pins(state) -> dict:
+    s = session(state)
+    s.pinned, s.pinned_from = [], set()
+    out = threshold_outputs(s.threshold, s)
+    out["pins"] = "nothing pinned"
+    return out
+
+
+def scrub_outputs(k, state) -> dict:
+    """Step ``k`` (1-based) of the last run: x_t, mu0(x_t) and |g| (on one scale for all steps)."""
+    s = session(state)
+    frames = s.frames
+    if frames is None or not len(frames):
+        return {}
+    k = int(min(max(int(k), 1), len(frames))) - 1
+    return {"x_t": frames.x_t[k], "mu0": frames.mu0[k], "grad": frames.grad_picture(k),
+            "scrub_caption": f"step {k + 1}/{len(frames)}: t = {frames.t[k]}, mean |g| = {frames.grad_norm[k]:.3g} "
+                             f"(|g|: per-pixel norm, log colour scale shared by all steps)"}
