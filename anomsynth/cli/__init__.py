@@ -14,7 +14,7 @@ import sys
 from anomsynth.errors import AnomsynthError
 
 COMMANDS = ("edit", "inpaint", "toy", "world", "novel", "train", "analyze", "detect", "compare", "sweep", "calibrate", "eval",
-            "prepare")
+            "prepare", "weights")
 
 
 def build_parser() -> argparse.ArgumentParser:
