@@ -21,6 +21,17 @@ MAX_PIXELS = 60_000_000  # larger images are refused before decoding (decompress
 MIN_SIDE = 8  # smaller images carry no scene to edit
 
 
+def parse_size(text: str) -> tuple[int, int]:
+    """An image size ``'HxW'`` (e.g. ``'152x240'``) -> ``(H, W)``, or a one-line AnomsynthError."""
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise AnomsynthError(f"size must look like HxW (e.g. 152x240), got {text!r}") from None
+    if h < 1 or w < 1:
+        raise AnomsynthError(f"size must be positive, got {text!r}")
+    return h, w
+
+
 def pil_to_tensor(image: Image.Image, name: str = "image") -> torch.Tensor:
     """Convert a PIL image of any common mode to ``(3, H, W)`` float32 in [0, 1].
 

@@ -14,8 +14,7 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from anomsynth.cli.analyze import add_analysis_args
-from anomsynth.cli.common import add_edit_args, add_model_args, detector_from_args
+from anomsynth.cli.common import add_analysis_args, add_edit_args, add_model_args, detector_from_args
 from anomsynth.errors import AnomsynthError
 from anomsynth.pipeline import calibrate
 

@@ -1,4 +1,4 @@
-"""Arguments shared by several commands: the model, the edit settings, the device."""
+"""Arguments shared by several commands: the model, the edit settings, the analysis settings, the device."""
 
 from __future__ import annotations
 
@@ -10,21 +10,15 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
+from anomsynth.analysis.analyze import COMPARE_AT, NULLS, SAMPLE_RULES, SEGMENTERS, AnalyzerConfig
+from anomsynth.analysis.fusion import FUSION_RULES
+from anomsynth.analysis.segments import SAM_KINDS, SamSettings
+from anomsynth.analysis.upsample import UPSAMPLERS
 from anomsynth.diffusion.edit import EditConfig
 from anomsynth.diffusion.guidance import GUIDANCE_MODES
 from anomsynth.diffusion.loaders import DDPMPytorchSettings, load_model
 from anomsynth.errors import AnomsynthError
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """'HxW' -> (H, W)."""
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise AnomsynthError(f"size must look like HxW (e.g. 152x240), got {text!r}") from None
-    if h < 1 or w < 1:
-        raise AnomsynthError(f"size must be positive, got {text!r}")
-    return h, w
+from anomsynth.imageio import parse_size
 
 
 def add_model_args(parser: argparse.ArgumentParser) -> None:
@@ -97,6 +91,72 @@ def edit_config_from_args(args: argparse.Namespace) -> EditConfig:
     return config
 
 
+DEFAULTS = AnalyzerConfig()
+
+
+def add_analysis_args(p: argparse.ArgumentParser) -> None:
+    """Options of the analysis half (shared with ``detect``); defaults are AnalyzerConfig's."""
+    g = p.add_argument_group("analysis")
+    g.add_argument("--features", default=DEFAULTS.features,
+                   help="feature space: fused (default: the --fusion spaces, calibrated and combined), or one of "
+                        "lab, texture, unet, rgb, ssim, maskclip, clip, dinov2, dino, vit, resnet")
+    g.add_argument("--fusion", default=",".join(DEFAULTS.fusion), help="spaces fused by --features fused")
+    g.add_argument("--fusion-rule", choices=FUSION_RULES, default=DEFAULTS.fusion_rule)
+    g.add_argument("--calibration", default=None, metavar="FILE",
+                   help="null statistics per space (default: calibration.json beside the model; else each image by itself)")
+    g.add_argument("--null", choices=NULLS, default=DEFAULTS.null,
+                   help="content: subtract the score expected of ID content like each pixel's (the calibration's "
+                        "content null, where it has one); global: the calibration's median")
+    g.add_argument("--compare-at", choices=COMPARE_AT, default=DEFAULTS.compare_at,
+                   help="edit: compare both images at the edit's resolution; input: the edit upscaled to the input")
+    g.add_argument("--weights", help="weights for the feature network (for unet: a model spec, default the built-in)")
+    g.add_argument("--upsample", choices=UPSAMPLERS, default=DEFAULTS.upsample,
+                   help="bilateral: parameter-free joint bilateral filter; jbu: FeatUp's learned JBU (--jbu-checkpoint)")
+    g.add_argument("--jbu-checkpoint", help="FeatUp JBU-stack state dict (needed by --upsample jbu)")
+    g.add_argument("--upsample-rank", type=int, default=None,
+                   help="upsample only the top-R feature directions (approximate; ~C/R x faster JBU)")
+    g.add_argument("--segments", choices=SEGMENTERS, default="superpixel")
+    g.add_argument("--sam-checkpoint", help="SAM checkpoint file (for --segments sam)")
+    g.add_argument("--sam-kind", choices=SAM_KINDS, default="vit_b")
+    g.add_argument("--sam-points", type=int, default=16, help="SAM points per side (default 16)")
+    g.add_argument("--superpixels", type=int, default=None, help="number of superpixels (default: by image size)")
+    g.add_argument("--superpixel-scales", default=",".join(f"{x:g}" for x in DEFAULTS.superpixel_scales),
+                   help="the map is the mean of the segment means of superpixels at these multiples of --superpixels "
+                        "(1: one segmentation)")
+    g.add_argument("--superpixel-compactness", type=float, default=DEFAULTS.superpixel_compactness,
+                   help="SLIC compactness: lower makes superpixels follow colour edges, higher makes them square")
+    g.add_argument("--min-segment-area", type=int, default=None, help="drop smaller segments (default: by image size)")
+    g.add_argument("--sample-rule", choices=tuple(SAMPLE_RULES), default=DEFAULTS.sample_rule,
+                   help="how the raw maps of several edits (--samples) combine: mean; median; trimmed (without the "
+                        "lowest and highest); min (changed in every edit); lcb (mean - std over the edits)")
+    g.add_argument("--embedding", choices=("tsne", "pca", "none"), default="tsne")
+
+
+def superpixel_scales(text: str) -> tuple[float, ...]:
+    """``"0.5,1,2,4"`` -> ``(0.5, 1.0, 2.0, 4.0)``; one clear error otherwise."""
+    try:
+        scales = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise AnomsynthError(f"--superpixel-scales takes numbers joined by commas, got {text!r}") from None
+    if not scales:
+        raise AnomsynthError("--superpixel-scales needs at least one number")
+    return scales
+
+
+def analyzer_config_from_args(args: argparse.Namespace, device: str) -> AnalyzerConfig:
+    fusion = tuple(name.strip() for name in args.fusion.split(",") if name.strip())
+    return AnalyzerConfig(
+        features=args.features, fusion=fusion, fusion_rule=args.fusion_rule, calibration=args.calibration, null=args.null,
+        compare_at=args.compare_at, weights=args.weights, upsample=args.upsample,
+        jbu_checkpoint=args.jbu_checkpoint, segments=args.segments,
+        sam_checkpoint=args.sam_checkpoint, sam_kind=args.sam_kind,
+        sam_settings=SamSettings(points_per_side=args.sam_points),
+        superpixels=args.superpixels, superpixel_scales=superpixel_scales(args.superpixel_scales),
+        superpixel_compactness=args.superpixel_compactness, sample_rule=args.sample_rule,
+        min_segment_area=args.min_segment_area, upsample_rank=args.upsample_rank, embedding=args.embedding,
+        device=device)
+
+
 @contextmanager
 def step_observer(config: EditConfig, rerun_path: str | None, application: str):
     """A per-step callback for the sampler: a tqdm bar, plus a Rerun recording when asked.
@@ -133,7 +193,6 @@ def output_folder(path: str | Path) -> Path:
 def detector_from_args(args: argparse.Namespace, **edit_overrides):
     """A Detector from the shared model / edit / analysis options (``edit_overrides`` replace
     edit options by name, e.g. ``guidance``), on the model those options load."""
-    from anomsynth.cli.analyze import analyzer_config_from_args
     from anomsynth.pipeline import Detector, DetectorConfig
 
     denoiser = model_from_args(args)

@@ -18,8 +18,7 @@ from dataclasses import asdict
 import numpy as np
 
 from anomsynth.analysis.score import rgb_difference
-from anomsynth.cli.analyze import add_analysis_args
-from anomsynth.cli.common import add_edit_args, add_model_args, detector_from_args, output_folder
+from anomsynth.cli.common import add_analysis_args, add_edit_args, add_model_args, detector_from_args, output_folder
 from anomsynth.imageio import load_image, save_image
 
 DEFAULT_MODES = "reverse,forward,mismatched"

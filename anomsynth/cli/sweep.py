@@ -17,8 +17,7 @@ import time
 
 import numpy as np
 
-from anomsynth.cli.analyze import add_analysis_args
-from anomsynth.cli.common import add_edit_args, add_model_args, detector_from_args, output_folder
+from anomsynth.cli.common import add_analysis_args, add_edit_args, add_model_args, detector_from_args, output_folder
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import load_image, save_image
 

@@ -56,7 +56,7 @@ class ModelChoice:
 def parse_ddpm_settings(dim, dim_mults: str, objective: str, schedule: str, timesteps, image_size: str
                         ) -> DDPMPytorchSettings:
     """UI values -> :class:`DDPMPytorchSettings` (one-line AnomsynthError on bad values)."""
-    from anomsynth.cli.common import parse_size
+    from anomsynth.imageio import parse_size
 
     try:
         mults = tuple(int(v) for v in str(dim_mults).replace(" ", "").split(",") if v)
