@@ -20,6 +20,7 @@ from anomsynth.analysis.analyze import AnalysisResult, Analyzer, AnalyzerConfig,
 from anomsynth.diffusion.edit import EditConfig, edit_images, sample_batch
 from anomsynth.diffusion.loaders import Denoiser, load_model
 from anomsynth.diffusion.sampler import StepRecord
+from anomsynth.domain import DomainReport, check_domain, load_domain_calibration, model_directory
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import load_image, resize
 
@@ -73,6 +74,7 @@ class Detection:
     sample_edited: list[torch.Tensor] = field(default_factory=list)  # each (3, H, W): every sample's edit resized
     sample_maps: np.ndarray | None = None  # (N, H, W) float32 every sample's map
     seeds: list[int] = field(default_factory=list)  # the N samples' seeds
+    domain: DomainReport | None = None  # is the input in the model's world? (None: the model has no domain.json)
 
     @property
     def anomaly(self) -> np.ndarray:
@@ -92,12 +94,26 @@ class Detector:
         self.config = config or DetectorConfig()
         self._denoiser = denoiser
         self._analyzer = analyzer
+        self._domain = ...  # the model's DomainCalibration or None, read once
 
     @property
     def denoiser(self) -> Denoiser:
         if self._denoiser is None:
             self._denoiser = load_model(self.config.model, self.config.device)
         return self._denoiser
+
+    @property
+    def domain_calibration(self):
+        """The model's ``domain.json`` (:mod:`anomsynth.domain`), or None where it has none."""
+        if self._domain is ...:
+            found = load_domain_calibration(model_directory(self.config.model))
+            self._domain = found if found is not None and found.applies_to(self.denoiser) else None
+        return self._domain
+
+    def check_domain(self, image: torch.Tensor) -> DomainReport | None:
+        """Is ``image`` ((3, H, W) in [0, 1]) in the model's world? None: the model has no domain.json."""
+        calibration = self.domain_calibration
+        return None if calibration is None else check_domain(image, self.denoiser, calibration)
 
     def analysis_config(self) -> AnalyzerConfig:
         """The analysis settings as this detector runs them (see :func:`resolve_analysis`)."""
@@ -144,16 +160,21 @@ class Detector:
             timings = {"load_model": loaded - started, "edit": (edited_at - loaded) / len(tensors),
                        **analysis.timings, "analysis": time.perf_counter() - analysis_started}
             first = k * n
+            domain_started = time.perf_counter()
+            domain = self.check_domain(image)
+            timings["domain"] = time.perf_counter() - domain_started
             detections.append(Detection(
                 image, result.edited[first], result.edited_model[first], analysis, timings, result.stopped,
                 result.composites[first], sample_edits=result.edited_model[rows], sample_edited=result.edited[rows],
-                sample_maps=np.stack([a.anomaly for a in analyses]), seeds=batch_seeds[rows]))
+                sample_maps=np.stack([a.anomaly for a in analyses]), seeds=batch_seeds[rows], domain=domain))
         return detections
 
     def with_edit(self, **changes) -> Detector:
         """A detector sharing this one's loaded models, with some edit settings changed."""
         config = dataclasses.replace(self.config, edit=dataclasses.replace(self.config.edit, **changes))
-        return Detector(config, denoiser=self._denoiser or self.denoiser, analyzer=self._analyzer)
+        detector = Detector(config, denoiser=self._denoiser or self.denoiser, analyzer=self._analyzer)
+        detector._domain = self._domain
+        return detector
 
 
 def calibrate(detector: Detector, images: Sequence[torch.Tensor | str | Path], seeds: Sequence[int] | None = None,
