@@ -65,6 +65,8 @@ def run(args: argparse.Namespace) -> int:
     if anytime is not None:
         write_anytime(out, anytime)
     save_image(detection.edited, out / "edited.png")
+    if detection.domain is not None:  # the model has a domain calibration (the built-in one does)
+        (out / "domain.json").write_text(json.dumps(detection.domain.to_dict(), indent=2) + "\n")
     if len(detection.seeds) > 1:
         write_samples(out, detection)
     if recorder is not None:
@@ -85,6 +87,9 @@ def run(args: argparse.Namespace) -> int:
                         "mean": [float(m.mean()) for m in anytime.maps]}}
            if anytime is not None else {})}, indent=2, default=str) + "\n")
     print(f"anomaly map {detection.anomaly.shape[1]}x{detection.anomaly.shape[0]} in {elapsed:.1f} s -> {out}")
+    if detection.domain is not None and not detection.domain.in_domain:
+        print(f"*** OUT OF DOMAIN (score {detection.domain.score:.1f} > threshold {detection.domain.threshold:.1f}): "
+              f"{detection.domain.message}")
     return 0
 
 
