@@ -142,10 +142,10 @@ def test_anytime_points_and_last_map_is_final(detector):
 
 def test_sweep_cells_equal_individual_edits(detector):
     image, _ = scene()
-    result = sweep(detector, image, [3e3, 3e4], [0, 500], seed=3)
+    result = sweep(detector, image, [3e3, 3e4], [None, 500], seed=3)
     assert len(result.cells) == 4
-    for strength, t in ((3e3, 0), (3e4, 500)):
-        config = replace(detector.config.edit, strength=strength, t_start=t or None)
+    for strength, t in ((3e3, None), (3e4, 500)):
+        config = replace(detector.config.edit, strength=strength, t_start=t)
         alone = edit_images(detector.denoiser, [image], config, [3])
         cell = result.cell(strength, t)
         torch.testing.assert_close(cell.edited, alone.edited[0], atol=1e-6, rtol=0)
@@ -154,6 +154,8 @@ def test_sweep_cells_equal_individual_edits(detector):
     assert not torch.allclose(a.edited, b.edited)  # the strength matters
     with pytest.raises(AnomsynthError, match="t-starts"):
         sweep(detector, image, [1e4], [2000])
+    with pytest.raises(AnomsynthError, match="t-starts"):
+        sweep(detector, image, [1e4], [0])  # the library's pure noise is None, not the page's 0
 
 
 def test_sweep_stats_with_mask(detector):
@@ -239,14 +241,17 @@ def test_sweep_command(tiny_model_dir, tmp_path, scene_file):
     mask[10:25, 15:35] = 255
     Image.fromarray(mask).save(tmp_path / "mask.png")
     out = tmp_path / "sw"
-    assert main(["sweep", str(scene_file), "-o", str(out), "--strengths", "1e3,1e4", "--t-starts", "0,500",
+    assert main(["sweep", str(scene_file), "-o", str(out), "--strengths", "1e3,1e4", "--t-starts", "none,500",
                  "--mask", str(tmp_path / "mask.png"), *common_args(tiny_model_dir)]) == 0
     summary = json.loads((out / "sweep.json").read_text())
     assert [(c["strength"], c["t_start"]) for c in summary["cells"]] == [(1e3, 0), (1e3, 500), (1e4, 0), (1e4, 500)]
     assert all(0 <= c["ap"] <= 1 for c in summary["cells"])
     cell = np.load(out / "cells" / "s10000_t500" / "anomaly.npy")
     assert summary["cells"][3]["anomaly"]["inside"] == pytest.approx(float(cell[mask > 0].mean()), rel=1e-5)
-    assert (out / "sweep.png").exists()
+    assert (out / "sweep.png").exists() and (out / "cells" / "s1000_t0" / "anomaly.npy").exists()
+    from anomsynth.cli.sweep import parse_t_starts
+
+    assert parse_t_starts("none, 0,500") == [None, None, 500]  # the page's 0 and the library's none: pure noise
     assert main(["sweep", str(scene_file), "-o", str(out), "--strengths", "x", *common_args(tiny_model_dir)]) == 2
     (tmp_path / "bad.png").write_text("not an image")
     assert main(["sweep", str(scene_file), "-o", str(out), "--mask", str(tmp_path / "bad.png"),

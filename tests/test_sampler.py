@@ -8,6 +8,7 @@ from diffusers import DDIMScheduler, DDPMScheduler
 
 from anomsynth.diffusion.analytic import gaussian_denoiser
 from anomsynth.diffusion.denoiser import Prediction
+from anomsynth.diffusion.edit_config import start_index
 from anomsynth.diffusion.guidance import GUIDANCE_MODES, get_guidance, l2_gradient, lam_from_strength, penalty
 from anomsynth.diffusion.loaders import load_model
 from anomsynth.diffusion.noise_schedule import NoiseSchedule, alpha_bar_at
@@ -97,6 +98,15 @@ def test_timestep_indices():
     assert len(indices) == 50 and indices[0] == 999 and indices[-1] == 0
     assert indices == sorted(indices, reverse=True)
     assert timestep_indices(3, 50) == [3, 2, 1, 0]
+
+
+def test_start_index_is_one_rule_for_sampler_and_inpainter():
+    assert start_index(None, 1000) == 999  # pure noise at T
+    assert start_index(600, 1000) == 599 and start_index(1, 1000) == 0  # paper t 1..T -> index t - 1
+    denoiser = gaussian_denoiser([0.5], [0.3], NoiseSchedule.named("linear", 50))
+    for t_start in (None, 20):
+        config = SamplerConfig(guidance="none", steps=5, t_start=t_start)
+        assert next(guided_steps(denoiser, torch.zeros(1, 1), config, 0)).index == start_index(t_start, 50)
 
 
 # --- the analytic Gaussian model ----------------------------------------------------------------

@@ -1,9 +1,10 @@
 """``python -m anomsynth sweep INPUT -o OUTDIR --strengths 3e3,1e4,3e4 --t-starts 0,500,800
 [--mask MASK.png]``: one edit per (strength, t_start) cell, the same seed, the same analysis.
 
-``--t-starts 0`` means from pure noise at T; otherwise the input is noised to that t (paper units
-1..T). Writes ``sweep.png`` (rows: strengths, columns: starts; each cell its edit and its map on
-one shared colour scale), ``sweep.json`` (per cell: the map's and the RGB change's mean, inside
+``--t-starts none`` (or ``0``, as on the page) means from pure noise at T; otherwise the input is
+noised to that t (paper units 1..T); the outputs name pure noise 0 (``t0``, ``"t_start": 0``).
+Writes ``sweep.png`` (rows: strengths, columns: starts; each cell its edit and its map on one
+shared colour scale), ``sweep.json`` (per cell: the map's and the RGB change's mean, inside
 and outside the mask, and the map's average precision against the mask when one is given) and
 ``cells/s<strength>_t<start>/`` (edited.png, anomaly.npy). The mask: any image, non-zero =
 anomalous, resized to the input (nearest).
@@ -28,7 +29,8 @@ def add_parser(subparsers) -> None:
     parser.add_argument("input", metavar="INPUT")
     parser.add_argument("-o", "--out", required=True, help="output folder")
     parser.add_argument("--strengths", default="3e3,1e4,3e4", help="comma-separated strengths (authors' scale)")
-    parser.add_argument("--t-starts", default="0,500,800", help="comma-separated starts in paper t; 0 = from pure noise")
+    parser.add_argument("--t-starts", default="0,500,800",
+                        help="comma-separated starts in paper t; none or 0 = from pure noise")
     parser.add_argument("--mask", default=None, help="ground-truth mask image (non-zero = anomalous)")
     add_model_args(parser)
     add_edit_args(parser)
@@ -50,12 +52,26 @@ def load_mask(path: str, size: tuple[int, int]) -> np.ndarray:
     return values > 0
 
 
+def parse_t_starts(text: str) -> list[int | None]:
+    """``"none,0,500"`` -> ``[None, None, 500]``: the library's None for pure noise (0 is the page's)."""
+    from anomsynth.explore.sweep import parse_numbers
+
+    words = [w.strip().lower() for w in text.split(",") if w.strip()]
+    numbers = parse_numbers(",".join("0" if w == "none" else w for w in words), int, "--t-starts")
+    return [t or None for t in numbers]
+
+
+def shown_t(t_start: int | None) -> int:
+    """The output's name of a start: 0 for pure noise."""
+    return 0 if t_start is None else t_start
+
+
 def run(args: argparse.Namespace) -> int:
     from anomsynth.explore.figures import sweep_figure
     from anomsynth.explore.sweep import parse_numbers, sweep
 
     strengths = parse_numbers(args.strengths, float, "--strengths")
-    t_starts = parse_numbers(args.t_starts, int, "--t-starts")
+    t_starts = parse_t_starts(args.t_starts)
     image = load_image(args.input)
     mask = load_mask(args.mask, tuple(image.shape[-2:])) if args.mask else None
     detector = detector_from_args(args, guidance=args.guidance)
@@ -64,12 +80,16 @@ def run(args: argparse.Namespace) -> int:
     elapsed = time.perf_counter() - started
     out = output_folder(args.out)
     for cell in result.cells:
-        folder = out / "cells" / f"s{cell.strength:g}_t{cell.t_start}"
+        folder = out / "cells" / f"s{cell.strength:g}_t{shown_t(cell.t_start)}"
         save_image(cell.edited, folder / "edited.png")
         np.save(folder / "anomaly.npy", cell.anomaly)
     sweep_figure(result, out / "sweep.png")
-    summary = {"input": str(args.input), "model": str(args.model), "guidance": args.guidance,
-               **result.summary(), "seconds": elapsed}
+    summary = result.summary()
+    summary["t_starts"] = [shown_t(t) for t in summary["t_starts"]]
+    for cell in summary["cells"]:
+        cell["t_start"] = shown_t(cell["t_start"])
+    summary = {"input": str(args.input), "model": str(args.model), "guidance": args.guidance, **summary,
+               "t_start_0_means": "from pure noise at T", "seconds": elapsed}
     (out / "sweep.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(f"{len(result.cells)} cells in {elapsed:.1f} s -> {out}")
     return 0

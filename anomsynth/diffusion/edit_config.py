@@ -87,6 +87,12 @@ def check_t_start(t_start: int | None, timesteps: int) -> None:
         raise AnomsynthError(f"t_start must be between 1 and T = {timesteps}, got {t_start}")
 
 
+def start_index(t_start: int | None, timesteps: int) -> int:
+    """The 0-based timestep index a run starts at: ``t_start - 1`` for a start t in paper units
+    1..T, ``T - 1`` (pure noise) for None. The one rule for the sampler and the inpainter."""
+    return timesteps - 1 if t_start is None else int(t_start) - 1
+
+
 def check_eta(eta: float) -> None:
     """DDIM eta in [0, 1], or a one-line AnomsynthError."""
     if not 0.0 <= eta <= 1.0:

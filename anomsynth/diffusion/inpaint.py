@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 
 from anomsynth.diffusion.denoiser import Denoiser
-from anomsynth.diffusion.edit_config import check_eta, check_t_start
+from anomsynth.diffusion.edit_config import check_eta, check_t_start, start_index
 from anomsynth.diffusion.noise_schedule import alpha_bar_at, q_sample
 from anomsynth.diffusion.reverse_steps import make_step
 from anomsynth.diffusion.sampler import draw_noise, make_generators, timestep_indices
@@ -75,7 +75,7 @@ def inpaint_model_range(denoiser: Denoiser, x_input: torch.Tensor, mask: torch.T
                              f"{x_input.shape[-1]}), got {tuple(mask.shape)}")
     schedule = denoiser.schedule
     config.validate(schedule.timesteps)
-    start = schedule.timesteps - 1 if config.t_start is None else config.t_start - 1
+    start = start_index(config.t_start, schedule.timesteps)
     indices = timestep_indices(start, config.steps)
     scheduler = make_step("ddim", schedule, denoiser.clip_x0, config.eta)
     generators = make_generators(seeds, x_input.shape[0])

@@ -28,6 +28,7 @@ from anomsynth.diffusion.edit_config import (  # noqa: F401 (re-exported: SAMPLE
     SAMPLERS,
     SamplerConfig,
     check_combination,
+    start_index,
 )
 from anomsynth.diffusion.guidance import Guidance, get_guidance
 from anomsynth.diffusion.noise_schedule import alpha_bar_at, q_sample
@@ -122,7 +123,7 @@ def guided_steps(
     """
     schedule = denoiser.schedule
     config.validate(schedule.timesteps)
-    start = schedule.timesteps - 1 if config.t_start is None else config.t_start - 1
+    start = start_index(config.t_start, schedule.timesteps)
     indices = timestep_indices(start, config.resolved_steps)
     if config.guidance != "none":
         check_combination(config.sampler, config.evaluate_at, every_timestep=len(indices) == start + 1)

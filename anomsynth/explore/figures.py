@@ -119,8 +119,8 @@ def anytime_figure(result, path, per_row: int = 5) -> Path:
         axes[row, col].axis("on")
         axes[row + 1, col].axis("on")
         _image_axis(axes[row, col], _rgb(result.previews[i]), label)
-        shown = _image_axis(axes[row + 1, col], result.maps[i],
-                            f"map after {result.steps_done[i]}" + (" (final)" if last else ""), cmap=CMAP, vmin=lo, vmax=hi)
+        title = f"map after {result.steps_done[i]}" + (" (final)" if last else "")
+        shown = _image_axis(axes[row + 1, col], result.maps[i], title, cmap=CMAP, vmin=lo, vmax=hi)
     fig.colorbar(shown, ax=axes.ravel().tolist(), shrink=0.6, label="anomaly, shared scale")
     scoring = "each scored like the final map"
     fig.suptitle(f"Anytime maps ({scoring})")
@@ -137,7 +137,7 @@ def sweep_figure(result, path) -> Path:
     for r, strength in enumerate(result.strengths):
         for c, t in enumerate(result.t_starts):
             cell = result.cell(strength, t)
-            start = "noise" if t == 0 else f"t={t}"
+            start = "noise" if t is None else f"t={t}"
             _image_axis(axes[r, 2 * c], _rgb(cell.edited), f"s={strength:g}, {start}")
             title = f"AP {cell.stats['ap']:.3f}" if "ap" in cell.stats else f"mean {cell.anomaly.mean():.3f}"
             shown = _image_axis(axes[r, 2 * c + 1], cell.anomaly, title, cmap=CMAP, vmin=lo, vmax=hi)

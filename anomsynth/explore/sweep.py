@@ -3,8 +3,9 @@
 Each cell's edit has the detector's samples (6 by default): its map is their mean, as ``detect``
 computes it, its RGB change the mean of theirs; the edit shown is sample 0's.
 
-``t_start = 0`` means "from pure noise at T" (the sampler's ``t_start=None``); otherwise the
-input is noised to t_start (paper units 1..T) and denoised from there. Each cell's sample 0 is
+``t_start = None`` means "from pure noise at T" (the library's convention, as in
+:class:`~anomsynth.diffusion.edit_config.EditConfig`); otherwise the input is noised to t_start
+(paper units 1..T) and denoised from there. Each cell's sample 0 is
 exactly an ``edit`` run with those settings and the seed; its map is scored against the input with the
 input's features and segments computed once. Per cell: the anomaly map's and the RGB change's
 mean over the image, and inside / outside a ground-truth mask when one is given, with the map's
@@ -31,7 +32,7 @@ from anomsynth.pipeline import Detector
 @dataclass
 class SweepCell:
     strength: float
-    t_start: int  # 0 = from pure noise
+    t_start: int | None  # None = from pure noise at T
     edited: torch.Tensor  # (3, H, W) in [0, 1] at the input's size
     edited_model: torch.Tensor  # (3, h, w) at the model's
     anomaly: np.ndarray  # (H, W) float32
@@ -43,18 +44,19 @@ class SweepCell:
 class SweepResult:
     input: torch.Tensor
     strengths: list[float]
-    t_starts: list[int]
+    t_starts: list[int | None]
     seed: int
     cells: list[SweepCell]  # row-major: strengths x t_starts
     mask: np.ndarray | None = None
     timings: dict[str, float] = field(default_factory=dict)
 
-    def cell(self, strength: float, t_start: int) -> SweepCell:
+    def cell(self, strength: float, t_start: int | None) -> SweepCell:
         return self.cells[self.strengths.index(strength) * len(self.t_starts) + self.t_starts.index(t_start)]
 
     def summary(self) -> dict:
+        """The numbers of every cell (t_start None: from pure noise at T)."""
         return {"seed": self.seed, "strengths": self.strengths, "t_starts": self.t_starts,
-                "t_start_0_means": "from pure noise at T", "mask": self.mask is not None,
+                "mask": self.mask is not None,
                 "cells": [{"strength": c.strength, "t_start": c.t_start, **c.stats} for c in self.cells]}
 
 
@@ -78,15 +80,16 @@ def cell_stats(anomaly: np.ndarray, rgb_change: np.ndarray, mask: np.ndarray | N
     return stats
 
 
-def sweep(detector: Detector, image: torch.Tensor, strengths: Sequence[float], t_starts: Sequence[int],
+def sweep(detector: Detector, image: torch.Tensor, strengths: Sequence[float], t_starts: Sequence[int | None],
           mask: np.ndarray | None = None, seed: int | None = None,
           callback: Callable[[StepRecord], bool | None] | None = None) -> SweepResult:
     """Edit ``image`` (3, H, W) in [0, 1] once per (strength, t_start) and analyse each edit.
-    ``mask`` (H, W) bool marks the anomalous pixels, if known."""
+    ``mask`` (H, W) bool marks the anomalous pixels, if known; a t_start of None: from pure noise."""
     timesteps = detector.denoiser.schedule.timesteps
+    t_starts = [None if t is None else int(t) for t in t_starts]
     for t in t_starts:
-        if not 0 <= int(t) <= timesteps:
-            raise AnomsynthError(f"t-starts must be in 0..{timesteps} (0 = from pure noise), got {t}")
+        if t is not None and not 1 <= t <= timesteps:
+            raise AnomsynthError(f"t-starts must be in 1..{timesteps} or none (from pure noise), got {t}")
     if mask is not None and mask.shape != tuple(image.shape[-2:]):
         raise AnomsynthError(f"mask is {mask.shape[1]}x{mask.shape[0]}, the image {image.shape[2]}x{image.shape[1]}")
     seed = detector.config.edit.seed if seed is None else int(seed)
@@ -94,7 +97,7 @@ def sweep(detector: Detector, image: torch.Tensor, strengths: Sequence[float], t
     edits = []
     for strength in strengths:
         for t in t_starts:
-            config = replace(detector.config.edit, strength=float(strength), t_start=int(t) or None)
+            config = replace(detector.config.edit, strength=float(strength), t_start=t)
             batch, seeds = sample_batch([image], [seed], config.samples)
             edits.append(edit_images(detector.denoiser, batch, config, seeds, callback))
     edited_at = time.perf_counter()
@@ -107,8 +110,8 @@ def sweep(detector: Detector, image: torch.Tensor, strengths: Sequence[float], t
     cells, k = [], 0
     for strength in strengths:
         for t in t_starts:
-            cells.append(SweepCell(float(strength), int(t), edits[k].edited[0], edits[k].edited_model[0], maps[k], rgb[k],
+            cells.append(SweepCell(float(strength), t, edits[k].edited[0], edits[k].edited_model[0], maps[k], rgb[k],
                                    cell_stats(maps[k], rgb[k], mask)))
             k += 1
     timings = {"edit": edited_at - started, "analysis": time.perf_counter() - edited_at}
-    return SweepResult(image, [float(s) for s in strengths], [int(t) for t in t_starts], seed, cells, mask, timings)
+    return SweepResult(image, [float(s) for s in strengths], t_starts, seed, cells, mask, timings)
