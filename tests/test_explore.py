@@ -51,6 +51,24 @@ def test_shared_analysis_equals_the_analyzer(detector):
     assert np.corrcoef(previews[0].ravel(), exact[0].ravel())[0, 1] > 0.5  # an approximation, but of the same thing
 
 
+@pytest.mark.parametrize("rule", ["median", "min"])
+def test_instruments_combine_samples_like_detect(detector, rule):
+    """With any sample rule, the instruments' map of several samples is the detector's map."""
+    analysis = replace(detector.config.analysis, sample_rule=rule)
+    config = replace(detector.config, analysis=analysis, edit=replace(detector.config.edit, samples=3))
+    ruled = Detector(config, denoiser=detector.denoiser)
+    image, _ = scene()
+    detection = ruled.detect(image, seed=2)
+    shared = InputAnalysis(ruled.analyzer, image)
+    np.testing.assert_allclose(shared.sample_map(list(detection.sample_edits)), detection.anomaly, atol=ATOL)
+    assert not np.allclose(detection.anomaly, detection.sample_maps.mean(0), atol=1e-3)  # the rule matters here
+    cell = sweep(ruled, image, [config.edit.strength], [config.edit.t_start], seed=2).cells[0]
+    np.testing.assert_allclose(cell.anomaly, detection.anomaly, atol=ATOL)
+    samples = detect_samples(ruled, image, n=3, seed=2)
+    assert samples.rule == rule
+    np.testing.assert_allclose(samples.anomaly, detection.anomaly, atol=ATOL)
+
+
 def test_samples_mean_is_the_mean_of_single_seed_maps(detector):
     image, _ = scene()
     result = detect_samples(detector, image, n=3, seed=5)

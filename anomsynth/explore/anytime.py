@@ -7,7 +7,7 @@ computed from the final edited image by the detector's full analysis. (The last 
 *not* the final image under guidance: the last DDIM step still adds the guidance correction.)
 
 Intermediate maps are scored by :class:`InputAnalysis` (the detector's analyzer, no t-SNE, the
-input's segments reused), each the mean over the edit's samples like the final map;
+input's segments reused), the edit's samples combined by the sample rule like the final map;
 ``preview_maps`` and ``exact=True`` give the same maps since the analysis runs at the model's
 resolution (the flag is kept for callers that pass it).
 """
@@ -81,8 +81,8 @@ def detect_anytime(detector: Detector, image: torch.Tensor, k: int, seed: int | 
     points = sorted(kept)
     shared = InputAnalysis(detector.analyzer, detection.input, segment_levels=detection.analysis.segment_levels)
     previews = [kept[n][1][0] for n in points]  # sample 0's
-    # every sample's mu0 scored like the final edits (``exact`` changes nothing), then averaged
-    maps = [shared.mean_map(list(kept[n][1])) for n in points]
+    # every sample's mu0 scored like the final edits (``exact`` changes nothing), then combined as detect does
+    maps = [shared.sample_map(list(kept[n][1])) for n in points]
     steps_done = points + [last[0]]  # the final image: after every step (or the stop)
     return AnytimeResult(detection, steps_done, [kept[n][0] for n in points] + [0], maps + [detection.anomaly],
                          previews + [detection.edited_model], exact, {"anytime": time.perf_counter() - started})

@@ -121,7 +121,7 @@ def compare_modes(detector: Detector, image: torch.Tensor, modes: Sequence[str],
             break
     edited_at = time.perf_counter()
     shared = InputAnalysis(detector.analyzer, image)
-    maps = [shared.mean_map(list(edits[m].edited_model)) for m in edits]  # over the samples, as detect
+    maps = [shared.sample_map(list(edits[m].edited_model)) for m in edits]  # over the samples, as detect
     runs = {m: ModeRun(m, edits[m].edited[0], edits[m].edited_model[0], maps[k], *trajectories[m])
             for k, m in enumerate(edits)}
     timings = {"edit": edited_at - started, "analysis": time.perf_counter() - edited_at}

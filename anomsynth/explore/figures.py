@@ -42,14 +42,15 @@ def _shared_range(maps) -> tuple[float, float]:
 
 
 def samples_figure(result, path) -> Path:
-    """input | mean map | std map | the N edits (a second row when N > 4)."""
+    """input | the map (the N maps combined by the sample rule) | std map | the N edits (a second
+    row when N > 4)."""
     n = len(result.edited)
     cols = 3 + min(n, 4)
     rows = 1 + (max(0, n - 4) + cols - 1) // cols
     fig = Figure(layout="constrained", figsize=(2.6 * cols, 2.4 * rows))
     axes = fig.subplots(rows, cols, squeeze=False)
     _image_axis(axes[0, 0], _rgb(result.input), "input")
-    shown = _image_axis(axes[0, 1], result.mean, f"mean of {n} maps", cmap=CMAP)
+    shown = _image_axis(axes[0, 1], result.anomaly, f"{result.rule} of {n} maps", cmap=CMAP)
     fig.colorbar(shown, ax=axes[0, 1], shrink=0.8, label="anomaly")
     shown = _image_axis(axes[0, 2], result.std, f"std over {n} seeds", cmap="viridis")
     fig.colorbar(shown, ax=axes[0, 2], shrink=0.8, label="std")

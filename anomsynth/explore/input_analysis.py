@@ -3,7 +3,9 @@
 The instruments (uncertainty over seeds, mode comparison, anytime maps, sweeps) score several
 edits against the same input. :class:`InputAnalysis` segments the input once and runs the
 analyzer on each edit without the feature view, so :meth:`InputAnalysis.maps` gives the *same*
-anomaly map as ``Analyzer(input, edit).anomaly``. Since the analysis scores at the edit's
+anomaly map as ``Analyzer(input, edit).anomaly``, and :meth:`InputAnalysis.sample_map` combines
+one input's samples exactly as ``detect`` does: :func:`~anomsynth.analysis.analyze.combine_analyses`
+with the analyzer's ``sample_rule``. Since the analysis scores at the edit's
 resolution and upsamples one map, an exact map costs little; :meth:`preview_maps` is the same.
 """
 
@@ -12,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from anomsynth.analysis.analyze import Analyzer
+from anomsynth.analysis.analyze import AnalysisResult, Analyzer, combine_analyses
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import resize
 
@@ -28,21 +30,27 @@ class InputAnalysis:
         self.analyzer = analyzer
         self.image = image.float().clamp(0, 1)
         self.size = tuple(self.image.shape[-2:])
-        self.segment_levels = analyzer.segment_levels(self.image) if segment_levels is None else np.asarray(segment_levels)
+        levels = analyzer.segment_levels(self.image) if segment_levels is None else segment_levels
+        self.segment_levels = np.asarray(levels)
         self.segment_ids = analyzer.shown_level(self.segment_levels)
 
     def aligned(self, edits: list[torch.Tensor]) -> torch.Tensor:
         """Edits (3, h, w) in [0, 1], any size -> (N, 3, H, W) at the input's size."""
         return torch.stack([resize(e.float().clamp(0, 1), self.size) for e in edits])
 
+    def analyses(self, edits: list[torch.Tensor]) -> list[AnalysisResult]:
+        """Each edit (3, h, w) analysed against the input (its segments computed once, no feature view)."""
+        return [self.analyzer(self.image, e, segment_ids=self.segment_levels, embedding="none") for e in edits]
+
     def maps(self, edits: list[torch.Tensor]) -> list[np.ndarray]:
         """Anomaly maps (H, W) float32 of each edit, equal to ``Analyzer(input, edit).anomaly``."""
-        return [self.analyzer(self.image, e, segment_ids=self.segment_levels, embedding="none").anomaly for e in edits]
+        return [a.anomaly for a in self.analyses(edits)]
 
-    def mean_map(self, edits: list[torch.Tensor]) -> np.ndarray:
-        """(H, W) float32: the mean of :meth:`maps` -- one input's map from several samples' edits,
+    def sample_map(self, edits: list[torch.Tensor]) -> np.ndarray:
+        """(H, W) float32: one input's map from several samples' edits, combined like ``detect``
+        (:func:`~anomsynth.analysis.analyze.combine_analyses`, the analyzer's ``sample_rule``):
         equal to the detector's map when ``edits`` are its samples."""
-        return np.mean(np.stack(self.maps(edits)), axis=0).astype(np.float32)
+        return combine_analyses(self.analyses(edits), self.analyzer.config.sample_rule).anomaly
 
     def preview_maps(self, edits: list[torch.Tensor]) -> list[np.ndarray]:
         """The maps of intermediate predictions (the same scoring as :meth:`maps`)."""

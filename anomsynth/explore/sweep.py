@@ -1,7 +1,8 @@
 """Strength x start sweep: one edit per (strength, t_start) cell, same seed, same analysis.
 
-Each cell's edit has the detector's samples (6 by default): its map is their mean, as ``detect``
-computes it, its RGB change the mean of theirs; the edit shown is sample 0's.
+Each cell's edit has the detector's samples (6 by default): its map combines theirs as ``detect``
+does (the analyzer's ``sample_rule``, the mean by default), its RGB change is the mean of theirs;
+the edit shown is sample 0's.
 
 ``t_start = None`` means "from pure noise at T" (the library's convention, as in
 :class:`~anomsynth.diffusion.edit_config.EditConfig`); otherwise the input is noised to t_start
@@ -102,7 +103,7 @@ def sweep(detector: Detector, image: torch.Tensor, strengths: Sequence[float], t
             edits.append(edit_images(detector.denoiser, batch, config, seeds, callback))
     edited_at = time.perf_counter()
     shared = InputAnalysis(detector.analyzer, image)
-    maps = [shared.mean_map(list(e.edited_model)) for e in edits]  # over the samples, as detect
+    maps = [shared.sample_map(list(e.edited_model)) for e in edits]  # over the samples, as detect
     rgb = []
     for e in edits:
         aligned = shared.aligned(list(e.edited_model))
