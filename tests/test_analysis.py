@@ -1,5 +1,6 @@
 """Analysis package: scores, segments, upsampling, embeddings, viz, and the analyze CLI (no network)."""
 
+import dataclasses
 import os
 
 os.environ["HF_HUB_OFFLINE"] = "1"
@@ -398,3 +399,23 @@ def test_sample_rules_combine_the_raw_scores_of_several_edits():
         combine_analyses(results, "mode")
     with pytest.raises(AnomsynthError, match="sample rule"):
         Analyzer(AnalyzerConfig(sample_rule="mode"))
+
+
+@pytest.mark.parametrize("bad, message", [
+    (dict(segments="sam2"), "unknown segments"), (dict(upsample="nearest"), "unknown upsample"),
+    (dict(compare_at="model"), "compare_at must be"), (dict(null="local"), "null must be"),
+    (dict(superpixel_compactness=0), "superpixel_compactness"), (dict(superpixel_scales=(0,)), "superpixel_scales"),
+    (dict(sample_rule="mode"), "unknown sample rule"), (dict(fusion_rule="sum"), "unknown fusion rule"),
+    (dict(fusion=()), "fused features need"),
+])
+def test_analyzer_config_validates_itself(bad, message):
+    with pytest.raises(AnomsynthError, match=message):
+        AnalyzerConfig(**bad)
+    with pytest.raises(AnomsynthError, match=message):
+        dataclasses.replace(AnalyzerConfig(), **bad)
+
+
+def test_learned_jbu_weights_are_checked_by_the_analyzer():
+    config = AnalyzerConfig(upsample="jbu")  # the weights may be handed to the Analyzer itself
+    with pytest.raises(AnomsynthError, match="jbu-checkpoint"):
+        Analyzer(config)

@@ -81,6 +81,32 @@ class AnalyzerConfig:
     upsample_rank: int | None = None  # keep the top-r feature directions before upsampling (faster JBU)
     device: str = "cpu"
 
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        """Every check that needs no model or file, each a one-line AnomsynthError (run on creation;
+        the learned JBU's weights are checked by the Analyzer, which may be given them)."""
+        if self.segments not in SEGMENTERS:
+            raise AnomsynthError(f"unknown segments {self.segments!r}; choose one of {', '.join(SEGMENTERS)}")
+        if self.upsample not in UPSAMPLERS:
+            raise AnomsynthError(f"unknown upsample {self.upsample!r}; choose one of {', '.join(UPSAMPLERS)}")
+        if self.compare_at not in COMPARE_AT:
+            raise AnomsynthError(f"compare_at must be one of {', '.join(COMPARE_AT)}, got {self.compare_at!r}")
+        if self.null not in NULLS:
+            raise AnomsynthError(f"null must be one of {', '.join(NULLS)}, got {self.null!r}")
+        if not 0 < self.superpixel_compactness <= 1000:
+            raise AnomsynthError(f"superpixel_compactness must be in (0, 1000], got {self.superpixel_compactness!r}")
+        if not self.superpixel_scales or any(not (0 < float(x) <= 64) for x in self.superpixel_scales):
+            raise AnomsynthError(f"superpixel_scales must be one or more numbers in (0, 64], "
+                                 f"got {self.superpixel_scales!r}")
+        if self.sample_rule not in SAMPLE_RULES:
+            raise AnomsynthError(f"unknown sample rule {self.sample_rule!r}; choose one of {', '.join(SAMPLE_RULES)}")
+        if self.fusion_rule not in FUSION_RULES:
+            raise AnomsynthError(f"unknown fusion rule {self.fusion_rule!r}; choose one of {', '.join(FUSION_RULES)}")
+        if self.features == FUSED and (not self.fusion or FUSED in self.fusion):
+            raise AnomsynthError("fused features need a list of feature spaces (e.g. lab,texture,unet)")
+
 
 @dataclass
 class AnalysisResult:
@@ -194,27 +220,9 @@ class Analyzer:
                  sam=None, jbu: JBUStack | None = None, extractors: dict[str, FeatureExtractor] | None = None):
         self.config = config or AnalyzerConfig()
         c = self.config
-        if c.segments not in SEGMENTERS:
-            raise AnomsynthError(f"unknown segments {c.segments!r}; choose one of {', '.join(SEGMENTERS)}")
-        if c.upsample not in UPSAMPLERS:
-            raise AnomsynthError(f"unknown upsample {c.upsample!r}; choose one of {', '.join(UPSAMPLERS)}")
         if c.upsample == "jbu" and not c.jbu_checkpoint and jbu is None:
             raise AnomsynthError("upsample 'jbu' is FeatUp's learned JBU: give its weights (--jbu-checkpoint FILE); "
                                  "the parameter-free filter is 'bilateral'")
-        if c.compare_at not in COMPARE_AT:
-            raise AnomsynthError(f"compare_at must be one of {', '.join(COMPARE_AT)}, got {c.compare_at!r}")
-        if c.null not in NULLS:
-            raise AnomsynthError(f"null must be one of {', '.join(NULLS)}, got {c.null!r}")
-        if not 0 < c.superpixel_compactness <= 1000:
-            raise AnomsynthError(f"superpixel_compactness must be in (0, 1000], got {c.superpixel_compactness!r}")
-        if not c.superpixel_scales or any(not (0 < float(x) <= 64) for x in c.superpixel_scales):
-            raise AnomsynthError(f"superpixel_scales must be one or more numbers in (0, 64], got {c.superpixel_scales!r}")
-        if c.sample_rule not in SAMPLE_RULES:
-            raise AnomsynthError(f"unknown sample rule {c.sample_rule!r}; choose one of {', '.join(SAMPLE_RULES)}")
-        if c.fusion_rule not in FUSION_RULES:
-            raise AnomsynthError(f"unknown fusion rule {c.fusion_rule!r}; choose one of {', '.join(FUSION_RULES)}")
-        if c.features == FUSED and (not c.fusion or FUSED in c.fusion):
-            raise AnomsynthError("fused features need a list of feature spaces (e.g. lab,texture,unet)")
         self._extractors = dict(extractors or {})
         if extractor is not None:
             self._extractors[extractor.name if c.features == FUSED else c.features] = extractor
