@@ -112,7 +112,7 @@ def main() -> int:
                 break
             except OSError:
                 if server.poll() is not None:
-                    raise SystemExit("the app exited during start-up")
+                    raise SystemExit("the app exited during start-up") from None
                 time.sleep(0.1)
         start_s = time.perf_counter() - t0
         client = Client(url, verbose=False, download_files=False)

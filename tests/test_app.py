@@ -18,7 +18,7 @@ from gradio_client import Client, handle_file  # noqa: E402
 
 from anomsynth.imageio import load_image  # noqa: E402
 from anomsynth.pipeline import Detector  # noqa: E402
-from anomsynth.recording import read_recording  # noqa: E402
+from anomsynth.recording import read_blueprint, read_recording  # noqa: E402
 from anomsynth.ui.controls import default_values, detector_config, settings  # noqa: E402
 from anomsynth.ui.server import serving  # noqa: E402
 from anomsynth.world import render_scene  # noqa: E402
@@ -92,13 +92,26 @@ def test_api_matches_the_library(server, scene_png, tiny_model_dir):
     info = read_recording(out["rrd"])
     assert info["entities"]["/sample_0/x_t"] == info["entities"]["/sample_1/x_t"] == 4  # every step of both samples
     assert info["entities"]["/maps/anomaly"] == 1
+    # the page's blueprint: sample 0's four images first, the other sample in a tab, at the last step
+    blueprint = read_blueprint(out["rrd"])
+    assert blueprint["timeline"] == "step" and blueprint["play_state"] == "Following"
+    views = blueprint["views"]
+    assert {views["input"], views["x_t (sample 0)"], views["mu0(x_t) (sample 0)"], views["edited (sample 0)"]} == {
+        "/input", "/sample_0/x_t", "/sample_0/mu0", "/edited"}
+    assert views["x_t (sample 1)"] == "/sample_1/x_t" and len(views) <= 4 + 2 + 4 + 3
+    # the uncertainty panel: the two samples' standard deviation, on its own scale
+    assert Path(out["uncertainty"]).is_file() and Path(out["uncertainty_bar"]).is_file()
+    with zipfile.ZipFile(out["download"]) as archive:
+        spread = np.load(archive.open("uncertainty.npy"))
+    np.testing.assert_allclose(spread, expected.uncertainty, atol=1e-5)
 
 
 def test_compared_modes_run_with_the_same_seed_on_one_scale(server, scene_png, tiny_model_dir):
     url, _ = server
     client = Client(url, verbose=False)
     out = call(client, scene_png, seed=3, compare=["forward", "reverse"])  # reverse is the main mode: once
-    assert Path(out["comparison"]["value"]).is_file() if isinstance(out["comparison"], dict) else Path(out["comparison"]).is_file()
+    comparison = out["comparison"]["value"] if isinstance(out["comparison"], dict) else out["comparison"]
+    assert Path(comparison).is_file()
     assert "reverse 3e3, forward 3e3" in out["status"]
     main = anomaly_of(out)
     np.testing.assert_allclose(main, reference(tiny_model_dir, scene_png, 3).anomaly, atol=1e-5)
@@ -159,7 +172,8 @@ def test_perfect_edit_compares_an_example_with_its_clean_twin(server, scene_png,
     shown = np.asarray(Image.open(picture))
     assert shown.shape == (256, 3 * 320 + 2 * 6, 3)
     twin = load_image(example.with_name("world-037-meadow_twin.png"))
-    assert np.abs(shown[:, :320].astype(int) - np.asarray(Image.open(example.with_name("world-037-meadow_twin.png")))).max() <= 1
+    shipped_twin = np.asarray(Image.open(example.with_name("world-037-meadow_twin.png")))
+    assert np.abs(shown[:, :320].astype(int) - shipped_twin).max() <= 1
     config = detector_config(dict(default_values(), steps=4), model=str(tiny_model_dir), device="cpu")
     ideal = Detector(config).analyzer(load_image(example), twin, embedding="none")
     mask = np.asarray(Image.open(example.with_name("world-037-meadow_mask.png"))) > 127
@@ -184,7 +198,8 @@ def test_bad_inputs_get_page_messages_and_the_app_keeps_serving(server, scene_pn
     _expect_message(client, tiny, "1x1; each side must be at least 8 px")
     _expect_message(client, scene_png, "steps must be at least 0", steps=-1)
     _expect_message(client, scene_png, "t_start must be between 1 and T = 1000", t_start=5000)
-    _expect_message(client, scene_png, "no such model folder", source="diffusers folder", model_path=str(tmp_path / "x"))
+    _expect_message(client, scene_png, "no such model folder", source="diffusers folder",
+                    model_path=str(tmp_path / "x"))
     _expect_message(client, scene_png, "ends in .pt", source="denoising-diffusion-pytorch checkpoint",
                     model_path=str(text))
     _expect_message(client, scene_png, "the dinov2 feature space needs network weights", features="dinov2")
@@ -234,6 +249,80 @@ def test_four_simultaneous_clients_get_their_own_results(server, scene_png, tiny
         ids.add(info["recording_id"])
     assert len(ids) == 4
     assert demo.pool.loads == loads  # no new load: replicas of the loaded model serve concurrent requests
+
+
+def test_model_paths_are_refused_on_a_space(tiny_model_dir, scene_png, monkeypatch):
+    """With SPACE_ID set (a Hugging Face Space) a visitor cannot make the server open a path,
+    unless the operator turns paths on; the refusal is one line and names no server path."""
+    import app
+
+    monkeypatch.delenv("ANOMSYNTH_ALLOW_MODEL_PATHS", raising=False)
+    monkeypatch.setenv("SPACE_ID", "someone/anomsynth")
+    demo = app.build_app(model=tiny_model_dir, device="cpu", stream_every=0.0, examples_dir=None)
+    assert demo.pool.allow_paths is False
+    monkeypatch.delenv("SPACE_ID")  # decided at build time; Gradio's launch on a "Space" wants a share link
+    with serving(demo) as url:
+        client = Client(url, verbose=False)
+        out = call(client, scene_png, source="diffusers folder", model_path=str(tiny_model_dir))
+        assert out["status"].startswith("⚠") and "model paths are disabled" in out["status"]
+        assert "\n" not in out["status"].split(" — ")[0] and str(tiny_model_dir) not in out["status"]
+        assert anomaly_of(call(client, scene_png)).shape == (48, 60)  # the built-in model still serves
+    monkeypatch.setenv("SPACE_ID", "someone/anomsynth")
+    monkeypatch.setenv("ANOMSYNTH_ALLOW_MODEL_PATHS", "1")  # the operator's choice
+    assert app.build_app(model=tiny_model_dir, device="cpu", examples_dir=None, preload=False).pool.allow_paths
+    monkeypatch.delenv("SPACE_ID")
+    monkeypatch.delenv("ANOMSYNTH_ALLOW_MODEL_PATHS")
+    monkeypatch.setenv("GRADIO_SERVER_NAME", "0.0.0.0")  # listening beyond localhost: public too
+    assert not app.build_app(model=tiny_model_dir, device="cpu", examples_dir=None, preload=False).pool.allow_paths
+    monkeypatch.setenv("GRADIO_SERVER_NAME", "127.0.0.1")
+    assert app.build_app(model=tiny_model_dir, device="cpu", examples_dir=None, preload=False).pool.allow_paths
+
+
+def test_perfect_edits_and_zips_from_several_clients_arrive_whole(server):
+    """Several clients run the same example and at once fetch its perfect edit (the same picture
+    for all) and their zips: every response is as long as its Content-Length says (Gradio once
+    rewrote a shared cached picture while sending it)."""
+    import urllib.request
+
+    url, demo = server
+    example = Path(__file__).resolve().parents[1] / "assets" / "examples" / "world-023-meadow.png"
+    clients = [Client(url, verbose=False, download_files=False) for _ in range(4)]
+    outs = [call(c, example, seed=0, steps=2, samples=1, embedding="none") for c in clients]
+    errors, lengths = [], []
+
+    def fetch(link):
+        try:
+            with urllib.request.urlopen(link, timeout=120) as response:
+                body = response.read()
+                declared = int(response.headers["Content-Length"])
+        except Exception as error:  # a response cut short: IncompleteRead, a reset connection
+            errors.append(f"{link}: {error!r}")
+            return
+        lengths.append(len(body))
+        if declared != len(body):
+            errors.append(f"{link}: {len(body)} of {declared} bytes")
+
+    def work(client, out):
+        try:
+            for _ in range(3):
+                picture, status = client.predict(api_name="/perfect_edit")
+                assert "given the twin" in status, status
+                links = [picture["url"], out["download"]["url"], out["anomaly_bar"]["url"]]
+                threads = [threading.Thread(target=fetch, args=(link,)) for link in links for _ in range(2)]
+                for t in threads:
+                    t.start()
+                for t in threads:
+                    t.join(60)
+        except Exception as error:  # pragma: no cover - reported below
+            errors.append(repr(error))
+
+    threads = [threading.Thread(target=work, args=(c, o)) for c, o in zip(clients, outs)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(300)
+    assert not errors, errors[:3]
+    assert len(lengths) == 4 * 3 * 6 and min(lengths) > 0
 
 
 def test_model_paths_can_be_switched_off_by_environment(tiny_model_dir, scene_png, monkeypatch):

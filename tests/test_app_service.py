@@ -21,8 +21,11 @@ from anomsynth.pipeline import Detector
 from anomsynth.ui.controls import (
     EDIT_FIELDS,
     command_line,
+    conversion_notes,
     default_values,
     detector_config,
+    hide_paths,
+    library_settings,
     page_message,
     prepare_input,
     settings,
@@ -104,7 +107,8 @@ def test_stream_yields_frames_the_analysis_stage_and_stops_on_request(tiny_model
     assert live[0].step == 1 and live[0].total == 12 and live[0].x_t.shape == (16, 20, 3)
     assert outcome.steps_done < 12 and outcome.detection.anomaly.shape == (24, 30)
     frames = outcome.frames
-    assert len(frames) == outcome.steps_done and frames.t[0] == EditConfig().t_start and frames.t == sorted(frames.t, reverse=True)
+    assert len(frames) == outcome.steps_done and frames.t[0] == EditConfig().t_start
+    assert frames.t == sorted(frames.t, reverse=True)
     assert frames.grad_picture(0).shape == (16, 20, 3) and frames.grad_maps[0].dtype == np.float32
 
 
@@ -177,11 +181,22 @@ def test_result_zip_holds_maps_settings_and_command(tiny_model_dir, tmp_path):
     detection = Detector(config, denoiser=ModelPool(tiny_model_dir).preload()).detect(torch.rand(3, 20, 24), seed=0)
     truth = np.zeros((20, 24), bool)
     truth[5:10, 5:10] = True
-    result = result_from_detection(detection, "reverse 1e4", values, command_line(config), truth)
+    result = result_from_detection(detection, "reverse 1e4", values, command_line(config), truth,
+                                   library_settings(config))
     with zipfile.ZipFile(result_zip(result, tmp_path / "r.zip")) as archive:
         names = set(archive.namelist())
         assert {"input.png", "edited.png", "edited_composite.png", "anomaly_map.png", "anomaly.npy", "settings.json",
-                "command.txt", "ground_truth.png"} <= names
+                "command.txt", "ground_truth.png", "uncertainty.npy", "uncertainty.png"} <= names
+        spread = np.load(io.BytesIO(archive.read("uncertainty.npy")))  # the default 6 samples' std
+        np.testing.assert_allclose(spread, detection.sample_maps.std(0), atol=1e-6)
+        assert spread.shape == (20, 24) and float(spread.max()) > 0
+        # one unit everywhere: settings.json holds the values command.txt passes
+        saved = json.loads(archive.read("settings.json"))["settings"]
+        command = shlex.split(archive.read("command.txt").decode())
+        assert saved["strength"] == float(command[command.index("--strength") + 1]) == 3000.0
+        assert values["strength"] == pytest.approx(3.4771)  # the slider's log10, never written
+        assert saved["t_start"] == int(command[command.index("--t-start") + 1])
+        assert saved["samples"] == int(command[command.index("--samples") + 1]) == 6
         composite = np.asarray(Image.open(io.BytesIO(archive.read("edited_composite.png"))))
         np.testing.assert_array_equal(composite, result.shown_edit)  # the page shows the composite
         expected = to_uint8(detection.composite)
@@ -226,3 +241,59 @@ def test_teaching_overlays_every_mode_against_the_exact_target():
     assert len(right.lines) == len(MODES)
     with pytest.raises(AnomsynthError, match="samples"):
         toy_comparison(samples=1)
+
+
+def test_conversions_are_announced(tmp_path):
+    """Grayscale, palette, transparent RGBA (onto white), 16-bit: each gets a note; RGB none."""
+    gray = np.tile(np.arange(40, dtype=np.uint8), (30, 1))
+    cases = {"gray.png": Image.fromarray(gray, "L"),
+             "palette.png": Image.fromarray(np.dstack([gray] * 3)).convert("P", palette=Image.ADAPTIVE),
+             "deep.png": Image.fromarray(gray.astype(np.uint16) * 257),
+             "rgb.png": Image.fromarray(np.dstack([gray] * 3))}
+    rgba = np.dstack([np.dstack([gray] * 3), np.full_like(gray, 255)])
+    rgba[:, :10, 3] = 0
+    cases["alpha.png"] = Image.fromarray(rgba, "RGBA")
+    opaque = rgba.copy()
+    opaque[..., 3] = 255
+    cases["opaque.png"] = Image.fromarray(opaque, "RGBA")
+    notes = {}
+    for name, picture in cases.items():
+        picture.save(tmp_path / name)
+        image, notes[name] = prepare_input({"path": str(tmp_path / name), "orig_name": name})
+        assert image.shape == (3, 30, 40)
+    assert notes["rgb.png"] == [] and notes["opaque.png"] == []
+    assert notes["gray.png"] == ["gray.png is grayscale; its gray is used for R, G and B"]
+    assert "palette image" in notes["palette.png"][0]
+    assert "16-bit grayscale" in notes["deep.png"][0]
+    assert notes["alpha.png"] == ["alpha.png has transparent pixels; composited onto white (what the model sees there)"]
+    assert prepare_input(str(tmp_path / "alpha.png"))[0][:, 0, 0].tolist() == [1.0, 1.0, 1.0]  # white
+    assert conversion_notes(np.zeros((4, 4, 3), np.uint8), "x") == []
+
+
+def test_messages_never_show_server_paths():
+    assert hide_paths("no such model folder: /srv/app/models/secret") == "no such model folder: …/secret"
+    assert hide_paths("/tmp/gradio/0a1b/photo.png is not an image file") == "…/photo.png is not an image file"
+    assert hide_paths("steps must be at least 0, got -1; t/T = 3/4") == "steps must be at least 0, got -1; t/T = 3/4"
+    assert "/srv" not in page_message(AnomsynthError("/srv/app/assets/calibration.json is damaged (x)"))
+
+
+def test_teaching_labels_diverged_runs_and_refuses_bad_values():
+    from anomsynth.ui.teaching import G_BOUND, toy_comparison
+
+    fig, text, report = toy_comparison(lam=15.0, samples=300, steps=50)
+    for mode in ("forward", "mismatched"):  # their means reach -1e8 and beyond: diverged, said so, with the step
+        step, t = report[mode]["diverged"]
+        assert 1 <= step <= 50 and 0 < t <= 1000
+        assert f"| {mode} | **diverged** at step {step} (t = {t})" in text
+    assert "diverged" not in report["ideal"] and abs(report["ideal"]["mean"] - report["target_mean"]) < 0.05
+    labels = [line.get_label() for line in fig.axes[0].lines]
+    assert any(label.startswith("forward: diverged at step") for label in labels)
+    assert max(max(line.get_ydata(), default=0) for line in fig.axes[1].lines) <= G_BOUND  # the |g| plot stays readable
+    _, _, report = toy_comparison(lam=2.0, samples=300, steps=50)  # reverse-approx ends near -3: outside the plot
+    assert report["reverse-approx"]["outside"] > 0.9 and report["reverse-approx"]["mean"] < -2
+    labels = [line.get_label() for line in toy_comparison(lam=2.0, samples=300, steps=50)[0].axes[0].lines]
+    assert any(label.startswith("reverse-approx (100% outside the plot") for label in labels)
+    for kwargs, message in (({"prior_std": 0.0}, "std must be positive"), ({"lam": float("nan")}, "finite"),
+                            ({"steps": 0}, "steps must be between"), ({"sampler": "euler"}, "ddim or ddpm")):
+        with pytest.raises(AnomsynthError, match=message):
+            toy_comparison(**kwargs)

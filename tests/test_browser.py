@@ -1,17 +1,22 @@
 """A real browser (Debian's headless Chromium via Playwright) drives the app at 1440x1000.
 
 The tests run in order on one page: an example with its mask and AP, the threshold slider, the
-Inpaint and perfect-edit buttons, the step scrubber, the zip download, a comparison of two modes on one colour scale, an error that keeps
-the previous result, the teaching tab updating on a change. Screenshots land in
-``test-artifacts/``. Skipped when Playwright or Chromium is missing.
+Inpaint and perfect-edit buttons (the perfect edit within a second), the step scrubber, the zip
+download, the uncertainty panel, the Rerun viewer's layout, a comparison of two modes on one
+colour scale, a conversion note, an error that keeps the previous result, the teaching tab
+(a diverged run labelled, a bad value answered in one line) and, last, that no request left
+127.0.0.1. Screenshots land in ``test-artifacts/``. Skipped when Playwright or Chromium is missing
+(``apt-get install chromium``).
 """
 
 import io
 import json
 import os
 import shutil
+import time
 import zipfile
 from pathlib import Path
+from urllib.parse import urlparse
 
 import numpy as np
 import pytest
@@ -31,7 +36,8 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-f
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 PANELS = ["panel-input", "panel-edited", "panel-tsne", "panel-anomaly", "panel-mask"]
 
-pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no Chromium at {CHROMIUM}")
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no Chromium at {CHROMIUM}")]
+REQUESTS: list[str] = []  # every URL the page asked for
 
 
 @pytest.fixture(scope="module")
@@ -52,6 +58,7 @@ def page(tiny_model_dir, tmp_path_factory):
     with serving(demo) as url, sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
         page = browser.new_page(viewport={"width": 1440, "height": 1000})
+        page.on("request", lambda request: REQUESTS.append(request.url))
         page.set_default_timeout(30_000)
         page.goto(url)
         page.wait_for_selector("#run-button")
@@ -120,9 +127,18 @@ def test_inpaint_button_fills_the_flagged_pixels(page):
 
 
 def test_perfect_edit_button_shows_the_twin_and_its_map(page):
+    started = time.perf_counter()
     page.click("#perfect-button")
     page.wait_for_function("() => document.querySelector('#perfect-status').innerText.includes('given the twin')",
                            timeout=60_000)
+    _wait_for_panels(page, ["panel-perfect"])
+    seconds = time.perf_counter() - started
+    served = float(page.inner_text("#perfect-status").split("(ready ")[1].split(" s")[0])
+    assert served <= 1.0, f"the server took {served:.2f} s"
+    # click to picture: 1 s on an idle machine; on a shared one the bound grows with the load
+    load = max(1.0, os.getloadavg()[0] / (os.cpu_count() or 1))
+    assert seconds <= 1.0 * load, f"the perfect edit took {seconds:.2f} s, click to picture (load x{load:.1f})"
+    print(f"perfect edit: {seconds:.2f} s click to picture, {served:.2f} s in the server, load x{load:.1f}")
     assert "given the model's edit" in page.inner_text("#perfect-status")
     _wait_for_panels(page, ["panel-perfect"])
     page.locator("#panel-perfect").scroll_into_view_if_needed()
@@ -150,6 +166,49 @@ def test_download_all_zip_holds_images_maps_settings_and_command(page):
         assert anomaly.shape == (48, 60) and anomaly.dtype == np.float32
         assert json.loads(archive.read("settings.json"))["settings"]["guidance"] == "reverse"
         assert archive.read("command.txt").decode().startswith("python -m anomsynth detect world-11.png")
+
+
+def test_uncertainty_panel_has_its_own_scale(page):
+    panel = page.locator("#panel-uncertainty")
+    assert panel.is_visible()  # the default 6 samples: their maps' standard deviation
+    _wait_for_panels(page, ["panel-uncertainty", "uncertainty-bar"])
+    assert _src(page, "uncertainty-bar") != _src(page, "anomaly-bar")
+    panel.scroll_into_view_if_needed()
+    page.screenshot(path=str(ARTIFACTS / "app-uncertainty.png"), full_page=False)
+
+
+def test_rerun_viewer_opens_on_sample_0(page):
+    """With "Rerun recording" on, the embedded viewer shows sample 0's input, x_t, mu0 and edit
+    as pictures (not a wall of title bars) without maximising a pane."""
+    page.locator("#record label").click()
+    before = page.inner_text("#status")
+    page.click("#run-button")
+    page.wait_for_function("s => { const t = document.querySelector('#status').innerText;"
+                           " return t.includes('done in') && t !== s; }", arg=before, timeout=120_000)
+    viewer = page.locator("#rerun-viewer")
+    viewer.wait_for(state="visible", timeout=60_000)
+    viewer.scroll_into_view_if_needed()
+    page.wait_for_function("""() => { const c = document.querySelector('#rerun-viewer canvas');
+                                      return c && c.width > 300 && c.height > 200; }""", timeout=90_000)
+    time.sleep(6)  # the wasm viewer decodes the recording and lays out its views
+    shot = viewer.screenshot(path=str(ARTIFACTS / "app-rerun.png"))
+    picture = np.asarray(Image.open(io.BytesIO(shot)).convert("RGB")).astype(np.int16)
+    h, w = picture.shape[:2]
+    row = picture[int(0.08 * h):int(0.45 * h)]  # the first row of views: sample 0's four images
+    quarters = [row[:, k * w // 4:(k + 1) * w // 4] for k in range(4)]
+    colourful = [float((np.abs(q - q.mean((0, 1))).sum(2) > 40).mean()) for q in quarters]
+    assert min(colourful) > 0.05, colourful  # each quarter holds a picture, not an empty dark pane
+    page.locator("#record label").click()  # recording off again
+
+
+def test_grayscale_upload_is_announced(page, tmp_path):
+    gray = tmp_path / "gray.png"
+    Image.fromarray(np.tile(np.linspace(0, 255, 60).astype(np.uint8), (48, 1)), "L").save(gray)
+    page.locator("#input-image button[aria-label='Clear']").first.click() if page.locator(
+        "#input-image button[aria-label='Clear']").count() else None
+    page.set_input_files("#input-image input[type=file]", str(gray))
+    page.wait_for_function("() => document.querySelector('#status').innerText.includes('grayscale')")
+    assert "its gray is used for R, G and B" in page.inner_text("#status")
 
 
 def test_two_modes_compared_on_one_colour_scale(page):
@@ -196,3 +255,24 @@ def test_teaching_tab_updates_on_a_change(page):
     largest = max((b for b in boxes if b), key=lambda b: b["width"] * b["height"])
     assert largest["width"] > 400 and largest["height"] > 150
     page.screenshot(path=str(ARTIFACTS / "app-teaching.png"), full_page=False)
+
+
+def test_teaching_tab_labels_a_diverged_run_and_answers_bad_values(page):
+    _set_number(page, "toy-lam", 15)
+    page.wait_for_function("() => document.querySelector('#toy-table').innerText.includes('diverged at step')",
+                           timeout=90_000)
+    text = page.inner_text("#toy-table")
+    assert "forward" in text and "mismatched" in text
+    page.screenshot(path=str(ARTIFACTS / "app-teaching-diverged.png"), full_page=False)
+    _set_number(page, "toy-std", 0)
+    page.wait_for_function("() => document.querySelector('#toy-table').innerText.includes('std must be positive')",
+                           timeout=60_000)
+    assert not page.locator("#toy-plot").is_visible()  # the message stands in place of the plot
+    assert page.inner_text("#toy-table").startswith("⚠")  # one line, not Gradio's bare "Error" badge
+    _set_number(page, "toy-std", 0.3)
+    page.wait_for_selector("#toy-plot", state="visible", timeout=90_000)
+
+
+def test_no_request_left_the_machine(page):
+    hosts = {urlparse(url).hostname for url in REQUESTS if urlparse(url).scheme in ("http", "https", "ws", "wss")}
+    assert REQUESTS and hosts <= {"127.0.0.1"}, sorted(hosts)

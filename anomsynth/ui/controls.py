@@ -14,6 +14,7 @@ from __future__ import annotations
 import base64
 import dataclasses
 import math
+import re
 import shlex
 from collections.abc import Callable
 from dataclasses import fields
@@ -118,6 +119,14 @@ def detector_config(values: dict[str, Any], model: str = "default", device: str 
     return DetectorConfig(model=model, edit=edit, analysis=analysis, device=device)
 
 
+def library_settings(config: DetectorConfig) -> dict[str, Any]:
+    """A run's settings in the library's units, the values :func:`command_line` passes
+    (``strength`` 3000.0, not the slider's log10 3.4771; ``t_start`` None for pure noise)."""
+    values = dataclasses.asdict(config.edit)
+    values.update({name: getattr(config.analysis, name) for name in ANALYSIS_FIELDS})
+    return values
+
+
 def analysis_cli_args(analysis: AnalyzerConfig) -> list[str]:
     return [arg for name in ANALYSIS_FIELDS for arg in (f"--{name}", str(getattr(analysis, name)))]
 
@@ -159,7 +168,7 @@ def prepare_input(value: Any, max_side: int = MAX_SIDE) -> tuple[torch.Tensor, l
         if isinstance(source, (str, Path)):
             message = message.replace(str(source), name)
         raise AnomsynthError(message) from None
-    notes = []
+    notes = conversion_notes(source, name)
     h, w = image.shape[-2:]
     if max(h, w) > max_side:
         scale = max_side / max(h, w)
@@ -167,6 +176,53 @@ def prepare_input(value: Any, max_side: int = MAX_SIDE) -> tuple[torch.Tensor, l
         image = resize(image, size)
         notes.append(f"{name} is {w}x{h}; downscaled to {size[1]}x{size[0]} for the edit and the analysis")
     return image, notes
+
+
+def conversion_notes(source, name: str) -> list[str]:
+    """What :func:`~anomsynth.imageio.load_image` did to turn ``source`` into RGB, one note per
+    conversion (grayscale, palette, alpha composited onto white, 16-bit, CMYK); [] for RGB."""
+    from PIL import Image
+
+    try:
+        if isinstance(source, Image.Image):
+            image = source
+        elif isinstance(source, (str, Path, bytes)):
+            import io
+
+            image = Image.open(io.BytesIO(source) if isinstance(source, bytes) else source)
+        else:
+            return []
+    except Exception:  # the loader has read it already; a note is not worth an error
+        return []
+    try:
+        return _mode_notes(image, name)
+    finally:
+        if image is not source:
+            image.close()
+
+
+def _mode_notes(image, name: str) -> list[str]:
+    mode, notes = image.mode, []
+    if mode in ("L", "LA", "1"):
+        notes.append(f"{name} is {'black and white (1-bit)' if mode == '1' else 'grayscale'}; "
+                     "its gray is used for R, G and B")
+    elif mode in ("I;16", "I;16B", "I;16L", "I;16N", "I"):
+        notes.append(f"{name} is 16-bit grayscale; scaled to 0..1 and its gray used for R, G and B")
+    elif mode == "F":
+        notes.append(f"{name} is floating-point grayscale; scaled to 0..1 and its gray used for R, G and B")
+    elif mode in ("P", "PA"):
+        notes.append(f"{name} is a palette image; its colours converted to RGB")
+    elif mode == "CMYK":
+        notes.append(f"{name} is CMYK; converted to RGB")
+    alpha = mode in ("RGBA", "LA", "PA") or (mode == "P" and "transparency" in image.info)
+    if alpha:
+        try:
+            low = image.convert("RGBA").getchannel("A").getextrema()[0]
+        except Exception:
+            low = 0
+        if low < 255:
+            notes.append(f"{name} has transparent pixels; composited onto white (what the model sees there)")
+    return notes
 
 
 # --- feature spaces -----------------------------------------------------------------------------
@@ -191,13 +247,23 @@ def feature_availability() -> dict[str, str | None]:
     return reasons
 
 
+_SERVER_PATH = re.compile(r"(?:[A-Za-z]:)?(?:[\\/][^\s'\"\\/:,;()]+){2,}[\\/]?")
+
+
+def hide_paths(message: str) -> str:
+    """``message`` with every file path of the server cut to its last part (``…/name``): a page
+    never tells a visitor where the server keeps its files."""
+    return _SERVER_PATH.sub(lambda m: "…/" + re.split(r"[\\/]", m.group(0).rstrip("/\\"))[-1], message)
+
+
 def page_message(error: Exception) -> str:
-    """The library's one-line message, with command-line advice replaced by advice for the page."""
-    message = str(error)
+    """The library's one-line message, with command-line advice replaced by advice for the page
+    and server paths hidden (:func:`hide_paths`)."""
+    message = hide_paths(str(error))
     if "offline" in message and "no weights for features" in message:
         name = message.split("'")[1] if "'" in message else "this"
         return (f"the {name} feature space needs network weights that are not on this machine (it runs offline); "
-                f"choose {', '.join(OFFLINE_FEATURES)}")
+                f"choose {', '.join(OFFLINE_FEATURES[:-1])} or {OFFLINE_FEATURES[-1]}")
     for cli, page in (("--segments sam needs --sam-checkpoint FILE (or use --segments superpixel)",
                        "SAM segments need a SAM checkpoint; use superpixel segments"),
                       ("pass --weights FILE", "give the weights file")):

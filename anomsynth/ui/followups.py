@@ -3,15 +3,25 @@ the map flags?) and the perfect edit (the analysis given a bundled example's cle
 
 from __future__ import annotations
 
+import threading
+import time
+from collections import OrderedDict
+from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
+from types import SimpleNamespace
+
+import numpy as np
 import torch
 
 from anomsynth.analysis.score import hottest_segment_share
+from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import array_to_tensor, load_image
 from anomsynth.pipeline import Detector
-from anomsynth.ui.controls import detector_config
+from anomsynth.ui import memory
+from anomsynth.ui.controls import ANALYSIS_FIELDS, detector_config
 from anomsynth.ui.examples import image_key
 from anomsynth.ui.feedback import guarded, warned
-from anomsynth.ui.model_pool import ModelPool
+from anomsynth.ui.model_pool import ModelChoice, ModelPool
 from anomsynth.ui.panels import Result, map_picture, shared_scale
 from anomsynth.ui.run_events import model_spec
 from anomsynth.ui.session import session
@@ -45,25 +55,79 @@ def inpaint_flagged(pool: ModelPool, state) -> dict:
     return guarded("inpaint_status", "inpainting", fill)
 
 
-def perfect_edit(pool: ModelPool, device: str, twins: dict, state) -> dict:
+class PerfectEdits:
+    """The analysis of each bundled example given its clean twin, computed once per process and
+    shared by every session: by (example, model, analysis settings); the edit's settings do not
+    enter (the twin is the edit). One background worker computes them (the defaults' at start,
+    others right after a run of an example), so the button only draws: the content null's
+    expectation at the twin's full resolution is the slow part (seconds to a minute on a busy CPU).
+    At most ``max_entries`` results are kept (each two ``(H, W)`` maps)."""
+
+    def __init__(self, pool: ModelPool, device: str, examples, max_entries: int = 24):
+        self.pool, self.device, self.max_entries = pool, device, max_entries
+        self.examples = {e.key: e for e in examples if e.twin_path is not None}
+        self._futures: OrderedDict[tuple, Future] = OrderedDict()
+        self._lock = threading.Lock()
+        self._worker = ThreadPoolExecutor(1, thread_name_prefix="anomsynth-perfect-edit")
+
+    def key(self, image_key: str, choice: ModelChoice, settings: dict) -> tuple:
+        analysis = tuple((name, str(settings.get(name))) for name in ANALYSIS_FIELDS if name != "embedding")
+        return image_key, choice.key(self.pool.builtin), analysis
+
+    def get(self, image_key: str, choice: ModelChoice, settings: dict, segment_levels=None) -> Future | None:
+        """The future ``(twin (3, H, W), AnalysisResult)`` for an example (None: not an example)."""
+        example = self.examples.get(image_key)
+        if example is None:
+            return None
+        key = self.key(image_key, choice, settings)
+        with self._lock:
+            future = self._futures.pop(key, None)
+            if future is None or (future.done() and future.exception() is not None):  # a failure is retried
+                future = self._worker.submit(self._compute, example, choice, dict(settings), segment_levels)
+            self._futures[key] = future  # most recently used last
+            while len(self._futures) > self.max_entries:
+                self._futures.popitem(last=False)
+        return future
+
+    def warm(self, settings: dict, choice: ModelChoice | None = None) -> None:
+        """Start computing every example's perfect edit with ``settings`` (in the background)."""
+        for key in self.examples:
+            self.get(key, choice or ModelChoice(), settings)
+
+    def _compute(self, example, choice: ModelChoice, settings: dict, segment_levels):
+        config = detector_config(settings, model=model_spec(self.pool, choice), device=self.device)
+        if segment_levels is not None:
+            segment_levels = np.asarray(segment_levels, dtype=np.int64)
+        image, twin = load_image(example.image_path), load_image(example.twin_path)
+        with self.pool.lease(choice) as denoiser:
+            ideal = Detector(config, denoiser=denoiser).analyzer(image, twin, segment_ids=segment_levels,
+                                                                 embedding="none")
+        memory.release()
+        return twin, SimpleNamespace(anomaly=ideal.anomaly, segment_ids=ideal.segment_ids)  # the two maps drawn
+
+
+def perfect_edit(perfect: PerfectEdits, state, timeout_s: float = 600.0) -> dict:
     """The *Compare with a perfect edit* button (bundled examples): the last run's analysis with
     the example's clean twin (the scene without its anomalies) as the edit, beside the model's map
     on one colour scale: what the map would be if the model removed the anomaly and nothing else."""
+    started = time.perf_counter()
     s = session(state)
     if not s.results or s.model is None:
         return warned("perfect_status", "run first: the perfect edit is compared with the last run's map")
     main = s.results[0]
-    twin_path = twins.get(image_key(main.input))
-    if twin_path is None:
+    future = perfect.get(image_key(main.input), s.model, main.settings, main.segment_levels)
+    if future is None:
         return warned("perfect_status", "only the bundled examples have a clean twin (the scene without its "
                                         "anomalies); click one and run")
-    config = detector_config(main.settings, model=model_spec(pool, s.model), device=device)
 
     def compare() -> dict:
-        twin = load_image(twin_path)
-        with pool.lease(s.model) as denoiser:
-            ideal = Detector(config, denoiser=denoiser).analyzer(array_to_tensor(main.input), twin, embedding="none")
-        return perfect_outputs(twin, ideal, main)
+        try:
+            twin, ideal = future.result(timeout=timeout_s)
+        except FutureTimeout:
+            raise AnomsynthError(f"the perfect edit took longer than {timeout_s:g} s; try again later") from None
+        out = perfect_outputs(twin, ideal, main)
+        out["perfect_status"] += f" (ready {time.perf_counter() - started:.2f} s after the click)"
+        return out
 
     return guarded("perfect_status", "perfect edit", compare)
 

@@ -31,7 +31,10 @@ CSS = """.panel img { width: 100%; height: 100%; object-fit: contain; }
 #live-xt img, #live-mu0 img, #live-grad img { image-rendering: pixelated; }
 .caption p { font-size: 0.82em; color: var(--body-text-color-subdued); margin: 0; line-height: 1.25; }
 #stop-button:disabled, #stop-button[disabled] { opacity: 0.3; filter: grayscale(1); }
-#examples .caption-label { font-size: 0.75em; white-space: normal; }"""
+#examples .caption-label { font-size: 0.75em; white-space: normal; }
+#examples .grid-wrap { padding: 4px; overflow: visible; max-height: none; }
+#examples .grid-container { gap: 6px; }
+#domain-notice { border: 2px solid #d62728; border-radius: 6px; padding: 4px 10px; background: #fff1f0; }"""
 
 CAPTIONS = {
     "live": "x_t is the noisy image at step t, mu0(x_t) the model's current guess of the clean image, |g| where the "
@@ -54,6 +57,8 @@ CAPTIONS = {
                "not the analysis.",
     "rgb": "plain RGB difference, for contrast: colour changes that are not anomalies show here too.",
     "segments": "the superpixel segments the map is averaged over.",
+    "uncertainty": "how much the samples' maps disagree (per-pixel standard deviation; its own colour scale): "
+                   "bright where another seed could give another answer.",
 }
 
 
@@ -67,7 +72,7 @@ def caption(text: str) -> gr.Markdown:
 
 
 def colourbar_image(**kwargs) -> gr.Image:
-    return gr.Image(show_label=False, height=62, interactive=False, container=False, format="png", buttons=[],
+    return gr.Image(show_label=False, height=84, interactive=False, container=False, format="png", buttons=[],
                     **kwargs)
 
 
@@ -85,7 +90,7 @@ def example_gallery(examples) -> gr.Gallery:
         failure = " · failure" if "FAILURE" in e.caption else ""
         items.append((thumb, f"{e.name.replace('world-', '')} · {ap}{failure}"))
     return gr.Gallery(items, label="examples with ground truth (image | OOD mask, AP with the defaults); click to run",
-                      elem_id="examples", columns=2, height=290, allow_preview=False, object_fit="contain")
+                      elem_id="examples", columns=3, height="auto", allow_preview=False, object_fit="contain")
 
 
 def example_notes(examples) -> str:
@@ -94,15 +99,15 @@ def example_notes(examples) -> str:
 
 def input_controls(c: dict, examples) -> None:
     """The image, the examples, Run and Stop."""
-    c["image"] = gr.Image(label="image", type="filepath", image_mode=None, height=220,
+    c["image"] = gr.Image(label="image", type="filepath", image_mode=None, height=200,
                           sources=["upload", "webcam", "clipboard"], elem_id="input-image")
+    with gr.Row():  # above the examples: on a 1280x720 screen Run is in view
+        c["run_button"] = gr.Button("Run", variant="primary", elem_id="run-button")
+        c["stop"] = gr.Button("Stop", variant="stop", elem_id="stop-button", interactive=False)
     c["gallery"] = example_gallery(examples) if examples else None
     if examples and example_notes(examples):
         with gr.Accordion("about the examples", open=False):
             gr.Markdown(example_notes(examples), elem_classes=["caption"])
-    with gr.Row():
-        c["run_button"] = gr.Button("Run", variant="primary", elem_id="run-button")
-        c["stop"] = gr.Button("Stop", variant="stop", elem_id="stop-button", interactive=False)
 
 
 def edit_controls(c: dict, defaults: dict, feature_choices: list) -> None:
@@ -220,6 +225,10 @@ def detail_panels(c: dict, size_text: str) -> None:
         with gr.Column(min_width=200):
             c["segment_view"] = image_panel("segments", "panel-segments", 180)
             caption(CAPTIONS["segments"])
+        with gr.Column(min_width=200, visible=False) as c["uncertainty_box"]:
+            c["uncertainty"] = image_panel("uncertainty: std over the samples", "panel-uncertainty", 180)
+            c["uncertainty_bar"] = colourbar_image(elem_id="uncertainty-bar")
+            caption(CAPTIONS["uncertainty"])
     with gr.Row():
         c["download"] = gr.File(label="download all (.zip: images, .npy maps, settings.json, command.txt)",
                                 elem_id="download")
@@ -229,6 +238,7 @@ def detail_panels(c: dict, size_text: str) -> None:
 
 def results_column(c: dict, size_text: str) -> None:
     c["status"] = gr.Markdown("Pick an example or upload an image, then press **Run**.", elem_id="status")
+    c["domain_notice"] = gr.Markdown("", elem_id="domain-notice", visible=False)
     live_panels(c)
     with gr.Column(visible=False) as c["results"]:
         map_panels(c)
@@ -243,5 +253,5 @@ def rerun_viewer():
     except ImportError:  # the app works without the viewer; the .rrd download stays
         log.warning("gradio_rerun is not installed; the embedded Rerun viewer is off")
         return None
-    return Rerun(label="Rerun recording", height=480, visible=False,
+    return Rerun(label="Rerun recording", height=640, visible=False,
                  elem_id="rerun-viewer", panel_states={"blueprint": "collapsed", "selection": "collapsed"})

@@ -16,15 +16,19 @@ from pathlib import Path
 import gradio as gr
 
 from anomsynth.errors import AnomsynthError
-from anomsynth.ui import feedback, followups, run_events, views
-from anomsynth.ui.controls import default_values, feature_availability
+from anomsynth.ui import feedback, followups, memory, run_events, views
+from anomsynth.ui.controls import OFFLINE_FEATURES, default_values, feature_availability
 from anomsynth.ui.examples import ground_truth_table, load_examples, twin_table
+from anomsynth.ui.followups import PerfectEdits
 from anomsynth.ui.layout import CSS, INTRO, edit_controls, input_controls, model_controls, results_column
 from anomsynth.ui.model_pool import ModelPool, auto_device, env_flag
+from anomsynth.ui.pictures import PictureFiles, as_files
 from anomsynth.ui.session import Session
 from anomsynth.ui.teaching_tab import teaching_tab
 
 log = logging.getLogger("anomsynth.app")
+SESSIONS = 64  # browser sessions whose last results the server keeps
+SESSION_TTL_S = 3600  # and for how long after their last run
 EXAMPLES_DIR = Path(__file__).resolve().parents[2] / "assets" / "examples"
 
 SETTING_NAMES = ("strength", "steps", "samples", "guidance", "sampler", "t_start", "seed", "eta", "robust_scale",
@@ -34,9 +38,10 @@ INPUT_NAMES = ("image", *SETTING_NAMES, "compare", "record", "source", "model_pa
 OUTPUT_NAMES = ("status", "stop", "live", "results", "x_t", "mu0", "grad", "scrub", "scrub_caption", "input", "edited",
                 "tsne", "anomaly", "anomaly_bar", "threshold", "mask", "scores", "comparison", "rgb", "rgb_bar",
                 "segment_view", "download", "command", "rrd", "viewer", "inpainted", "inpaint_status", "perfect",
-                "perfect_status", "state")
+                "perfect_status", "uncertainty_box", "uncertainty", "uncertainty_bar", "domain_notice", "state")
+PAGE_ONLY = ("stop", "live", "results", "uncertainty_box", "state")
 # what /detect returns: the outputs without the page-only ones
-API_OUTPUT_NAMES = tuple(n for n in OUTPUT_NAMES if n not in ("stop", "live", "results", "state"))
+API_OUTPUT_NAMES = tuple(n for n in OUTPUT_NAMES if n not in PAGE_ONLY)
 
 
 @dataclass
@@ -54,6 +59,17 @@ class Server:
     unavailable: dict = field(default_factory=dict)  # {feature space: why it cannot run here}
     startup_note: str = ""
     model_size: tuple | None = None
+    perfect: PerfectEdits | None = None  # the examples' perfect edits, shared by every session
+    pictures: PictureFiles = field(default_factory=PictureFiles)  # the pictures the page is sent, as files
+
+
+LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1", "")
+
+
+def is_public() -> bool:
+    """Whether strangers can reach the page: on a Hugging Face Space (``SPACE_ID`` is set) or
+    when the server listens beyond localhost (``GRADIO_SERVER_NAME``, e.g. 0.0.0.0)."""
+    return bool(os.environ.get("SPACE_ID")) or os.environ.get("GRADIO_SERVER_NAME", "127.0.0.1") not in LOCAL_HOSTS
 
 
 def _stream_every(value) -> float:
@@ -71,8 +87,9 @@ def make_server(model, device, concurrency, examples_dir, allow_model_paths, str
     device = auto_device() if device == "auto" else device
     if concurrency is None:
         concurrency = int(os.environ.get("ANOMSYNTH_CONCURRENCY", "2" if device.startswith("cuda") else "1"))
-    if allow_model_paths is None:
-        allow_model_paths = env_flag("ANOMSYNTH_ALLOW_MODEL_PATHS", True)
+    if allow_model_paths is None:  # off by default where the page is public; the operator may turn it on
+        allow_model_paths = env_flag("ANOMSYNTH_ALLOW_MODEL_PATHS", not is_public())
+    memory.limit_arenas()
     server = Server(ModelPool(model, device, allow_paths=allow_model_paths), device, concurrency,
                     _stream_every(stream_every), allow_model_paths)
     if preload:
@@ -84,6 +101,9 @@ def make_server(model, device, concurrency, examples_dir, allow_model_paths, str
     if examples_dir and Path(examples_dir).is_dir():
         server.examples = load_examples(examples_dir)
     server.ground_truths, server.twins = ground_truth_table(server.examples), twin_table(server.examples)
+    server.perfect = PerfectEdits(server.pool, device, server.examples)
+    if preload and env_flag("ANOMSYNTH_WARM_PERFECT_EDITS", True):
+        server.perfect.warm(default_values())  # in the background: the page does not wait for it
     return server
 
 
@@ -99,7 +119,8 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
     benchmarks/bench_app.py: 15 % overhead at 1 s, 6 % at 2 s).
     """
     server = make_server(model, device, concurrency, examples_dir, allow_model_paths, stream_every, preload)
-    with gr.Blocks(title="anomsynth — anomalies by synthesis") as demo:
+    # delete_cache: output files older than an hour go, every 15 minutes (the disk stays bounded too)
+    with gr.Blocks(title="anomsynth — anomalies by synthesis", delete_cache=(900, 3600)) as demo:
         c = detect_tab(server)
         with gr.Tab("Teaching: 1-D Gaussian"):
             teaching_tab(demo)
@@ -107,7 +128,9 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
     demo.queue(default_concurrency_limit=server.concurrency, max_size=64)
     demo.pool = server.pool  # for tests and benchmarks
     demo.server_state = server
-    demo.launch_kwargs = {"css": CSS, "run_history": False, "footer_links": ["api", "gradio"]}
+    # at most SESSIONS sessions' results are held (the oldest go first), each a few MB
+    demo.launch_kwargs = {"css": CSS, "run_history": False, "footer_links": ["api", "gradio"],
+                          "state_session_capacity": SESSIONS}
     return demo
 
 
@@ -122,7 +145,7 @@ def detect_tab(server: Server) -> dict:
     """The intro and the Detect tab; returns its components by name."""
     choices, server.unavailable = _feature_choices()
     size_text = "x".join(map(str, server.model_size)) if server.model_size else "its training size"
-    c: dict = {"state": gr.State(Session())}
+    c: dict = {"state": gr.State(Session(), time_to_live=SESSION_TTL_S)}
     gr.Markdown(INTRO)
     if server.startup_note:
         gr.Markdown(server.startup_note)
@@ -141,15 +164,17 @@ def wire_events(c: dict, server: Server) -> None:
     """Every event of the Detect tab, to its handler."""
     inputs = [c[name] for name in INPUT_NAMES] + [c["state"]]
     outputs = [c[name] for name in OUTPUT_NAMES if c.get(name) is not None]
-    pool, device, limit = server.pool, server.device, server.concurrency
+    pool, limit = server.pool, server.concurrency
+
+    pictures = {name for name, component in c.items() if isinstance(component, gr.Image)}
 
     def named(updates: dict) -> dict:
+        updates = as_files(updates, server.pictures, pictures)  # see anomsynth.ui.pictures: never rewritten
         return {c[k]: v for k, v in updates.items() if c.get(k) is not None}
 
     def run(*values, progress=gr.Progress()):  # noqa: B008 (Gradio's way)
         by_name = dict(zip(INPUT_NAMES, values[:-1]))
-        for update in run_events.run(pool, device, server.ground_truths, server.stream_every, by_name, values[-1],
-                                     progress):
+        for update in run_events.run(server, by_name, values[-1], progress):
             yield named(update)
 
     # preprocess=False: the function sees the raw upload payload and checks it itself, so a bad
@@ -167,9 +192,10 @@ def wire_events(c: dict, server: Server) -> None:
     c["inpaint_button"].click(lambda s: named(followups.inpaint_flagged(pool, s)), [c["state"]],
                               [c["inpainted"], c["inpaint_status"]], api_name="inpaint", concurrency_id="detect",
                               concurrency_limit=limit)
-    c["perfect_button"].click(lambda s: named(followups.perfect_edit(pool, device, server.twins, s)), [c["state"]],
-                              [c["perfect"], c["perfect_status"]], api_name="perfect_edit", concurrency_id="detect",
-                              concurrency_limit=limit)
+    # outside the queue: the analyses are computed by one shared background worker, so a click
+    # only draws (or waits for that worker), never behind other visitors' runs
+    c["perfect_button"].click(lambda s: named(followups.perfect_edit(server.perfect, s)), [c["state"]],
+                              [c["perfect"], c["perfect_status"]], api_name="perfect_edit", queue=False)
     pin_outputs = [c["mask"], c["scores"], c["comparison"], c["pins"]]
     c["pin_button"].click(lambda s: named(views.pin(s)), [c["state"]], pin_outputs, api_name="pin")
     c["clear_button"].click(lambda s: named(views.clear_pins(s)), [c["state"]], pin_outputs, api_visibility="private")
@@ -177,7 +203,8 @@ def wire_events(c: dict, server: Server) -> None:
     def check_features(name):
         if name in server.unavailable:
             return named(feedback.warned("status", f"the {name} feature space cannot run here: "
-                                                   f"{server.unavailable[name]}; choose unet, rgb or ssim"))
+                                                   f"{server.unavailable[name]}; choose "
+                                                   f"{', '.join(OFFLINE_FEATURES[:-1])} or {OFFLINE_FEATURES[-1]}"))
         return {}
 
     c["features"].change(check_features, [c["features"]], [c["status"]], api_visibility="private")

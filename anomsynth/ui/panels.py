@@ -21,6 +21,7 @@ from anomsynth.pipeline import Detection
 from anomsynth.viz import heatmap, overlay, resize_nearest, segment_boundaries, side_by_side, to_uint8
 
 CMAP = "inferno"
+UNCERTAINTY_CMAP = "viridis"  # not the map's colours: a spread, not a score
 
 
 @dataclass
@@ -40,6 +41,10 @@ class Result:
     ground_truth: np.ndarray | None = None  # (H, W) bool
     timings: dict = field(default_factory=dict)
     composite: np.ndarray | None = None  # the input plus the upsampled change: what the page shows as "edited"
+    uncertainty: np.ndarray | None = None  # (H, W) float32 std of the samples' maps (None: one sample)
+    segment_levels: np.ndarray | None = None  # (L, H, W) int32 the segmentations the map is pooled over
+    library_settings: dict = field(default_factory=dict)  # the settings in the library's units (command.txt's)
+    domain: dict | None = None  # the domain check's report (DomainReport.to_dict()), where there is one
 
     @property
     def shown_edit(self) -> np.ndarray:
@@ -48,7 +53,8 @@ class Result:
 
 
 def result_from_detection(detection: Detection, label: str, settings: dict, command: str,
-                          ground_truth: np.ndarray | None = None) -> Result:
+                          ground_truth: np.ndarray | None = None, library_settings: dict | None = None) -> Result:
+    """What the page keeps of a :class:`Detection` (``settings``: the page's values)."""
     a = detection.analysis
     image = to_uint8(detection.input)
     h, w = image.shape[:2]
@@ -57,10 +63,25 @@ def result_from_detection(detection: Detection, label: str, settings: dict, comm
         tsne = side_by_side(resize_nearest(a.embedding_input, (h, w)), resize_nearest(a.embedding_edited, (h, w)),
                             gap=6)
     truth = ground_truth if ground_truth is not None and ground_truth.shape == (h, w) else None
+    several = detection.sample_maps is not None and len(detection.sample_maps) > 1
+    levels = None if a.segment_levels is None else np.asarray(a.segment_levels)
+    if levels is not None:  # kept per session: the smallest type that holds the ids
+        levels = levels.astype(np.int16 if levels.max(initial=0) < 2**15 else np.int32)
+    domain = getattr(detection, "domain", None)
     return Result(label, image, to_uint8(a.edited_aligned), to_uint8(detection.edited_model),
                   a.anomaly.astype(np.float32), a.rgb_difference.astype(np.float32),
                   segment_boundaries(image, a.segment_ids), tsne, dict(settings), command, truth,
-                  dict(detection.timings), None if detection.composite is None else to_uint8(detection.composite))
+                  dict(detection.timings), None if detection.composite is None else to_uint8(detection.composite),
+                  uncertainty=detection.uncertainty if several else None, segment_levels=levels,
+                  library_settings=dict(library_settings or {}),
+                  domain=domain.to_dict() if domain is not None and hasattr(domain, "to_dict") else None)
+
+
+def uncertainty_picture(values: np.ndarray) -> tuple[np.ndarray, tuple[float, float]]:
+    """The samples' standard deviation ``(H, W)`` as a heatmap on its own scale (0 to its maximum)."""
+    top = float(np.max(values)) if values.size else 0.0
+    scale = (0.0, top if top > 0 else 1.0)
+    return heatmap(values, vmin=scale[0], vmax=scale[1], cmap=UNCERTAINTY_CMAP), scale
 
 
 def shared_scale(maps) -> tuple[float, float]:
@@ -88,9 +109,10 @@ def _colourbar(scale: tuple[float, float], label: str, width_px: int, cmap: str)
     from matplotlib.figure import Figure
 
     lines = textwrap.wrap(label, max(20, width_px // 6)) or [""]  # the title wraps instead of being cut
-    height = 0.62 + 0.2 * (len(lines) - 1)  # inches
+    below, bar, line = 0.26, 0.16, 0.14  # inches: tick labels, the bar, one title line (8 pt and its leading)
+    height = below + bar + 0.06 + line * len(lines) + 0.04
     fig = Figure(figsize=(width_px / 100, height), dpi=100)
-    ax = fig.add_axes((0.04, 0.55 * 0.62 / height, 0.92, 0.3 * 0.62 / height))
+    ax = fig.add_axes((0.04, below / height, 0.92, bar / height))
     label = "\n".join(lines)
     from matplotlib.colorbar import ColorbarBase
 
@@ -183,8 +205,10 @@ def comparison_figure(results: list[Result], threshold: float) -> np.ndarray:
 
 def result_zip(result: Result, path: Path, frames=None) -> Path:
     """"Download all": the images (PNG: ``edited`` = the raw edit resized to the input, which the
-    analysis compares; ``edited_composite`` = what the page shows), the maps (.npy float32),
-    settings.json and command.txt."""
+    analysis compares; ``edited_composite`` = what the page shows), the maps (.npy float32: the
+    anomaly map, the RGB difference, the samples' standard deviation ``uncertainty``),
+    settings.json (the library's values, as in command.txt), domain.json (the domain check, where
+    there is one) and command.txt."""
     def png(array: np.ndarray) -> bytes:
         buffer = io.BytesIO()
         Image.fromarray(array).save(buffer, format="PNG", compress_level=1)
@@ -203,14 +227,21 @@ def result_zip(result: Result, path: Path, frames=None) -> Path:
                               ("anomaly_map", map_picture(result.anomaly, scale)),
                               ("anomaly_overlay", overlay(result.input, map_picture(result.anomaly, scale), 0.55)),
                               ("rgb_difference", heatmap(result.rgb_difference, vmin=0.0, cmap=CMAP)),
-                              ("segments", result.segments), ("feature_view", result.tsne)):
+                              ("segments", result.segments), ("feature_view", result.tsne),
+                              ("uncertainty", None if result.uncertainty is None
+                               else uncertainty_picture(result.uncertainty)[0])):
             if picture is not None:
                 archive.writestr(f"{name}.png", png(picture), compress_type=zipfile.ZIP_STORED)
         archive.writestr("anomaly.npy", npy(result.anomaly.astype(np.float32)))
         archive.writestr("rgb_difference.npy", npy(result.rgb_difference.astype(np.float32)))
+        if result.uncertainty is not None:
+            archive.writestr("uncertainty.npy", npy(result.uncertainty.astype(np.float32)))
+        if result.domain is not None:
+            archive.writestr("domain.json", json.dumps(result.domain, indent=2, default=str) + "\n")
         if result.ground_truth is not None:
             archive.writestr("ground_truth.png", png(result.ground_truth.astype(np.uint8) * 255))
-        archive.writestr("settings.json", json.dumps({"label": result.label, "settings": result.settings,
+        archive.writestr("settings.json", json.dumps({"label": result.label,
+                                                      "settings": result.library_settings or result.settings,
                                                       "timings_s": result.timings}, indent=2, default=str) + "\n")
         archive.writestr("command.txt", result.command + "\n")
         if frames is not None and len(frames):

@@ -9,6 +9,7 @@ replaces the results on the page: it becomes a warning and a status line.
 from __future__ import annotations
 
 import logging
+import shutil
 import tempfile
 import threading
 import traceback
@@ -21,17 +22,20 @@ import torch
 
 from anomsynth.errors import AnomsynthError
 from anomsynth.pipeline import Detector
+from anomsynth.ui import memory
 from anomsynth.ui.controls import (
     ANALYSIS_FIELDS,
     EDIT_FIELDS,
     command_line,
     detector_config,
+    hide_paths,
+    library_settings,
     page_message,
     prepare_input,
 )
 from anomsynth.ui.examples import image_key
 from anomsynth.ui.model_pool import SOURCES, ModelChoice, ModelPool, parse_ddpm_settings
-from anomsynth.ui.panels import colourbar, result_from_detection, result_zip
+from anomsynth.ui.panels import colourbar, result_from_detection, result_zip, uncertainty_picture
 from anomsynth.ui.session import Session, session
 from anomsynth.ui.streaming import Live, Outcome, stream_detection
 from anomsynth.ui.views import first_map, map_outputs, scrub_outputs
@@ -78,14 +82,14 @@ def _label(config) -> str:
     return f"{config.edit.guidance} {config.edit.strength:.0e}".replace("e+0", "e")
 
 
-def run(pool: ModelPool, device: str, ground_truths: dict, stream_every: float, values: dict, state,
-        progress) -> Iterator[dict]:
-    """The Run button (see the module's docstring)."""
+def run(server, values: dict, state, progress) -> Iterator[dict]:
+    """The Run button (see the module's docstring); ``server``: the page's shared
+    :class:`~anomsynth.ui.page.Server` (model pool, examples, perfect edits)."""
     s = session(state)
     stop = threading.Event()
     s.stop = stop
     try:
-        yield from _run(pool, device, ground_truths, stream_every, values, s, stop, progress)
+        yield from _run(server, values, s, stop, progress)
     except AnomsynthError as error:
         message = page_message(error)
         gr.Warning(message)
@@ -93,15 +97,17 @@ def run(pool: ModelPool, device: str, ground_truths: dict, stream_every: float, 
                "stop": gr.update(interactive=False), "state": s}
     except Exception as error:  # a bug: keep the server and the page's results, log the traceback
         log.error("run failed:\n%s", traceback.format_exc())
-        first = str(error).splitlines()[0][:200] if str(error) else ""
+        first = hide_paths(str(error).splitlines()[0][:200]) if str(error) else ""
         gr.Warning(f"internal error ({type(error).__name__}: {first})")
         yield {"status": f"⚠ internal error ({type(error).__name__}: {first}); see the server log",
                "stop": gr.update(interactive=False), "state": s}
     finally:
         stop.set()
+        memory.release()  # the run's freed buffers back to the system: the resident size stays flat
 
 
-def _run(pool, device, ground_truths, stream_every, values, s: Session, stop, progress) -> Iterator[dict]:
+def _run(server, values, s: Session, stop, progress) -> Iterator[dict]:
+    pool, device, stream_every = server.pool, server.device, server.stream_every
     choice, model_args = model_choice(values)
     settings = {name: values[name] for name in EDIT_FIELDS + ANALYSIS_FIELDS if name in values}
     spec = model_spec(pool, choice)
@@ -109,18 +115,21 @@ def _run(pool, device, ground_truths, stream_every, values, s: Session, stop, pr
     tensor, notes = prepare_input(values["image"])
     for note in notes:
         gr.Warning(note)
-    truth = ground_truths.get(image_key(to_uint8(tensor)))
+    key = image_key(to_uint8(tensor))
+    truth = server.ground_truths.get(key)
     embedding = configs[0].analysis.embedding
     for config in configs:  # the feature view is drawn after the map (the map comes first)
         config.analysis.embedding = "none"
     yield {"status": "loading the model …", "stop": gr.update(interactive=True), "live": gr.update(visible=True)}
     record = bool(values.get("record"))
-    run_dir = Path(tempfile.mkdtemp(prefix="anomsynth-run-"))
+    if s.run_dir is not None:  # the previous run's files (Gradio serves its own copies of them)
+        shutil.rmtree(s.run_dir, ignore_errors=True)
+    run_dir = s.run_dir = Path(tempfile.mkdtemp(prefix="anomsynth-run-"))
     recorder = None
     if record:
-        from anomsynth.recording import StepRecorder
+        from anomsynth.ui.rerun_view import AppRecorder
 
-        recorder = StepRecorder(run_dir / "steps.rrd", application="anomsynth-app")
+        recorder = AppRecorder(run_dir / "steps.rrd", application="anomsynth-app")
     results, frames, outcomes = [], None, []
     try:
         with pool.lease(choice) as denoiser:
@@ -146,7 +155,8 @@ def _run(pool, device, ground_truths, stream_every, values, s: Session, stop, pr
                 config.analysis.embedding = embedding
                 command = command_line(config, image=_file_name(values["image"]), model_args=model_args)
                 result = result_from_detection(outcome.detection, _label(config),
-                                               dict(settings, guidance=config.edit.guidance), command, truth)
+                                               dict(settings, guidance=config.edit.guidance), command, truth,
+                                               library_settings(config))
                 results.append(result)
                 outcomes.append(outcome)
                 if k == 0:
@@ -161,6 +171,8 @@ def _run(pool, device, ground_truths, stream_every, values, s: Session, stop, pr
         if recorder is not None:
             _finish_recording(recorder, outcomes)
     s.results, s.model = results, choice
+    if server.perfect is not None:  # an example: its perfect edit is ready (or being computed) before the click
+        server.perfect.get(key, choice, results[0].settings, results[0].segment_levels)
     out = map_outputs(s, results[0])
     out.update(_final_outputs(s, results[0], outcomes[0], run_dir, recorder, notes, device))
     yield out
@@ -202,11 +214,33 @@ def _final_outputs(s: Session, result, outcome: Outcome, run_dir: Path, recorder
            "stop": gr.update(interactive=False), "state": s,
            "inpainted": None, "inpaint_status": "",  # an earlier run's inpainting is not this one's
            "perfect": None, "perfect_status": "",  # nor its perfect-edit comparison
-           "status": _summary(s, outcome, device, notes)}
+           "status": _summary(s, outcome, device, notes),
+           **uncertainty_outputs(result), "domain_notice": domain_notice(result.domain)}
     if recorder is not None:
         out["rrd"] = str(recorder.path) if hasattr(recorder, "path") else str(run_dir / "steps.rrd")
         out["viewer"] = gr.update(value=out["rrd"], visible=True)
     return out
+
+
+def uncertainty_outputs(result) -> dict:
+    """The samples' standard deviation on its own colour scale, with its colourbar (one sample: hidden)."""
+    if result.uncertainty is None:
+        return {"uncertainty_box": gr.update(visible=False), "uncertainty": None, "uncertainty_bar": None}
+    picture, scale = uncertainty_picture(result.uncertainty)
+    n = result.library_settings.get("samples", "the")
+    return {"uncertainty_box": gr.update(visible=True), "uncertainty": picture,
+            "uncertainty_bar": colourbar(scale, f"std of the {n} samples' anomaly maps (its own scale)",
+                                         cmap="viridis")}
+
+
+def domain_notice(report: dict | None):
+    """A notice above the maps when the domain check says the input is outside the model's world."""
+    if not report or report.get("in_domain", True):
+        return gr.update(value="", visible=False)
+    score, threshold = report.get("score"), report.get("threshold")
+    numbers = f" (score {score:.3g}, threshold {threshold:.3g})" if isinstance(score, float) and isinstance(
+        threshold, float) else ""
+    return gr.update(value=f"### ⚠ Outside the model's world{numbers}\n{report.get('message', '')}", visible=True)
 
 
 def _summary(s: Session, outcome: Outcome, device: str, notes) -> str:

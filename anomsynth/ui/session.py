@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from anomsynth.ui.model_pool import ModelChoice
 from anomsynth.ui.panels import Result
@@ -23,6 +24,7 @@ class Session:
     pinned_from: set[int] = field(default_factory=set)  # ids of the results that were pinned
     threshold: float = 0.0
     model: ModelChoice | None = None  # the model of the last run (the Inpaint button uses it)
+    run_dir: Path | None = None  # the last run's files (the zip, the recording)
 
     def shown(self) -> list[Result]:
         """What the comparison shows: the pins, then this run's results not pinned already."""

@@ -28,14 +28,56 @@ exact guidance is the reverse one times 1 / (1 + 2·λ·Var(x0 | x_t)). For **we
 far below 1 at the noisy steps, so `reverse` pushes too hard and **overshoots toward the input y**,
 with a **variance that is too small**. `forward` and `mismatched` compare x_t with the input at
 the wrong noise level: they move the mean too little and shrink the variance (to zero with
-deterministic DDIM). `reverse-approx` skips the Jacobian and overshoots. At t = T the ideal
+deterministic DDIM) at small λ; at large λ (about 10 and above with 50 DDIM steps) each of their
+steps overshoots the last and the run **diverges**: the table and the legend say at which step.
+**`reverse-approx` overshoots** by a factor that follows in closed form: it uses
+g = −2λ(mu0 − y), the gradient with respect to mu0, without the Jacobian of mu0(x_t) that `reverse`
+keeps. For this prior mu0(x_t) = m + J_t·(x_t − √ᾱ_t·m) with
+J_t = √ᾱ_t·s² / (ᾱ_t·s² + 1 − ᾱ_t), and J_t < 1 at every noisy step (0.12 at ᾱ_t = 0.5 for
+s = 0.3), so each of its steps is 1/J_t times `reverse`'s: far past y. At t = T the ideal
 guidance is ≈ 0 (pure noise says nothing about x0): compare the modes' |g| on the right.
 `ideal` on the target shows the sampler itself is exact; try DDPM with fewer steps than T to
-see a sampler's own bias (even `ideal` then misses)."""
+see a sampler's own bias (even `ideal` then misses). A histogram that leaves the plot says how
+much of it is outside in the legend."""
+G_BOUND = 1e6  # mean |g| past this (or non-finite): the run diverged (a converging run stays below ~1e3 here)
 
 
 def _normal_pdf(x: np.ndarray, mean: float, var: float) -> np.ndarray:
     return np.exp(-0.5 * (x - mean) ** 2 / var) / math.sqrt(2 * math.pi * var)
+
+
+def divergence(run: dict) -> tuple[int, int] | None:
+    """``(step, t)`` (step 1-based) at which a run diverged: its mean |g| non-finite or past
+    :data:`G_BOUND`, or (no such step) its samples non-finite at the end; None if it did not."""
+    grad = np.asarray(run["grad"], dtype=np.float64)
+    bad = ~np.isfinite(grad) | (np.abs(grad) > G_BOUND)
+    if bad.any():
+        k = int(np.argmax(bad))
+        return k + 1, int(run["t"][k])
+    if not np.isfinite(run["samples"]).all() or np.abs(run["samples"]).max(initial=0) > G_BOUND:
+        return len(grad), int(run["t"][-1]) if len(grad) else 0
+    return None
+
+
+def _check(lam, prior_mean, prior_std, y, sampler, steps, samples, modes) -> None:
+    """One-line AnomsynthError for any value the tab cannot run."""
+    for name, value in (("λ", lam), ("the prior mean", prior_mean), ("the prior std", prior_std), ("y", y),
+                        ("steps", steps), ("samples", samples)):
+        if value is None or not np.isfinite(float(value)):
+            raise AnomsynthError(f"{name} must be a finite number, got {value}")
+    if not 100 <= int(samples) <= 20_000:
+        raise AnomsynthError(f"samples must be between 100 and 20000, got {samples}")
+    if float(lam) < 0:
+        raise AnomsynthError(f"λ must be >= 0, got {lam}")
+    if not float(prior_std) > 0:
+        raise AnomsynthError(f"the prior's std must be positive, got {prior_std}")
+    if not 1 <= int(steps) <= 1000:
+        raise AnomsynthError(f"steps must be between 1 and 1000, got {steps}")
+    if sampler not in ("ddim", "ddpm"):
+        raise AnomsynthError(f"the sampler must be ddim or ddpm, got {sampler!r}")
+    unknown = [m for m in modes if m not in GUIDANCE_MODES]
+    if unknown:
+        raise AnomsynthError(f"unknown guidance modes: {', '.join(unknown)}")
 
 
 def sample_mode(mode: str, lam: float, prior_mean: float, prior_std: float, y: float, sampler: str,
@@ -59,18 +101,11 @@ def toy_comparison(lam: float = 2.0, prior_mean: float = 0.5, prior_std: float =
     """All ``modes`` with the same noise -> ``(Figure, markdown table, {mode: moments})``."""
     from matplotlib.figure import Figure
 
-    if not 100 <= int(samples) <= 20_000:
-        raise AnomsynthError(f"samples must be between 100 and 20000, got {samples}")
-    if not np.isfinite(float(lam)) or float(lam) < 0:
-        raise AnomsynthError(f"λ must be a finite number >= 0, got {lam}")
-    if not float(prior_std) > 0:
-        raise AnomsynthError(f"the prior's std must be positive, got {prior_std}")
-    unknown = [m for m in modes if m not in GUIDANCE_MODES]
-    if unknown:
-        raise AnomsynthError(f"unknown guidance modes: {', '.join(unknown)}")
+    _check(lam, prior_mean, prior_std, y, sampler, steps, samples, modes)
     target_m, target_v = (float(v) for v in guided_target([prior_mean], [prior_std], [y], float(lam)))
-    runs = {m: sample_mode(m, lam, prior_mean, prior_std, y, sampler, int(steps) or None, int(samples), int(seed))
-            for m in modes}
+    with np.errstate(all="ignore"):
+        runs = {m: sample_mode(m, lam, prior_mean, prior_std, y, sampler, int(steps) or None, int(samples),
+                               int(seed)) for m in modes}
     prior_v = float(prior_std) ** 2
     spread = 4 * max(math.sqrt(prior_v), math.sqrt(target_v))
     lo = min(prior_mean, y, target_m) - spread
@@ -84,15 +119,34 @@ def toy_comparison(lam: float = 2.0, prior_mean: float = 0.5, prior_std: float =
     left.plot(grid, _normal_pdf(grid, float(prior_mean), prior_v), color="0.4", ls="--", lw=1.2, label="prior q(x)")
     left.axvline(float(y), color="#2ca02c", lw=1.3, label=f"input y = {float(y):g}")
     moments = {}
+    top = 2.2 * float(_normal_pdf(np.array([target_m]), target_m, target_v)[0])  # collapsed modes: clipped
+    width = (hi - lo) / 50
     for mode, run in runs.items():
-        values = run["samples"]
+        values, colour = run["samples"], COLOURS.get(mode)
+        diverged = divergence(run)
+        if diverged is not None:
+            moments[mode] = {"diverged": diverged}
+            k = diverged[0]
+            right.plot(run["t"][:k], np.clip(run["grad"][:k], 0, G_BOUND), color=colour, lw=1.5,
+                       label=f"{mode}: diverged")
+            right.plot(run["t"][k - 1:k], [G_BOUND], "x", color=colour, ms=8)
+            left.plot([], [], color=colour, lw=1.5, label=f"{mode}: diverged at step {k} (t = {diverged[1]})")
+            continue
         mean, var = float(values.mean()), float(values.var(ddof=1))
-        moments[mode] = {"mean": mean, "var": var, "se": math.sqrt(var / len(values))}
-        left.hist(np.clip(values, lo, hi), bins=50, range=(lo, hi), density=True, histtype="step", lw=1.5,
-                  color=COLOURS.get(mode), label=mode)
-        right.plot(run["t"], run["grad"], color=COLOURS.get(mode), lw=1.5, label=mode)
+        inside = (values >= lo) & (values <= hi)
+        outside = 1.0 - float(inside.mean())
+        moments[mode] = {"mean": mean, "var": var, "se": math.sqrt(var / len(values)), "outside": outside}
+        heights, _, _ = left.hist(values[inside], bins=50, range=(lo, hi), histtype="step", lw=1.5, color=colour,
+                                  weights=np.full(int(inside.sum()), 1.0 / (len(values) * width)))
+        notes = []
+        if outside > 0.005:
+            notes.append(f"{100 * outside:.0f}% outside the plot, mean {mean:.3g}")
+        if len(heights) and float(np.max(heights)) > top:
+            notes.append("peak above the plot")
+        left.plot([], [], color=colour, lw=1.5, label=mode + (f" ({'; '.join(notes)})" if notes else ""))
+        right.plot(run["t"], run["grad"], color=colour, lw=1.5, label=mode)
     left.set_xlim(lo, hi)
-    left.set_ylim(0, 2.2 * float(_normal_pdf(np.array([target_m]), target_m, target_v)[0]))  # collapsed modes: clipped
+    left.set_ylim(0, top)
     left.set_xlabel("x")
     left.set_ylabel("density")
     left.set_title(f"λ = {float(lam):g}, {sampler.upper()} {int(steps)} steps, {int(samples)} samples per mode",
@@ -109,6 +163,11 @@ def toy_comparison(lam: float = 2.0, prior_mean: float = 0.5, prior_std: float =
             f"| prior | {float(prior_mean):.3f} | {prior_v:.4f} | {float(prior_mean) - target_m:+.3f} | "
             f"{prior_v / target_v:.2f} |"]
     for mode, m in moments.items():
+        if "diverged" in m:
+            step, t = m["diverged"]
+            rows.append(f"| {mode} | **diverged** at step {step} (t = {t}): mean \\|g\\| past {G_BOUND:.0e} "
+                        "or not finite | | | |")
+            continue
         rows.append(f"| {mode} | {m['mean']:.3f} ± {m['se']:.3f} | {m['var']:.4f} | {m['mean'] - target_m:+.3f} | "
                     f"{m['var'] / target_v:.2f} |")
     return fig, "\n".join(rows), {"target_mean": target_m, "target_var": target_v, **moments}

@@ -16,14 +16,16 @@ anything: the plot and the table update."""
 
 
 def toy_outputs(lam, prior_mean, prior_std, y, sampler, steps, samples):
-    """The plot and the table, or (bad values) the plot left as it was and a one-line message."""
+    """The plot and the table, or (a value the tab cannot run) a one-line message in place of the plot."""
     try:
-        fig, text, _ = toy_comparison(float(lam), float(prior_mean), float(prior_std), float(y), str(sampler),
-                                      int(steps), int(samples))
-    except (AnomsynthError, TypeError, ValueError) as error:
-        gr.Warning(str(error))
-        return gr.skip(), f"⚠ {error}"
-    return fig, text
+        numbers = [None if v is None else float(v) for v in (lam, prior_mean, prior_std, y, steps, samples)]
+        if any(v is None for v in numbers):
+            raise AnomsynthError("every control needs a value")
+        lam, prior_mean, prior_std, y, steps, samples = numbers
+        fig, text, _ = toy_comparison(lam, prior_mean, prior_std, y, str(sampler), int(steps), int(samples))
+    except (AnomsynthError, TypeError, ValueError, OverflowError) as error:
+        return gr.update(visible=False), f"⚠ {error}"
+    return gr.update(value=fig, visible=True), text
 
 
 def teaching_tab(demo: gr.Blocks) -> None:
@@ -32,7 +34,7 @@ def teaching_tab(demo: gr.Blocks) -> None:
         with gr.Column(scale=1, min_width=280):
             lam = gr.Slider(0.0, 20.0, value=2.0, step=0.1, label="λ (guidance strength)", elem_id="toy-lam")
             prior_mean = gr.Number(0.5, label="prior mean m")
-            prior_std = gr.Number(0.3, label="prior std s", minimum=0.01)
+            prior_std = gr.Number(0.3, label="prior std s (> 0)", elem_id="toy-std")  # checked by the handler
             y = gr.Number(-0.5, label="input y")
             sampler = gr.Dropdown(list(SAMPLERS), value="ddim", label="sampler")
             steps = gr.Slider(10, 1000, value=50, step=10, label="steps")
