@@ -9,67 +9,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from anomsynth.data.classes import RUGD_ID
 from anomsynth.world import canvas as shapes
 from anomsynth.world.layout import World
-from anomsynth.world.objects import Item, stroke
+from anomsynth.world.object_frame import ObjectFrame
+from anomsynth.world.objects import Item
 from anomsynth.world.palette import ARTIFICIAL, WOOD, jitter
 
 SKIN = [(0.86, 0.66, 0.52), (0.62, 0.44, 0.32), (0.4, 0.27, 0.2), (0.92, 0.76, 0.64)]
 GLASS = (0.12, 0.14, 0.17)
-
-
-class Frame:
-    """Maps an object's (u, v) metres to screen units at depth ``z``, optionally mirrored."""
-
-    def __init__(self, world: World, item: Item, mirror: bool = False):
-        self.world, self.item = world, item
-        self.s = 1.0 / item.z
-        self.x, self.yb = world.screen(item.lateral, item.z)
-        self.flip = -1.0 if mirror else 1.0
-        self.class_id = RUGD_ID[item.kind]
-        self.channel = item.seed % 7
-
-    def p(self, u: float, v: float) -> tuple[float, float]:
-        return self.x + self.flip * u * self.s, self.yb - v * self.s
-
-    def back(self, u: float, v: float, depth: float) -> tuple[float, float]:
-        """A point ``depth`` metres behind (u, v) — for side faces in perspective."""
-        return self.world.screen(self.item.lateral + self.flip * u, self.item.z + depth, v)
-
-    def fill(self, points, color, grain: float = 0.06, mask_fn=None, radius: float = 0.0) -> None:
-        """Paint the polygon ``points`` (screen units) or ``mask_fn(region)`` within their box."""
-        region = self.world.canvas.region(*shapes.bbox_of(points, radius))
-        if region.empty:
-            return
-        mask = mask_fn(region) if mask_fn is not None else shapes.polygon(region, points)
-        color = np.asarray(color, np.float32)
-        if grain:
-            size = max(region.y.shape[0], region.x.shape[1]) / self.world.canvas.scale
-            tex = self.world.texture(region, 6.0 / max(size, 1e-3), channel=self.channel)
-            color = color[None, None] * (1 + grain * tex)[..., None]
-        color = self.world.look.haze(np.clip(color, 0, 1), self.item.z)
-        self.world.canvas.paint(region, mask, color, self.class_id, self.item.anomaly)
-
-    def poly(self, uv, color, grain: float = 0.06) -> None:
-        self.fill([self.p(u, v) for u, v in uv], color, grain)
-
-    def rect(self, u0, v0, u1, v1, color, grain: float = 0.06) -> None:
-        self.poly([(u0, v0), (u1, v0), (u1, v1), (u0, v1)], color, grain)
-
-    def line(self, a, b, width: float, color, grain: float = 0.0) -> None:
-        p, q = self.p(*a), self.p(*b)
-        r = stroke(self.world, width, self.item.z)
-        self.fill([p, q], color, grain, lambda region: shapes.segment(region, p, q, r), r)
-
-    def disk(self, u, v, radius, color, inner: float = 0.0, squash: float = 1.0) -> None:
-        cx, cy = self.p(u, v)
-        ro, ri = radius * self.s, inner * self.s
-        box = [(cx - ro, cy - ro * squash), (cx + ro, cy + ro * squash)]
-        if inner:
-            self.fill(box, color, 0.0, lambda r: shapes.ring(r, cx, cy, ro, ri))
-        else:
-            self.fill(box, color, 0.0, lambda r: shapes.ellipse(r, cx, cy, ro, ro * squash))
 
 
 def pick(rng: np.random.Generator, colors) -> np.ndarray:
@@ -78,7 +25,7 @@ def pick(rng: np.random.Generator, colors) -> np.ndarray:
 
 def paint_vehicle(world: World, item: Item) -> None:
     rng = np.random.default_rng(item.seed)
-    f = Frame(world, item, mirror=rng.random() < 0.5)
+    f = ObjectFrame(world, item, mirror=rng.random() < 0.5)
     paint = pick(rng, ARTIFICIAL)
     dark = paint * 0.55
     tyre, hub = np.array([0.07, 0.07, 0.08]), pick(rng, [(0.55, 0.55, 0.55), (0.3, 0.3, 0.3)])
@@ -134,7 +81,7 @@ def paint_vehicle(world: World, item: Item) -> None:
 
 def paint_building(world: World, item: Item) -> None:
     rng = np.random.default_rng(item.seed)
-    f = Frame(world, item, mirror=item.lateral > 0)  # the side face that faces the camera
+    f = ObjectFrame(world, item, mirror=item.lateral > 0)  # the side face that faces the camera
     small = rng.random() < 0.45
     width = rng.uniform(2.2, 4.0) if small else rng.uniform(5.0, 11.0)
     wall = rng.uniform(2.0, 2.6) if small else rng.uniform(2.6, 4.5)
@@ -167,7 +114,7 @@ def paint_building(world: World, item: Item) -> None:
 
 def paint_person(world: World, item: Item) -> None:
     rng = np.random.default_rng(item.seed)
-    f = Frame(world, item, mirror=rng.random() < 0.5)
+    f = ObjectFrame(world, item, mirror=rng.random() < 0.5)
     k = rng.uniform(0.85, 1.1)  # body scale; 1 = 1.75 m
     skin, shirt = pick(rng, SKIN), pick(rng, ARTIFICIAL + [(0.85, 0.5, 0.1), (0.7, 0.1, 0.1), (0.2, 0.35, 0.7)])
     pants = pick(rng, [(0.15, 0.18, 0.3), (0.1, 0.1, 0.1), (0.45, 0.4, 0.3), (0.25, 0.3, 0.2), (0.35, 0.35, 0.35)])
@@ -191,7 +138,7 @@ def paint_person(world: World, item: Item) -> None:
 
 def paint_container(world: World, item: Item) -> None:
     rng = np.random.default_rng(item.seed)
-    f = Frame(world, item, mirror=item.lateral > 0)
+    f = ObjectFrame(world, item, mirror=item.lateral > 0)
     style = ("barrel", "crate", "bin", "cone", "cooler", "dumpster", "tarp")[rng.integers(7)]
     color = pick(rng, ARTIFICIAL + [(0.15, 0.3, 0.6), (0.2, 0.4, 0.25), (0.85, 0.75, 0.2)])
     if style == "barrel":
@@ -235,7 +182,7 @@ def paint_container(world: World, item: Item) -> None:
 
 def paint_picnic_table(world: World, item: Item) -> None:
     rng = np.random.default_rng(item.seed)
-    f = Frame(world, item, mirror=False)
+    f = ObjectFrame(world, item, mirror=False)
     wood = pick(rng, WOOD + [(0.3, 0.35, 0.25), (0.45, 0.45, 0.42)])
     length = rng.uniform(1.6, 2.4)
     l2 = length / 2
@@ -253,7 +200,7 @@ def paint_picnic_table(world: World, item: Item) -> None:
 
 def paint_bicycle(world: World, item: Item) -> None:
     rng = np.random.default_rng(item.seed)
-    f = Frame(world, item, mirror=rng.random() < 0.5)
+    f = ObjectFrame(world, item, mirror=rng.random() < 0.5)
     frame = pick(rng, ARTIFICIAL + [(0.7, 0.1, 0.1), (0.1, 0.3, 0.7)])
     tyre = np.array([0.08, 0.08, 0.08])
     rear, crank, seat, head, front = (-0.52, 0.34), (-0.05, 0.3), (-0.2, 0.86), (0.38, 0.82), (0.52, 0.34)
@@ -269,7 +216,7 @@ def paint_bicycle(world: World, item: Item) -> None:
 
 def paint_bridge(world: World, item: Item) -> None:
     rng = np.random.default_rng(item.seed)
-    f = Frame(world, item, mirror=False)
+    f = ObjectFrame(world, item, mirror=False)
     span = item.params.get("span", rng.uniform(8, 22))
     deck = rng.uniform(0.4, 1.6)
     steel = rng.random() < 0.35

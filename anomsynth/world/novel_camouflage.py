@@ -11,7 +11,8 @@ import numpy as np
 
 from anomsynth.world import canvas as shapes
 from anomsynth.world.layout import World
-from anomsynth.world.novel_parts import ROCK_GREYS, Body, choose, described, ground_coordinates, scene_colours
+from anomsynth.world.novel_parts import ROCK_GREYS, choose, described, ground_coordinates, scene_colours
+from anomsynth.world.object_frame import ObjectFrame
 from anomsynth.world.objects import Item
 from anomsynth.world.palette import jitter
 
@@ -32,14 +33,14 @@ def paint_checker_mat(world: World, item: Item) -> dict:
     second = (first + 1 + int(rng.integers(len(palette) - 1))) % len(palette)
     cell = side / rng.uniform(4, 9)
     checker = (np.floor(a / cell) + np.floor(c / cell)) % 2 == 0
-    Body(world, item).paint(region, mask, choose(checker, palette[first], palette[second]))
+    ObjectFrame(world, item).paint(region, mask, choose(checker, palette[first], palette[second]))
     return described("checkerboard", "camouflage", "checkerboard", ["scene colours"])
 
 
 def paint_stone_cube(world: World, item: Item) -> dict:
     """Camouflage: a perfectly geometric cube or pyramid in rock grey, flat faces, no texture."""
     rng = np.random.default_rng(item.seed)
-    b = Body(world, item, mirror=item.lateral > 0)
+    b = ObjectFrame(world, item, mirror=item.lateral > 0)
     grey = jitter(rng, ROCK_GREYS[rng.integers(len(ROCK_GREYS))], 0.06)
     a = item.params["extent"] * rng.uniform(0.6, 0.85)
     if rng.random() < 0.6:
@@ -63,7 +64,7 @@ def blob_height(u, v, centres, radii) -> np.ndarray:
 
 
 def paint_blob(world: World, item: Item, centres, radii, colour) -> None:
-    b = Body(world, item)
+    b = ObjectFrame(world, item)
     top = max(cv + r for (_, cv), r in zip(centres, radii))
     left = min(cu - r for (cu, _), r in zip(centres, radii))
     right = max(cu + r for (cu, _), r in zip(centres, radii))
@@ -102,7 +103,7 @@ def paint_smoke(world: World, item: Item) -> dict:
 def paint_star(world: World, item: Item) -> dict:
     """Camouflage: an upright star or crescent cut out of foliage colour and texture."""
     rng = np.random.default_rng(item.seed)
-    b = Body(world, item)
+    b = ObjectFrame(world, item)
     outer = item.params["extent"] / 2
     region = b.box(-outer, 0, outer, 2 * outer)
     u, v = b.uv(region)

@@ -22,7 +22,6 @@ from anomsynth.world.novel_camouflage import (
 from anomsynth.world.novel_parts import (
     BLACK,
     SATURATED,
-    Body,
     cells,
     choose,
     described,
@@ -33,6 +32,7 @@ from anomsynth.world.novel_parts import (
     scene_colours,
     stripes,
 )
+from anomsynth.world.object_frame import ObjectFrame
 from anomsynth.world.objects import Item
 from anomsynth.world.palette import jitter
 
@@ -40,7 +40,7 @@ from anomsynth.world.palette import jitter
 def paint_ball(world: World, item: Item) -> dict:
     """A shaded sphere on the ground: one saturated colour or beach-ball segments."""
     rng = np.random.default_rng(item.seed)
-    b = Body(world, item)
+    b = ObjectFrame(world, item)
     r = item.params["extent"] / 2
     region = b.box(-r, 0, r, 2 * r)
     u, v = b.uv(region)
@@ -65,7 +65,7 @@ def paint_ball(world: World, item: Item) -> dict:
 def paint_tyre(world: World, item: Item) -> dict:
     """A lone tyre, upright (the background shows through its hole) or lying flat."""
     rng = np.random.default_rng(item.seed)
-    b = Body(world, item)
+    b = ObjectFrame(world, item)
     outer = item.params["extent"] / 2
     inner = outer * rng.uniform(0.48, 0.6)
     rubber = jitter(rng, (0.07, 0.07, 0.08), 0.1)
@@ -114,7 +114,7 @@ def paint_pipe(world: World, item: Item) -> dict:
     else:
         base, look, names = jitter(rng, (0.7, 0.72, 0.75), 0.05), "neutral", ["metal"]
     shade = 0.45 + 0.55 * np.sqrt(1 - across**2) + 0.5 * np.exp(-((across + 0.45) / 0.15) ** 2)
-    b = Body(world, item)
+    b = ObjectFrame(world, item)
     b.paint(region, shapes.segment(region, p, q, r), base[None, None] * shade[..., None])
     return described("lying", look, "cylinder shading", names)
 
@@ -122,7 +122,7 @@ def paint_pipe(world: World, item: Item) -> dict:
 def paint_fallen_sign(world: World, item: Item) -> dict:
     """A tilted panel resting on the ground: hazard stripes or rows of text-like dashes."""
     rng = np.random.default_rng(item.seed)
-    b = Body(world, item)
+    b = ObjectFrame(world, item)
     w = item.params["extent"]
     h = w * rng.uniform(0.45, 0.7)
     tilt = rng.uniform(-0.6, 0.6)
@@ -153,7 +153,7 @@ def paint_fallen_sign(world: World, item: Item) -> dict:
 def paint_printed_box(world: World, item: Item) -> dict:
     """A box with a printed front face: a block code, colour bands or a logo disk."""
     rng = np.random.default_rng(item.seed)
-    b = Body(world, item, mirror=item.lateral > 0)
+    b = ObjectFrame(world, item, mirror=item.lateral > 0)
     w = item.params["extent"] * rng.uniform(0.7, 1.0)
     h = item.params["extent"] * rng.uniform(0.55, 1.0)
     depth = w * rng.uniform(0.5, 1.0)
@@ -190,7 +190,7 @@ def paint_litter(world: World, item: Item) -> dict:
     names = []
     for lateral, z in sorted(pieces, key=lambda p: -p[1]):
         piece = Item(item.kind, lateral, z, item.seed, item.anomaly)
-        b = Body(world, piece)
+        b = ObjectFrame(world, piece)
         kind = ("can", "paper", "bottle")[rng.integers(3)]
         w, h = {"can": (0.1, 0.18), "paper": (0.3, 0.1), "bottle": (0.1, 0.3)}[kind]
         w, h = max(w, 2 * b.min_radius()), max(h, 2 * b.min_radius())
@@ -205,7 +205,7 @@ def paint_litter(world: World, item: Item) -> dict:
 def paint_banner(world: World, item: Item) -> dict:
     """A panel on two legs: a smooth colour gradient, fine hatching or a pixel camouflage."""
     rng = np.random.default_rng(item.seed)
-    b = Body(world, item)
+    b = ObjectFrame(world, item)
     w = item.params["extent"]
     h, clearance = w * rng.uniform(0.35, 0.6), w * rng.uniform(0.15, 0.4)
     leg = max(0.03, b.min_radius())
@@ -236,7 +236,7 @@ def paint_banner(world: World, item: Item) -> dict:
 def paint_barrier(world: World, item: Item) -> dict:
     """A road barrier: striped plank(s) on A-frame legs."""
     rng = np.random.default_rng(item.seed)
-    b = Body(world, item)
+    b = ObjectFrame(world, item)
     w = item.params["extent"]
     top, plank = w * rng.uniform(0.4, 0.55), w * rng.uniform(0.08, 0.13)
     pair = [("red", "white"), ("yellow", "black"), ("orange", "white")][rng.integers(3)]
@@ -260,7 +260,7 @@ def paint_barrier(world: World, item: Item) -> dict:
 def paint_tent(world: World, item: Item) -> dict:
     """A dome tent: saturated shaded fabric, seams that meet at the top, a dark door."""
     rng = np.random.default_rng(item.seed)
-    b = Body(world, item, mirror=rng.random() < 0.5)
+    b = ObjectFrame(world, item, mirror=rng.random() < 0.5)
     w = item.params["extent"]
     h = w * rng.uniform(0.45, 0.65)
     region = b.box(-w / 2, 0, w / 2, h)

@@ -1,4 +1,5 @@
-"""Building blocks of the novel anomalies: an object frame, colours, shading and surface patterns.
+"""Building blocks of the novel anomalies: colours, shading and surface patterns (their frame:
+:class:`~anomsynth.world.object_frame.ObjectFrame`).
 
 Novel objects are painted like the world's anomalies (hard-edged, on the anomalous layer only,
 hazed with distance) but with what the world never uses: saturated colours, printed patterns,
@@ -12,7 +13,6 @@ from __future__ import annotations
 import numpy as np
 
 from anomsynth.data.classes import RUGD_ID
-from anomsynth.world import canvas as shapes
 from anomsynth.world.canvas import Region
 from anomsynth.world.layout import World
 from anomsynth.world.objects import Item
@@ -85,53 +85,6 @@ def mix(a, b, t: np.ndarray) -> np.ndarray:
 def choose(mask: np.ndarray, colour_true, colour_false) -> np.ndarray:
     """Per-pixel choice between two colours (3,) or (h, w, 3) -> (h, w, 3)."""
     return np.where(mask[..., None], np.asarray(colour_true, np.float32), np.asarray(colour_false, np.float32))
-
-
-class Body:
-    """An upright object's frame at depth ``item.z``: ``u`` metres right, ``v`` metres up from its foot."""
-
-    def __init__(self, world: World, item: Item, mirror: bool = False):
-        self.world, self.item = world, item
-        self.s = 1.0 / item.z  # screen units per metre
-        self.x, self.yb = world.screen(item.lateral, item.z)
-        self.flip = -1.0 if mirror else 1.0
-
-    def p(self, u: float, v: float) -> tuple[float, float]:
-        """Screen point of (u, v)."""
-        return self.x + self.flip * u * self.s, self.yb - v * self.s
-
-    def back(self, u: float, v: float, depth: float) -> tuple[float, float]:
-        """Screen point ``depth`` metres behind (u, v): for side and top faces."""
-        return self.world.screen(self.item.lateral + self.flip * u, self.item.z + depth, v)
-
-    def region(self, points, pad: float = 0.0) -> Region:
-        """Pixels of the box around screen ``points`` grown by ``pad`` metres."""
-        return self.world.canvas.region(*shapes.bbox_of(points, pad * self.s))
-
-    def box(self, u0: float, v0: float, u1: float, v1: float) -> Region:
-        """Pixels of the box ``[u0, u1] x [v0, v1]`` in metres."""
-        return self.region([self.p(u0, v0), self.p(u1, v1)])
-
-    def uv(self, region: Region) -> tuple[np.ndarray, np.ndarray]:
-        """Object coordinates (metres) of a region's pixel centres: u (1, w), v (h, 1)."""
-        return self.flip * (region.x - self.x) / self.s, (self.yb - region.y) / self.s
-
-    def paint(self, region: Region, mask: np.ndarray, colour) -> None:
-        """Paint ``colour`` ((3,) or (h, w, 3)) where ``mask``, hazed, as a generic object."""
-        if region.empty:
-            return
-        colour = self.world.look.haze(np.clip(np.asarray(colour, np.float32), 0, 1), self.item.z)
-        self.world.canvas.paint(region, mask, colour, GENERIC_OBJECT, self.item.anomaly)
-
-    def polygon(self, points, colour) -> None:
-        """Fill a polygon given in screen units with a flat colour."""
-        region = self.world.canvas.region(*shapes.bbox_of(points))
-        if not region.empty:
-            self.paint(region, shapes.polygon(region, points), colour)
-
-    def min_radius(self) -> float:
-        """Half a pixel, in metres at this depth (thin parts stay visible)."""
-        return 0.5 / self.world.canvas.scale / self.s
 
 
 def ground_coordinates(world: World, region: Region, item: Item,
