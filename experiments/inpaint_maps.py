@@ -37,7 +37,8 @@ from scipy.ndimage import gaussian_filter  # noqa: E402
 from skimage.color import rgb2lab  # noqa: E402
 from sklearn.metrics import average_precision_score  # noqa: E402
 
-from anomsynth.analysis.analyze import AnalyzerConfig, analyze_samples, combine_analyses  # noqa: E402
+from anomsynth.analysis.analyzer_config import AnalyzerConfig  # noqa: E402
+from anomsynth.analysis.results import analyze_samples, combine_analyses  # noqa: E402
 from anomsynth.analysis.segments import segment_mean  # noqa: E402
 from anomsynth.data.classes import ood_mask  # noqa: E402
 from anomsynth.data.rugd import RUGDDataset  # noqa: E402

@@ -11,10 +11,10 @@ import torch
 from PIL import Image
 
 from anomsynth import viz
-from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig, orthonormal_span
+from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig
 from anomsynth.analysis.embed import joint_embedding
 from anomsynth.analysis.registry import load_features
-from anomsynth.analysis.score import cosine_distance_map, rgb_difference, ssim_map
+from anomsynth.analysis.score import cosine_distance_map, orthonormal_span, rgb_difference, ssim_map
 from anomsynth.analysis.segments import disjoint_masks, partition_ids, segment_mean, superpixel_labels, superpixel_masks
 from anomsynth.analysis.upsample import JBUStack, bilinear, jbu_from_featup_state_dict, stage_sizes, upsample
 from anomsynth.cli import main
@@ -373,7 +373,7 @@ def test_flag_threshold_is_half_the_maximum_also_for_calibrated_maps_with_negati
 
 
 def test_sample_rules_combine_the_raw_scores_of_several_edits():
-    from anomsynth.analysis.analyze import analyze_samples, combine_analyses
+    from anomsynth.analysis.results import analyze_samples, combine_analyses
 
     img = torch.zeros(3, 40, 48); img[:, :, 24:] = 1.0; img[1, 10:20, 5:15] = 1.0
     edits = [img.clone() for _ in range(3)]

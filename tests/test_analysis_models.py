@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 
 from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig
-from anomsynth.analysis.features import CLIP_MEAN, CLIP_STD, ClipFeatures
+from anomsynth.analysis.clip_features import CLIP_MEAN, CLIP_STD, ClipFeatures
 from anomsynth.analysis.registry import load_features
 from anomsynth.analysis.segments import SamArch, SamSettings, load_sam, sam_masks
 from anomsynth.errors import AnomsynthError

@@ -10,7 +10,8 @@ import pytest
 import torch
 from skimage.color import deltaE_cie76, rgb2lab
 
-from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig, joint_features
+from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig
+from anomsynth.analysis.embed import joint_features
 from anomsynth.analysis.fusion import Calibration, NullStats, calibrate, fuse, null_stats
 from anomsynth.analysis.image_spaces import LabFeatures, TextureFeatures
 from anomsynth.analysis.registry import available_features, load_features

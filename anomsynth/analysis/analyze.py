@@ -16,197 +16,35 @@ accumulated over chunks of channels, so full-resolution features are never held 
 
 from __future__ import annotations
 
-import dataclasses
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
-from anomsynth.analysis.embed import joint_embedding
+from anomsynth.analysis.analyzer_config import COMPARE_AT, FUSED, NULLS, SEGMENTERS, AnalyzerConfig
+from anomsynth.analysis.embed import joint_embedding, joint_features
 from anomsynth.analysis.extractor import FeatureExtractor
-from anomsynth.analysis.fusion import FUSION_RULES, Calibration, calibrate, fuse
+from anomsynth.analysis.fusion import Calibration, calibrate, fuse
 from anomsynth.analysis.registry import load_features
-from anomsynth.analysis.score import cosine_from_sums, feature_distance, rgb_difference
+from anomsynth.analysis.results import SAMPLE_RULES, AnalysisResult, analyze_samples, combine_analyses
+from anomsynth.analysis.score import cosine_from_sums, feature_distance, orthonormal_span, rgb_difference
 from anomsynth.analysis.segments import (
-    SamArch,
-    SamSettings,
     disjoint_masks,
     load_sam,
     partition_ids,
     sam_masks,
     segment_mean,
+    superpixel_count,
     superpixel_labels,
 )
-from anomsynth.analysis.upsample import UPSAMPLERS, JBUStack, load_featup_jbu, upsample
+from anomsynth.analysis.upsample import JBUStack, load_featup_jbu, upsample
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import resize
 
-SEGMENTERS = ("sam", "superpixel", "none")
-NULLS = ("content", "content-spread", "global")
-COMPARE_AT = ("edit", "input")
-FUSED = "fused"
-
-
-@dataclass
-class AnalyzerConfig:
-    """Settings of the analysis. ``features`` is a registry name (see ``available_features()``) or
-    ``"fused"``: the spaces in ``fusion``, each calibrated (``calibration``: a file, else each image
-    by itself), combined by ``fusion_rule``."""
-
-    features: str = FUSED
-    fusion: tuple[str, ...] = ("lab", "texture", "rgbdiff")  # chosen on validation scenes (README)
-    fusion_rule: str = "mean"
-    calibration: str | None = None  # calibration JSON (see fusion.py)
-    null: str = "content"  # "content": the calibration's content null where it has one; "global": its medians;
-    # "content-spread": the content null's expectation, and its neighbours' spread scaling the null's scale
-    compare_at: str = "edit"  # "edit": both images at the edit's resolution; "input": the edit upscaled
-    weights: str | None = None  # local weights file for the feature network
-    upsample: str = "bilateral"  # "bilateral" (parameter-free) | "bilinear" | "jbu" (FeatUp weights)
-    jbu_checkpoint: str | None = None  # FeatUp JBU-stack state dict (needed by "jbu")
-    segments: str = "superpixel"  # "sam" | "superpixel" | "none"
-    sam_checkpoint: str | None = None
-    sam_kind: str | SamArch = "vit_b"
-    sam_settings: SamSettings = field(default_factory=SamSettings)
-    superpixels: int | None = None  # None: about one per 120 pixels, 24 to 300 (see superpixel_count)
-    superpixel_scales: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)  # the map is the mean of the segment
-    # means of superpixels at these multiples of ``superpixels`` (chosen on validation scenes, README)
-    superpixel_compactness: float = 10.0  # SLIC's colour / space trade-off (lower: segments follow colour edges)
-    min_segment_area: int | None = None  # pixels; smaller segments are dropped (their pixels keep raw
-    # scores); None: H*W / 2500, at least 4
-    sample_rule: str = "mean"  # how the raw maps of several edits combine (SAMPLE_RULES)
-    embedding: str = "tsne"  # "tsne" | "pca" | "none"
-    channel_chunk: int = 64
-    upsample_rank: int | None = None  # keep the top-r feature directions before upsampling (faster JBU)
-    device: str = "cpu"
-
-    def __post_init__(self):
-        self.validate()
-
-    def validate(self) -> None:
-        """Every check that needs no model or file, each a one-line AnomsynthError (run on creation;
-        the learned JBU's weights are checked by the Analyzer, which may be given them)."""
-        if self.segments not in SEGMENTERS:
-            raise AnomsynthError(f"unknown segments {self.segments!r}; choose one of {', '.join(SEGMENTERS)}")
-        if self.upsample not in UPSAMPLERS:
-            raise AnomsynthError(f"unknown upsample {self.upsample!r}; choose one of {', '.join(UPSAMPLERS)}")
-        if self.compare_at not in COMPARE_AT:
-            raise AnomsynthError(f"compare_at must be one of {', '.join(COMPARE_AT)}, got {self.compare_at!r}")
-        if self.null not in NULLS:
-            raise AnomsynthError(f"null must be one of {', '.join(NULLS)}, got {self.null!r}")
-        if not 0 < self.superpixel_compactness <= 1000:
-            raise AnomsynthError(f"superpixel_compactness must be in (0, 1000], got {self.superpixel_compactness!r}")
-        if not self.superpixel_scales or any(not (0 < float(x) <= 64) for x in self.superpixel_scales):
-            raise AnomsynthError(f"superpixel_scales must be one or more numbers in (0, 64], "
-                                 f"got {self.superpixel_scales!r}")
-        if self.sample_rule not in SAMPLE_RULES:
-            raise AnomsynthError(f"unknown sample rule {self.sample_rule!r}; choose one of {', '.join(SAMPLE_RULES)}")
-        if self.fusion_rule not in FUSION_RULES:
-            raise AnomsynthError(f"unknown fusion rule {self.fusion_rule!r}; choose one of {', '.join(FUSION_RULES)}")
-        if self.features == FUSED and (not self.fusion or FUSED in self.fusion):
-            raise AnomsynthError("fused features need a list of feature spaces (e.g. lab,texture,unet)")
-
-
-@dataclass
-class AnalysisResult:
-    """Everything at the input's size ``(H, W)`` unless said otherwise (numpy arrays)."""
-
-    anomaly: np.ndarray  # (H, W) float32, after the segment mean
-    raw_score: np.ndarray  # (H, W) float32, before segments (fused: the calibrated, fused map)
-    segment_ids: np.ndarray  # (H, W) int64, -1 = not in any segment: the level at scale 1 (shown)
-    rgb_difference: np.ndarray  # (H, W) float32 in [0, 1]
-    embedding_input: np.ndarray | None  # (h, w, 3) float32 in [0, 1], feature-grid size (fused: of all its spaces)
-    embedding_edited: np.ndarray | None  # (h, w, 3), same colour scale as embedding_input
-    edited_aligned: torch.Tensor  # (3, H, W) the edit resized to the input
-    timings: dict[str, float]  # seconds per stage
-    space_scores: dict[str, np.ndarray] = field(default_factory=dict)  # (H, W) raw score per space (before calibration)
-    segment_levels: np.ndarray | None = None  # (L, H, W) every segmentation the map is pooled over
-
-
-def analyze_samples(analyzer: Analyzer, image: torch.Tensor, edits, embedding: str | None = None) -> list[AnalysisResult]:
-    """Each of several edits ``(3, h, w)`` of one ``image`` analysed: the input's segments computed
-    once (by the first), the feature view (``embedding``; None: the config's) only for the first."""
-    edits = list(edits)
-    first = analyzer(image, edits[0], embedding=embedding)
-    return [first] + [analyzer(image, e, segment_ids=first.segment_levels, embedding="none") for e in edits[1:]]
-
-
-SAMPLE_RULES = {  # how the raw maps of one input's several edits combine, (N, H, W) -> (H, W)
-    "mean": lambda stack: stack.mean(0),
-    "median": lambda stack: np.median(stack, axis=0),
-    "trimmed": lambda stack: np.sort(stack, axis=0)[1:-1].mean(0) if len(stack) > 2 else stack.mean(0),
-    "min": lambda stack: stack.min(0),
-    "lcb": lambda stack: stack.mean(0) - stack.std(0),
-}
-
-
-def combine_analyses(results: list[AnalysisResult], rule: str = "mean") -> AnalysisResult:
-    """One input's analyses of several edits (the same segments) -> one: the raw scores and
-    per-space scores combined by ``rule`` (:data:`SAMPLE_RULES`: ``mean``; ``median``, ``trimmed``
-    = the mean without the lowest and highest, ``min`` = changed in every edit, ``lcb`` = the mean
-    less the standard deviation over the edits: a change the edits agree on), the map the
-    segment mean of the combined raw score (for ``mean`` the mean of the maps: the segment mean is
-    linear); the RGB difference averaged; the feature view and aligned edit of the first;
-    timings summed."""
-    if rule not in SAMPLE_RULES:
-        raise AnomsynthError(f"unknown sample rule {rule!r}; choose one of {', '.join(SAMPLE_RULES)}")
-    if len(results) == 1:
-        return results[0]
-    first, reduce = results[0], SAMPLE_RULES[rule]
-
-    def combine(arrays, how=reduce):
-        return how(np.stack(arrays)).astype(np.float32)
-
-    timings: dict[str, float] = {}
-    for r in results:
-        for stage, seconds in r.timings.items():
-            timings[stage] = timings.get(stage, 0.0) + seconds
-    raw = combine([r.raw_score for r in results])
-    if rule == "mean":
-        anomaly = combine([r.anomaly for r in results])
-    else:
-        anomaly = segment_mean(raw, first.segment_levels).astype(np.float32) if first.segment_levels is not None else raw
-    return dataclasses.replace(
-        first, anomaly=anomaly, raw_score=raw, timings=timings,
-        rgb_difference=combine([r.rgb_difference for r in results], SAMPLE_RULES["mean"]),
-        space_scores={space: combine([r.space_scores[space] for r in results]) for space in first.space_scores})
-
-
-def orthonormal_span(feats: torch.Tensor, rank: int | None = None) -> torch.Tensor:
-    """``(2, C, h, w)`` -> ``(2, r, h, w)``, r = rank <= min(C, 2hw): the pixel features in an
-    orthonormal basis of their span. Inner products between any linear combinations of pixels
-    are unchanged, so cosine distances after a linear, channel-wise upsampler are exact.
-    ``rank`` keeps only the top singular directions (approximate, faster upsampling)."""
-    b, c, h, w = feats.shape
-    if c <= b * h * w and (rank is None or rank >= c):
-        return feats
-    x = feats.permute(0, 2, 3, 1).reshape(-1, c).double()  # (2hw, C)
-    evals, evecs = torch.linalg.eigh(x.T @ x)  # ascending; eigenvalues = squared singular values
-    evals, evecs = evals.flip(0), evecs.flip(1)
-    r = int((evals > evals[0] * 1e-12).sum()) if evals[0] > 0 else 1
-    r = max(1, min(r, rank)) if rank else r
-    y = (x @ evecs[:, :r]).float()
-    return y.reshape(b, h, w, r).permute(0, 3, 1, 2).contiguous()
-
-
-def joint_features(feats: dict[str, torch.Tensor], size: tuple[int, int]) -> torch.Tensor:
-    """What the feature view embeds: each space's ``(2, C, h, w)`` features at the grid ``size``
-    (one space: its own grid), every channel standardised over both images, each space scaled
-    by 1 / sqrt(C) so that spaces weigh alike, concatenated -> ``(2, sum C, h', w')``."""
-    if len(feats) == 1:
-        return next(iter(feats.values()))
-    parts = []
-    for f in feats.values():
-        f = F.interpolate(f.float(), size=size, mode="bilinear", align_corners=False) if tuple(f.shape[-2:]) != size else f.float()
-        mean, std = f.mean(dim=(0, 2, 3), keepdim=True), f.std(dim=(0, 2, 3), keepdim=True).clamp_min(1e-6)
-        parts.append((f - mean) / std / np.sqrt(f.shape[1]))
-    return torch.cat(parts, dim=1)
-
-
-def superpixel_count(height: int, width: int) -> int:
-    """Default number of superpixels for an image: about one per 120 pixels, 24 to 300."""
-    return int(min(300, max(24, height * width // 120)))
+__all__ = [  # the Analyzer; the names of analyzer_config, results, score, embed and segments it re-exports
+    "Analyzer", "AnalyzerConfig", "AnalysisResult", "SAMPLE_RULES", "analyze_samples", "combine_analyses",
+    "COMPARE_AT", "FUSED", "NULLS", "SEGMENTERS", "orthonormal_span", "joint_features", "superpixel_count",
+]
 
 
 class Analyzer:
@@ -279,10 +117,12 @@ class Analyzer:
 
     def shown_level(self, levels: np.ndarray) -> np.ndarray:
         """``(L, H, W)`` levels -> the ``(H, W)`` one shown: superpixels at the scale nearest 1."""
-        scales = self.config.superpixel_scales if len(levels) == len(self.config.superpixel_scales) else (1.0,) * len(levels)
+        scales = self.config.superpixel_scales
+        scales = scales if len(levels) == len(scales) else (1.0,) * len(levels)
         return levels[int(np.argmin([abs(np.log(s)) for s in scales]))]
 
-    def score(self, feats: torch.Tensor, guide: torch.Tensor, extractor: FeatureExtractor | None = None) -> torch.Tensor:
+    def score(self, feats: torch.Tensor, guide: torch.Tensor,
+              extractor: FeatureExtractor | None = None) -> torch.Tensor:
         """Features of both images ``(2, C, h, w)``, guide ``(3, H, W)`` -> raw score ``(H, W)``."""
         c, ex = self.config, extractor or self.extractor
         size = tuple(guide.shape[-2:])

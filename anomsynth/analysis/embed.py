@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 
 def _pixels(feat: torch.Tensor) -> np.ndarray:
@@ -62,3 +63,19 @@ def joint_embedding(feat_a: torch.Tensor, feat_b: torch.Tensor, method: str = "p
         y = np.concatenate([y, np.zeros((n, 3 - y.shape[1]), y.dtype)], axis=1)
     a, b = _scale_joint(y[: h * w], y[h * w:])
     return a.reshape(h, w, 3), b.reshape(h, w, 3)
+
+
+def joint_features(feats: dict[str, torch.Tensor], size: tuple[int, int]) -> torch.Tensor:
+    """What the feature view embeds: each space's ``(2, C, h, w)`` features at the grid ``size``
+    (one space: its own grid), every channel standardised over both images, each space scaled
+    by 1 / sqrt(C) so that spaces weigh alike, concatenated -> ``(2, sum C, h', w')``."""
+    if len(feats) == 1:
+        return next(iter(feats.values()))
+    parts = []
+    for f in feats.values():
+        f = f.float()
+        if tuple(f.shape[-2:]) != size:
+            f = F.interpolate(f, size=size, mode="bilinear", align_corners=False)
+        mean, std = f.mean(dim=(0, 2, 3), keepdim=True), f.std(dim=(0, 2, 3), keepdim=True).clamp_min(1e-6)
+        parts.append((f - mean) / std / np.sqrt(f.shape[1]))
+    return torch.cat(parts, dim=1)

@@ -15,7 +15,8 @@ from pathlib import Path
 
 from anomsynth.analysis import image_spaces, unet_features
 from anomsynth.analysis.extractor import FeatureExtractor
-from anomsynth.analysis.features import OFFLINE_ALTERNATIVES, builtin_factories
+from anomsynth.analysis.feature_weights import OFFLINE_ALTERNATIVES
+from anomsynth.analysis.features import builtin_factories
 from anomsynth.errors import AnomsynthError
 
 Factory = Callable[..., FeatureExtractor]

@@ -82,3 +82,20 @@ def cosine_from_sums(dot: torch.Tensor, norm_a_sq: torch.Tensor, norm_b_sq: torc
     ``sum b^2`` (each ``(..., H, W)``) -> ``(..., H, W)``; equals :func:`cosine_distance_map`."""
     denom = norm_a_sq.sqrt().clamp_min(eps) * norm_b_sq.sqrt().clamp_min(eps)
     return (1.0 - dot / denom).clamp(0.0, 2.0)
+
+
+def orthonormal_span(feats: torch.Tensor, rank: int | None = None) -> torch.Tensor:
+    """``(2, C, h, w)`` -> ``(2, r, h, w)``, r = rank <= min(C, 2hw): the pixel features in an
+    orthonormal basis of their span. Inner products between any linear combinations of pixels
+    are unchanged, so cosine distances after a linear, channel-wise upsampler are exact.
+    ``rank`` keeps only the top singular directions (approximate, faster upsampling)."""
+    b, c, h, w = feats.shape
+    if c <= b * h * w and (rank is None or rank >= c):
+        return feats
+    x = feats.permute(0, 2, 3, 1).reshape(-1, c).double()  # (2hw, C)
+    evals, evecs = torch.linalg.eigh(x.T @ x)  # ascending; eigenvalues = squared singular values
+    evals, evecs = evals.flip(0), evecs.flip(1)
+    r = int((evals > evals[0] * 1e-12).sum()) if evals[0] > 0 else 1
+    r = max(1, min(r, rank)) if rank else r
+    y = (x @ evecs[:, :r]).float()
+    return y.reshape(b, h, w, r).permute(0, 3, 1, 2).contiguous()

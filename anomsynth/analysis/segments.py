@@ -232,3 +232,8 @@ def _level_mean(score: np.ndarray, ids: np.ndarray) -> np.ndarray:
         counts = np.bincount(ids[valid], minlength=k)
         out[valid] = (sums / np.maximum(counts, 1))[ids[valid]]
     return out
+
+
+def superpixel_count(height: int, width: int) -> int:
+    """Default number of superpixels for an image: about one per 120 pixels, 24 to 300."""
+    return int(min(300, max(24, height * width // 120)))

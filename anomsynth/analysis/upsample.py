@@ -231,7 +231,7 @@ def jbu_from_featup_state_dict(state: dict[str, torch.Tensor]) -> JBUStack:
 
 def load_featup_jbu(path: str) -> JBUStack:
     """Read a FeatUp JBU checkpoint file (torch ``weights_only`` or safetensors)."""
-    from anomsynth.analysis.features import load_state_dict_file
+    from anomsynth.analysis.feature_weights import load_state_dict_file
 
     return jbu_from_featup_state_dict(load_state_dict_file(str(path)))
 

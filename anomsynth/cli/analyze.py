@@ -13,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from anomsynth.analysis.analyze import FUSED, Analyzer, AnalyzerConfig
+from anomsynth.analysis.analyze import Analyzer
+from anomsynth.analysis.analyzer_config import FUSED, AnalyzerConfig
 from anomsynth.analysis.fusion import calibration_path
 from anomsynth.cli.common import add_analysis_args, analyzer_config_from_args, output_folder
 from anomsynth.imageio import load_image

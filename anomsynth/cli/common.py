@@ -10,8 +10,9 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from anomsynth.analysis.analyze import COMPARE_AT, NULLS, SAMPLE_RULES, SEGMENTERS, AnalyzerConfig
+from anomsynth.analysis.analyzer_config import COMPARE_AT, NULLS, SEGMENTERS, AnalyzerConfig
 from anomsynth.analysis.fusion import FUSION_RULES
+from anomsynth.analysis.results import SAMPLE_RULES
 from anomsynth.analysis.segments import SAM_KINDS, SamSettings
 from anomsynth.analysis.upsample import UPSAMPLERS
 from anomsynth.diffusion.edit import EditConfig

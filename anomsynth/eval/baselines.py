@@ -264,7 +264,8 @@ class FeatureMapBaseline:
 
     def segment_levels(self, image: torch.Tensor) -> np.ndarray:
         """``(L, H, W)`` segmentations of ``image``, as the default analysis makes them."""
-        from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig
+        from anomsynth.analysis.analyze import Analyzer
+        from anomsynth.analysis.analyzer_config import AnalyzerConfig
 
         config = AnalyzerConfig(segments=self.segments, superpixels=self.superpixels,
                                 min_segment_area=self.min_segment_area, embedding="none")

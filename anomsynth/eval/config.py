@@ -7,7 +7,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from anomsynth.analysis.analyze import AnalyzerConfig
+from anomsynth.analysis.analyzer_config import AnalyzerConfig
 from anomsynth.diffusion.edit import EditConfig
 from anomsynth.eval.datasets import Source
 from anomsynth.eval.metrics import DEFAULT_BINS

@@ -13,7 +13,9 @@ import time
 import numpy as np
 import torch
 
-from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig, analyze_samples, combine_analyses
+from anomsynth.analysis.analyze import Analyzer
+from anomsynth.analysis.analyzer_config import AnalyzerConfig
+from anomsynth.analysis.results import analyze_samples, combine_analyses
 from anomsynth.diffusion.edit import EditConfig
 from anomsynth.errors import AnomsynthError
 from anomsynth.eval.datasets import Item, Source

@@ -2,7 +2,7 @@
 
 A :class:`Method` is data. Detector methods (ours, guidance baselines, analysis ablations, SSIM)
 are an :class:`~anomsynth.diffusion.edit.EditConfig` and an
-:class:`~anomsynth.analysis.analyze.AnalyzerConfig`, both given as overrides of the run's base
+:class:`~anomsynth.analysis.analyzer_config.AnalyzerConfig`, both given as overrides of the run's base
 settings (the base is "ours": reverse timestep matching, the fused CIELAB + texture + RGB-difference analysis, superpixels at 4 scales);
 methods whose edit settings agree share one edit per image and seed, methods whose analysis
 differs only in ``segments`` share the raw score. Baseline methods (GMM, nearest neighbour,
@@ -28,7 +28,7 @@ import json
 import re
 from dataclasses import dataclass, field
 
-from anomsynth.analysis.analyze import AnalyzerConfig
+from anomsynth.analysis.analyzer_config import AnalyzerConfig
 from anomsynth.diffusion.edit import EditConfig
 from anomsynth.diffusion.edit_config import MAX_SAMPLES
 from anomsynth.errors import AnomsynthError

@@ -4,7 +4,7 @@ The instruments (uncertainty over seeds, mode comparison, anytime maps, sweeps) 
 edits against the same input. :class:`InputAnalysis` segments the input once and runs the
 analyzer on each edit without the feature view, so :meth:`InputAnalysis.maps` gives the *same*
 anomaly map as ``Analyzer(input, edit).anomaly``, and :meth:`InputAnalysis.sample_map` combines
-one input's samples exactly as ``detect`` does: :func:`~anomsynth.analysis.analyze.combine_analyses`
+one input's samples exactly as ``detect`` does: :func:`~anomsynth.analysis.results.combine_analyses`
 with the analyzer's ``sample_rule``. Since the analysis scores at the edit's
 resolution and upsamples one map, an exact map costs little; :meth:`preview_maps` is the same.
 """
@@ -14,7 +14,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from anomsynth.analysis.analyze import AnalysisResult, Analyzer, combine_analyses
+from anomsynth.analysis.analyze import Analyzer
+from anomsynth.analysis.results import AnalysisResult, combine_analyses
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import resize
 
@@ -48,7 +49,7 @@ class InputAnalysis:
 
     def sample_map(self, edits: list[torch.Tensor]) -> np.ndarray:
         """(H, W) float32: one input's map from several samples' edits, combined like ``detect``
-        (:func:`~anomsynth.analysis.analyze.combine_analyses`, the analyzer's ``sample_rule``):
+        (:func:`~anomsynth.analysis.results.combine_analyses`, the analyzer's ``sample_rule``):
         equal to the detector's map when ``edits`` are its samples."""
         return combine_analyses(self.analyses(edits), self.analyzer.config.sample_rule).anomaly
 
