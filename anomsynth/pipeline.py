@@ -16,7 +16,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from anomsynth.analysis.analyze import AnalysisResult, Analyzer, AnalyzerConfig, analyze_samples, combine_analyses
+from anomsynth.analysis.analyze import Analyzer
+from anomsynth.analysis.analyzer_config import AnalyzerConfig
+from anomsynth.analysis.results import AnalysisResult, analyze_samples, combine_analyses
 from anomsynth.diffusion.edit import EditConfig, edit_images, sample_batch
 from anomsynth.diffusion.loaders import Denoiser, load_model
 from anomsynth.diffusion.sampler import StepRecord

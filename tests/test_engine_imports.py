@@ -2,6 +2,7 @@
 (cli, ui), and the page never imports the command line: both interfaces depend on the engine."""
 
 import ast
+from functools import cache
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1] / "anomsynth"
@@ -37,6 +38,7 @@ def imported(path: Path, module_level: bool) -> set[str]:
     return deps
 
 
+@cache
 def import_graph(module_level: bool) -> dict[str, set[str]]:
     """module -> the anomsynth modules it imports, for every module of the package."""
     return {module_name(p): imported(p, module_level) for p in ROOT.rglob("*.py")}

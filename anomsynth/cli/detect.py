@@ -21,8 +21,15 @@ from pathlib import Path
 
 import numpy as np
 
-from anomsynth.cli.analyze import add_analysis_args, write_outputs
-from anomsynth.cli.common import add_edit_args, add_model_args, detector_from_args, output_folder, step_observer
+from anomsynth.cli.analyze import write_outputs
+from anomsynth.cli.common import (
+    add_analysis_args,
+    add_edit_args,
+    add_model_args,
+    detector_from_args,
+    output_folder,
+    step_observer,
+)
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import load_image, save_image
 
@@ -68,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     if detection.domain is not None:  # the model has a domain calibration (the built-in one does)
         (out / "domain.json").write_text(json.dumps(detection.domain.to_dict(), indent=2) + "\n")
     if len(detection.seeds) > 1:
-        write_samples(out, detection)
+        write_samples(out, detection, args.sample_rule)
     if recorder is not None:
         recorder.log_images(inputs=detection.input[None], edited=detection.edited[None])
         recorder.log_maps(anomaly=detection.anomaly, rgbdiff=detection.analysis.rgb_difference,
@@ -103,7 +110,7 @@ def write_anytime(out: Path, anytime) -> None:
     anytime_figure(anytime, out / "anytime.png")
 
 
-def write_samples(out: Path, detection) -> None:
+def write_samples(out: Path, detection, rule: str = "mean") -> None:
     """N > 1 samples: ``uncertainty.npy``/``.png`` (per-pixel std of the maps), ``samples/`` every
     sample's edit and map, ``samples.png`` the panel."""
     from anomsynth import viz
@@ -116,5 +123,4 @@ def write_samples(out: Path, detection) -> None:
     for k, (image, values) in enumerate(zip(detection.sample_edited, detection.sample_maps)):
         save_image(image, out / "samples" / f"edited_{k}.png")
         np.save(out / "samples" / f"anomaly_{k}.npy", values)
-    samples_figure(SamplesResult(detection.input, detection.seeds, detection.sample_edited, list(detection.sample_maps),
-                                 detection.analysis.segment_ids), out / "samples.png")
+    samples_figure(SamplesResult.from_detection(detection, rule=rule), out / "samples.png")
