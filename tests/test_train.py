@@ -111,3 +111,42 @@ def test_device_training_script_runs_tiny_on_cpu(tmp_path):
     assert figures["steps"] == 2 and figures["image_size"] == [16, 20]
     assert (tmp_path / "out" / "model" / "model.safetensors").is_file()
     assert (tmp_path / "out" / "samples.png").stat().st_size > 100
+
+
+def test_channels_last_trains_the_same_run_and_resumes_into_a_plain_one(tmp_path):
+    """A speed option only: the same losses up to float rounding, and checkpoints that resume either way."""
+    data = images()
+    plain = Trainer(TINY, data, tmp_path / "plain")
+    plain.run(save_every=0, progress=False)
+    fast = Trainer(TINY, data, tmp_path / "fast", channels_last=True)
+    conv = next(p for p in fast.model.network.parameters() if p.ndim == 4)
+    assert conv.is_contiguous(memory_format=torch.channels_last) and not conv.is_contiguous()
+    fast.run(save_every=0, progress=False)
+    assert fast.last_loss == pytest.approx(plain.last_loss, rel=1e-4)
+    for (name, a), (_, b) in zip(plain.ema.network.state_dict().items(), fast.ema.network.state_dict().items()):
+        assert torch.allclose(a, b, atol=5 * TINY.lr), name  # Adam moves a near-zero gradient's weight by ~lr
+    resumed = Trainer(TINY, data, tmp_path / "fast")  # a channels-last checkpoint read by a plain trainer
+    assert resumed.load_checkpoint() and resumed.step == TINY.steps
+
+
+def test_train_command_speed_options_reach_the_trainer(tmp_path):
+    root = tmp_path / "world"
+    write_world_dataset(root, n_train=4, n_test=1, size=(32, 40), seed=0, workers=1, progress=False)
+    run_dir = tmp_path / "run"
+    assert main(["train", str(root), "-o", str(run_dir), "--size", "16x20", "--channels", "16,32", "--attention", "0,1",
+                 "--steps", "2", "--batch-size", "2", "--channels-last"]) == 0
+    assert load_model(run_dir / "model").image_size == (16, 20)
+
+
+@pytest.mark.slow
+def test_compiled_training_step_matches_the_eager_one(tmp_path):
+    """torch.compile (inductor on CPU) of the training forward: same losses, state dict keys unchanged."""
+    data = images()
+    eager = Trainer(TINY, data, tmp_path / "eager")
+    compiled = Trainer(TINY, data, tmp_path / "compiled", compile=True)
+    losses = [(eager.train_step(), compiled.train_step()) for _ in range(3)]
+    for a, b in losses:
+        assert b == pytest.approx(a, rel=1e-4)
+    assert list(compiled.model.state_dict()) == list(eager.model.state_dict())
+    compiled.save_checkpoint()
+    assert Trainer(TINY, data, tmp_path / "compiled").load_checkpoint()

@@ -54,6 +54,10 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--max-minutes", type=float, default=None, help="stop (checkpointed, exported) after this long")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--channels-last", action="store_true",
+                        help="channels-last memory format (a speed option; same result up to float rounding)")
+    parser.add_argument("--compile", action="store_true",
+                        help="torch.compile the training forward (a speed option; compiling takes minutes on CPU)")
     parser.set_defaults(func=run)
 
 
@@ -74,6 +78,6 @@ def run(args: argparse.Namespace) -> int:
         lr_min=args.lr_min, init_from=args.init_from,
     )
     summary = train(args.data_dir, args.out, config, str(resolve_device(args.device)), args.save_every,
-                    args.sample_every, args.max_minutes)
+                    args.sample_every, args.max_minutes, channels_last=args.channels_last, compile=args.compile)
     print(json.dumps(summary, indent=2))
     return 0

@@ -156,12 +156,17 @@ def loss_weights(config: TrainConfig, alpha_bar: torch.Tensor) -> torch.Tensor:
 class Trainer:
     """Owns the model, its EMA, the optimiser and the RNG; ``run`` trains to ``config.steps``."""
 
-    def __init__(self, config: TrainConfig, images: torch.Tensor, run_dir: str | Path, device: str = "cpu"):
+    def __init__(self, config: TrainConfig, images: torch.Tensor, run_dir: str | Path, device: str = "cpu",
+                 channels_last: bool = False, compile: bool = False):
+        """``channels_last`` and ``compile`` (torch.compile of the training forward) change speed only,
+        not the run's result beyond float rounding, so they are not part of ``config``."""
         self.config = config
         self.images = images
         self.run_dir = Path(run_dir)
         self.device = torch.device(device)
-        self.model = new_denoiser(config).to(self.device).train()
+        self.memory_format = torch.channels_last if channels_last else torch.contiguous_format
+        self.model = new_denoiser(config).to(self.device, memory_format=self.memory_format).train()
+        self.forward = torch.compile(self.model) if compile else self.model
         self.ema = new_denoiser(config).to(self.device).eval().requires_grad_(False)
         if config.init_from:
             self.model.network.load_state_dict(load_model(config.init_from).network.state_dict())
@@ -188,9 +193,9 @@ class Trainer:
     def train_step(self) -> float:
         x0, eps, index = (t.to(self.device) for t in self.sample_batch())
         alpha_bar = alpha_bar_at(self.model.schedule, index.cpu()).to(self.device)
-        x_t = q_sample(x0, eps, alpha_bar)
+        x_t = q_sample(x0, eps, alpha_bar).contiguous(memory_format=self.memory_format)
         target = training_target(self.config.prediction, x0, eps, alpha_bar)
-        per_sample = F.mse_loss(self.model(x_t, index), target, reduction="none").flatten(1).mean(1)
+        per_sample = F.mse_loss(self.forward(x_t, index), target, reduction="none").flatten(1).mean(1)
         loss = (loss_weights(self.config, alpha_bar.flatten().float()) * per_sample).mean()
         for group in self.optimizer.param_groups:
             group["lr"] = learning_rate(self.config, self.step)
@@ -300,11 +305,13 @@ class Trainer:
 
 
 def train(data_dir, run_dir, config: TrainConfig, device: str = "cpu", save_every: int = 1000,
-          sample_every: int = 0, max_minutes: float | None = None, progress: bool = True) -> dict:
-    """Train (or resume) a run on the images under ``data_dir``; exports ``run_dir/model``."""
+          sample_every: int = 0, max_minutes: float | None = None, progress: bool = True,
+          channels_last: bool = False, compile: bool = False) -> dict:
+    """Train (or resume) a run on the images under ``data_dir``; exports ``run_dir/model``.
+    ``channels_last`` / ``compile``: speed options of :class:`Trainer` (same result up to rounding)."""
     files = find_images(data_dir)
     images = load_training_images(files, config.image_size, progress)
-    trainer = Trainer(config, images, run_dir, device)
+    trainer = Trainer(config, images, run_dir, device, channels_last=channels_last, compile=compile)
     resumed = trainer.load_checkpoint()
     summary = trainer.run(save_every, sample_every, max_minutes, progress)
     summary.update({"resumed": resumed, "images": len(files), "data_dir": str(data_dir)})
