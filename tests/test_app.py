@@ -343,3 +343,29 @@ def test_teaching_endpoint(server):
     plot, table = Client(url, verbose=False).predict(4.0, 0.5, 0.3, -0.5, "ddim", 30, 300, api_name="/toy")
     assert "exact target" in table and "| reverse |" in table and "| ideal |" in table
     assert plot is not None
+
+
+def test_out_of_domain_input_gets_a_notice_above_the_maps(tiny_model_dir, scene_png, tmp_path):
+    """With a domain.json beside the model that no input passes (threshold 0), the page puts the
+    check's message above the maps and the zip holds domain.json."""
+    import json
+    import shutil
+
+    import app
+    from anomsynth.domain import DomainCalibration, feature_names
+
+    pytest.importorskip("anomsynth.domain")
+    model = shutil.copytree(tiny_model_dir, tmp_path / "model")
+    timesteps = (50, 200, 400)
+    d = len(feature_names(timesteps))
+    DomainCalibration(timesteps, np.zeros(d), np.eye(d), threshold=0.0, model="tiny",
+                      image_size=(16, 20)).save(model / "domain.json")
+    demo = app.build_app(model=model, device="cpu", stream_every=0.0, examples_dir=None)
+    with serving(demo) as url:
+        out = call(Client(url, verbose=False), scene_png, samples=1)
+    notice = out["domain_notice"]
+    text = notice["value"] if isinstance(notice, dict) else notice
+    assert "Outside the model's world" in text and "its anomaly map means nothing here" in text
+    with zipfile.ZipFile(out["download"]) as archive:
+        report = json.loads(archive.read("domain.json"))
+    assert report["in_domain"] is False and report["threshold"] == 0.0 and report["score"] > 0

@@ -151,7 +151,7 @@ def test_step_scrubber_shows_earlier_steps(page):
     page.wait_for_selector("text=step 1/8: t = 600")  # the default: 8 steps (each of 6 samples)
     page.wait_for_function("s => { const i = document.querySelector('#live-xt img'); return i && i.src !== s; }",
                            arg=before)
-    assert _src(page, "live-grad") is not None
+    _wait_for_panels(page, ["live-grad"])
 
 
 def test_download_all_zip_holds_images_maps_settings_and_command(page):
@@ -186,12 +186,17 @@ def test_rerun_viewer_opens_on_sample_0(page):
     page.wait_for_function("s => { const t = document.querySelector('#status').innerText;"
                            " return t.includes('done in') && t !== s; }", arg=before, timeout=120_000)
     viewer = page.locator("#rerun-viewer")
-    viewer.wait_for(state="visible", timeout=60_000)
-    viewer.scroll_into_view_if_needed()
+    viewer.wait_for(state="visible", timeout=300_000)  # the viewer's 70 MB of JavaScript and wasm load first
     page.wait_for_function("""() => { const c = document.querySelector('#rerun-viewer canvas');
-                                      return c && c.width > 300 && c.height > 200; }""", timeout=90_000)
+                                      return c && c.width > 300 && c.height > 200; }""", timeout=180_000)
+    page.evaluate("() => document.querySelector('#rerun-viewer').scrollIntoView()")
     time.sleep(6)  # the wasm viewer decodes the recording and lays out its views
-    shot = viewer.screenshot(path=str(ARTIFACTS / "app-rerun.png"))
+    # the canvas redraws all the time (an element screenshot never sees it "stable"): the page, clipped to it
+    box = page.wait_for_function("""() => { const e = document.querySelector('#rerun-viewer canvas');
+        if (!e) return null; e.scrollIntoView(); const r = e.getBoundingClientRect();
+        return r.height > 200 ? {x: r.x, y: r.y, width: r.width, height: r.height} : null; }""",
+                                 timeout=120_000).json_value()
+    shot = page.screenshot(path=str(ARTIFACTS / "app-rerun.png"), clip=box)
     picture = np.asarray(Image.open(io.BytesIO(shot)).convert("RGB")).astype(np.int16)
     h, w = picture.shape[:2]
     row = picture[int(0.08 * h):int(0.45 * h)]  # the first row of views: sample 0's four images
@@ -274,5 +279,8 @@ def test_teaching_tab_labels_a_diverged_run_and_answers_bad_values(page):
 
 
 def test_no_request_left_the_machine(page):
+    """Every request went to the app's own server; the Rerun viewer's update check
+    (api.github.com) is refused by the page's Content-Security-Policy before it is sent."""
+    assert any("/gradio_api/" in url for url in REQUESTS)
     hosts = {urlparse(url).hostname for url in REQUESTS if urlparse(url).scheme in ("http", "https", "ws", "wss")}
     assert REQUESTS and hosts <= {"127.0.0.1"}, sorted(hosts)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import OrderedDict
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
 from types import SimpleNamespace
 
@@ -61,21 +61,23 @@ class PerfectEdits:
     enter (the twin is the edit). One background worker computes them (the defaults' at start,
     others right after a run of an example), so the button only draws: the content null's
     expectation at the twin's full resolution is the slow part (seconds to a minute on a busy CPU).
-    At most ``max_entries`` results are kept (each two ``(H, W)`` maps)."""
+    What is asked for last is computed first. At most ``max_entries`` results are kept (each two
+    ``(H, W)`` maps)."""
 
     def __init__(self, pool: ModelPool, device: str, examples, max_entries: int = 24):
         self.pool, self.device, self.max_entries = pool, device, max_entries
         self.examples = {e.key: e for e in examples if e.twin_path is not None}
         self._futures: OrderedDict[tuple, Future] = OrderedDict()
-        self._lock = threading.Lock()
-        self._worker = ThreadPoolExecutor(1, thread_name_prefix="anomsynth-perfect-edit")
+        self._pending: OrderedDict[tuple, tuple] = OrderedDict()  # key -> the job's arguments; last = next
+        self._lock = threading.Condition()
+        self._worker: threading.Thread | None = None
 
     def key(self, image_key: str, choice: ModelChoice, settings: dict) -> tuple:
         analysis = tuple((name, str(settings.get(name))) for name in ANALYSIS_FIELDS if name != "embedding")
         return image_key, choice.key(self.pool.builtin), analysis
 
     def get(self, image_key: str, choice: ModelChoice, settings: dict, segment_levels=None) -> Future | None:
-        """The future ``(twin (3, H, W), AnalysisResult)`` for an example (None: not an example)."""
+        """The future ``(twin (3, H, W), maps)`` for an example (None: not an example)."""
         example = self.examples.get(image_key)
         if example is None:
             return None
@@ -83,16 +85,36 @@ class PerfectEdits:
         with self._lock:
             future = self._futures.pop(key, None)
             if future is None or (future.done() and future.exception() is not None):  # a failure is retried
-                future = self._worker.submit(self._compute, example, choice, dict(settings), segment_levels)
+                future = Future()
+                self._pending[key] = (future, example, choice, dict(settings), segment_levels)
+            elif key in self._pending:
+                self._pending.move_to_end(key)  # asked for again: next in line
             self._futures[key] = future  # most recently used last
             while len(self._futures) > self.max_entries:
-                self._futures.popitem(last=False)
+                self._futures.popitem(last=False)  # a pending job still runs: someone may wait for it
+            if self._worker is None:
+                self._worker = threading.Thread(target=self._work, name="anomsynth-perfect-edits", daemon=True)
+                self._worker.start()
+            self._lock.notify()
         return future
 
     def warm(self, settings: dict, choice: ModelChoice | None = None) -> None:
         """Start computing every example's perfect edit with ``settings`` (in the background)."""
-        for key in self.examples:
+        for key in reversed(list(self.examples)):  # the first example first
             self.get(key, choice or ModelChoice(), settings)
+
+    def _work(self) -> None:
+        while True:
+            with self._lock:
+                while not self._pending:
+                    self._lock.wait()
+                _, (future, *job) = self._pending.popitem(last=True)
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                future.set_result(self._compute(*job))
+            except BaseException as error:  # handed to whoever waits for it
+                future.set_exception(error)
 
     def _compute(self, example, choice: ModelChoice, settings: dict, segment_levels):
         config = detector_config(settings, model=model_spec(self.pool, choice), device=self.device)

@@ -90,7 +90,7 @@ def example_gallery(examples) -> gr.Gallery:
         failure = " · failure" if "FAILURE" in e.caption else ""
         items.append((thumb, f"{e.name.replace('world-', '')} · {ap}{failure}"))
     return gr.Gallery(items, label="examples with ground truth (image | OOD mask, AP with the defaults); click to run",
-                      elem_id="examples", columns=3, height="auto", allow_preview=False, object_fit="contain")
+                      elem_id="examples", columns=3, rows=2, height=300, allow_preview=False, object_fit="contain")
 
 
 def example_notes(examples) -> str:

@@ -29,6 +29,10 @@ from anomsynth.ui.teaching_tab import teaching_tab
 log = logging.getLogger("anomsynth.app")
 SESSIONS = 64  # browser sessions whose last results the server keeps
 SESSION_TTL_S = 3600  # and for how long after their last run
+# The page talks to its own server only: the embedded Rerun viewer (gradio_rerun 0.39) asks
+# api.github.com for Rerun's latest release and has no switch for it; this policy blocks that
+# request (and any other to a foreign host) in the visitor's browser before it is sent.
+HEAD = """<meta http-equiv="Content-Security-Policy" content="connect-src 'self' data: blob:">"""
 EXAMPLES_DIR = Path(__file__).resolve().parents[2] / "assets" / "examples"
 
 SETTING_NAMES = ("strength", "steps", "samples", "guidance", "sampler", "t_start", "seed", "eta", "robust_scale",
@@ -129,7 +133,7 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
     demo.pool = server.pool  # for tests and benchmarks
     demo.server_state = server
     # at most SESSIONS sessions' results are held (the oldest go first), each a few MB
-    demo.launch_kwargs = {"css": CSS, "run_history": False, "footer_links": ["api", "gradio"],
+    demo.launch_kwargs = {"css": CSS, "head": HEAD, "run_history": False, "footer_links": ["api", "gradio"],
                           "state_session_capacity": SESSIONS}
     return demo
 
