@@ -210,6 +210,7 @@ def _featup_state_dict(feat_dim, seed=0):
     return sd
 
 
+@pytest.mark.slow
 def test_jbu_loads_featup_state_dict_strictly_and_uses_it(tmp_path):
     sd = _featup_state_dict(6)
     stack = jbu_from_featup_state_dict(sd)
@@ -299,7 +300,8 @@ def test_analyze_cli_writes_all_outputs(tmp_path):
     Image.fromarray(inp).save(tmp_path / "in.png")
     Image.fromarray(edited).resize((24, 20)).save(tmp_path / "ed.png")  # edit at a smaller size
     out = tmp_path / "out"
-    rc = main(["analyze", str(tmp_path / "in.png"), str(tmp_path / "ed.png"), "-o", str(out), "--features", "rgb"])
+    rc = main(["analyze", str(tmp_path / "in.png"), str(tmp_path / "ed.png"), "-o", str(out), "--features", "rgb",
+               "--embedding", "pca"])  # PCA: the same picture file; t-SNE is tested by test_joint_embedding_...
     assert rc == 0
     for name in ("anomaly.npy", "anomaly.png", "overlay.png", "tsne.png", "segments.png", "rgbdiff.png"):
         assert (out / name).is_file(), name

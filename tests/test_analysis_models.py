@@ -45,6 +45,7 @@ def maskclip_reference(visual, images):
     return x.transpose(1, 2).reshape(len(x), 512, 14, 14)
 
 
+@pytest.mark.slow
 def test_maskclip_by_path_matches_step_by_step_reference(clip_model_file):
     model, path = clip_model_file
     extractor = load_features("maskclip", weights=path)
@@ -121,6 +122,7 @@ def tiny_sam_file(tmp_path_factory):
     return sam, path
 
 
+@pytest.mark.slow
 def test_tiny_sam_by_path_gives_masks_of_image_size(tiny_sam_file):
     original, path = tiny_sam_file
     sam = load_sam(path, kind=TINY)

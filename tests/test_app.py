@@ -72,6 +72,7 @@ def reference(model_dir, image, seed, **overrides):
     return Detector(config).detect(load_image(image), seed=seed)
 
 
+@pytest.mark.slow
 def test_api_matches_the_library(server, scene_png, tiny_model_dir):
     url, _ = server
     out = call(Client(url, verbose=False), scene_png, seed=3, record=True, embedding="tsne", samples=2)
@@ -106,6 +107,7 @@ def test_api_matches_the_library(server, scene_png, tiny_model_dir):
     np.testing.assert_allclose(spread, expected.uncertainty, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_compared_modes_run_with_the_same_seed_on_one_scale(server, scene_png, tiny_model_dir):
     url, _ = server
     client = Client(url, verbose=False)
@@ -120,6 +122,7 @@ def test_compared_modes_run_with_the_same_seed_on_one_scale(server, scene_png, t
     assert out["threshold"]["maximum"] == pytest.approx(max(main.max(), forward.max()), abs=1.01e-4)
 
 
+@pytest.mark.slow
 def test_other_settings_change_the_result(server, scene_png, tiny_model_dir):
     url, _ = server
     client = Client(url, verbose=False)
@@ -132,6 +135,7 @@ def test_other_settings_change_the_result(server, scene_png, tiny_model_dir):
     np.testing.assert_allclose(a, d, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_inpaint_fills_the_flagged_pixels_and_keeps_the_rest(server, scene_png):
     from scipy.ndimage import binary_dilation
 
@@ -153,6 +157,7 @@ def test_inpaint_fills_the_flagged_pixels_and_keeps_the_rest(server, scene_png):
     assert np.abs(filled - source)[flagged].mean() > 5  # the flagged pixels were re-synthesised
 
 
+@pytest.mark.slow
 def test_perfect_edit_compares_an_example_with_its_clean_twin(server, scene_png, tiny_model_dir):
     """The button analyses the example's shipped clean twin with the last run's settings; the AP
     it reports is the library's for (input, twin); a non-example gets a message, not a picture."""
@@ -187,6 +192,7 @@ def _expect_message(client, image, match, **overrides):
     assert "--" not in out["status"]  # written for the page, not the command line
 
 
+@pytest.mark.slow
 def test_bad_inputs_get_page_messages_and_the_app_keeps_serving(server, scene_png, tmp_path):
     url, _ = server
     client = Client(url, verbose=False)
@@ -223,6 +229,7 @@ def test_bad_inputs_get_page_messages_and_the_app_keeps_serving(server, scene_pn
     assert anomaly_of(call(client, scene_png, steps=2)).shape == (48, 60)  # and the server still answers
 
 
+@pytest.mark.slow
 def test_four_simultaneous_clients_get_their_own_results(server, scene_png, tiny_model_dir):
     url, demo = server
     seeds = {0: 10, 1: 11, 2: 12, 3: 13}
@@ -251,6 +258,7 @@ def test_four_simultaneous_clients_get_their_own_results(server, scene_png, tiny
     assert demo.pool.loads == loads  # no new load: replicas of the loaded model serve concurrent requests
 
 
+@pytest.mark.slow
 def test_model_paths_are_refused_on_a_space(tiny_model_dir, scene_png, monkeypatch):
     """With SPACE_ID set (a Hugging Face Space) a visitor cannot make the server open a path,
     unless the operator turns paths on; the refusal is one line and names no server path."""
@@ -278,6 +286,7 @@ def test_model_paths_are_refused_on_a_space(tiny_model_dir, scene_png, monkeypat
     assert app.build_app(model=tiny_model_dir, device="cpu", examples_dir=None, preload=False).pool.allow_paths
 
 
+@pytest.mark.slow
 def test_perfect_edits_and_zips_from_several_clients_arrive_whole(server):
     """Several clients run the same example and at once fetch its perfect edit (the same picture
     for all) and their zips: every response is as long as its Content-Length says (Gradio once
@@ -345,6 +354,7 @@ def test_teaching_endpoint(server):
     assert plot is not None
 
 
+@pytest.mark.slow
 def test_out_of_domain_input_gets_a_notice_above_the_maps(tiny_model_dir, scene_png, tmp_path):
     """With a domain.json beside the model that no input passes (threshold 0), the page puts the
     check's message above the maps and the zip holds domain.json."""

@@ -21,6 +21,5 @@ def test_shipped_model_loads_and_samples():
     assert float(samples.std()) > 0.05  # a scene, not a flat image
     assert not torch.allclose(samples[0], samples[1], atol=1e-2)
     # sky is brighter than ground, as in every world scene: a cheap check that it learned the layout
-    # (averaged over a few samples, top quarter vs bottom quarter)
-    more = sample_unguided(model, 8, steps=10, seed=1)
-    assert float(more[:, :, : height // 4].mean()) > float(more[:, :, -height // 4:].mean())
+    # (the two samples' top quarter vs bottom quarter: 0.48 against 0.35; 8 samples of 10 steps: 0.52 against 0.39)
+    assert float(samples[:, :, : height // 4].mean()) > float(samples[:, :, -height // 4:].mean()) + 0.05

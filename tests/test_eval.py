@@ -50,6 +50,7 @@ def single(world, tiny_model_dir, tmp_path_factory):
     return out, run(_config(world, tiny_model_dir, out, plots=True))
 
 
+@pytest.mark.slow
 def test_end_to_end_on_four_world_images(single):
     out, results = single
     assert results["n_images"] == 4 and results["images_computed"] == 4
@@ -81,6 +82,7 @@ def test_end_to_end_on_four_world_images(single):
     assert results["methods"][0]["weighted"]["ap"] == pytest.approx(exact, abs=2e-3)
 
 
+@pytest.mark.slow
 def test_intervals_comparisons_and_failure_attribution(single):
     out, results = single
     assert results["bootstrap"]["resamples"] == 1000
@@ -112,6 +114,7 @@ def test_intervals_comparisons_and_failure_attribution(single):
     assert crops and crops[0].stat().st_size > 2000 and "Failure attribution of `ours`" in table
 
 
+@pytest.mark.slow
 def test_resume_computes_nothing_and_settings_are_checked(single, world, tiny_model_dir):
     out, first = single
     again = run(_config(world, tiny_model_dir, out))
@@ -136,6 +139,7 @@ def test_resume_computes_nothing_and_settings_are_checked(single, world, tiny_mo
         run(_config(world, tiny_model_dir, out, edit=EditConfig(steps=4)))
 
 
+@pytest.mark.slow
 def test_ray_two_workers_give_the_numbers_of_one(single, world, tiny_model_dir, tmp_path):
     out1, first = single
     results = run(_config(world, tiny_model_dir, tmp_path / "ray", workers=2))
@@ -150,6 +154,7 @@ def test_ray_two_workers_give_the_numbers_of_one(single, world, tiny_model_dir, 
         np.testing.assert_allclose(a, b, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_samples_and_anytime_rows(world, tiny_model_dir, tmp_path, single):
     """eval --samples 2 --anytime 3: the 2-seed row is the mean of two single-seed detections;
     the anytime rows come from the run that also gives ours (whose map is unchanged)."""

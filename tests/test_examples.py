@@ -38,6 +38,7 @@ def hottest_segment_on_anomaly(result, mask: np.ndarray) -> float:
     return hottest_segment_share(analysis.anomaly, analysis.segment_ids, mask)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0])
 def test_hottest_segment_lies_on_the_anomaly_in_most_examples(seed):
     detector = Detector()
@@ -56,6 +57,7 @@ def test_hottest_segment_lies_on_the_anomaly_in_most_examples(seed):
     assert np.mean(list(precision.values())) > 0.44, precision  # 0.463 measured (0.413 with one segment scale)
 
 
+@pytest.mark.slow
 def test_given_perfect_edits_the_analysis_finds_five_of_six():
     """The same analysis with each example's clean twin (``NAME_twin.png``, the scene rendered
     without its anomalies) as the edit: the misses of the test above are the edit's. 5 of 6 hit

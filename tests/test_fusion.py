@@ -128,16 +128,20 @@ def test_upsampler_names_are_honest():
     with pytest.raises(AnomsynthError, match="FeatUp's learned JBU"):
         Analyzer(AnalyzerConfig(upsample="jbu"))
     learned = JBUStack(learned=True, feat_dim=4)
-    sizes = [tuple(g.shape[-2:]) for _, g, _ in learned.stages((14, 14), torch.rand(1, 3, 224, 224))]
-    assert sizes == [(28, 28), (56, 56), (112, 112), (224, 224)]  # FeatUp: fixed 2x stages
-    out = upsample(torch.rand(1, 4, 14, 14), torch.rand(1, 3, 100, 90), "jbu", upsampler=learned)
+    sizes = [tuple(g.shape[-2:]) for _, g, _ in learned.stages((7, 7), torch.rand(1, 3, 112, 112))]
+    assert sizes == [(14, 14), (28, 28), (56, 56), (112, 112)]  # FeatUp: fixed 2x stages
+    out = upsample(torch.rand(1, 4, 7, 7), torch.rand(1, 3, 100, 90), "jbu", upsampler=learned)
     assert out.shape == (1, 4, 100, 90)  # 16x, then resized to the guide
 
 
-def test_registry_lists_every_space_and_imports_without_cycles():
+def test_registry_lists_every_space():
     assert {"lab", "texture", "unet", "rgb", "ssim", "maskclip"} <= set(available_features())
     with pytest.raises(AnomsynthError, match="unknown features"):
         load_features("nope")
+
+
+@pytest.mark.slow  # five fresh interpreters; the import graph is checked statically by test_engine_imports
+def test_analysis_modules_import_alone():
     for module in ("anomsynth.analysis.unet_features", "anomsynth.analysis.features",
                    "anomsynth.analysis.registry", "anomsynth.analysis.analyze", "anomsynth.pipeline"):
         subprocess.run([sys.executable, "-c", f"import {module}"], check=True)
@@ -151,6 +155,7 @@ def test_joint_features_weigh_spaces_alike():
     assert lab_energy == pytest.approx(unet_energy.item(), rel=0.05)
 
 
+@pytest.mark.slow
 def test_detector_calibration_and_the_calibrate_command(tiny_model_dir, tmp_path):
     config = DetectorConfig(model=str(tiny_model_dir), edit=EditConfig(steps=2, t_start=300))
     detector = Detector(config)

@@ -32,6 +32,7 @@ def assert_on_target(report):
     assert abs(report["target_mean"] - 0.5) > 0.2  # the guidance really had to move it
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("evaluate_at", ["x_t", "mean"])
 @pytest.mark.parametrize("name", list(SAMPLERS))
 def test_ideal_guidance_hits_the_target_or_is_refused(name, evaluate_at):
@@ -43,6 +44,7 @@ def test_ideal_guidance_hits_the_target_or_is_refused(name, evaluate_at):
     assert_on_target(run_toy(experiment))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
 def test_the_defaults_hit_the_target(sampler):
     """EditConfig's defaults (DDIM: 50 steps, DDPM: every timestep; g at x_t), shared by the toy."""

@@ -122,12 +122,14 @@ def within(report, sigmas=3.0):
             and abs(report["sample_var"] - report["target_var"]) < sigmas * report["var_standard_error"])
 
 
+@pytest.mark.slow
 def test_unguided_reproduces_the_prior():
     report = toy("none")
     assert abs(report["sample_mean"] - 0.5) < 3 * report["mean_standard_error"]
     assert abs(report["sample_var"] - 0.09) < 3 * report["var_standard_error"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sampler, steps, evaluate_at", [("ddpm", None, "x_t"), ("ddim", 1000, "x_t")])
 def test_ideal_guidance_reproduces_the_posterior(sampler, steps, evaluate_at):
     """Mean and variance (the mean alone, for every combination: test_guidance_exact.py)."""
@@ -137,6 +139,7 @@ def test_ideal_guidance_reproduces_the_posterior(sampler, steps, evaluate_at):
     assert abs(report["target_mean"] - 0.5) > 0.2  # the guidance really had to move it
 
 
+@pytest.mark.slow
 def test_baselines_miss_the_posterior():
     """A check that the toy can tell modes apart: the baselines land clearly off target."""
     for mode in ("mismatched", "forward", "reverse-approx"):
