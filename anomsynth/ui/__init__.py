@@ -7,5 +7,7 @@ Gradio is imported by the page and its handlers: :mod:`~anomsynth.ui.page` (buil
 testable without a server: :mod:`~anomsynth.ui.controls` (settings by name, input checks),
 :mod:`~anomsynth.ui.model_pool`, :mod:`~anomsynth.ui.panels` (pictures, the zip),
 :mod:`~anomsynth.ui.streaming`, :mod:`~anomsynth.ui.session`, :mod:`~anomsynth.ui.examples`,
-:mod:`~anomsynth.ui.teaching` and :mod:`~anomsynth.ui.server`. Everything computed comes from
+:mod:`~anomsynth.ui.teaching`, :mod:`~anomsynth.ui.pictures` (pictures handed over as files),
+:mod:`~anomsynth.ui.rerun_view` (the page's Rerun layout), :mod:`~anomsynth.ui.memory` and
+:mod:`~anomsynth.ui.server`. Everything computed comes from
 :class:`anomsynth.pipeline.Detector`; the UI never imports the CLI."""

@@ -3,6 +3,7 @@ the map flags?) and the perfect edit (the analysis given a bundled example's cle
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections import OrderedDict
@@ -104,6 +105,10 @@ class PerfectEdits:
             self.get(key, choice or ModelChoice(), settings)
 
     def _work(self) -> None:
+        try:  # below the runs: on a busy CPU a visitor's run goes first (Linux: a thread is a task)
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
+        except (AttributeError, OSError):
+            pass
         while True:
             with self._lock:
                 while not self._pending:
