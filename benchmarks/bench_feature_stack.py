@@ -111,7 +111,8 @@ def main() -> None:
         result = json.loads(done.stdout.strip().splitlines()[-1])
         result["load_1min_before"] = round(load_before, 2)
         results.append(result)
-        print(f"{part:13s} build {result['build_s']:7.2f} s  run {result['run_s']:7.2f} s  cpu {result['cpu_s']:7.2f} s  "
+        print(f"{part:13s} build {result['build_s']:7.2f} s  run {result['run_s']:7.2f} s  "
+              f"cpu {result['cpu_s']:7.2f} s  "
               f"peak {result['peak_rss_mb']:6d} MB  out {tuple(result['output_shape'])}  load {load_before:.1f}",
               flush=True)
     print(f"cores {os.cpu_count()}, threads {args.threads}, load average now {os.getloadavg()}")
