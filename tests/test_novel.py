@@ -134,6 +134,7 @@ def test_repeated_seed_refused():
         check_disjoint(records + [{"scene": "world-ood", "seed": 3}])
 
 
+@pytest.mark.slow
 def test_same_for_any_worker_count(tmp_path):
     a = write_novel_dataset(tmp_path / "a", 2, 2, size=(24, 30), seed=5, n_id=1, workers=1, progress=False)
     b = write_novel_dataset(tmp_path / "b", 2, 2, size=(24, 30), seed=5, n_id=1, workers=2, progress=False)

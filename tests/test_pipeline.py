@@ -32,7 +32,7 @@ def test_unet_features_see_changes_and_ignore_identity(tiny_model_dir):
 
 
 def small_detector(model_dir, **analysis):
-    config = DetectorConfig(model=str(model_dir), edit=EditConfig(steps=3, t_start=400, seed=1),
+    config = DetectorConfig(model=str(model_dir), edit=EditConfig(steps=3, t_start=400, seed=1, samples=2),
                             analysis=AnalyzerConfig(features="unet", embedding="pca", **analysis))
     return Detector(config)
 
