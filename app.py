@@ -8,6 +8,8 @@ the page, then the analysis shows where the edit changed the image: the anomaly 
 Environment: ``ANOMSYNTH_MODEL`` (what "built-in default" loads; default ``default``),
 ``ANOMSYNTH_DEVICE`` (auto | cpu | cuda), ``ANOMSYNTH_CONCURRENCY`` (requests run at once;
 default 1 on CPU, 2 on a GPU), ``ANOMSYNTH_ALLOW_MODEL_PATHS`` (0 refuses user-given model paths),
+``ANOMSYNTH_WEIGHTS`` (a folder with the paper's weights: the page then offers the paper's
+configuration, :mod:`anomsynth.ui.paper_mode`),
 ``GRADIO_SERVER_NAME`` / ``GRADIO_SERVER_PORT``. This file only starts the server: the page is
 :mod:`anomsynth.ui.page` (controls named after the library's settings, :mod:`anomsynth.ui.controls`),
 and everything computed comes from :class:`anomsynth.pipeline.Detector`.

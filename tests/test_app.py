@@ -24,7 +24,8 @@ from anomsynth.ui.server import serving  # noqa: E402
 from anomsynth.world import render_scene  # noqa: E402
 
 MODEL_DEFAULTS = dict(source="built-in default", model_path="", ddpm_dim=64, ddpm_mults="1,2,4,8",
-                      ddpm_objective="pred_v", ddpm_schedule="sigmoid", ddpm_timesteps=1000, ddpm_size="152x240")
+                      ddpm_objective="pred_v", ddpm_schedule="sigmoid", ddpm_timesteps=1000, ddpm_size="152x240",
+                      configuration="built-in model (64x80 world)")
 
 
 def arguments(image, **overrides):

@@ -110,6 +110,17 @@ def input_controls(c: dict, examples) -> None:
             gr.Markdown(example_notes(examples), elem_classes=["caption"])
 
 
+def configuration_controls(c: dict, paper) -> None:
+    """The built-in model or the paper's configuration (offered where its weights are on the server;
+    else one line naming the files missing)."""
+    from anomsynth.ui.paper_mode import BUILTIN
+
+    choices = [BUILTIN, paper.label] if paper.ready else [BUILTIN]
+    c["configuration"] = gr.Radio(choices, value=BUILTIN, label="configuration", elem_id="configuration",
+                                  visible=paper.ready)
+    c["paper_note"] = gr.Markdown(paper.note, elem_id="paper-note", elem_classes=["caption"])
+
+
 def edit_controls(c: dict, defaults: dict, feature_choices: list) -> None:
     """The edit's and the analysis' settings, named after the library's fields."""
     c["strength"] = gr.Slider(2.0, 6.0, value=defaults["strength"], step=0.1, elem_id="strength",

@@ -37,7 +37,8 @@ def env_flag(name: str, default: bool) -> bool:
 
 @dataclass(frozen=True)
 class ModelChoice:
-    """Which denoiser a request uses. ``source``: default | folder | ddpm-pytorch; ``ddpm`` holds
+    """Which denoiser a request uses. ``source``: default | folder | ddpm-pytorch | paper (``path``:
+    the paper's model spec, ``authors-rugd:PATH``, found by the server); ``ddpm`` holds
     the denoising-diffusion-pytorch settings a checkpoint does not record."""
 
     source: str = "default"
@@ -47,6 +48,8 @@ class ModelChoice:
     def key(self, builtin: str) -> tuple:
         if self.source == "default":
             return ("default", builtin)
+        if self.source == "paper":
+            return ("paper", self.path)
         d = self.ddpm
         settings = None if d is None else (d.dim, tuple(d.dim_mults), d.objective, d.beta_schedule, d.timesteps,
                                            tuple(d.image_size))
@@ -86,6 +89,8 @@ class ModelPool:
     def _load(self, choice: ModelChoice) -> Denoiser:
         if choice.source == "default":
             return load_model(self.builtin, self.device)
+        if choice.source == "paper":  # the operator's weights (anomsynth.ui.paper_mode), not a visitor's path
+            return load_model(choice.path, self.device)
         if not self.allow_paths:
             raise AnomsynthError("this app only serves its built-in model (model paths are disabled)")
         path = Path(choice.path.strip()).expanduser() if choice.path and choice.path.strip() else None

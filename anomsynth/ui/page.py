@@ -20,8 +20,17 @@ from anomsynth.ui import feedback, followups, memory, run_events, views
 from anomsynth.ui.controls import OFFLINE_FEATURES, default_values, feature_availability
 from anomsynth.ui.examples import ground_truth_table, load_examples, twin_table
 from anomsynth.ui.followups import PerfectEdits
-from anomsynth.ui.layout import CSS, INTRO, edit_controls, input_controls, model_controls, results_column
+from anomsynth.ui.layout import (
+    CSS,
+    INTRO,
+    configuration_controls,
+    edit_controls,
+    input_controls,
+    model_controls,
+    results_column,
+)
 from anomsynth.ui.model_pool import ModelPool, auto_device, env_flag
+from anomsynth.ui.paper_mode import PAPER_EDIT, PaperMode, paper_mode
 from anomsynth.ui.pictures import PictureFiles, as_files
 from anomsynth.ui.session import Session
 from anomsynth.ui.teaching_tab import teaching_tab
@@ -38,7 +47,7 @@ EXAMPLES_DIR = Path(__file__).resolve().parents[2] / "assets" / "examples"
 SETTING_NAMES = ("strength", "steps", "samples", "guidance", "sampler", "t_start", "seed", "eta", "robust_scale",
                  "evaluate_at", "features", "upsample", "segments", "embedding")
 INPUT_NAMES = ("image", *SETTING_NAMES, "compare", "record", "source", "model_path", "ddpm_dim", "ddpm_mults",
-               "ddpm_objective", "ddpm_schedule", "ddpm_timesteps", "ddpm_size")
+               "ddpm_objective", "ddpm_schedule", "ddpm_timesteps", "ddpm_size", "configuration")
 OUTPUT_NAMES = ("status", "stop", "live", "results", "x_t", "mu0", "grad", "scrub", "scrub_caption", "input", "edited",
                 "tsne", "anomaly", "anomaly_bar", "threshold", "mask", "scores", "comparison", "rgb", "rgb_bar",
                 "segment_view", "download", "command", "rrd", "viewer", "inpainted", "inpaint_status", "perfect",
@@ -65,6 +74,7 @@ class Server:
     model_size: tuple | None = None
     perfect: PerfectEdits | None = None  # the examples' perfect edits, shared by every session
     pictures: PictureFiles = field(default_factory=PictureFiles)  # the pictures the page is sent, as files
+    paper: PaperMode = field(default_factory=lambda: PaperMode(False, missing=("its weights",)))  # paper_mode.py
 
 
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1", "")
@@ -96,6 +106,11 @@ def make_server(model, device, concurrency, examples_dir, allow_model_paths, str
     memory.limit_arenas()
     server = Server(ModelPool(model, device, allow_paths=allow_model_paths), device, concurrency,
                     _stream_every(stream_every), allow_model_paths)
+    try:  # looks at $ANOMSYNTH_WEIGHTS and the caches (reads tensor shapes only)
+        server.paper = paper_mode()
+    except Exception as error:  # a broken weights folder must not stop the app from starting
+        log.warning("the paper's configuration is off: %s", error)
+    log.info("%s", server.paper.note)
     if preload:
         try:
             server.model_size = server.pool.preload().image_size
@@ -157,11 +172,26 @@ def detect_tab(server: Server) -> dict:
         with gr.Row():
             with gr.Column(scale=1, min_width=340):
                 input_controls(c, server.examples)
+                configuration_controls(c, server.paper)
                 edit_controls(c, default_values(), choices)
                 model_controls(c, server.allow_model_paths)
             with gr.Column(scale=2):
                 results_column(c, size_text)
     return c
+
+
+CONFIGURED = (*PAPER_EDIT, "features", "upsample", "segments")
+
+
+def configuration_outputs(value: str, paper: PaperMode) -> dict:
+    """The controls a change of configuration sets: the paper's cheap edit settings (analysis
+    controls greyed out: the paper's analysis is fixed; the model controls are ignored), or back to
+    the built-in defaults."""
+    on = paper.ready and value == paper.label
+    defaults = default_values()
+    out = {name: (PAPER_EDIT if on else defaults)[name] for name in PAPER_EDIT}
+    out.update({name: gr.update(interactive=not on) for name in ("features", "upsample", "segments")})
+    return out
 
 
 def wire_events(c: dict, server: Server) -> None:
@@ -211,6 +241,8 @@ def wire_events(c: dict, server: Server) -> None:
                                                    f"{', '.join(OFFLINE_FEATURES[:-1])} or {OFFLINE_FEATURES[-1]}"))
         return {}
 
+    c["configuration"].change(lambda v: named(configuration_outputs(v, server.paper)), [c["configuration"]],
+                              [c[name] for name in CONFIGURED], api_visibility="private")
     c["features"].change(check_features, [c["features"]], [c["status"]], api_visibility="private")
     if c.get("gallery") is not None:
         paths = [str(e.image_path) for e in server.examples]

@@ -36,6 +36,7 @@ from anomsynth.ui.controls import (
 from anomsynth.ui.examples import image_key
 from anomsynth.ui.model_pool import SOURCES, ModelChoice, ModelPool, parse_ddpm_settings
 from anomsynth.ui.panels import colourbar, result_from_detection, result_zip, uncertainty_picture
+from anomsynth.ui.paper_mode import paper_cli_args, paper_config
 from anomsynth.ui.session import Session, session
 from anomsynth.ui.streaming import Live, Outcome, stream_detection
 from anomsynth.ui.views import first_map, map_outputs, scrub_outputs
@@ -106,12 +107,25 @@ def run(server, values: dict, state, progress) -> Iterator[dict]:
         memory.release()  # the run's freed buffers back to the system: the resident size stays flat
 
 
+def paper_requested(server, values: dict):
+    """The server's :class:`~anomsynth.ui.paper_mode.PaperMode` when the request chose it, else None."""
+    paper = getattr(server, "paper", None)
+    if paper is not None and paper.ready and values.get("configuration") == paper.label:
+        return paper
+    return None
+
+
 def _run(server, values, s: Session, stop, progress) -> Iterator[dict]:
     pool, device, stream_every = server.pool, server.device, server.stream_every
-    choice, model_args = model_choice(values)
+    paper = paper_requested(server, values)
+    choice, model_args = (ModelChoice("paper", paper.model_spec), paper_cli_args(paper)) if paper \
+        else model_choice(values)
     settings = {name: values[name] for name in EDIT_FIELDS + ANALYSIS_FIELDS if name in values}
     spec = model_spec(pool, choice)
     configs = [detector_config(dict(settings, guidance=mode), model=spec, device=device) for mode in _modes(values)]
+    if paper:
+        configs = [paper_config(config, paper) for config in configs]
+        settings.update(features=configs[0].analysis.features, upsample=configs[0].analysis.upsample, segments=True)
     tensor, notes = prepare_input(values["image"])
     for note in notes:
         gr.Warning(note)
@@ -171,7 +185,7 @@ def _run(server, values, s: Session, stop, progress) -> Iterator[dict]:
         if recorder is not None:
             _finish_recording(recorder, outcomes)
     s.results, s.model = results, choice
-    if server.perfect is not None:  # an example: its perfect edit is ready (or being computed) before the click
+    if server.perfect is not None and paper is None:  # an example: its perfect edit is ready before the click
         server.perfect.get(key, choice, results[0].settings, results[0].segment_levels)
     out = map_outputs(s, results[0])
     out.update(_final_outputs(s, results[0], outcomes[0], run_dir, recorder, notes, device))
