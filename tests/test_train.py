@@ -97,6 +97,7 @@ def test_warm_start_copies_the_exported_weights(tiny_model_dir, tmp_path):
         assert torch.equal(value, source[name]), name
 
 
+@pytest.mark.slow
 def test_device_training_script_runs_tiny_on_cpu(tmp_path):
     import json
     import os
