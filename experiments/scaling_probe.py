@@ -14,7 +14,7 @@ world-val frames, t = 450, 550, 650 (the band 350 < t <= 650 where edits start),
 draw per (frame, t), the MSE of the clamped mu0(x_t) to x0 in [-1, 1], measured at 64x80 (a 96x120
 model's prediction and target both downsampled) so that every candidate is on one scale.
 ``--plot`` draws all curves with a power-law fit each (err = a * cpu_min^-k on the second half of
-the points) and prints where each fit reaches the built-in model's error.
+the points after the learning-rate warm-up) and prints where each fit reaches the built-in model's error.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ from anomsynth.imageio import resize, to_model_range  # noqa: E402
 
 BAND_T = (450, 550, 650)
 COMMON = (64, 80)
+WARMUP = TrainConfig().warmup_steps  # power laws are fitted only to points after the warm-up
 HISTORY = (  # the built-in model's runs (docs/experiments/model-history.md): steps, x0 MSE 350 < t <= 650 there
     ("v1", 2542, 0.0297),  # today's architecture and probe recipe (uniform loss, constant 3e-4), 10,000 images
     ("v2", 2542 + 2700, 0.0254),  # v1 + 2,700 min-SNR-5 cosine-lr steps
@@ -148,15 +149,22 @@ def plot(args) -> None:
 
     rows = [json.loads(line) for path in args.plot.split(",") for line in Path(path).read_text().splitlines()]
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    summary = {}
+    summary, fitted = {}, False
     for k, name in enumerate(dict.fromkeys(r["candidate"] for r in rows)):
         points = [(r["cpu_min"], r["x0_band"]) for r in rows if r["candidate"] == name and r["cpu_min"] > 0]
+        if not points:
+            continue
         cpu, err = zip(*points)
         color = f"C{k}"
         params = next(r["params"] for r in rows if r["candidate"] == name)
         ax.plot(cpu, err, "o-", color=color, label=f"{name} ({params / 1e6:.1f} M)")
-        tail = points[len(points) // 2:] if len(points) >= 4 else points
+        tail = [(r["cpu_min"], r["x0_band"]) for r in rows if r["candidate"] == name and r["step"] >= WARMUP]
+        tail = tail[len(tail) // 2:]
+        if len(tail) < 2:  # no fit to a curve still in (or just out of) its learning-rate warm-up
+            summary[name] = {"last_cpu_min": cpu[-1], "last_x0_band": err[-1], "fit": None}
+            continue
         a, slope = power_fit(*zip(*tail))
+        fitted = True
         grid = torch.logspace(-0.5, 3.5, 60)
         ax.plot(grid, a * grid ** -slope, ":", color=color, alpha=0.7)
         need = (a / args.reference) ** (1 / slope) if slope > 0 else float("inf")
@@ -171,12 +179,15 @@ def plot(args) -> None:
         ax.plot(xs, ys, "k*", ms=9, label="built-in v1, v2, v3 (history, converted)")
         for (name, *_), x, y in zip(HISTORY, xs, ys):
             ax.annotate(name, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=8)
-        points = [(r["cpu_min"], r["x0_band"]) for r in base]
-        a, slope = power_fit(*zip(*(points[len(points) // 2:] + [(xs[0], ys[0])])))
-        summary["base+v1"] = {"a": a, "k": slope, "cpu_min_per_step": per_step, "history_x": xs, "history_y": ys,
-                              "cpu_min_to_reference": (a / args.reference) ** (1 / slope) if slope > 0 else None}
+        summary["history"] = {"cpu_min_per_step": per_step, "cpu_min": xs, "x0_band": ys}
+        points = [(r["cpu_min"], r["x0_band"]) for r in base if r["step"] >= WARMUP]
+        if len(points) >= 4:  # base's tail and v1 (its recipe, run longer): one law
+            a, slope = power_fit(*zip(*(points[len(points) // 2:] + [(xs[0], ys[0])])))
+            summary["base+v1"] = {"a": a, "k": slope,
+                                  "cpu_min_to_reference": (a / args.reference) ** (1 / slope) if slope > 0 else None}
     ax.set(xscale="log", yscale="log", xlabel="training CPU-minutes (one thread)",
-           ylabel="validation x0 MSE, 350 < t ≤ 650", title="Scaling probe at equal compute (dotted: power-law fits)")
+           ylabel="validation x0 MSE, 350 < t ≤ 650",
+           title="Scaling probe at equal compute" + (" (dotted: power-law fits)" if fitted else ""))
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(args.figure, dpi=120)

@@ -57,14 +57,16 @@ class TrainConfig:
         self.channels = tuple(self.channels)
         self.attention_levels = tuple(self.attention_levels)
         if self.loss_weighting not in LOSS_WEIGHTINGS:
-            raise AnomsynthError(f"loss_weighting must be one of {', '.join(LOSS_WEIGHTINGS)}, got {self.loss_weighting!r}")
+            raise AnomsynthError(f"loss_weighting must be one of {', '.join(LOSS_WEIGHTINGS)}, "
+                                 f"got {self.loss_weighting!r}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise AnomsynthError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
         if len(self.attention_levels) != len(self.channels):
             raise AnomsynthError("attention_levels needs one entry per channel level")
         factor = 2 ** (len(self.channels) - 1)
         if self.image_size[0] % factor or self.image_size[1] % factor:
-            raise AnomsynthError(f"image size {self.image_size} must be divisible by {factor} for {len(self.channels)} levels")
+            raise AnomsynthError(f"image size {self.image_size} must be divisible by {factor} "
+                                 f"for {len(self.channels)} levels")
 
 
 def unet_spec(config: TrainConfig) -> dict:
@@ -216,7 +218,8 @@ class Trainer:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         log = (self.run_dir / "log.jsonl").open("a")
         started = time.time() - self.elapsed
-        bar = tqdm(total=self.config.steps, initial=self.step, desc="training", disable=not progress, dynamic_ncols=True)
+        bar = tqdm(total=self.config.steps, initial=self.step, desc="training", disable=not progress,
+                   dynamic_ncols=True)
         stopped_early = False
         try:
             while self.step < self.config.steps:
@@ -225,7 +228,8 @@ class Trainer:
                 bar.update(1)
                 bar.set_postfix(loss=f"{self.last_loss:.4f}")
                 if self.step % 50 == 0:
-                    log.write(json.dumps({"step": self.step, "loss": self.last_loss, "elapsed_s": round(self.elapsed, 1)}) + "\n")
+                    row = {"step": self.step, "loss": self.last_loss, "elapsed_s": round(self.elapsed, 1)}
+                    log.write(json.dumps(row) + "\n")
                     log.flush()
                 if save_every and self.step % save_every == 0:
                     self.save_checkpoint()
@@ -285,7 +289,8 @@ class Trainer:
         stored.pop("steps"), wanted.pop("steps")  # a run may be extended to more steps
         if stored != wanted:
             changed = ", ".join(k for k in wanted if stored.get(k) != wanted[k])
-            raise AnomsynthError(f"{meta} was made with other settings ({changed}); use a new run folder or the same settings")
+            raise AnomsynthError(f"{meta} was made with other settings ({changed}); "
+                                 "use a new run folder or the same settings")
         tensors = load_file(str(weights))
         self.model.network.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
         self.ema.network.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("ema.")})
