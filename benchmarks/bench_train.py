@@ -15,6 +15,7 @@ import argparse
 import json
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -47,12 +48,12 @@ def main() -> None:
     parser.add_argument("--variants", default="plain,channels_last")
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=3)
-    parser.add_argument("--run-dir", default="/tmp/bench-train")
+    parser.add_argument("--run-dir", default=None, help="scratch folder (default: a new temporary one)")
     args = parser.parse_args()
     rows = []
     for threads in (int(t) for t in args.threads.split(",")):
         for variant in args.variants.split(","):
-            row = measure(variant, threads, args.steps, args.warmup, Path(args.run_dir))
+            row = measure(variant, threads, args.steps, args.warmup, Path(args.run_dir or tempfile.mkdtemp()))
             rows.append(row)
             print(json.dumps(row), flush=True)
     reference = rows[0]["losses"]
