@@ -204,7 +204,9 @@ def calibrate(detector: Detector, images: Sequence[torch.Tensor | str | Path], s
         compared_images.append(compared)
         for space, raw in detection.analysis.space_scores.items():
             maps.setdefault(space, []).append(raw)
-            raw_compared = resize(torch.from_numpy(np.asarray(raw, np.float32))[None], tuple(compared.shape[-2:]), clamp=False)
+            raw_compared = resize(
+                torch.from_numpy(np.asarray(raw, np.float32))[None], tuple(compared.shape[-2:]), clamp=False
+            )
             compared_maps.setdefault(space, []).append(raw_compared[0].numpy())
         if callback is not None:
             callback(k + 1, len(images))

@@ -18,7 +18,8 @@ analysis maps (anomaly, RGB difference, segments), logged as static entities. Im
 at the resolution they come in (the model's, for the sampler's tensors).
 
 Every recording carries one blueprint (:func:`step_blueprint`, sent with the first step, when
-the batch size is known, or at :meth:`StepRecorder.close`): input | x_t | mu0 | edited in a row, the guidance magnitude image, |g| and
+the batch size is known, or at :meth:`StepRecorder.close`): input | x_t | mu0 | edited in a row, the
+guidance magnitude image, |g| and
 the timestep as time series, the maps; the time panel opens on the ``step`` timeline in
 *following* mode, so a finished recording opens at its last step (Rerun 0.39's blueprint has no
 field for a fixed time cursor; following the latest data is how it gets there).
@@ -207,9 +208,13 @@ def _run_views(prefix: str, batch: int, label: str):
                                   name=title("segments" + sample))]
         rows += [rrb.Horizontal(*images), rrb.Horizontal(*maps)]
     series = rrb.Horizontal(
-        rrb.TimeSeriesView(origin="/" + prefix.strip("/"), contents=[f"+ {path('guidance_norm', k)}" for k in range(batch)],
-                           name=title("|g| (L2 norm of the guidance)")),
-        rrb.TimeSeriesView(origin="/" + _join(prefix, "timestep"), name=title("timestep t")))
+        rrb.TimeSeriesView(
+            origin="/" + prefix.strip("/"),
+            contents=[f"+ {path('guidance_norm', k)}" for k in range(batch)],
+            name=title("|g| (L2 norm of the guidance)"),
+        ),
+        rrb.TimeSeriesView(origin="/" + _join(prefix, "timestep"), name=title("timestep t")),
+    )
     return rows, series
 
 

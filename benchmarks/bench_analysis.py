@@ -89,7 +89,9 @@ def main() -> None:
             r[f"upsample {method} + cosine (512 ch, exact)"] = timed(lambda: an.score(feats, image), args.repeat)
         an = Analyzer(AnalyzerConfig(upsample="bilateral", upsample_rank=64), extractor=maskclip)
         r["upsample bilateral + cosine (top 64 directions)"] = timed(lambda: an.score(feats, image), args.repeat)
-        r["content null: expected score of every pixel (k nearest)"] = timed(lambda: content.expected(image), args.repeat)
+        r["content null: expected score of every pixel (k nearest)"] = timed(
+            lambda: content.expected(image), args.repeat
+        )
         r["segments superpixel (SLIC, size-aware default) + disjoint"] = timed(
             lambda: Analyzer(AnalyzerConfig(segments="superpixel")).segments(image), args.repeat)
         tiny_settings = SamSettings(points_per_side=8, pred_iou_thresh=0, stability_score_thresh=0)
@@ -103,7 +105,11 @@ def main() -> None:
         r["embedding t-SNE (rgb, 300 sampled + NN)"] = timed(
             lambda: joint_embedding(pair[0], pair[1], "tsne"), args.repeat)
     stages = list(results[SIZES[0]])
-    print(f"| stage (seconds, CPU, {torch.get_num_threads()} threads) | " + " | ".join(f"{h}x{w}" for h, w in SIZES) + " |")
+    print(
+        f"| stage (seconds, CPU, {torch.get_num_threads()} threads) | "
+        + " | ".join(f"{h}x{w}" for h, w in SIZES)
+        + " |"
+    )
     print("|---|" + "---:|" * len(SIZES))
     for name, a, _ in rows:
         print(f"| {name} | {a} |" + " |" * (len(SIZES) - 1))

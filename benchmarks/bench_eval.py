@@ -133,10 +133,16 @@ def main() -> None:
     if detect:
         print(f"detection (edit + analysis) per image: {detect:.2f} s -> overhead {100 * overhead / detect:.2f} %")
     result = memory(args.maps, h, w)
-    print(f"memory over {args.maps} synthetic maps: peak traced {result['peak_traced_MiB']} MiB "
-          f"(after 100 / all), max RSS {result['max_rss_MiB']:.0f} MiB; AP {result['ap']:.3f}, F1* {result['f1_star']:.3f}")
+    print(
+        f"memory over {args.maps} synthetic maps: peak traced {result['peak_traced_MiB']} MiB "
+        f"(after 100 / all), max RSS {result['max_rss_MiB']:.0f} MiB; "
+        f"AP {result['ap']:.3f}, F1* {result['f1_star']:.3f}"
+    )
     for n in (200, args.maps):
-        print(f"bootstrap (1,000 resamples, AP + trapezoid + F1*) over {n} images: {bootstrap_seconds(n):.2f} s per method")
+        print(
+            f"bootstrap (1,000 resamples, AP + trapezoid + F1*) over {n} images: "
+            f"{bootstrap_seconds(n):.2f} s per method"
+        )
 
 
 if __name__ == "__main__":

@@ -91,9 +91,17 @@ def main() -> None:
     def ratio(a, b):
         return raw[a] / raw[b]
 
-    rows.append((f"the default detect (6 samples x 8 steps) vs one sample of {args.steps} steps", ratio("default", "detect"), ""))
+    rows.append(
+        (
+            f"the default detect (6 samples x 8 steps) vs one sample of {args.steps} steps",
+            ratio("default", "detect"),
+            "",
+        )
+    )
     rows.append(("`--samples 4` vs one detect (same analysis, no t-SNE)", ratio("samples_4", "detect"), "<= 3x"))
-    rows.append(("`compare` of reverse, forward, mismatched vs one (reverse) detect", ratio("compare_3", "detect"), "<= 3.2x"))
+    rows.append(
+        ("`compare` of reverse, forward, mismatched vs one (reverse) detect", ratio("compare_3", "detect"), "<= 3.2x")
+    )
     rows.append(("`--anytime 10` vs detect, no t-SNE", ratio("anytime_10", "detect"), "<= 1.15x"))
     rows.append(("`--anytime 10` vs detect, defaults (t-SNE)", ratio("anytime_10_tsne", "detect_tsne"), "<= 1.15x"))
     rows.append((f"inpainting the flagged {100 * float(flagged.float().mean()):.1f}% (10 steps x 4 resamples) vs the "
@@ -104,7 +112,14 @@ def main() -> None:
           f"{raw['detect_tsne']:.2f} CPU s ({wall_dt:.2f} s wall) with\n")
     print("| case | CPU seconds | ratio | target |")
     print("|---|---:|---:|---:|")
-    seconds = [raw["default"], raw["samples_4"], raw["compare_3"], raw["anytime_10"], raw["anytime_10_tsne"], raw["inpaint"]]
+    seconds = [
+        raw["default"],
+        raw["samples_4"],
+        raw["compare_3"],
+        raw["anytime_10"],
+        raw["anytime_10_tsne"],
+        raw["inpaint"],
+    ]
     for (name, r, target), s in zip(rows, seconds):
         print(f"| {name} | {s:.2f} | {r:.2f}x | {target} |")
     print(f"\npreview scoring vs exact on the final edit: correlation {agreement:.3f}")

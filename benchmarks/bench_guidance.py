@@ -73,7 +73,7 @@ def main() -> None:
                     seconds = time_steps(denoiser, x_in, config, args.steps, args.repeats)
                 target = TARGETS.get((mode, at))
                 print(f"| {mode} | {at} | {seconds * 1e3:.1f} | {seconds / unguided:.2f}x | "
-                      f"{'<= %.1fx' % target if target else ''} |")
+                      f"{f'<= {target:.1f}x' if target else ''} |")
         x4 = x_in.expand(4, -1, -1, -1).contiguous()
         for mode in ("none", "reverse"):
             config = SamplerConfig(guidance=mode, evaluate_at="x_t", **base)

@@ -44,7 +44,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--run", required=True, help="eval output folder with cached maps")
     parser.add_argument("--root", required=True, help="the world dataset the run evaluated (with clean twins)")
-    parser.add_argument("--method", default="ours", help="method whose cached maps are the model's edits' (default ours)")
+    parser.add_argument(
+        "--method", default="ours", help="method whose cached maps are the model's edits' (default ours)"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     run, world = Path(args.run), WorldDataset(args.root)
@@ -66,8 +68,14 @@ def main() -> None:
     edit_ap, twin_ap = np.array(edit_ap), np.array(twin_ap)
     print(f"{len(edit_ap)} frames of {run} ({args.root}), per-image AP, the default analysis:")
     print("| edit | AP [95%] |\n|---|---|")
-    print("| the model's (cached `{}` maps) | {:.3f} [{:.3f}, {:.3f}] |".format(args.method, edit_ap.mean(), *mean_interval(edit_ap)))
-    print("| the clean twin (a perfect edit) | {:.3f} [{:.3f}, {:.3f}] |".format(twin_ap.mean(), *mean_interval(twin_ap)))
+    print(
+        "| the model's (cached `{}` maps) | {:.3f} [{:.3f}, {:.3f}] |".format(
+            args.method, edit_ap.mean(), *mean_interval(edit_ap)
+        )
+    )
+    print(
+        "| the clean twin (a perfect edit) | {:.3f} [{:.3f}, {:.3f}] |".format(twin_ap.mean(), *mean_interval(twin_ap))
+    )
     gap = twin_ap - edit_ap
     print("| paired gap, twin − model | {:+.3f} [{:+.3f}, {:+.3f}] |".format(gap.mean(), *mean_interval(gap)))
 

@@ -47,13 +47,21 @@ def edited_scenes(root: Path, n: int, model: str, edit: EditConfig, cache: Path 
     samples = [dataset[k] for k in range(min(n, len(dataset)))]
     denoiser = load_model(model)
     inputs = torch.stack([s.image for s in samples])
-    edits = torch.cat([edit_images(denoiser, list(inputs[k:k + 4]), edit, seeds=[edit.seed + j for j in range(k, min(k + 4, n))]).edited_model
-                       for k in range(0, len(samples), 4)])
+    edits = torch.cat(
+        [
+            edit_images(
+                denoiser, list(inputs[k : k + 4]), edit, seeds=[edit.seed + j for j in range(k, min(k + 4, n))]
+            ).edited_model
+            for k in range(0, len(samples), 4)
+        ]
+    )
     twins = torch.stack([dataset.clean_twin(s.name).image for s in samples])
     masks = np.stack([ood_mask(s.label) for s in samples])
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(cache, key=key, inputs=inputs.numpy(), edits=edits.numpy(), twins=twins.numpy(), masks=masks)
+        np.savez_compressed(
+            cache, key=key, inputs=inputs.numpy(), edits=edits.numpy(), twins=twins.numpy(), masks=masks
+        )
     return inputs, edits, twins, masks
 
 
@@ -92,7 +100,9 @@ def main() -> None:
     rows = []
     configs = [(space, AnalyzerConfig(features=space)) for space in SINGLE]
     configs += [("+".join(f), AnalyzerConfig(fusion=f)) for f in FUSIONS]
-    configs += [("+".join(f) + " (each image by itself)", AnalyzerConfig(fusion=f, calibration="")) for f in FUSIONS[:1]]
+    configs += [
+        ("+".join(f) + " (each image by itself)", AnalyzerConfig(fusion=f, calibration="")) for f in FUSIONS[:1]
+    ]
     if args.analyses:
         wanted = args.analyses.split(",")
         configs = [(name, config) for name, config in configs if name in wanted]
@@ -105,16 +115,23 @@ def main() -> None:
         analyzer = Analyzer(dataclasses.replace(config, embedding="none"))
         results = [analyzer(inputs[k], edits[k]) for k in range(len(inputs))]
         perfect = [] if args.no_perfect else [analyzer(inputs[k], twins[k]) for k in range(len(inputs))]
-        row = {"analysis": name,
-               "segments": pooled_ap(np.stack([r.anomaly for r in results]), masks, args.resamples),
-               "raw": pooled_ap(np.stack([r.raw_score for r in results]), masks, args.resamples),
-               "perfect_edit": pooled_ap(np.stack([r.anomaly for r in perfect]), masks, args.resamples) if perfect else None,
-               "seconds_per_image": (time.perf_counter() - started) / (2 * len(inputs))}
+        row = {
+            "analysis": name,
+            "segments": pooled_ap(np.stack([r.anomaly for r in results]), masks, args.resamples),
+            "raw": pooled_ap(np.stack([r.raw_score for r in results]), masks, args.resamples),
+            "perfect_edit": pooled_ap(np.stack([r.anomaly for r in perfect]), masks, args.resamples)
+            if perfect
+            else None,
+            "seconds_per_image": (time.perf_counter() - started) / (2 * len(inputs)),
+        }
         rows.append(row)
         print(name, row, flush=True)
     chance = float(masks.mean())
-    print(f"\n{len(inputs)} validation OOD scenes of {args.root}; edit: strength {args.strength:g}, t_start {args.t_start}; "
-          f"anomalous pixels {100 * chance:.1f}% (the AP of a random map)\n")
+    print(
+        f"\n{len(inputs)} validation OOD scenes of {args.root}; "
+        f"edit: strength {args.strength:g}, t_start {args.t_start}; "
+        f"anomalous pixels {100 * chance:.1f}% (the AP of a random map)\n"
+    )
     print("| analysis | AP, superpixel segments | AP, no segments | AP with a perfect edit (the twin) |")
     print("|---|---|---|---|")
     fmt = lambda t: "–" if t is None else f"{t[0]:.3f} [{t[1]:.3f}, {t[2]:.3f}]"  # noqa: E731

@@ -128,7 +128,9 @@ def score_run(run: Path, calibration: Calibration, variants: dict) -> dict:
         calibrated = {"global median": fuse([calibrate(raw[s], calibration.stats(s)) for s in SPACES])}
         for name, predict in variants.items():
             expected = predict(descriptors).reshape(h, w, len(SPACES))
-            calibrated[name] = fuse([calibrate(raw[s], calibration.stats(s), expected[..., j]) for j, s in enumerate(SPACES)])
+            calibrated[name] = fuse(
+                [calibrate(raw[s], calibration.stats(s), expected[..., j]) for j, s in enumerate(SPACES)]
+            )
         for name, m in calibrated.items():
             maps.setdefault(name, []).append(segment_mean(m, ids))
         ood, void = source.masks(label)
@@ -164,7 +166,9 @@ def main() -> None:
             pooled, per_image = results[run][name]
             d = per_image - results[run]["global median"][1]
             boot = [rng.choice(d, len(d)).mean() for _ in range(1000)]
-            cells.append(f"{pooled:.3f} | {d.mean():+.3f} [{np.percentile(boot, 2.5):+.3f}, {np.percentile(boot, 97.5):+.3f}]")
+            cells.append(
+                f"{pooled:.3f} | {d.mean():+.3f} [{np.percentile(boot, 2.5):+.3f}, {np.percentile(boot, 97.5):+.3f}]"
+            )
         print(f"| {name} | " + " | ".join(cells) + " |")
 
 

@@ -73,9 +73,13 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=50)
     parser.add_argument("--t-start", default=None, help="start t (None: pure noise)")
     parser.add_argument("--t-starts", default=None, help="several starts, comma-separated ('none': pure noise)")
-    parser.add_argument("--robust-scales", default="none", help="robust similarity scales, comma-separated ('none': squared)")
+    parser.add_argument(
+        "--robust-scales", default="none", help="robust similarity scales, comma-separated ('none': squared)"
+    )
     parser.add_argument("--evaluate-at", default=EditConfig.evaluate_at, help="x_t (DDIM allows only x_t)")
-    parser.add_argument("--resample", type=int, default=InpaintConfig.resample, help="RePaint resampling (inpaint-oracle)")
+    parser.add_argument(
+        "--resample", type=int, default=InpaintConfig.resample, help="RePaint resampling (inpaint-oracle)"
+    )
     parser.add_argument("--batch", type=int, default=25)
     parser.add_argument("--json", default=None, help="write all figures here")
     args = parser.parse_args()
@@ -84,10 +88,14 @@ def main() -> None:
     inputs, twins, masks = load_ood_scenes(Path(args.root), args.n)
     small_inputs = [resize(x, size) for x in inputs]
     small_twins = [resize(x, size) for x in twins]
-    small_masks = [F.interpolate(torch.from_numpy(m)[None, None].float(), size=size, mode="nearest")[0, 0].bool().numpy()
-                   for m in masks]
+    small_masks = [
+        F.interpolate(torch.from_numpy(m)[None, None].float(), size=size, mode="nearest")[0, 0].bool().numpy()
+        for m in masks
+    ]
     keep = [k for k, m in enumerate(small_masks) if m.any()]
-    baseline = np.mean([region_errors(small_inputs[k], small_twins[k], small_inputs[k], small_masks[k])["twin_in"] for k in keep])
+    baseline = np.mean(
+        [region_errors(small_inputs[k], small_twins[k], small_inputs[k], small_masks[k])["twin_in"] for k in keep]
+    )
     starts = [optional_int(t) for t in (args.t_starts or str(args.t_start)).split(",")]
     scales = [optional_float(c) for c in args.robust_scales.split(",")]
     settings = [(mode, strength, t_start, scale)
@@ -103,8 +111,14 @@ def main() -> None:
             chunk = keep[start:start + args.batch]
             if mode == ORACLE:
                 config = InpaintConfig(steps=args.steps, resample=args.resample, seed=start)
-                edited += list(inpaint_images(denoiser, [small_inputs[k] for k in chunk],
-                                              [torch.from_numpy(small_masks[k]) for k in chunk], config).inpainted_model)
+                edited += list(
+                    inpaint_images(
+                        denoiser,
+                        [small_inputs[k] for k in chunk],
+                        [torch.from_numpy(small_masks[k]) for k in chunk],
+                        config,
+                    ).inpainted_model
+                )
                 continue
             config = EditConfig(guidance=mode, strength=strength, steps=args.steps, t_start=t_start,
                                 evaluate_at=args.evaluate_at, seed=0, robust_scale=scale)
@@ -116,21 +130,32 @@ def main() -> None:
                "seconds_per_image": seconds / len(keep),
                **{key: float(np.mean([e[key] for e in errors])) for key in errors[0]}}
         rows.append(row)
-        print(f"{mode:>15} {strength:8.0e} t {t_start} c {scale}: to twin in {row['twin_in']:.3f} out {row['twin_out']:.3f} | "
-              f"to input in {row['input_in']:.3f} out {row['input_out']:.3f} ({row['seconds_per_image']:.2f} s/img)",
-              flush=True)
+        print(
+            f"{mode:>15} {strength:8.0e} t {t_start} c {scale}: "
+            f"to twin in {row['twin_in']:.3f} out {row['twin_out']:.3f} | "
+            f"to input in {row['input_in']:.3f} out {row['input_out']:.3f} ({row['seconds_per_image']:.2f} s/img)",
+            flush=True,
+        )
     print(f"\n{len(keep)} OOD scenes; input vs twin inside the masks (nothing removed): {baseline:.3f}; "
           f"steps {args.steps}, evaluated at {args.evaluate_at}\n")
-    print("| guidance | strength | start | robust scale | err. to twin, inside | ratio to input's | err. to twin, outside "
-          "| change inside | change outside |")
+    print(
+        "| guidance | strength | start | robust scale | err. to twin, inside | ratio to input's "
+        "| err. to twin, outside "
+        "| change inside | change outside |"
+    )
     print("|---|---:|---|---|---:|---:|---:|---:|---:|")
     for r in rows:
         start = "noise" if r["t_start"] is None else r["t_start"]
         scale = "–" if r["robust_scale"] is None else f"{r['robust_scale']:g}"
-        print(f"| {r['mode']} | {r['strength']:.0e} | {start} | {scale} | {r['twin_in']:.3f} | {r['twin_in'] / baseline:.2f} | "
-              f"{r['twin_out']:.3f} | {r['input_in']:.3f} | {r['input_out']:.3f} |")
+        print(
+            f"| {r['mode']} | {r['strength']:.0e} | {start} | {scale} | {r['twin_in']:.3f} | "
+            f"{r['twin_in'] / baseline:.2f} | "
+            f"{r['twin_out']:.3f} | {r['input_in']:.3f} | {r['input_out']:.3f} |"
+        )
     if args.json:
-        Path(args.json).write_text(json.dumps({"rows": rows, "input_vs_twin_inside": baseline, "args": vars(args)}, indent=1))
+        Path(args.json).write_text(
+            json.dumps({"rows": rows, "input_vs_twin_inside": baseline, "args": vars(args)}, indent=1)
+        )
 
 
 if __name__ == "__main__":

@@ -56,11 +56,15 @@ def checkerboard_groups(size: tuple[int, int], tile: int) -> torch.Tensor:
     return torch.stack([(group == k).float() for k in range(4)])[:, None]
 
 
-def leave_out_composites(denoiser, image_model: torch.Tensor, groups: torch.Tensor, fills: int, seed: int) -> torch.Tensor:
+def leave_out_composites(
+    denoiser, image_model: torch.Tensor, groups: torch.Tensor, fills: int, seed: int
+) -> torch.Tensor:
     """``fills`` composites (fills, 3, h, w) in [0, 1]: each pixel from the fill of the group that hid it."""
     n = groups.shape[0]
     x = to_model_range(image_model)[None].repeat(n * fills, 1, 1, 1)
-    filled = inpaint_model_range(denoiser, x, groups.repeat(fills, 1, 1, 1), FILL, seeds=[seed + j for j in range(n * fills)])
+    filled = inpaint_model_range(
+        denoiser, x, groups.repeat(fills, 1, 1, 1), FILL, seeds=[seed + j for j in range(n * fills)]
+    )
     return torch.stack([from_model_range((filled[k * n:(k + 1) * n] * groups).sum(0)) for k in range(fills)])
 
 
@@ -81,7 +85,9 @@ def plausibility_scores(image: torch.Tensor, fills: torch.Tensor) -> dict[str, n
 
 def aps(maps: list[np.ndarray], truths: list[np.ndarray]) -> tuple[float, float]:
     """(pooled AP, mean per-image AP) of the OOD pixels."""
-    pooled = average_precision_score(np.concatenate([t.ravel() for t in truths]), np.concatenate([m.ravel() for m in maps]))
+    pooled = average_precision_score(
+        np.concatenate([t.ravel() for t in truths]), np.concatenate([m.ravel() for m in maps])
+    )
     return float(pooled), float(np.mean([average_precision_score(t.ravel(), m.ravel()) for m, t in zip(maps, truths)]))
 
 
@@ -134,7 +140,9 @@ def main() -> None:
             maps.setdefault("first + refine", []).append(first + refined)
             edit_errors["refine"].append(error(fills[0]))
         if "leaveout" in variants or "plausible" in variants:
-            composites = leave_out_composites(denoiser, small, groups, args.fills if "plausible" in variants else 1, 1000 * k)
+            composites = leave_out_composites(
+                denoiser, small, groups, args.fills if "plausible" in variants else 1, 1000 * k
+            )
         if "leaveout" in variants:
             left_out = analyzer(image, composites[0], segment_ids=segments, embedding="none").anomaly
             maps.setdefault("leaveout", []).append(left_out)

@@ -83,12 +83,21 @@ def main() -> None:
         s = ood[k]
         image, mask = to_hwc(resize(s.image, size)), ood_mask(resize_label(s.label, size))
         f, y = pixel_features(image), mask.reshape(-1)
-        pick = np.concatenate([np.flatnonzero(y), rng.choice(np.flatnonzero(~y), size=min((~y).sum(), 4 * max(1, y.sum())), replace=False)])
+        pick = np.concatenate(
+            [
+                np.flatnonzero(y),
+                rng.choice(np.flatnonzero(~y), size=min((~y).sum(), 4 * max(1, y.sum())), replace=False),
+            ]
+        )
         x_fit.append(f[pick]), y_fit.append(y[pick])
-    classifier = HistGradientBoostingClassifier(max_iter=200, random_state=0).fit(np.concatenate(x_fit), np.concatenate(y_fit))
+    classifier = HistGradientBoostingClassifier(max_iter=200, random_state=0).fit(
+        np.concatenate(x_fit), np.concatenate(y_fit)
+    )
 
     def flagged(images) -> float:
-        return float(np.mean([(classifier.predict_proba(pixel_features(to_hwc(im)))[:, 1] > 0.5).mean() for im in images]))
+        return float(
+            np.mean([(classifier.predict_proba(pixel_features(to_hwc(im)))[:, 1] > 0.5).mean() for im in images])
+        )
 
     held_ood = [ood[k] for k in range(n_fit, min(len(ood), n_fit + args.n))]
     ood_images = [resize(s.image, size) for s in held_ood]

@@ -37,7 +37,9 @@ def ideal_guidance(a: float, lam: float) -> tuple[float, float]:
     return c * k, c * (b - Y)
 
 
-def final_moments(alpha_bar: list[float], sampler: str, steps: int | None, rule: str, lam: float) -> tuple[float, float]:
+def final_moments(
+    alpha_bar: list[float], sampler: str, steps: int | None, rule: str, lam: float
+) -> tuple[float, float]:
     """(mean, variance) of the final sample; rule: 'x_t' (score correction), 'mean' (the
     authors': mu + Sigma g_j(mu)) or 'mean-at-i' (the former DDIM rule: g_j(mu) as a correction at i)."""
     a_of = lambda n: 1.0 if n < 0 else alpha_bar[n]  # noqa: E731

@@ -18,10 +18,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from anomsynth.diffusion.toy import ToyExperiment, run_toy  # noqa: E402
 
 MODES = ("ideal", "reverse", "reverse-approx", "forward", "mismatched", "none")
-SAMPLERS = (("DDPM, every timestep (T=1000), at the mean (the authors' rule)",
-             dict(sampler="ddpm", steps=None, evaluate_at="mean")),
-            ("DDPM, every timestep (T=1000), at x_t (score correction)", dict(sampler="ddpm", steps=None, evaluate_at="x_t")),
-            ("DDIM, 50 steps, eta=0, at x_t (the library's default)", dict(sampler="ddim", steps=50, eta=0.0, evaluate_at="x_t")))
+SAMPLERS = (
+    (
+        "DDPM, every timestep (T=1000), at the mean (the authors' rule)",
+        dict(sampler="ddpm", steps=None, evaluate_at="mean"),
+    ),
+    ("DDPM, every timestep (T=1000), at x_t (score correction)", dict(sampler="ddpm", steps=None, evaluate_at="x_t")),
+    (
+        "DDIM, 50 steps, eta=0, at x_t (the library's default)",
+        dict(sampler="ddim", steps=50, eta=0.0, evaluate_at="x_t"),
+    ),
+)
 
 
 def cell(report: dict, with_z: bool) -> str:

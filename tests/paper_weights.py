@@ -46,7 +46,7 @@ def write_paper_weights(folder: Path, fill: str = "zeros") -> Path:
         return folder
     unet, clip, sam = _states(fill)
     (folder / "authors-rugd").mkdir(parents=True, exist_ok=True)
-    model = {f"model.{k}": v for k, v in unet.items()} | {"betas": torch.linspace(1e-4, 0.02, 1000)}
+    model = {f"model.{k}": v for k, v in unet.items()}  # no schedule buffers: the preset states the sigmoid one
     torch.save({"step": 10, "model": model, "version": "1.11.0"}, folder / NAMES[0])
     save_file({k: v.contiguous() for k, v in clip.items()}, str(folder / NAMES[1]))
     torch.save(sam, folder / NAMES[2])

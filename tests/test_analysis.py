@@ -27,21 +27,25 @@ def test_cosine_distance_identical_zero_opposite_two_orthogonal_one():
     f = torch.randn(2, 16, 5, 7)
     assert torch.allclose(cosine_distance_map(f, f), torch.zeros(2, 5, 7), atol=1e-6)
     assert torch.allclose(cosine_distance_map(f, -f), torch.full((2, 5, 7), 2.0), atol=1e-6)
-    a = torch.zeros(1, 2, 1, 1); a[0, 0] = 3.0
-    b = torch.zeros(1, 2, 1, 1); b[0, 1] = 0.5
+    a = torch.zeros(1, 2, 1, 1)
+    a[0, 0] = 3.0
+    b = torch.zeros(1, 2, 1, 1)
+    b[0, 1] = 0.5
     assert cosine_distance_map(a, b).item() == pytest.approx(1.0)
     assert cosine_distance_map(f, 5 * f).abs().max() < 1e-6  # scale-free
 
 
 def test_rgb_difference_and_ssim():
     a = torch.rand(1, 3, 20, 24)
-    b = a.clone(); b[:, :, 5, 6] = 1 - b[:, :, 5, 6]
+    b = a.clone()
+    b[:, :, 5, 6] = 1 - b[:, :, 5, 6]
     d = rgb_difference(a, b)
     assert d.shape == (1, 20, 24) and d[0, 0, 0] == 0
     assert d[0, 5, 6] == pytest.approx(((2 * a[0, :, 5, 6] - 1) ** 2).sum().sqrt().item() / 3 ** 0.5, rel=1e-5)
     assert ssim_map(a, a).abs().max() < 1e-6
     smooth = torch.linspace(0.2, 0.8, 24).expand(1, 3, 20, 24).contiguous()
-    changed = smooth.clone(); changed[:, :, 4:7, 5:8] = 1.0
+    changed = smooth.clone()
+    changed[:, :, 4:7, 5:8] = 1.0
     s = ssim_map(smooth, changed)
     assert s.shape == (1, 20, 24) and s[0, 5, 6] > 0.3 and s[0, 15, 20] < 1e-6
 
@@ -50,7 +54,8 @@ def test_rgb_difference_and_ssim():
 
 
 def _box(r0, r1, c0, c1, shape=(6, 6)):
-    m = np.zeros(shape, bool); m[r0:r1, c0:c1] = True
+    m = np.zeros(shape, bool)
+    m[r0:r1, c0:c1] = True
     return m
 
 
@@ -62,7 +67,8 @@ def test_disjoint_masks_largest_first_tiny_dropped_uncovered():
     ids = disjoint_masks(np.stack([c, b, d, a]), min_area=2)  # not in area order
     expected = np.full((6, 6), -1)
     expected[0:4, 0:4] = 0
-    expected[2:6, 4:6] = 1; expected[4:6, 3] = 1
+    expected[2:6, 4:6] = 1
+    expected[4:6, 3] = 1
     expected[0:2, 4:6] = 2
     np.testing.assert_array_equal(ids, expected)
     assert ids.dtype == np.int64
@@ -96,7 +102,9 @@ def test_segment_mean_over_levels_is_the_mean_of_each_levels_mean():
 
 
 def test_multiscale_superpixels_pool_over_levels_and_show_scale_one():
-    img = torch.zeros(3, 40, 48); img[:, :, 24:] = 1.0; img[0, 10:20, 5:15] = 1.0
+    img = torch.zeros(3, 40, 48)
+    img[:, :, 24:] = 1.0
+    img[0, 10:20, 5:15] = 1.0
     analyzer = Analyzer(AnalyzerConfig(superpixels=20, embedding="none"))
     assert analyzer.config.superpixel_scales == (0.5, 1.0, 2.0, 4.0)
     levels = analyzer.segment_levels(img)
@@ -105,7 +113,8 @@ def test_multiscale_superpixels_pool_over_levels_and_show_scale_one():
     assert counts[0] < counts[1] < counts[2] < counts[3]  # coarser to finer
     single = Analyzer(AnalyzerConfig(superpixels=20, superpixel_scales=(1.0,), embedding="none"))
     np.testing.assert_array_equal(single.segment_levels(img)[0], levels[1])  # the same SLIC run at scale 1
-    edit = img.clone(); edit[0, 10:20, 5:15] = 0.0
+    edit = img.clone()
+    edit[0, 10:20, 5:15] = 0.0
     result = analyzer(img, edit)
     assert result.segment_levels.shape == (4, 40, 48)
     np.testing.assert_array_equal(result.segment_ids, levels[1])  # the level shown
@@ -133,7 +142,9 @@ def test_superpixel_compactness_reaches_slic_and_is_checked():
 
 
 def test_superpixels_tile_a_structured_image():
-    img = torch.zeros(3, 40, 48); img[:, :, 24:] = 1.0; img[0, 10:20, 5:15] = 1.0
+    img = torch.zeros(3, 40, 48)
+    img[:, :, 24:] = 1.0
+    img[0, 10:20, 5:15] = 1.0
     masks = superpixel_masks(img, n_segments=20)
     assert masks.shape[1:] == (40, 48) and len(masks) >= 3
     assert (masks.sum(0) == 1).all()  # a partition
@@ -170,9 +181,14 @@ def test_jbu_keeps_constant_features_constant():
 
 
 def _edge_case():
-    guide = torch.full((1, 3, 64, 64), 0.1); guide[..., 32:] = 0.9
-    feats = torch.zeros(1, 2, 8, 8); feats[:, 0, :, 4:] = 1.0; feats[:, 1] = 1 - feats[:, 0]
-    ideal = torch.zeros(1, 2, 64, 64); ideal[:, 0, :, 32:] = 1.0; ideal[:, 1] = 1 - ideal[:, 0]
+    guide = torch.full((1, 3, 64, 64), 0.1)
+    guide[..., 32:] = 0.9
+    feats = torch.zeros(1, 2, 8, 8)
+    feats[:, 0, :, 4:] = 1.0
+    feats[:, 1] = 1 - feats[:, 0]
+    ideal = torch.zeros(1, 2, 64, 64)
+    ideal[:, 0, :, 32:] = 1.0
+    ideal[:, 1] = 1 - ideal[:, 0]
     return feats, guide, ideal
 
 
@@ -222,11 +238,13 @@ def test_jbu_loads_featup_state_dict_strictly_and_uses_it(tmp_path):
     out = upsample(feats, guide, "jbu", upsampler=stack)
     assert out.shape == (1, 6, 64, 64) and torch.isfinite(out).all()
     # the final fixup is used: out = x + 0.1 * (W x + b); shifting b shifts out by 0.1 * delta
-    sd2 = dict(sd); sd2["upsampler.fixup_proj.1.bias"] = sd["upsampler.fixup_proj.1.bias"] + 1.0
+    sd2 = dict(sd)
+    sd2["upsampler.fixup_proj.1.bias"] = sd["upsampler.fixup_proj.1.bias"] + 1.0
     out2 = upsample(feats, guide, "jbu", upsampler=jbu_from_featup_state_dict(sd2))
     assert torch.allclose(out2 - out, torch.full_like(out, 0.1), atol=1e-5)
     # the learned range kernel is used: other range_proj weights give other features
-    sd3 = dict(sd); sd3["upsampler.up4.range_proj.3.weight"] = 5 * sd["upsampler.up4.range_proj.3.weight"]
+    sd3 = dict(sd)
+    sd3["upsampler.up4.range_proj.3.weight"] = 5 * sd["upsampler.up4.range_proj.3.weight"]
     out3 = upsample(feats, guide, "jbu", upsampler=jbu_from_featup_state_dict(sd3))
     assert (out3 - out).abs().max() > 1e-3
     # from a file, as the analyzer does
@@ -244,7 +262,9 @@ def test_chunked_score_equals_full_cosine():
     feats, guide = torch.randn(2, 150, 6, 8), torch.rand(3, 30, 40)
     assert orthonormal_span(feats).shape[1] == 96
     for method in ("bilinear", "bilateral"):
-        analyzer = Analyzer(AnalyzerConfig(features="rgb", upsample=method, channel_chunk=16), extractor=load_features("rgb"))
+        analyzer = Analyzer(
+            AnalyzerConfig(features="rgb", upsample=method, channel_chunk=16), extractor=load_features("rgb")
+        )
         got = analyzer.score(feats, guide)
         up = upsample(feats, guide[None].expand(2, -1, -1, -1), method)
         assert torch.allclose(got, cosine_distance_map(up[:1], up[1:])[0], atol=1e-5)
@@ -256,7 +276,9 @@ def test_chunked_score_equals_full_cosine():
 @pytest.mark.parametrize("method", ["pca", "tsne"])
 def test_joint_embedding_shapes_and_shared_scale(method):
     torch.manual_seed(0)
-    a = torch.randn(8, 6, 7); b = a.clone(); b[:, :3] += 3.0
+    a = torch.randn(8, 6, 7)
+    b = a.clone()
+    b[:, :3] += 3.0
     ea, eb = joint_embedding(a, b, method=method, max_points=60)
     assert ea.shape == (6, 7, 3) and eb.shape == (6, 7, 3) and ea.dtype == np.float32
     both = np.concatenate([ea.reshape(-1, 3), eb.reshape(-1, 3)])
@@ -276,7 +298,9 @@ def test_viz_helpers():
     img = torch.zeros(3, 3, 4)
     o = viz.overlay(img, h, alpha=0.5)
     np.testing.assert_array_equal(o, np.round(0.5 * h.astype(np.float32)).astype(np.uint8))
-    ids = np.zeros((3, 4), int); ids[:, 2:] = 1; ids[0, 0] = -1
+    ids = np.zeros((3, 4), int)
+    ids[:, 2:] = 1
+    ids[0, 0] = -1
     s = viz.segment_boundaries(torch.ones(3, 3, 4), ids)
     assert tuple(s[1, 1]) == (255, 255, 0) and tuple(s[2, 2]) == (255, 255, 0)
     assert tuple(s[2, 0]) == (255, 255, 255) and tuple(s[0, 0]) == (102, 102, 102)
@@ -289,14 +313,17 @@ def test_viz_helpers():
 
 def _scene(h, w, seed=0):
     rng = np.random.default_rng(seed)
-    a = np.zeros((h, w, 3), np.uint8); a[:] = (60, 120, 40); a[: h // 3] = (120, 170, 230)
+    a = np.zeros((h, w, 3), np.uint8)
+    a[:] = (60, 120, 40)
+    a[: h // 3] = (120, 170, 230)
     a = np.clip(a + rng.integers(-10, 10, a.shape), 0, 255).astype(np.uint8)
     return a
 
 
 def test_analyze_cli_writes_all_outputs(tmp_path):
     inp = _scene(40, 48)
-    edited = inp.copy(); edited[20:32, 10:22] = (200, 30, 30)  # an "anomaly" the edit changed
+    edited = inp.copy()
+    edited[20:32, 10:22] = (200, 30, 30)  # an "anomaly" the edit changed
     Image.fromarray(inp).save(tmp_path / "in.png")
     Image.fromarray(edited).resize((24, 20)).save(tmp_path / "ed.png")  # edit at a smaller size
     out = tmp_path / "out"
@@ -346,10 +373,16 @@ def test_upsample_rank_truncation_is_close_to_exact_for_low_rank_features():
     guide = torch.rand(3, 24, 32)
     rgb = load_features("rgb")
     exact = Analyzer(AnalyzerConfig(features="rgb", upsample="bilateral"), extractor=rgb).score(feats, guide)
-    approx = Analyzer(AnalyzerConfig(features="rgb", upsample="bilateral", upsample_rank=3), extractor=rgb).score(feats, guide)
+    approx = Analyzer(AnalyzerConfig(features="rgb", upsample="bilateral", upsample_rank=3), extractor=rgb).score(
+        feats, guide
+    )
     assert (exact - approx).abs().max() < 1e-3
-    assert (Analyzer(AnalyzerConfig(features="rgb", upsample="bilateral", upsample_rank=1), extractor=rgb).score(feats, guide)
-            - exact).abs().max() > 1e-2
+    assert (
+        Analyzer(AnalyzerConfig(features="rgb", upsample="bilateral", upsample_rank=1), extractor=rgb).score(
+            feats, guide
+        )
+        - exact
+    ).abs().max() > 1e-2
 
 
 def test_hottest_segment_share_counts_the_segment_where_the_map_peaks():
@@ -377,7 +410,9 @@ def test_flag_threshold_is_half_the_maximum_also_for_calibrated_maps_with_negati
 def test_sample_rules_combine_the_raw_scores_of_several_edits():
     from anomsynth.analysis.results import analyze_samples, combine_analyses
 
-    img = torch.zeros(3, 40, 48); img[:, :, 24:] = 1.0; img[1, 10:20, 5:15] = 1.0
+    img = torch.zeros(3, 40, 48)
+    img[:, :, 24:] = 1.0
+    img[1, 10:20, 5:15] = 1.0
     edits = [img.clone() for _ in range(3)]
     edits[0][1, 10:20, 5:15] = 0.0  # the square changed in two of three edits, the band in one
     edits[1][1, 10:20, 5:15] = 0.0
@@ -390,13 +425,17 @@ def test_sample_rules_combine_the_raw_scores_of_several_edits():
     np.testing.assert_allclose(mean.anomaly, np.mean([r.anomaly for r in results], 0), rtol=1e-5, atol=1e-6)
     median = combine_analyses(results, "median")
     np.testing.assert_allclose(median.raw_score, np.median(raws, 0), rtol=1e-6)
-    np.testing.assert_allclose(median.anomaly, segment_mean(median.raw_score, results[0].segment_levels), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        median.anomaly, segment_mean(median.raw_score, results[0].segment_levels), rtol=1e-5, atol=1e-6
+    )
     lowest = combine_analyses(results, "min")
     np.testing.assert_allclose(lowest.raw_score, raws.min(0), rtol=1e-6)
     assert median.raw_score[15, 10] > median.raw_score[33, 37]  # kept where most edits agree
     assert mean.raw_score[33, 37] > median.raw_score[33, 37]
     np.testing.assert_allclose(combine_analyses(results, "trimmed").raw_score, np.sort(raws, 0)[1], rtol=1e-6)
-    np.testing.assert_allclose(combine_analyses(results, "lcb").raw_score, raws.mean(0) - raws.std(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        combine_analyses(results, "lcb").raw_score, raws.mean(0) - raws.std(0), rtol=1e-5, atol=1e-6
+    )
     with pytest.raises(AnomsynthError, match="sample rule"):
         combine_analyses(results, "mode")
     with pytest.raises(AnomsynthError, match="sample rule"):

@@ -127,10 +127,17 @@ def test_resume_computes_nothing_and_settings_are_checked(single, world, tiny_mo
     assert ours["seconds_per_image"]["edit"] > 0
     assert rgb["seconds_per_image"]["edit"] == pytest.approx(ours["seconds_per_image"]["edit"])
     for name in first["images"]:
-        assert Cache(out).load_meta(resolve("rgb"), name)["edit_s"] == Cache(out).load_meta(resolve("ours"), name)["edit_s"]
+        assert (
+            Cache(out).load_meta(resolve("rgb"), name)["edit_s"]
+            == Cache(out).load_meta(resolve("ours"), name)["edit_s"]
+        )
     # the authors' definitions, with intervals, and unchanged figures of ours
     a = ours["authors"]
-    assert 0 < a["auc_pr"] <= 1 and 0 < a["auc_pr_perfect"] <= 1 and a["auc_pr_norm"] == pytest.approx(a["auc_pr"] / a["auc_pr_perfect"])
+    assert (
+        0 < a["auc_pr"] <= 1
+        and 0 < a["auc_pr_perfect"] <= 1
+        and a["auc_pr_norm"] == pytest.approx(a["auc_pr"] / a["auc_pr_perfect"])
+    )
     assert a["ci95"]["auc_pr"][0] <= a["auc_pr"] <= a["ci95"]["auc_pr"][1] and 0 <= a["segment_f1"] <= 1
     assert np.isclose(np.linspace(0.2, 0.9, 8), a["segment_threshold"]).sum() == 1
     assert ours["weighted"]["ap"] == first["methods"][0]["weighted"]["ap"]
@@ -190,7 +197,12 @@ def test_samples_and_anytime_rows(world, tiny_model_dir, tmp_path, single):
     assert s["n"] == 2 and s["target_samples"] == 1
     assert s["difference"]["difference"] == pytest.approx(s["ap"] - s["target_ap"])
     table = (out / "table.md").read_text()
-    assert "Anytime maps (`--anytime 3`)" in table and "| 3 / 3 | 0 |" in table and "2-seed mean map" in table and "against 1 seed " in table
+    assert (
+        "Anytime maps (`--anytime 3`)" in table
+        and "| 3 / 3 | 0 |" in table
+        and "2-seed mean map" in table
+        and "against 1 seed " in table
+    )
     assert (out / "anytime.png").stat().st_size > 5000
     with pytest.raises(AnomsynthError, match="more points than the 3 reverse steps"):
         run(_config(world, tiny_model_dir, tmp_path / "too-many", methods="ours", anytime=5, n=1))
@@ -333,7 +345,9 @@ def _fake_rellis(root, frames):
     (root / "00000" / "pylon_camera_node_label_id").mkdir(parents=True)
     lines = []
     for name, label in frames.items():
-        Image.fromarray(np.full((*label.shape, 3), 90, np.uint8)).save(root / "00000" / "pylon_camera_node" / f"{name}.jpg")
+        Image.fromarray(np.full((*label.shape, 3), 90, np.uint8)).save(
+            root / "00000" / "pylon_camera_node" / f"{name}.jpg"
+        )
         Image.fromarray(label.astype(np.uint8)).save(root / "00000" / "pylon_camera_node_label_id" / f"{name}.png")
         lines.append(f"00000/pylon_camera_node/{name}.jpg 00000/pylon_camera_node_label_id/{name}.png")
     for split in ("train", "val", "test"):
@@ -374,11 +388,15 @@ def test_prepare_rugd_keeps_id_frames_of_training_scenes(tmp_path):
         for name, cls in labels.items():
             label = np.full((20, 20), 3)
             label[:, :10] = cls  # 200 px of class cls
-            Image.fromarray(np.zeros((20, 20, 3), np.uint8)).save(root / "RUGD_frames-with-annotations" / scene / f"{name}.png")
+            Image.fromarray(np.zeros((20, 20, 3), np.uint8)).save(
+                root / "RUGD_frames-with-annotations" / scene / f"{name}.png"
+            )
             Image.fromarray(labels_to_colors(label)).save(root / "RUGD_annotations" / scene / f"{name}.png")
     write_colormap(root / "RUGD_annotations" / "RUGD_annotation-colormap.txt")
     assert main(["prepare", "rugd", str(root), "-o", str(tmp_path / "id")]) == 0
-    assert sorted(p.name for p in (tmp_path / "id").glob("*.png")) == ["trail_00001.png"]  # vehicle frame and test scene out
+    assert sorted(p.name for p in (tmp_path / "id").glob("*.png")) == [
+        "trail_00001.png"
+    ]  # vehicle frame and test scene out
 
 
 def test_bad_report_settings_are_refused_in_one_line(world, tmp_path):
@@ -386,5 +404,7 @@ def test_bad_report_settings_are_refused_in_one_line(world, tmp_path):
 
     with pytest.raises(AnomsynthError, match="unknown metric variant 'paper'"):
         run(EvalConfig(dataset="world", root=str(world), out=str(tmp_path / "a"), metric_variant="paper"))
-    assert main(["eval", "--dataset", "world", "--root", str(world), "-o", str(tmp_path / "b"), "--bootstrap", "-1"]) == 2
+    assert (
+        main(["eval", "--dataset", "world", "--root", str(world), "-o", str(tmp_path / "b"), "--bootstrap", "-1"]) == 2
+    )
     assert not (tmp_path / "b").exists()

@@ -68,10 +68,14 @@ def test_given_perfect_edits_the_analysis_finds_five_of_six():
     for path in sorted(p for p in EXAMPLES.glob("*.png") if not p.stem.endswith(("_mask", "_twin"))):
         image, twin = load_image(path), load_image(path.with_name(path.stem + "_twin.png"))
         mask = np.asarray(Image.open(path.with_name(path.stem + "_mask.png"))) > 127
-        assert (image - twin).abs().amax(0).gt(0.02).numpy()[~mask].mean() < 0.01  # the twin differs at the anomaly only
+        assert (image - twin).abs().amax(0).gt(0.02).numpy()[
+            ~mask
+        ].mean() < 0.01  # the twin differs at the anomaly only
         result = analyzer(image, twin, embedding="none")
         shares[path.stem] = hottest_segment_on_anomaly(result, mask)
         precision[path.stem] = average_precision_score(mask.ravel(), result.anomaly.ravel())
     hits = {name for name, share in shares.items() if share > 0.5}
-    assert len(shares) == 6 and {"world-011-park", "world-023-meadow", "world-037-meadow", "world-068-meadow"} <= hits, shares
+    assert (
+        len(shares) == 6 and {"world-011-park", "world-023-meadow", "world-037-meadow", "world-068-meadow"} <= hits
+    ), shares
     assert np.mean(list(precision.values())) > 0.85, precision

@@ -106,8 +106,18 @@ def test_inpaint_command_takes_an_anomaly_map_and_a_threshold(tiny_model_dir, tm
     anomaly[4:12, 8:20] = 1.0  # above half the maximum: the default threshold
     anomaly[20:24, 0:4] = 0.4  # below it
     np.save(tmp_path / "anomaly.npy", anomaly)
-    args = ["inpaint", str(tmp_path / "in.png"), "--mask", str(tmp_path / "anomaly.npy"), "--model", str(tiny_model_dir),
-            "--steps", "2", "--resample", "1"]
+    args = [
+        "inpaint",
+        str(tmp_path / "in.png"),
+        "--mask",
+        str(tmp_path / "anomaly.npy"),
+        "--model",
+        str(tiny_model_dir),
+        "--steps",
+        "2",
+        "--resample",
+        "1",
+    ]
     assert main(args + ["-o", str(tmp_path / "a")]) == 0
     summary = json.loads((tmp_path / "a" / "inpaint.json").read_text())
     assert summary["threshold"] == pytest.approx(0.5) and summary["masked_fraction"] == pytest.approx(96 / 1280)

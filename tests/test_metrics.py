@@ -201,11 +201,15 @@ def test_bootstrap_ap_at_full_sample_equals_exact_ap():
     pooled = B.pooled(np.ones((1, len(scores))), _per_image(scores, ood, weight, B.COARSE_BINS))[0]
     exact_ap = average_precision(scores, ood, weight)
     assert B.average_precision_binned(pooled[0], pooled[1]) == pytest.approx(exact_ap, abs=5e-3)
-    assert B.auc_trapezoid_binned(pooled[0], pooled[1]) == pytest.approx(pr_auc_trapezoid(scores, ood, weight), abs=5e-3)
+    assert B.auc_trapezoid_binned(pooled[0], pooled[1]) == pytest.approx(
+        pr_auc_trapezoid(scores, ood, weight), abs=5e-3
+    )
     # where bins separate the scores the binned figures are the exact ones
     ties = np.round(scores * 4) / 4
     pooled = B.pooled(np.ones((1, len(ties))), _per_image(ties, ood, weight, 400))[0]
-    assert B.average_precision_binned(pooled[0], pooled[1]) == pytest.approx(average_precision(ties, ood, weight), abs=1e-12)
+    assert B.average_precision_binned(pooled[0], pooled[1]) == pytest.approx(
+        average_precision(ties, ood, weight), abs=1e-12
+    )
     assert B.auc_trapezoid_binned(pooled[0], pooled[1]) == pytest.approx(pr_auc_trapezoid(ties, ood, weight), abs=1e-12)
 
 
@@ -239,7 +243,9 @@ def test_f1_star_from_tallies_matches_component_counts():
 
 def test_intervals_separate_and_paired_difference():
     assert B.intervals_separate([0.5, 0.6], [0.3, 0.45]) and B.intervals_separate([0.1, 0.2], [0.3, 0.4])
-    assert not B.intervals_separate([0.3, 0.5], [0.45, 0.6]) and not B.intervals_separate([0.1, float("nan")], [0.3, 0.4])
+    assert not B.intervals_separate([0.3, 0.5], [0.45, 0.6]) and not B.intervals_separate(
+        [0.1, float("nan")], [0.3, 0.4]
+    )
     rng = np.random.default_rng(0)
     b = rng.normal(0.4, 0.05, size=1000)
     d = B.paired_difference(0.5, 0.4, b + 0.1, b)  # A is B + 0.1 on every resample

@@ -35,8 +35,18 @@ def make_ddpm_pytorch_checkpoint(folder):
     torch.manual_seed(0)
     unet = Unet(dim=8, dim_mults=(1, 2), flash_attn=False)
     diffusion = GaussianDiffusion(unet, image_size=16, timesteps=100, objective="pred_v", beta_schedule="sigmoid")
-    trainer = Trainer(diffusion, str(images), train_batch_size=16, train_num_steps=1, results_folder=str(folder / "results"),
-                      amp=False, calculate_fid=False, save_and_sample_every=10**6, num_samples=1, augment_horizontal_flip=False)
+    trainer = Trainer(
+        diffusion,
+        str(images),
+        train_batch_size=16,
+        train_num_steps=1,
+        results_folder=str(folder / "results"),
+        amp=False,
+        calculate_fid=False,
+        save_and_sample_every=10**6,
+        num_samples=1,
+        augment_horizontal_flip=False,
+    )
     with torch.no_grad():  # make the EMA differ from the online model, so loading the wrong one is caught
         for p in trainer.ema.ema_model.parameters():
             p.add_(0.05 * torch.randn_like(p))
@@ -68,15 +78,24 @@ def test_ddpm_pytorch_wrong_architecture_is_a_clear_error(tmp_path):
 
 def test_diffusers_folder_round_trip(tmp_path):
     torch.manual_seed(0)
-    unet = UNet2DModel(sample_size=(16, 24), block_out_channels=(16, 32), layers_per_block=1, norm_num_groups=8,
-                       down_block_types=("DownBlock2D", "AttnDownBlock2D"), up_block_types=("AttnUpBlock2D", "UpBlock2D"))
+    unet = UNet2DModel(
+        sample_size=(16, 24),
+        block_out_channels=(16, 32),
+        layers_per_block=1,
+        norm_num_groups=8,
+        down_block_types=("DownBlock2D", "AttnDownBlock2D"),
+        up_block_types=("AttnUpBlock2D", "UpBlock2D"),
+    )
     unet.save_pretrained(tmp_path / "pipe" / "unet")
-    DDPMScheduler(num_train_timesteps=500, prediction_type="v_prediction", beta_schedule="squaredcos_cap_v2").save_pretrained(
-        tmp_path / "pipe" / "scheduler")
+    DDPMScheduler(
+        num_train_timesteps=500, prediction_type="v_prediction", beta_schedule="squaredcos_cap_v2"
+    ).save_pretrained(tmp_path / "pipe" / "scheduler")
     model = load_model(tmp_path / "pipe")
     assert model.prediction == "v" and model.schedule.timesteps == 500 and model.image_size == (16, 24)
     x, t = torch.randn(1, 3, 16, 24), torch.tensor([250])
-    torch.testing.assert_close(model(x, t), unet(x, t).sample, atol=1e-5, rtol=1e-4)  # separate passes: kernels differ by CPU
+    torch.testing.assert_close(
+        model(x, t), unet(x, t).sample, atol=1e-5, rtol=1e-4
+    )  # separate passes: kernels differ by CPU
     reference = DDPMScheduler.from_pretrained(tmp_path / "pipe" / "scheduler")
     torch.testing.assert_close(model.schedule.alpha_bar.float(), reference.alphas_cumprod, atol=1e-6, rtol=0)
 

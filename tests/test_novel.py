@@ -126,7 +126,11 @@ def test_kinds_balanced_and_prefix_stable():
 
 
 def test_repeated_seed_refused():
-    records = [{"scene": "world-ood", "seed": 1}, {"scene": "world-ood", "seed": 2}, {"scene": "world-train", "seed": 3}]
+    records = [
+        {"scene": "world-ood", "seed": 1},
+        {"scene": "world-ood", "seed": 2},
+        {"scene": "world-train", "seed": 3},
+    ]
     check_disjoint(records)
     with pytest.raises(AnomsynthError, match="seeds repeat"):
         check_disjoint(records + [{"scene": "world-ood", "seed": 2}])

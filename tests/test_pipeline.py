@@ -24,7 +24,9 @@ def test_unet_features_see_changes_and_ignore_identity(tiny_model_dir):
     image = torch.from_numpy(scene.image).permute(2, 0, 1).float() / 255
     clean = torch.from_numpy(scene.clean_image).permute(2, 0, 1).float() / 255
     feats = extractor(torch.stack([image, image, clean]))
-    assert feats.ndim == 4 and feats.shape[0] == 3 and feats.shape[-2:] == (16, 20)  # the finest chosen block (tiny model: 16x20)
+    assert (
+        feats.ndim == 4 and feats.shape[0] == 3 and feats.shape[-2:] == (16, 20)
+    )  # the finest chosen block (tiny model: 16x20)
     assert torch.equal(feats[0], feats[1])  # the same image, the same noise: identical features
     assert not torch.allclose(feats[0], feats[2])
     with pytest.raises(AnomsynthError, match="blocks must be in"):

@@ -118,7 +118,9 @@ def test_recordings_carry_a_blueprint(tiny, tmp_path):
     modes = tmp_path / "modes.rrd"
     with StepRecorder(modes, prefixes=["reverse", "none"]) as recorder:
         for mode in ("reverse", "none"):
-            edit_images(tiny, [torch.rand(3, 16, 20)], EditConfig(guidance=mode, steps=2), callback=recorder.under(mode))
+            edit_images(
+                tiny, [torch.rand(3, 16, 20)], EditConfig(guidance=mode, steps=2), callback=recorder.under(mode)
+            )
     info, views = read_recording(modes), read_blueprint(modes)["views"]
     assert info["entities"]["/reverse/x_t"] == 2 and info["entities"]["/none/guidance_norm"] == 2
     assert "/x_t" not in info["entities"]

@@ -44,7 +44,9 @@ def test_ddpm_step_matches_diffusers(inference_steps):
 
 @pytest.mark.parametrize("eta", [0.0, 1.0])
 def test_ddim_step_matches_diffusers(eta):
-    scheduler = DDIMScheduler(num_train_timesteps=1000, beta_schedule="linear", clip_sample=False, set_alpha_to_one=True)
+    scheduler = DDIMScheduler(
+        num_train_timesteps=1000, beta_schedule="linear", clip_sample=False, set_alpha_to_one=True
+    )
     scheduler.set_timesteps(50)
     ddim = DDIMStep(NoiseSchedule(scheduler.betas.double()), eta=eta)
     torch.manual_seed(0)
@@ -183,7 +185,9 @@ def test_ideal_mode_needs_the_analytic_model(tiny_model_dir):
 # --- on a real (tiny) UNet ----------------------------------------------------------------------
 
 @pytest.mark.parametrize("mode", [m for m in GUIDANCE_MODES if m != "ideal"])
-@pytest.mark.parametrize("sampler, steps, evaluate_at", [("ddim", 5, "x_t"), ("ddpm", 5, "x_t"), ("ddpm", None, "mean")])
+@pytest.mark.parametrize(
+    "sampler, steps, evaluate_at", [("ddim", 5, "x_t"), ("ddpm", 5, "x_t"), ("ddpm", None, "mean")]
+)
 def test_every_mode_runs_and_records_steps(tiny_model_dir, mode, sampler, steps, evaluate_at):
     """Shapes and bookkeeping on a real network (the values are checked on the analytic model)."""
     denoiser = load_model(tiny_model_dir)

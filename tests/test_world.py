@@ -115,8 +115,12 @@ def test_dataset_written_and_read_back(tmp_path):
 
 
 def test_dataset_same_for_any_worker_count(tmp_path):
-    a = write_world_dataset(tmp_path / "a", 4, 2, size=(24, 30), seed=3, workers=1, progress=False, min_anomaly_pixels=5)
-    b = write_world_dataset(tmp_path / "b", 4, 2, size=(24, 30), seed=3, workers=2, progress=False, min_anomaly_pixels=5)
+    a = write_world_dataset(
+        tmp_path / "a", 4, 2, size=(24, 30), seed=3, workers=1, progress=False, min_anomaly_pixels=5
+    )
+    b = write_world_dataset(
+        tmp_path / "b", 4, 2, size=(24, 30), seed=3, workers=2, progress=False, min_anomaly_pixels=5
+    )
     assert [r["seed"] for r in a["images"]] == [r["seed"] for r in b["images"]]
     name = "RUGD_frames-with-annotations/world-ood/world-ood_00001.png"
     assert np.array_equal(np.asarray(Image.open(tmp_path / "a" / name)), np.asarray(Image.open(tmp_path / "b" / name)))

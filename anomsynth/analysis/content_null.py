@@ -71,7 +71,9 @@ class ContentNull:
         self.scores = np.asarray(self.scores, np.float32)
         n = len(self.descriptors)
         if self.descriptors.ndim != 2 or self.descriptors.shape[1] != DESCRIPTOR_SIZE:
-            raise AnomsynthError(f"content null descriptors must be (N, {DESCRIPTOR_SIZE}), got {self.descriptors.shape}")
+            raise AnomsynthError(
+                f"content null descriptors must be (N, {DESCRIPTOR_SIZE}), got {self.descriptors.shape}"
+            )
         if self.scores.shape != (n, len(self.spaces)):
             raise AnomsynthError(f"content null scores must be ({n}, {len(self.spaces)}), got {self.scores.shape}")
         if not 1 <= self.neighbours <= n:

@@ -79,8 +79,10 @@ def load_sam(checkpoint: str | Path, kind: str | SamArch = "vit_b", device: str 
     """SAM with weights from a local state-dict file (``torch.load(weights_only=True)``, strict)."""
     path = Path(checkpoint)
     if not path.is_file():
-        raise AnomsynthError(f"SAM checkpoint not found: {path} (download sam_{kind if isinstance(kind, str) else 'custom'}"
-                             f" from segment-anything, or use --segments superpixel)")
+        raise AnomsynthError(
+            f"SAM checkpoint not found: {path} (download sam_{kind if isinstance(kind, str) else 'custom'}"
+            f" from segment-anything, or use --segments superpixel)"
+        )
     sam = build_sam(kind)
     try:
         state = torch.load(path, map_location=device, weights_only=True)

@@ -31,7 +31,9 @@ class UNetFeatures(FeatureExtractor):
 
     def __init__(self, denoiser: Denoiser, blocks=(0, 1), t: int = 60, ensemble: int = 2, seed: int = 0):
         if not isinstance(denoiser.network, DiffusersUNet):
-            raise AnomsynthError("unet features need a diffusers-UNet-based model (the built-in one or a diffusers folder)")
+            raise AnomsynthError(
+                "unet features need a diffusers-UNet-based model (the built-in one or a diffusers folder)"
+            )
         if denoiser.image_size is None:
             raise AnomsynthError("unet features need a model with a fixed image size")
         up_blocks = denoiser.network.unet.up_blocks

@@ -138,7 +138,9 @@ class JBUStage(nn.Module):
             logits = temp * window_logits(keys, self.radius, "dot")
         else:
             logits = window_logits(guide, self.radius, "distance") / (2 * self.sigma_range ** 2)
-        weights = torch.softmax(logits, dim=1) * spatial_kernel(self.radius, self.sigma_spatial).to(guide).view(1, -1, 1, 1)
+        weights = torch.softmax(logits, dim=1) * spatial_kernel(self.radius, self.sigma_spatial).to(guide).view(
+            1, -1, 1, 1
+        )
         weights = weights / weights.sum(1, keepdim=True).clamp_min(1e-7)
         if self.learned:
             weights = weights + 0.1 * self.fixup_proj(torch.cat([weights, guide], dim=1))

@@ -13,8 +13,22 @@ import sys
 
 from anomsynth.errors import AnomsynthError
 
-COMMANDS = ("edit", "inpaint", "toy", "world", "novel", "train", "analyze", "detect", "compare", "sweep", "calibrate", "eval",
-            "prepare", "weights")
+COMMANDS = (
+    "edit",
+    "inpaint",
+    "toy",
+    "world",
+    "novel",
+    "train",
+    "analyze",
+    "detect",
+    "compare",
+    "sweep",
+    "calibrate",
+    "eval",
+    "prepare",
+    "weights",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

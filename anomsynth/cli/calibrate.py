@@ -60,5 +60,7 @@ def run(args: argparse.Namespace) -> int:
                             content_pixels=args.content_pixels, neighbours=args.neighbours)
     bar.close()
     path = calibration.save(args.out)
-    print(", ".join(f"{k}: median {v.median:.4g}, q99 {v.q99:.4g}" for k, v in calibration.spaces.items()) + f" -> {path}")
+    print(
+        ", ".join(f"{k}: median {v.median:.4g}, q99 {v.q99:.4g}" for k, v in calibration.spaces.items()) + f" -> {path}"
+    )
     return 0

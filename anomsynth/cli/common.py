@@ -24,9 +24,12 @@ from anomsynth.imageio import parse_size
 
 def add_model_args(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("model")
-    group.add_argument("--model", default="default",
-                       help="'default' (built-in), a model folder (anomsynth or diffusers), a denoising-diffusion-pytorch "
-                            "model-N.pt, or a hub id when online")
+    group.add_argument(
+        "--model",
+        default="default",
+        help="'default' (built-in), a model folder (anomsynth or diffusers), a denoising-diffusion-pytorch "
+        "model-N.pt, or a hub id when online",
+    )
     group.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1, ...")
     group.add_argument("--autocast", action="store_true", help="bfloat16 autocast of the network on CUDA")
     group.add_argument("--ddpm-dim", type=int, default=64, help="denoising-diffusion-pytorch Unet dim (authors: 64)")
@@ -53,7 +56,9 @@ def model_from_args(args: argparse.Namespace):
     try:
         mults = tuple(int(v) for v in args.ddpm_dim_mults.split(","))
     except ValueError:
-        raise AnomsynthError(f"--ddpm-dim-mults must be comma-separated integers, got {args.ddpm_dim_mults!r}") from None
+        raise AnomsynthError(
+            f"--ddpm-dim-mults must be comma-separated integers, got {args.ddpm_dim_mults!r}"
+        ) from None
     settings = DDPMPytorchSettings(
         dim=args.ddpm_dim, dim_mults=mults, objective=args.ddpm_objective, beta_schedule=args.ddpm_schedule,
         timesteps=args.ddpm_timesteps, image_size=parse_size(args.ddpm_image_size),
@@ -103,16 +108,24 @@ def add_analysis_args(p: argparse.ArgumentParser) -> None:
                         "lab, texture, unet, rgb, ssim, maskclip, clip, dinov2, dino, vit, resnet")
     g.add_argument("--fusion", default=",".join(DEFAULTS.fusion), help="spaces fused by --features fused")
     g.add_argument("--fusion-rule", choices=FUSION_RULES, default=DEFAULTS.fusion_rule)
-    g.add_argument("--calibration", default=None, metavar="FILE",
-                   help="null statistics per space (default: calibration.json beside the model; else each image by itself)")
+    g.add_argument(
+        "--calibration",
+        default=None,
+        metavar="FILE",
+        help="null statistics per space (default: calibration.json beside the model; else each image by itself)",
+    )
     g.add_argument("--null", choices=NULLS, default=DEFAULTS.null,
                    help="content: subtract the score expected of ID content like each pixel's (the calibration's "
                         "content null, where it has one); global: the calibration's median")
     g.add_argument("--compare-at", choices=COMPARE_AT, default=DEFAULTS.compare_at,
                    help="edit: compare both images at the edit's resolution; input: the edit upscaled to the input")
     g.add_argument("--weights", help="weights for the feature network (for unet: a model spec, default the built-in)")
-    g.add_argument("--upsample", choices=UPSAMPLERS, default=DEFAULTS.upsample,
-                   help="bilateral: parameter-free joint bilateral filter; jbu: FeatUp's learned JBU (--jbu-checkpoint)")
+    g.add_argument(
+        "--upsample",
+        choices=UPSAMPLERS,
+        default=DEFAULTS.upsample,
+        help="bilateral: parameter-free joint bilateral filter; jbu: FeatUp's learned JBU (--jbu-checkpoint)",
+    )
     g.add_argument("--jbu-checkpoint", help="FeatUp JBU-stack state dict (needed by --upsample jbu)")
     g.add_argument("--upsample-rank", type=int, default=None,
                    help="upsample only the top-R feature directions (approximate; ~C/R x faster JBU)")
@@ -147,15 +160,28 @@ def superpixel_scales(text: str) -> tuple[float, ...]:
 def analyzer_config_from_args(args: argparse.Namespace, device: str) -> AnalyzerConfig:
     fusion = tuple(name.strip() for name in args.fusion.split(",") if name.strip())
     return AnalyzerConfig(
-        features=args.features, fusion=fusion, fusion_rule=args.fusion_rule, calibration=args.calibration, null=args.null,
-        compare_at=args.compare_at, weights=args.weights, upsample=args.upsample,
-        jbu_checkpoint=args.jbu_checkpoint, segments=args.segments,
-        sam_checkpoint=args.sam_checkpoint, sam_kind=args.sam_kind,
+        features=args.features,
+        fusion=fusion,
+        fusion_rule=args.fusion_rule,
+        calibration=args.calibration,
+        null=args.null,
+        compare_at=args.compare_at,
+        weights=args.weights,
+        upsample=args.upsample,
+        jbu_checkpoint=args.jbu_checkpoint,
+        segments=args.segments,
+        sam_checkpoint=args.sam_checkpoint,
+        sam_kind=args.sam_kind,
         sam_settings=SamSettings(points_per_side=args.sam_points),
-        superpixels=args.superpixels, superpixel_scales=superpixel_scales(args.superpixel_scales),
-        superpixel_compactness=args.superpixel_compactness, sample_rule=args.sample_rule,
-        min_segment_area=args.min_segment_area, upsample_rank=args.upsample_rank, embedding=args.embedding,
-        device=device)
+        superpixels=args.superpixels,
+        superpixel_scales=superpixel_scales(args.superpixel_scales),
+        superpixel_compactness=args.superpixel_compactness,
+        sample_rule=args.sample_rule,
+        min_segment_area=args.min_segment_area,
+        upsample_rank=args.upsample_rank,
+        embedding=args.embedding,
+        device=device,
+    )
 
 
 @contextmanager

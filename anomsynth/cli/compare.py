@@ -32,8 +32,11 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--rerun", default=None, metavar="FILE.rrd", help="record every mode's steps to one Rerun file")
     add_model_args(parser)
     add_edit_args(parser)
-    parser.add_argument("--guidance", default=DEFAULT_MODES,
-                        help=f"comma-separated modes: reverse, reverse-approx, forward, mismatched, none (default {DEFAULT_MODES})")
+    parser.add_argument(
+        "--guidance",
+        default=DEFAULT_MODES,
+        help=f"comma-separated modes: reverse, reverse-approx, forward, mismatched, none (default {DEFAULT_MODES})",
+    )
     add_analysis_args(parser)
     parser.set_defaults(func=run, embedding="none")  # the instruments draw no t-SNE
 
@@ -61,7 +64,9 @@ def run(args: argparse.Namespace) -> int:
         if recorder is not None:
             recorder.log_images(inputs=image[None], edited=run_.edited[None], prefix=mode)
             rgbdiff = rgb_difference(image[None], run_.edited[None])[0].numpy()
-            recorder.log_maps(anomaly=run_.anomaly, rgbdiff=rgbdiff, segments=result.segment_ids, image=image, prefix=mode)
+            recorder.log_maps(
+                anomaly=run_.anomaly, rgbdiff=rgbdiff, segments=result.segment_ids, image=image, prefix=mode
+            )
     if recorder is not None:
         recorder.close()
     divergence = result.divergence()
@@ -70,9 +75,22 @@ def run(args: argparse.Namespace) -> int:
         **divergence}, indent=1) + "\n")
     compare_figure(result, out / "compare.png")
     divergence_figure(divergence, out / "divergence.png")
-    (out / "compare.json").write_text(json.dumps({
-        "input": str(args.input), "model": str(args.model), "modes": modes, "seed": result.seed,
-        "edit": asdict(detector.config.edit), "mean_anomaly": {m: float(r.anomaly.mean()) for m, r in result.runs.items()},
-        "timings": result.timings, "seconds": elapsed}, indent=2, default=str) + "\n")
+    (out / "compare.json").write_text(
+        json.dumps(
+            {
+                "input": str(args.input),
+                "model": str(args.model),
+                "modes": modes,
+                "seed": result.seed,
+                "edit": asdict(detector.config.edit),
+                "mean_anomaly": {m: float(r.anomaly.mean()) for m, r in result.runs.items()},
+                "timings": result.timings,
+                "seconds": elapsed,
+            },
+            indent=2,
+            default=str,
+        )
+        + "\n"
+    )
     print(f"{len(result.runs)} modes compared in {elapsed:.1f} s -> {out}")
     return 0

@@ -2,7 +2,8 @@
 
 Defaults: the built-in model, reverse timestep matching from t = 600, 6 samples of 8 DDIM steps,
 CIELAB + texture + RGB difference, each calibrated against the content null and fused, bilateral
-upsampling, superpixel segments at four scales; nothing is downloaded. Writes ``edited.png`` (sample 0) and the analysis outputs.
+upsampling, superpixel segments at four scales; nothing is downloaded. Writes ``edited.png`` (sample 0)
+and the analysis outputs.
 
 ``--samples N`` (default 6): N seeds (seed .. seed+N-1) in one batch; ``anomaly.npy`` is the mean
 of the N maps; with N > 1 also ``uncertainty.npy`` their per-pixel standard deviation,
@@ -40,8 +41,13 @@ def add_parser(subparsers) -> None:
     parser.add_argument("input", metavar="INPUT")
     parser.add_argument("-o", "--out", required=True, help="output folder")
     parser.add_argument("--rerun", default=None, metavar="FILE.rrd", help="record every reverse step to a Rerun file")
-    parser.add_argument("--anytime", type=int, default=0, metavar="K",
-                        help="also write the map after K evenly spaced step counts (anytime/step_NNN.npy, strip figure)")
+    parser.add_argument(
+        "--anytime",
+        type=int,
+        default=0,
+        metavar="K",
+        help="also write the map after K evenly spaced step counts (anytime/step_NNN.npy, strip figure)",
+    )
     parser.add_argument("--anytime-exact", action="store_true",
                         help="score the intermediate anytime maps exactly like the final one (slower)")
     add_model_args(parser)

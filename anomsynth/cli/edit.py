@@ -52,9 +52,16 @@ def run(args: argparse.Namespace) -> int:
     if recorder is not None:
         recorder.log_images(inputs=result.inputs_model, edited=result.edited_model)
         recorder.close()
-    summary = {"inputs": [str(p) for p in inputs], "outputs": [str(p) for p in paths],
-               "composites": [str(p) for p in composites], "model": str(args.model),
-               "settings": config.to_dict(), "cli_args": config.cli_args(), "seconds": round(elapsed, 3), "device": str(denoiser.device)}
+    summary = {
+        "inputs": [str(p) for p in inputs],
+        "outputs": [str(p) for p in paths],
+        "composites": [str(p) for p in composites],
+        "model": str(args.model),
+        "settings": config.to_dict(),
+        "cli_args": config.cli_args(),
+        "seconds": round(elapsed, 3),
+        "device": str(denoiser.device),
+    }
     (out / "edit.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"wrote {len(paths)} edited image(s) to {out} in {elapsed:.1f} s")
     return 0

@@ -41,7 +41,9 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--resample", type=int, default=defaults.resample,
                         help="RePaint resampling: each step done this many times (1: none)")
     parser.add_argument("--eta", type=float, default=defaults.eta, help="DDIM eta")
-    parser.add_argument("--t-start", type=int, default=None, help="start the mask from the input noised to t (default: pure noise)")
+    parser.add_argument(
+        "--t-start", type=int, default=None, help="start the mask from the input noised to t (default: pure noise)"
+    )
     parser.add_argument("--seed", type=int, default=defaults.seed, help="seed of the first sample")
     parser.add_argument("--samples", type=int, default=1, help="fills, seeds seed .. seed + N - 1")
     parser.add_argument("--dilate", type=int, default=1, help="grow the mask by this many model pixels")

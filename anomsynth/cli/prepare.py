@@ -45,8 +45,10 @@ def prepare(dataset: str, root: str | Path, out: str | Path, split: str = "train
         if not present:
             raise AnomsynthError(f"{root} has none of RUGD's {split} scenes ({', '.join(scenes)})")
         data = rugd.RUGDDataset(root, present)
-        candidates = [(frame, f"{frame.stem}{frame.suffix}",
-                       lambda a=annotation: rugd.load_annotation(a, data.palette)) for _, frame, annotation in data.items]
+        candidates = [
+            (frame, f"{frame.stem}{frame.suffix}", lambda a=annotation: rugd.load_annotation(a, data.palette))
+            for _, frame, annotation in data.items
+        ]
 
         def is_ood(label):
             return rugd.is_ood_image(label, include_water=include_water)

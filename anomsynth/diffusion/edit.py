@@ -82,6 +82,8 @@ def edit_images(
     result = run_sampler(denoiser, to_model_range(batch), sampler_config, seeds, callback, keep_records)
     edited_model = from_model_range(result.images.detach().float())
     edited = [resize(edited_model[k].cpu(), tuple(image.shape[-2:])) for k, image in enumerate(images)]
-    composites = [detail_composite(image.float().cpu(), batch[k].cpu(), edited_model[k].cpu()) for k, image in enumerate(images)]
+    composites = [
+        detail_composite(image.float().cpu(), batch[k].cpu(), edited_model[k].cpu()) for k, image in enumerate(images)
+    ]
     return EditResult(edited, edited_model.cpu(), batch.cpu(), result.steps_done, result.stopped, result.records,
                       composites)

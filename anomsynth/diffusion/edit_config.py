@@ -123,9 +123,13 @@ class EditConfig:
     """Settings of an edit (frozen: derive variants with ``dataclasses.replace``)."""
 
     guidance: str = setting("reverse", "guidance mode (see guidance.py)", str, tuple(GUIDANCE_MODES))
-    strength: float = setting(3e3, "authors' scale: objective = -strength * mean squared difference in [-1, 1] "
-                                   "(default chosen on validation scenes with t_start 600; the authors' figures: 1e4-3e4 "
-                                   "from pure noise)", float)
+    strength: float = setting(
+        3e3,
+        "authors' scale: objective = -strength * mean squared difference in [-1, 1] "
+        "(default chosen on validation scenes with t_start 600; the authors' figures: 1e4-3e4 "
+        "from pure noise)",
+        float,
+    )
     sampler: str = setting("ddim", "reverse sampler", str, SAMPLERS)
     steps: int | None = setting(None, "reverse steps; None: 8 for DDIM (with 6 samples: chosen on validation scenes), "
                                       "every timestep for DDPM", optional_int)
@@ -135,12 +139,20 @@ class EditConfig:
     evaluate_at: str = setting("x_t", "where g is evaluated: x_t (any sampler), or the step's mean (the authors; "
                                       "DDPM over every timestep only)", str, EVALUATION_POINTS)
     seed: int = setting(0, "seed of the first sample; sample k uses seed + k", int)
-    samples: int = setting(DEFAULT_SAMPLES, "edits per image (seeds seed .. seed + N - 1, one sampler batch); the anomaly "
-                                            "map is the mean of their maps (default 6 x 8 steps, the denoiser calls of "
-                                            "1 x 50, chosen on validation scenes)", int)
-    robust_scale: float | None = setting(None, "None: the paper's squared difference; c > 0 ([-1, 1] units): a robust "
-                                               "(Geman-McClure) similarity that stops pulling pixels differing from the "
-                                               "input by much more than c", optional_float)
+    samples: int = setting(
+        DEFAULT_SAMPLES,
+        "edits per image (seeds seed .. seed + N - 1, one sampler batch); the anomaly "
+        "map is the mean of their maps (default 6 x 8 steps, the denoiser calls of "
+        "1 x 50, chosen on validation scenes)",
+        int,
+    )
+    robust_scale: float | None = setting(
+        None,
+        "None: the paper's squared difference; c > 0 ([-1, 1] units): a robust "
+        "(Geman-McClure) similarity that stops pulling pixels differing from the "
+        "input by much more than c",
+        optional_float,
+    )
 
     def validate(self) -> None:
         """Checks that need no model (the sampler checks the rest: t_start, the combination)."""

@@ -135,9 +135,19 @@ class GuidanceMode:
 GUIDANCE_MODES: dict[str, GuidanceMode] = {
     mode.name: mode
     for mode in (
-        GuidanceMode("reverse", guide_reverse, True, True, "reverse timestep matching (the paper): grad through mu0(x_t)"),
-        GuidanceMode("reverse-approx", guide_reverse_approx, False, True, "reverse matching, gradient w.r.t. mu0 only (authors' code)"),
-        GuidanceMode("forward", guide_forward, False, False, "forward timestep matching: x_t vs sqrt(alpha_bar_t) x_input"),
+        GuidanceMode(
+            "reverse", guide_reverse, True, True, "reverse timestep matching (the paper): grad through mu0(x_t)"
+        ),
+        GuidanceMode(
+            "reverse-approx",
+            guide_reverse_approx,
+            False,
+            True,
+            "reverse matching, gradient w.r.t. mu0 only (authors' code)",
+        ),
+        GuidanceMode(
+            "forward", guide_forward, False, False, "forward timestep matching: x_t vs sqrt(alpha_bar_t) x_input"
+        ),
         GuidanceMode("mismatched", guide_mismatched, False, False, "no timestep matching: x_t vs x_input"),
         GuidanceMode("none", guide_none, False, False, "unguided sampling"),
         GuidanceMode("ideal", guide_ideal, False, False, "exact Eq. (3), analytic Gaussian model only"),

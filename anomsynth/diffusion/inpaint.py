@@ -89,7 +89,9 @@ def inpaint_model_range(denoiser: Denoiser, x_input: torch.Tensor, mask: torch.T
                 prediction = denoiser.predict(x, i).detached()
             noise = draw_noise(x.shape, generators, x) if scheduler.noise_std(i, j) > 0 else None
             x_model = scheduler.step(x, prediction, i, j, None, noise)
-            known = x_input if j < 0 else q_sample(x_input, draw_noise(x.shape, generators, x), alpha_bar_at(schedule, j))
+            known = (
+                x_input if j < 0 else q_sample(x_input, draw_noise(x.shape, generators, x), alpha_bar_at(schedule, j))
+            )
             x_j = keep_outside(x_model, known, mask)
             if r + 1 < repeats:
                 a_i, a_j = scheduler.alpha_bars(i, j)
@@ -142,7 +144,7 @@ def inpaint_images(denoiser: Denoiser, images: Sequence[torch.Tensor], masks: Se
     filled = from_model_range(inpaint_model_range(denoiser, to_model_range(batch), mask_model, config, seeds)).cpu()
     seconds = time.perf_counter() - started
     full = []
-    for k, (image, mask) in enumerate(zip(images, masks)):
+    for k, image in enumerate(images):
         inside = F.interpolate(mask_model[k:k + 1].cpu(), size=tuple(image.shape[-2:]), mode="bilinear",
                                align_corners=False)[0]  # a soft edge over the grown ring
         full.append(keep_outside(resize(filled[k], tuple(image.shape[-2:])), image.float().cpu(), inside))

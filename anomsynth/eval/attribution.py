@@ -140,8 +140,13 @@ def write_crop(path: Path, image: torch.Tensor, edited, raw: np.ndarray, final: 
     if tuple(edited.shape[-2:]) != tuple(image.shape[-2:]):
         edited = F.interpolate(edited[None], size=tuple(image.shape[-2:]), mode="bilinear", align_corners=False)[0]
     gt_view = np.where(component, 1.0, np.where(gt, 0.45, 0.0))
-    panels = [("input", image.permute(1, 2, 0).numpy(), None), ("edit", edited.clamp(0, 1).permute(1, 2, 0).numpy(), None),
-              ("raw map", raw, "magma"), ("final map", final, "magma"), ("GT", gt_view, "gray")]
+    panels = [
+        ("input", image.permute(1, 2, 0).numpy(), None),
+        ("edit", edited.clamp(0, 1).permute(1, 2, 0).numpy(), None),
+        ("raw map", raw, "magma"),
+        ("final map", final, "magma"),
+        ("GT", gt_view, "gray"),
+    ]
     fig, axes = plt.subplots(1, 5, figsize=(8.5, 2.2))
     for ax, (name, data, cmap) in zip(axes, panels):
         kwargs = {"cmap": cmap, "vmin": score_range[0], "vmax": score_range[1]} if cmap == "magma" else {}

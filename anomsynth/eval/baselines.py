@@ -83,7 +83,9 @@ class GMMBaseline(_Projection):
 
         Z = self._fit_projection(X)
         if len(Z) < self.n_components:
-            raise AnomsynthError(f"GMM with {self.n_components} components needs at least that many samples, got {len(Z)}")
+            raise AnomsynthError(
+                f"GMM with {self.n_components} components needs at least that many samples, got {len(Z)}"
+            )
         self.gmm_ = GaussianMixture(self.n_components, covariance_type=self.covariance_type, reg_covar=self.reg_covar,
                                     max_iter=self.max_iter, random_state=self.random_state).fit(Z)
         return self

@@ -96,7 +96,9 @@ class Source:
             split = self.split or "all"
             frames = Path(self.root) / rugd_data.FRAMES_DIR
             available = sorted(p.name for p in frames.iterdir() if p.is_dir()) if frames.is_dir() else None
-            scenes = available if split == "all" else [s for s in rugd_data.split_scenes(split) if s in (available or [])]
+            scenes = (
+                available if split == "all" else [s for s in rugd_data.split_scenes(split) if s in (available or [])]
+            )
             candidates = self._rugd_items(scenes)
         else:
             dataset = rellis_data.RellisDataset(self.root, self.split or "test")

@@ -3,7 +3,8 @@
 A :class:`Method` is data. Detector methods (ours, guidance baselines, analysis ablations, SSIM)
 are an :class:`~anomsynth.diffusion.edit.EditConfig` and an
 :class:`~anomsynth.analysis.analyzer_config.AnalyzerConfig`, both given as overrides of the run's base
-settings (the base is "ours": reverse timestep matching, the fused CIELAB + texture + RGB-difference analysis, superpixels at 4 scales);
+settings (the base is "ours": reverse timestep matching, the fused CIELAB + texture + RGB-difference
+analysis, superpixels at 4 scales);
 methods whose edit settings agree share one edit per image and seed, methods whose analysis
 differs only in ``segments`` share the raw score. Baseline methods (GMM, nearest neighbour,
 flow) are an estimator of :mod:`anomsynth.eval.baselines` on a feature space, "+ segments".
@@ -16,7 +17,8 @@ methods (``samples=N``: the mean map of N seeds, sample 0 = the method's own see
 instrument ``anytime=k/K`` (the map after the k-th of K evenly spaced reverse steps, from
 mu0(x_t); k = K is the final map), and for baselines ``features``, ``segments``,
 ``superpixels``, ``min_segment_area`` or estimator parameters. Offline, the paper's MaskCLIP is
-replaced by the diffusion model's own ``unet`` features and SAM by superpixels; the ``maskclip``-based rows run when its weights are
+replaced by the diffusion model's own ``unet`` features and SAM by superpixels; the ``maskclip``-based
+rows run when its weights are
 available (cached or passed with ``weights=FILE``).
 """
 
@@ -118,44 +120,123 @@ def _m(name, label, group, paper_row=None, **kw) -> Method:
     return Method(name, label, group, paper_row, **kw)
 
 
-BUILTIN: dict[str, Method] = {m.name: m for m in (
-    _m("ssim", "SSIM (input vs. edit)", "baseline", "SSIM", analysis={"features": "ssim", "segments": "none"}),
-    _m("gmm", "GMM (20 comp.) w/ U-Net features + superpixels", "baseline", "GMM w/ MaskCLIP + SAM", baseline="gmm"),
-    _m("nn", "Nearest neighbour (50k) w/ U-Net features + superpixels", "baseline",
-       "Nearest neighbour w/ MaskCLIP + SAM", baseline="nn"),
-    _m("flow", "Normalizing flow (GMM base) w/ U-Net features + superpixels", "baseline",
-       "Normalizing flow w/ MaskCLIP + SAM", baseline="flow"),
-    _m("gmm-maskclip", "GMM w/ MaskCLIP + superpixels", "baseline", "GMM w/ MaskCLIP + SAM", baseline="gmm",
-       baseline_options={"features": "maskclip"}),
-    _m("nn-maskclip", "Nearest neighbour w/ MaskCLIP + superpixels", "baseline",
-       "Nearest neighbour w/ MaskCLIP + SAM", baseline="nn", baseline_options={"features": "maskclip"}),
-    _m("flow-maskclip", "Normalizing flow w/ MaskCLIP + superpixels", "baseline",
-       "Normalizing flow w/ MaskCLIP + SAM", baseline="flow", baseline_options={"features": "maskclip"}),
-    _m("mismatched", "Guidance w/o timestep matching", "guidance", "Guidance w/o timestep matching",
-       edit={"guidance": "mismatched"}),
-    _m("forward", "Forward timestep matching", "guidance", "Forward timestep matching", edit={"guidance": "forward"}),
-    _m("reverse-approx", "Reverse matching, gradient w.r.t. mu0 only", "guidance", None,
-       edit={"guidance": "reverse-approx"}),
-    _m("rgb", "Ours w/ RGB features (cosine)", "ablation", "Ours w/ RGB", analysis={"features": "rgb"}),
-    _m("rgbdiff", "Plain RGB difference of the same edit + superpixels", "ablation", "Ours w/ RGB",
-       analysis={"features": "rgbdiff"}),
-    _m("lab", "Ours w/ CIELAB only", "ablation", None, analysis={"features": "lab"}),
-    _m("texture", "Ours w/ texture only", "ablation", None, analysis={"features": "texture"}),
-    _m("unet", "Ours w/ U-Net features only (the earlier default)", "ablation", "Ours w/ FeatUp",
-       analysis={"features": "unet"}),
-    _m("no-segments", "Ours w/o segments", "ablation", "Ours w/o SAM", analysis={"segments": "none"}),
-    _m("bilinear", "Ours w/ bilinear instead of the bilateral upsampler", "ablation", "Ours w/o FeatUp",
-       analysis={"upsample": "bilinear"}),
-    _m("resnet", "Ours w/ ResNet", "ablation", "Ours w/ ResNet", analysis={"features": "resnet"}),
-    _m("dinov2", "Ours w/ DINOv2", "ablation", "Ours w/ DINOv2", analysis={"features": "dinov2"}),
-    _m("vit", "Ours w/ ViT", "ablation", "Ours w/ ViT", analysis={"features": "vit"}),
-    _m("clip", "Ours w/ CLIP", "ablation", "Ours w/ CLIP", analysis={"features": "clip"}),
-    _m("dino", "Ours w/ DINOv1", "ablation", "Ours w/ DINOv1", analysis={"features": "dino"}),
-    _m("maskclip", "Ours w/ MaskCLIP (paper's features)", "ours", "Ours w/ FeatUp", analysis={"features": "maskclip"}),
-    _m("oracle", "Ours given the clean twin as its edit (an oracle: a perfect edit; world datasets only)", "oracle",
-       edit_source="twin"),
-    _m("ours", "Ours (reverse matching; CIELAB + texture + RGB diff., content-null calibrated; superpixels at 4 scales)", "ours", "Ours w/ FeatUp"),
-)}
+BUILTIN: dict[str, Method] = {
+    m.name: m
+    for m in (
+        _m("ssim", "SSIM (input vs. edit)", "baseline", "SSIM", analysis={"features": "ssim", "segments": "none"}),
+        _m(
+            "gmm", "GMM (20 comp.) w/ U-Net features + superpixels", "baseline", "GMM w/ MaskCLIP + SAM", baseline="gmm"
+        ),
+        _m(
+            "nn",
+            "Nearest neighbour (50k) w/ U-Net features + superpixels",
+            "baseline",
+            "Nearest neighbour w/ MaskCLIP + SAM",
+            baseline="nn",
+        ),
+        _m(
+            "flow",
+            "Normalizing flow (GMM base) w/ U-Net features + superpixels",
+            "baseline",
+            "Normalizing flow w/ MaskCLIP + SAM",
+            baseline="flow",
+        ),
+        _m(
+            "gmm-maskclip",
+            "GMM w/ MaskCLIP + superpixels",
+            "baseline",
+            "GMM w/ MaskCLIP + SAM",
+            baseline="gmm",
+            baseline_options={"features": "maskclip"},
+        ),
+        _m(
+            "nn-maskclip",
+            "Nearest neighbour w/ MaskCLIP + superpixels",
+            "baseline",
+            "Nearest neighbour w/ MaskCLIP + SAM",
+            baseline="nn",
+            baseline_options={"features": "maskclip"},
+        ),
+        _m(
+            "flow-maskclip",
+            "Normalizing flow w/ MaskCLIP + superpixels",
+            "baseline",
+            "Normalizing flow w/ MaskCLIP + SAM",
+            baseline="flow",
+            baseline_options={"features": "maskclip"},
+        ),
+        _m(
+            "mismatched",
+            "Guidance w/o timestep matching",
+            "guidance",
+            "Guidance w/o timestep matching",
+            edit={"guidance": "mismatched"},
+        ),
+        _m(
+            "forward",
+            "Forward timestep matching",
+            "guidance",
+            "Forward timestep matching",
+            edit={"guidance": "forward"},
+        ),
+        _m(
+            "reverse-approx",
+            "Reverse matching, gradient w.r.t. mu0 only",
+            "guidance",
+            None,
+            edit={"guidance": "reverse-approx"},
+        ),
+        _m("rgb", "Ours w/ RGB features (cosine)", "ablation", "Ours w/ RGB", analysis={"features": "rgb"}),
+        _m(
+            "rgbdiff",
+            "Plain RGB difference of the same edit + superpixels",
+            "ablation",
+            "Ours w/ RGB",
+            analysis={"features": "rgbdiff"},
+        ),
+        _m("lab", "Ours w/ CIELAB only", "ablation", None, analysis={"features": "lab"}),
+        _m("texture", "Ours w/ texture only", "ablation", None, analysis={"features": "texture"}),
+        _m(
+            "unet",
+            "Ours w/ U-Net features only (the earlier default)",
+            "ablation",
+            "Ours w/ FeatUp",
+            analysis={"features": "unet"},
+        ),
+        _m("no-segments", "Ours w/o segments", "ablation", "Ours w/o SAM", analysis={"segments": "none"}),
+        _m(
+            "bilinear",
+            "Ours w/ bilinear instead of the bilateral upsampler",
+            "ablation",
+            "Ours w/o FeatUp",
+            analysis={"upsample": "bilinear"},
+        ),
+        _m("resnet", "Ours w/ ResNet", "ablation", "Ours w/ ResNet", analysis={"features": "resnet"}),
+        _m("dinov2", "Ours w/ DINOv2", "ablation", "Ours w/ DINOv2", analysis={"features": "dinov2"}),
+        _m("vit", "Ours w/ ViT", "ablation", "Ours w/ ViT", analysis={"features": "vit"}),
+        _m("clip", "Ours w/ CLIP", "ablation", "Ours w/ CLIP", analysis={"features": "clip"}),
+        _m("dino", "Ours w/ DINOv1", "ablation", "Ours w/ DINOv1", analysis={"features": "dino"}),
+        _m(
+            "maskclip",
+            "Ours w/ MaskCLIP (paper's features)",
+            "ours",
+            "Ours w/ FeatUp",
+            analysis={"features": "maskclip"},
+        ),
+        _m(
+            "oracle",
+            "Ours given the clean twin as its edit (an oracle: a perfect edit; world datasets only)",
+            "oracle",
+            edit_source="twin",
+        ),
+        _m(
+            "ours",
+            "Ours (reverse matching; CIELAB + texture + RGB diff., content-null calibrated; superpixels at 4 scales)",
+            "ours",
+            "Ours w/ FeatUp",
+        ),
+    )
+}
 
 DEFAULT_METHODS = ("ssim", "gmm", "nn", "flow", "mismatched", "forward", "rgb", "rgbdiff", "lab", "texture", "unet",
                    "no-segments", "ours")
@@ -194,7 +275,9 @@ def _parse_value(key: str, text: str, target):
             except ValueError:
                 raise AnomsynthError(f"{key} takes numbers joined by '+', got {text!r}") from None
         return tuple(parts)
-    for caster in ((int,) if kind and kind.startswith("int") else ()) + ((float,) if kind and ("float" in kind or "int" in kind) else ()):
+    for caster in ((int,) if kind and kind.startswith("int") else ()) + (
+        (float,) if kind and ("float" in kind or "int" in kind) else ()
+    ):
         try:
             return caster(text)
         except ValueError:
@@ -240,7 +323,9 @@ def resolve(name: str) -> Method:
         elif key in ANALYSIS_KEYS:
             analysis[key] = _parse_value(key, value, AnalyzerConfig)
         else:
-            raise AnomsynthError(f"unknown setting {key!r} for method {base_name!r}; use an EditConfig or AnalyzerConfig field")
+            raise AnomsynthError(
+                f"unknown setting {key!r} for method {base_name!r}; use an EditConfig or AnalyzerConfig field"
+            )
         pairs[key] = value
     canonical = f"{base_name}[{','.join(f'{k}={v}' for k, v in sorted(pairs.items()))}]"
     label = f"{base.label} [{', '.join(f'{k}={v}' for k, v in sorted(pairs.items()))}]"

@@ -272,7 +272,19 @@ class PixelHistogram:
 
 
 __all__ = [
-    "SIOU_THRESHOLDS", "DEFAULT_BINS", "MIN_COMPONENT_FLOOR", "SizeRules", "PixelHistogram", "ComponentCounts", "FrameComponents",
-    "class_weights", "pixel_weights", "average_precision", "pr_auc_trapezoid", "pr_curve", "best_f1",
-    "frame_components", "f1_star",
+    "SIOU_THRESHOLDS",
+    "DEFAULT_BINS",
+    "MIN_COMPONENT_FLOOR",
+    "SizeRules",
+    "PixelHistogram",
+    "ComponentCounts",
+    "FrameComponents",
+    "class_weights",
+    "pixel_weights",
+    "average_precision",
+    "pr_auc_trapezoid",
+    "pr_curve",
+    "best_f1",
+    "frame_components",
+    "f1_star",
 ]

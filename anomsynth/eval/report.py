@@ -81,12 +81,14 @@ def markdown_table(results: dict) -> str:
     intervals = (f"[95% bootstrap interval over images, {boot['resamples']} resamples, seed {boot['seed']}]"
                  if boot.get("resamples") else "(no intervals: --bootstrap 0)")
     lines = [
-        f"Dataset: {results['dataset']} ({results['subset']}), {results['n_images']} images, model `{results['model']}`. "
+        f"Dataset: {results['dataset']} ({results['subset']}), {results['n_images']} images, "
+        f"model `{results['model']}`. "
         f"Each figure {intervals}. AUC-PR = average precision (scikit-learn), class-frequency weighted. "
         f"F1* = SegmentMeIfYouCan component F1 at the best-pixel-F1 threshold; SMIYC rules (500 / 100 px at "
         f"2048x1024 scaled by area, floor 4 px): pred >= {rules['smiyc']['min_pred_size']} px, GT >= "
         f"{rules['smiyc']['min_gt_size']} px; paper rules (authors' 500 px at 550x688 scaled, floor 4 px): "
-        f"pred >= {rules['paper']['min_pred_size']} px, GT >= {rules['paper']['min_gt_size']} px.", "",
+        f"pred >= {rules['paper']['min_pred_size']} px, GT >= {rules['paper']['min_gt_size']} px.",
+        "",
         "| # | Method | AUC-PR | F1* (SMIYC rules) | F1* (paper rules) | AUC-PR (trapz) | best pixel F1 "
         "| AUC-PR unweighted | F1* unweighted | s/img | paper RUGD AUC-PR / F1* |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
@@ -95,27 +97,38 @@ def markdown_table(results: dict) -> str:
         w, u = r["weighted"], r["unweighted"]
         wc, uc = w.get("ci95") or {}, u.get("ci95") or {}
         paper = f"{r['paper']['rugd_auc_pr']:.3f} / {r['paper']['rugd_f1_star']:.3f}" if r["paper"] else "–"
-        lines.append(f"| {k} | {r['label']} (`{r['method']}`) | {_with_ci(w['ap'], wc.get('ap'))} | "
-                     f"{_with_ci(w['f1_star'], wc.get('f1_star'))} | {_with_ci(w['f1_star_paper'], wc.get('f1_star_paper'))} | "
-                     f"{_with_ci(w['auc_trapz'], wc.get('auc_trapz'))} | {_fmt(w['best_pixel_f1'])} | "
-                     f"{_with_ci(u['ap'], uc.get('ap'))} | {_with_ci(u['f1_star'], uc.get('f1_star'))} | "
-                     f"{r['seconds_per_image']['total']:.2f} | {paper} |")
+        lines.append(
+            f"| {k} | {r['label']} (`{r['method']}`) | {_with_ci(w['ap'], wc.get('ap'))} | "
+            f"{_with_ci(w['f1_star'], wc.get('f1_star'))} | {_with_ci(w['f1_star_paper'], wc.get('f1_star_paper'))} | "
+            f"{_with_ci(w['auc_trapz'], wc.get('auc_trapz'))} | {_fmt(w['best_pixel_f1'])} | "
+            f"{_with_ci(u['ap'], uc.get('ap'))} | {_with_ci(u['f1_star'], uc.get('f1_star'))} | "
+            f"{r['seconds_per_image']['total']:.2f} | {paper} |"
+        )
     if results.get("metric_variant") == "authors":
-        lines += ["", "Authors' definitions (`--metric-variant authors`, see anomsynth/eval/authors.py): soft labels "
-                  "1 - image frequency; AUC-PR = trapezoid under the interpolated weighted PR curve; normalised = "
-                  "divided by a perfect map's; segment F1 = best over thresholds 0.2...0.9 of label segments "
-                  f">= {rows[0]['authors']['segment_size']} px.", "",
-                  "| # | Method | AUC-PR (authors) | AUC-PR (authors, normalised) | segment F1 (authors) | best threshold |",
-                  "|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "Authors' definitions (`--metric-variant authors`, see anomsynth/eval/authors.py): soft labels "
+            "1 - image frequency; AUC-PR = trapezoid under the interpolated weighted PR curve; normalised = "
+            "divided by a perfect map's; segment F1 = best over thresholds 0.2...0.9 of label segments "
+            f">= {rows[0]['authors']['segment_size']} px.",
+            "",
+            "| # | Method | AUC-PR (authors) | AUC-PR (authors, normalised) | segment F1 (authors) | best threshold |",
+            "|---|---|---|---|---|---|",
+        ]
         for k, r in enumerate(rows, 1):
             a, c = r["authors"], r["authors"].get("ci95") or {}
             lines.append(f"| {k} | `{r['method']}` | {_with_ci(a['auc_pr'], c.get('auc_pr'))} | "
                          f"{_with_ci(a['auc_pr_norm'], c.get('auc_pr_norm'))} | "
                          f"{_with_ci(a['segment_f1'], c.get('segment_f1'))} | {a['segment_threshold']:.1f} |")
     if results.get("comparisons"):
-        lines += ["", "`ours` minus each method, paired bootstrap (same resampled images); 'yes' = the difference's "
-                  "95% interval excludes 0 / the two methods' own intervals separate.", "",
-                  "| Method | Δ AUC-PR | excl. 0 / separate | Δ F1* (SMIYC rules) | excl. 0 / separate |", "|---|---|---|---|---|"]
+        lines += [
+            "",
+            "`ours` minus each method, paired bootstrap (same resampled images); 'yes' = the difference's "
+            "95% interval excludes 0 / the two methods' own intervals separate.",
+            "",
+            "| Method | Δ AUC-PR | excl. 0 / separate | Δ F1* (SMIYC rules) | excl. 0 / separate |",
+            "|---|---|---|---|---|",
+        ]
         for c in results["comparisons"]:
             cells = []
             for path in ("weighted.ap", "weighted.f1_star"):
@@ -129,9 +142,14 @@ def markdown_table(results: dict) -> str:
     lines += INS.markdown(results.get("instruments") or {}, _with_ci)
     fa = results.get("failure_attribution")
     if fa and "counts" in fa:
-        lines += ["", f"Failure attribution of `{fa['method']}`: {fa['n_missed']} of {fa['n_gt_components']} GT components "
-                  f"missed (sIoU < {fa['siou_missed']} at threshold {fa['threshold']:.4g}); crops in `failures/`.", "",
-                  "| cause | components | meaning |", "|---|---|---|"]
+        lines += [
+            "",
+            f"Failure attribution of `{fa['method']}`: {fa['n_missed']} of {fa['n_gt_components']} GT components "
+            f"missed (sIoU < {fa['siou_missed']} at threshold {fa['threshold']:.4g}); crops in `failures/`.",
+            "",
+            "| cause | components | meaning |",
+            "|---|---|---|",
+        ]
         lines += [f"| {c} | {fa['counts'][c]} | {FA.CAUSE_TEXT[c]} |" for c in FA.CAUSES]
     elif fa:
         lines += ["", f"Failure attribution: skipped ({fa.get('skipped')})."]
@@ -206,11 +224,20 @@ class _Attribution:
                 key = self.cache.load_meta(self.method, name)["edit_key"]
                 anomaly, _ = self.cache.load_map(self.method, name)
                 file = folder / f"{cause}_{k + 1}_{name}.png"
-                FA.write_crop(file, image, self.cache.load_edit(key, name), self.cache.load_raw(self.method, name),
-                              anomaly, ood, frame.gt_labels == case["component"], case["bbox"], score_range,
-                              f"{name}: {cause} (sIoU {case['siou']:.2f}, change ratio {case['change_ratio']:.1f}, "
-                              f"raw {case['raw_mean']:.3g}, final {case['final_mean']:.3g}, threshold {self.threshold:.3g} "
-                              f"= mid colour scale)")
+                FA.write_crop(
+                    file,
+                    image,
+                    self.cache.load_edit(key, name),
+                    self.cache.load_raw(self.method, name),
+                    anomaly,
+                    ood,
+                    frame.gt_labels == case["component"],
+                    case["bbox"],
+                    score_range,
+                    f"{name}: {cause} (sIoU {case['siou']:.2f}, change ratio {case['change_ratio']:.1f}, "
+                    f"raw {case['raw_mean']:.3g}, final {case['final_mean']:.3g}, threshold {self.threshold:.3g} "
+                    f"= mid colour scale)",
+                )
                 case["crop"] = str(file.relative_to(out))
         return {"method": self.method.name, "threshold": self.threshold, "siou_missed": FA.SIOU_MISSED,
                 "edit_ratio": FA.EDIT_RATIO, "size_rules": {"min_pred_size": self.rules.min_pred_size,
@@ -238,7 +265,9 @@ def write_report(config, methods: list[Method], items, frequencies: dict, cache,
     counts = np.asarray(frequencies["counts"], np.float64)
     table = class_weights(counts, source.ood_ids, source.void_ids)
     authors = config.metric_variant == "authors"
-    soft = image_frequency_labels(frequencies["image_counts"], frequencies["frames"], source.ood_ids) if authors else None
+    soft = (
+        image_frequency_labels(frequencies["image_counts"], frequencies["frames"], source.ood_ids) if authors else None
+    )
     names = [item.name for item in items]
     draws = B.resample_counts(len(names), config.bootstrap, config.bootstrap_seed) if config.bootstrap else \
         np.zeros((0, len(names)), np.int64)

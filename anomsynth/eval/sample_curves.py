@@ -46,8 +46,18 @@ def summarize(methods: list[Method], rows: list[dict], cache, names: list[str], 
         if m.anytime is not None and m.name in rows_by_name:
             ap, ci = _row_figure(rows_by_name[m.name])
             meta = cache.load_meta(m, names[0])
-            points.append({"method": m.name, "k": m.anytime[0], "of": m.anytime[1], "steps_done": meta.get("steps_done"),
-                           "total_steps": meta.get("total_steps"), "t": meta.get("t"), "ap": ap, "ci95": ci})
+            points.append(
+                {
+                    "method": m.name,
+                    "k": m.anytime[0],
+                    "of": m.anytime[1],
+                    "steps_done": meta.get("steps_done"),
+                    "total_steps": meta.get("total_steps"),
+                    "t": meta.get("t"),
+                    "ap": ap,
+                    "ci95": ci,
+                }
+            )
     if points:
         points.sort(key=lambda p: p["k"])
         ap, ci = _row_figure(base)

@@ -77,7 +77,10 @@ def evaluate_method(method: Method, names: list[str], cache, source, weight_tabl
             for key, scores in (("map", anomaly), ("perfect", soft)):
                 h_fine, h_coarse = (fine["weighted"], coarse) if key == "map" else (unit, unit_coarse)
                 soft_fine[key] += [_mass(h_fine, scores, soft, keep), _mass(h_fine, scores, np.ones_like(soft), keep)]
-                soft_image[key][i] = [_mass(h_coarse, scores, soft, keep), _mass(h_coarse, scores, np.ones_like(soft), keep)]
+                soft_image[key][i] = [
+                    _mass(h_coarse, scores, soft, keep),
+                    _mass(h_coarse, scores, np.ones_like(soft), keep),
+                ]
         shape = anomaly.shape
     rule_sets = {"smiyc": rules or SizeRules.scaled(*shape), "paper": SizeRules.paper(*shape)}
     pixel = {k: fine[k].summary() for k in KINDS}
@@ -121,12 +124,21 @@ def evaluate_method(method: Method, names: list[str], cache, source, weight_tabl
         summary["curve"] = thin_curve(fine[kind])
         row_kinds[kind] = summary
     row = {
-        "method": method.name, "label": method.label, "group": method.group, "paper_row": method.paper_row,
+        "method": method.name,
+        "label": method.label,
+        "group": method.group,
+        "paper_row": method.paper_row,
         "paper": dict(zip(("rugd_auc_pr", "rugd_f1_star", "rellis_auc_pr", "rellis_f1_star"), method.paper))
-        if method.paper else None,
-        "n_images": n, "score_range": [lo, hi], "bins": bins,
-        "size_rules": {r: {"min_pred_size": s.min_pred_size, "min_gt_size": s.min_gt_size} for r, s in rule_sets.items()},
-        **row_kinds, "seconds_per_image": _seconds(metas),
+        if method.paper
+        else None,
+        "n_images": n,
+        "score_range": [lo, hi],
+        "bins": bins,
+        "size_rules": {
+            r: {"min_pred_size": s.min_pred_size, "min_gt_size": s.min_gt_size} for r, s in rule_sets.items()
+        },
+        **row_kinds,
+        "seconds_per_image": _seconds(metas),
     }
     if soft_table is not None:
         row["authors"] = _authors_figures(soft_fine, soft_image, segment_tallies, segment_size, counts, samples)
@@ -138,9 +150,15 @@ def _authors_figures(soft_fine, soft_image, segment_tallies, segment_size, count
     area = float(A.auprc_binned(*soft_fine["map"]))
     perfect = float(A.auprc_binned(*soft_fine["perfect"]))
     f1, best = A.segment_f1(segment_tallies.sum(0))
-    figures = {"auc_pr": area, "auc_pr_perfect": perfect, "auc_pr_norm": area / perfect if perfect > 0 else float("nan"),
-               "segment_f1": float(f1), "segment_threshold": float(A.SEGMENT_THRESHOLDS[int(best)]),
-               "segment_size": int(segment_size), "ci95": None}
+    figures = {
+        "auc_pr": area,
+        "auc_pr_perfect": perfect,
+        "auc_pr_norm": area / perfect if perfect > 0 else float("nan"),
+        "segment_f1": float(f1),
+        "segment_threshold": float(A.SEGMENT_THRESHOLDS[int(best)]),
+        "segment_size": int(segment_size),
+        "ci95": None,
+    }
     if len(counts):
         pooled_map, pooled_perfect = B.pooled(counts, soft_image["map"]), B.pooled(counts, soft_image["perfect"])
         samples["authors.auc_pr"] = A.auprc_binned(pooled_map[:, 0], pooled_map[:, 1])

@@ -64,7 +64,12 @@ def paint_vehicle(world: World, item: Item) -> None:
         cabin = [(0.8 * l2, belt), (0.55 * l2, roof), (-l2, roof), (-l2, belt)]
     else:
         rear = -0.95 * l2 if style == "suv" else -0.7 * l2
-        cabin = [(0.55 * l2, belt), (0.2 * l2, roof), (rear + 0.1, roof), (rear - (0.05 if style == "suv" else 0.25), belt)]
+        cabin = [
+            (0.55 * l2, belt),
+            (0.2 * l2, roof),
+            (rear + 0.1, roof),
+            (rear - (0.05 if style == "suv" else 0.25), belt),
+        ]
     f.poly(cabin, paint * 0.95)
     windows = [(u * 0.9 + (cabin[0][0] + cabin[3][0]) * 0.05, belt + (v - belt) * 0.85 + 0.04) for u, v in cabin]
     f.poly(windows, GLASS, 0.2)
@@ -92,7 +97,12 @@ def paint_building(world: World, item: Item) -> None:
     w2 = width / 2
     side = [f.p(w2, 0), f.back(w2, 0, depth), f.back(w2, wall, depth), f.p(w2, wall)]
     f.fill(side, walls * 0.7)
-    roof_side = [f.p(0, wall + pitch), f.back(0, wall + pitch, depth), f.back(w2 + 0.3, wall - 0.1, depth), f.p(w2 + 0.3, wall - 0.1)]
+    roof_side = [
+        f.p(0, wall + pitch),
+        f.back(0, wall + pitch, depth),
+        f.back(w2 + 0.3, wall - 0.1, depth),
+        f.p(w2 + 0.3, wall - 0.1),
+    ]
     f.fill(roof_side, roof_color)
     f.rect(-w2, 0, w2, wall, walls, 0.08)
     f.poly([(-w2 - 0.3, wall - 0.1), (w2 + 0.3, wall - 0.1), (0, wall + pitch)], walls * 0.92)
@@ -122,7 +132,12 @@ def paint_person(world: World, item: Item) -> None:
     hip, shoulder = 0.92 * k, 1.45 * k
     for side in (-1, 1):
         f.line((side * 0.09 * k, hip), (side * (0.1 * k) + side * stride * k, 0.06), 0.16 * k, pants)
-        f.line((side * stride * k + side * 0.1 * k, 0.06), (side * stride * k + side * 0.1 * k + 0.12, 0.02), 0.1, (0.12, 0.1, 0.08))
+        f.line(
+            (side * stride * k + side * 0.1 * k, 0.06),
+            (side * stride * k + side * 0.1 * k + 0.12, 0.02),
+            0.1,
+            (0.12, 0.1, 0.08),
+        )
     if rng.random() < 0.35:  # backpack
         f.rect(-0.26 * k, 1.0 * k, 0.26 * k, 1.4 * k, pick(rng, ARTIFICIAL))
     f.poly([(-0.17 * k, hip), (0.17 * k, hip), (0.22 * k, shoulder), (-0.22 * k, shoulder)], shirt, 0.1)
@@ -132,8 +147,14 @@ def paint_person(world: World, item: Item) -> None:
         f.disk(hand[0], hand[1], 0.05 * k, skin)
     f.disk(0, 1.62 * k, 0.115 * k, skin, squash=1.15)
     if rng.random() < 0.5:  # hair or a cap
-        f.fill([f.p(-0.13 * k, 1.66 * k), f.p(0.13 * k, 1.78 * k)], pick(rng, [(0.1, 0.08, 0.06), (0.3, 0.2, 0.1), (0.3, 0.35, 0.2)]), 0.0,
-               lambda r: shapes.ellipse(r, *f.p(0, 1.66 * k), 0.12 * k * f.s, 0.1 * k * f.s) & (r.y <= f.p(0, 1.67 * k)[1]))
+        f.fill(
+            [f.p(-0.13 * k, 1.66 * k), f.p(0.13 * k, 1.78 * k)],
+            pick(rng, [(0.1, 0.08, 0.06), (0.3, 0.2, 0.1), (0.3, 0.35, 0.2)]),
+            0.0,
+            lambda r: (
+                shapes.ellipse(r, *f.p(0, 1.66 * k), 0.12 * k * f.s, 0.1 * k * f.s) & (r.y <= f.p(0, 1.67 * k)[1])
+            ),
+        )
 
 
 def paint_container(world: World, item: Item) -> None:
@@ -193,7 +214,10 @@ def paint_picnic_table(world: World, item: Item) -> None:
     f.rect(-l2, 0.41, l2, 0.47, wood * 0.9)  # bench
     f.rect(-l2, 0.72, l2, 0.79, wood)  # top
     if rng.random() < 0.6:  # the near bench, half a metre closer: lower and larger on screen
-        near = f.world.screen(item.lateral - l2, item.z - 0.5, 0.47), f.world.screen(item.lateral + l2, item.z - 0.5, 0.41)
+        near = (
+            f.world.screen(item.lateral - l2, item.z - 0.5, 0.47),
+            f.world.screen(item.lateral + l2, item.z - 0.5, 0.41),
+        )
         if item.z > 1.5:
             f.fill([near[0], (near[1][0], near[0][1]), near[1], (near[0][0], near[1][1])], wood * 0.95)
 

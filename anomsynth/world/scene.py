@@ -101,7 +101,9 @@ def layout_props(world: World, rng: np.random.Generator) -> list[Item]:
         add("tree", *random_ground_point(world, rng, (3.0, 70.0), margin=0.8, spill=0.3))
     if world.kind == "forest" or rng.random() < 0.2:  # near trees whose crowns close the top
         for _ in range(int(rng.integers(1, 4))):
-            x = rng.choice([rng.uniform(-0.2, 0.25), rng.uniform(world.canvas.aspect - 0.25, world.canvas.aspect + 0.2)])
+            x = rng.choice(
+                [rng.uniform(-0.2, 0.25), rng.uniform(world.canvas.aspect - 0.25, world.canvas.aspect + 0.2)]
+            )
             z = rng.uniform(2.5, 6.0)
             add("tree", off_trail(world, rng, world.lateral_at(x, z), z, 0.6), z)
     for _ in range(n_bushes):
