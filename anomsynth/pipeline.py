@@ -28,7 +28,8 @@ from anomsynth.imageio import load_image, resize
 
 
 def default_analysis() -> AnalyzerConfig:
-    """Offline defaults (chosen on validation scenes, README): CIELAB colour, texture and the RGB
+    """Offline defaults (chosen on validation scenes, docs/experiments/analysis-defaults.md): CIELAB colour, texture
+    and the RGB
     difference, compared at the edit's resolution, each calibrated against its content null and
     averaged; parameter-free bilateral upsampling of the map; superpixel segments at four scales.
     The same as ``AnalyzerConfig()``."""

@@ -2,7 +2,8 @@
 
     OMP_NUM_THREADS=1 python experiments/inpaint_maps.py --root data/world --n 30 [--variants refine,leaveout,plausible]
 
-For the first N ``world-ood`` scenes of ROOT (a validation split: the README's negative results
+For the first N ``world-ood`` scenes of ROOT (a validation split: the negative results in
+docs/experiments/edit-quality.md
 come from ``data/world`` and ``data/novel/novel-val``), with the built-in model:
 
 * ``first``: the default detector's map (6 samples x 8 steps, fused analysis).

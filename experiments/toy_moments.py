@@ -6,7 +6,7 @@ With 1-D Gaussian data, the optimal denoiser and the ideal guidance, every rever
 in x plus Gaussian noise, x_j = P x_i + Q + s z, so the mean and variance of the final sample
 follow exactly from m' = P m + Q, v' = P^2 v + s^2 (x_T ~ N(0, 1)). This is an independent
 (numpy, scalar) restatement of the step rules in anomsynth/diffusion/reverse_steps.py and sampler.py,
-including the two refused ones. Prior N(0.5, 0.3^2), y = -0.5, lam = 2 by default (the README's toy).
+including the two refused ones. Prior N(0.5, 0.3^2), y = -0.5, lam = 2 by default (the toy in docs/engine.md).
 """
 
 from __future__ import annotations

@@ -24,7 +24,8 @@ class AnalyzerConfig:
     by itself), combined by ``fusion_rule``."""
 
     features: str = FUSED
-    fusion: tuple[str, ...] = ("lab", "texture", "rgbdiff")  # chosen on validation scenes (README)
+    # chosen on validation scenes (docs/experiments/analysis-defaults.md)
+    fusion: tuple[str, ...] = ("lab", "texture", "rgbdiff")
     fusion_rule: str = "mean"
     calibration: str | None = None  # calibration JSON (see fusion.py)
     null: str = "content"  # "content": the calibration's content null where it has one; "global": its medians;
@@ -39,7 +40,8 @@ class AnalyzerConfig:
     sam_settings: SamSettings = field(default_factory=SamSettings)
     superpixels: int | None = None  # None: about one per 120 pixels, 24 to 300 (see superpixel_count)
     superpixel_scales: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)  # the map is the mean of the segment
-    # means of superpixels at these multiples of ``superpixels`` (chosen on validation scenes, README)
+    # means of superpixels at these multiples of ``superpixels`` (chosen on validation scenes,
+    # docs/experiments/analysis-defaults.md)
     superpixel_compactness: float = 10.0  # SLIC's colour / space trade-off (lower: segments follow colour edges)
     min_segment_area: int | None = None  # pixels; smaller segments are dropped (their pixels keep raw
     # scores); None: H*W / 2500, at least 4

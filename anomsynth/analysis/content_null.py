@@ -15,7 +15,8 @@ Descriptor (15 numbers per pixel, of the input at the resolution the spaces comp
 constant: content unlike any in-distribution pixel gets the expectation of the nearest one, never
 a made-up larger one that would hide it.
 
-With ``null="content-spread"`` (an option, not the default: worse on validation, README) the
+With ``null="content-spread"`` (an option, not the default: worse on validation,
+docs/experiments/analysis-defaults.md) the
 neighbours' score spread also scales the null's scale at each pixel.
 
 Stored as safetensors (the null pixels' descriptors and scores; no pickle), beside the calibration

@@ -40,7 +40,8 @@ def texture_channels(lightness: np.ndarray) -> np.ndarray:
 
 class LabFeatures(FeatureExtractor):
     """``(B, 3, H, W)`` -> CIELAB / 100 at the image's own size, Gaussian-smoothed by ``blur`` px;
-    Euclidean distance = Delta E / 100. ``blur=0.7`` was chosen on validation scenes (README)."""
+    Euclidean distance = Delta E / 100. ``blur=0.7`` was chosen on validation scenes
+    (docs/experiments/analysis-defaults.md)."""
 
     stride, input_size, distance = 1, None, "euclidean"
 

@@ -8,7 +8,8 @@ made by :meth:`EditConfig.sampler_config`.
 
 Steps, resolved per sampler when ``steps`` is None (:func:`resolve_steps`): an edit takes 8
 evenly spaced DDIM steps -- for each of its 6 samples (seeds), whose maps are averaged: the
-denoiser calls of one run of 50, chosen on validation scenes (README) -- or DDPM every timestep
+denoiser calls of one run of 50, chosen on validation scenes (docs/experiments/analysis-defaults.md) -- or DDPM every
+timestep
 from the start (T = 1000 for the built-in model). The sampler alone (:class:`SamplerConfig`, the
 toy) takes 50 DDIM steps for None.
 
@@ -30,7 +31,8 @@ from anomsynth.errors import AnomsynthError
 SAMPLERS = ("ddim", "ddpm")
 EVALUATION_POINTS = ("x_t", "mean")
 DEFAULT_STEPS = {"ddim": 50, "ddpm": None}  # the sampler's, for steps=None (None: every timestep)
-# an edit's, for steps=None: 6 samples x 8 DDIM steps, the denoiser calls of one run of 50 (README, validation)
+# an edit's, for steps=None: 6 samples x 8 DDIM steps, the denoiser calls of one run of 50
+# (docs/experiments/analysis-defaults.md)
 DEFAULT_EDIT_STEPS = {"ddim": 8, "ddpm": None}
 DEFAULT_SAMPLES = 6
 MAX_SAMPLES = 64
@@ -52,7 +54,7 @@ COMBINATIONS = (
     Combination("ddpm", "x_t", "any", "g at (x_i, i); score correction eps' = eps - sqrt(1 - a_i) g; DDPM step"),
     Combination("ddpm", "mean", "every", "the authors' rule: x_j = mu + Sigma g_j(mu) + sqrt(Sigma) z, g at (mu, j)"),
 )
-# Refused, and why (measured on the analytic model, README "The synthesis engine"): with DDIM
+# Refused, and why (measured on the analytic model, docs/engine.md): with DDIM
 # there is no transition variance to scale g_j(mu) by, and applying it at level i misses the
 # target (0.189 against 0.235); with respaced DDPM the right scale is the true transition
 # variance Sigma + c0^2 Var[x0 | x_i], which a neural denoiser does not give (0.300 against 0.235).

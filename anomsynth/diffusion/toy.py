@@ -1,6 +1,6 @@
 """The analytic Gaussian experiment: sample with a guidance mode, compare with the true target.
 
-Used by ``python -m anomsynth toy``, the README's table, the tests and the app's teaching tab.
+Used by ``python -m anomsynth toy``, the table in docs/engine.md, the tests and the app's teaching tab.
 """
 
 from __future__ import annotations
