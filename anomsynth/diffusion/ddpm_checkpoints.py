@@ -42,7 +42,7 @@ class DDPMPytorchSettings:
     objective: str = "pred_v"
     beta_schedule: str = "sigmoid"
     timesteps: int = 1000
-    image_size: tuple[int, int] = (152, 240)
+    image_size: tuple[int, int] = (176, 216)  # the authors' RUGD script's H x W
     use_ema: bool = True
     unet_kwargs: dict = field(default_factory=dict)
     name: str = ""  # a preset's name, for messages

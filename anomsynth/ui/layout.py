@@ -168,7 +168,7 @@ def model_controls(c: dict, allow_model_paths: bool) -> None:
         with gr.Row():
             c["ddpm_objective"] = gr.Dropdown(["pred_v", "pred_noise", "pred_x0"], value="pred_v", label="objective")
             c["ddpm_schedule"] = gr.Dropdown(["sigmoid", "cosine", "linear"], value="sigmoid", label="beta schedule")
-            c["ddpm_size"] = gr.Textbox("152x240", label="image size HxW")
+            c["ddpm_size"] = gr.Textbox("176x216", label="image size HxW")
 
 
 def live_panels(c: dict) -> None:
