@@ -40,7 +40,7 @@ def synthetic(rng, h, w):
 def per_image_overhead(h, w, repeats=50) -> float:
     from anomsynth.eval.cache import Cache
     from anomsynth.eval.datasets import Source  # noqa: F401  (import cost not counted)
-    from anomsynth.eval.methods import resolve
+    from anomsynth.eval.method_names import resolve
 
     rng = np.random.default_rng(0)
     table = np.ones(256)

@@ -121,7 +121,7 @@ def test_multiscale_superpixels_pool_over_levels_and_show_scale_one():
     np.testing.assert_allclose(result.anomaly, segment_mean(result.raw_score, levels), rtol=1e-5, atol=1e-6)
     with pytest.raises(AnomsynthError, match="superpixel_scales"):
         Analyzer(AnalyzerConfig(superpixel_scales=()))
-    from anomsynth.eval.methods import resolve
+    from anomsynth.eval.method_names import resolve
 
     assert resolve("ours[superpixel_scales=1+2]").analysis["superpixel_scales"] == (1.0, 2.0)
     with pytest.raises(AnomsynthError, match="joined by"):

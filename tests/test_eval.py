@@ -18,7 +18,7 @@ from anomsynth.eval.baselines import (
     NearestNeighbourBaseline,
     collect_training_features,
 )
-from anomsynth.eval.methods import resolve, resolve_all
+from anomsynth.eval.method_names import resolve, resolve_all
 from anomsynth.eval.runner import Cache, EvalConfig, run
 from anomsynth.world.dataset import write_world_dataset
 

@@ -37,7 +37,8 @@ def add_model_args(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--ddpm-objective", default="pred_v", choices=["pred_v", "pred_noise", "pred_x0"])
     group.add_argument("--ddpm-schedule", default="sigmoid", choices=["sigmoid", "cosine", "linear"])
     group.add_argument("--ddpm-timesteps", type=int, default=1000)
-    group.add_argument("--ddpm-image-size", default="176x216", help="HxW the checkpoint was trained at (default: the authors' RUGD size)")
+    group.add_argument("--ddpm-image-size", default="176x216",
+                       help="HxW the checkpoint was trained at (default: the authors' RUGD size)")
 
 
 def resolve_device(name: str) -> torch.device:

@@ -19,7 +19,8 @@ from anomsynth.analysis.results import analyze_samples, combine_analyses
 from anomsynth.diffusion.edit import EditConfig
 from anomsynth.errors import AnomsynthError
 from anomsynth.eval.datasets import Item, Source
-from anomsynth.eval.methods import Method, config_key, resolve_all
+from anomsynth.eval.method_names import config_key, resolve_all
+from anomsynth.eval.methods import Method
 
 
 def _finite(a) -> np.ndarray:

@@ -29,7 +29,7 @@ from anomsynth.eval.config import METRIC_VARIANTS, RUN_FORMAT, EvalConfig, eval_
 from anomsynth.eval.datasets import Item, class_pixel_counts, evenly_spaced
 from anomsynth.eval.engine import Engine
 from anomsynth.eval.fitting import fit_baselines
-from anomsynth.eval.methods import config_key, resolve_all, with_instruments
+from anomsynth.eval.method_names import config_key, resolve_all, with_instruments
 
 
 def _check_run_file(out: Path, fingerprint: dict) -> None:
