@@ -136,7 +136,7 @@ def edit_controls(c: dict, defaults: dict, feature_choices: list) -> None:
                                     label="compare: also run these modes (same seed, same noise; one colour scale)")
     with gr.Row():
         c["t_start"] = gr.Number(defaults["t_start"], precision=0, minimum=0, label="t_start (0 = pure noise at T)")
-        c["seed"] = gr.Number(defaults["seed"], precision=0, minimum=0, label="seed")
+        c["seed"] = gr.Number(defaults["seed"], precision=0, minimum=0, label="seed", elem_id="seed")
     with gr.Row():
         c["features"] = gr.Dropdown(feature_choices, value=defaults["features"], label="feature space",
                                     elem_id="features", info=FEATURES_INFO)

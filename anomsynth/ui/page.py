@@ -30,7 +30,7 @@ from anomsynth.ui.layout import (
     results_column,
 )
 from anomsynth.ui.model_pool import ModelPool, auto_device, env_flag
-from anomsynth.ui.paper_mode import PAPER_EDIT, PaperMode, paper_mode
+from anomsynth.ui.paper_mode import PAPER_EDIT, PaperMode, PaperNetworks, paper_mode
 from anomsynth.ui.pictures import PictureFiles, as_files
 from anomsynth.ui.session import Session
 from anomsynth.ui.teaching_tab import teaching_tab
@@ -75,6 +75,7 @@ class Server:
     perfect: PerfectEdits | None = None  # the examples' perfect edits, shared by every session
     pictures: PictureFiles = field(default_factory=PictureFiles)  # the pictures the page is sent, as files
     paper: PaperMode = field(default_factory=lambda: PaperMode(False, missing=("its weights",)))  # paper_mode.py
+    paper_networks: PaperNetworks = field(default_factory=PaperNetworks)  # its analysis networks, loaded once
 
 
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1", "")

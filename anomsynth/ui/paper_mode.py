@@ -13,9 +13,11 @@ the paper's whatever the analysis controls say.
 from __future__ import annotations
 
 import dataclasses
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
+from anomsynth.analysis.analyze import Analyzer
 from anomsynth.analysis.segments import SamSettings
 from anomsynth.pipeline import DetectorConfig
 from anomsynth.weights import ENV, WeightsInventory, find_weights
@@ -106,3 +108,23 @@ def paper_cli_args(mode: PaperMode) -> list[str]:
     if a.get("jbu_checkpoint"):
         args += ["--jbu-checkpoint", shown_path(a["jbu_checkpoint"], mode.folder)]
     return args
+
+
+class PaperNetworks:
+    """MaskCLIP, SAM and FeatUp's JBU loaded once per server (seconds to build each, hundreds of MB)
+    and shared by the runs: none of them keeps state between calls (no hooks; SAM's mask generator
+    makes its own predictor per image)."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._nets: dict | None = None
+        self.loads = 0  # how many times they were built (tests check the cache)
+
+    def analyzer(self, config: DetectorConfig) -> Analyzer:
+        """An :class:`Analyzer` of ``config.analysis`` with the shared networks."""
+        with self._lock:
+            if self._nets is None:
+                probe = Analyzer(config.analysis)
+                self._nets = {"extractor": probe.extractor, "sam": probe.sam, "jbu": probe.jbu}
+                self.loads += 1
+        return Analyzer(config.analysis, **self._nets)

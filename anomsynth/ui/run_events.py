@@ -148,7 +148,8 @@ def _run(server, values, s: Session, stop, progress) -> Iterator[dict]:
     try:
         with pool.lease(choice) as denoiser:
             for k, config in enumerate(configs):
-                detector = Detector(config, denoiser=denoiser)
+                analyzer = server.paper_networks.analyzer(config) if paper else None
+                detector = Detector(config, denoiser=denoiser, analyzer=analyzer)
                 _ = detector.analyzer.extractor  # loads the feature network now: missing weights fail before the edit
                 prefix = f"{config.edit.guidance} ({k + 1}/{len(configs)}): " if len(configs) > 1 else ""
                 outcome = None
@@ -221,7 +222,7 @@ def _final_outputs(s: Session, result, outcome: Outcome, run_dir: Path, recorder
     out = {"tsne": result.tsne, "segment_view": result.segments,
            "rgb": heatmap(result.rgb_difference, vmin=0.0, vmax=1.0, cmap="inferno"),
            "rgb_bar": colourbar((0.0, 1.0), "RGB difference (mean absolute, 0..1)"),
-           "scrub": gr.update(minimum=1, maximum=max(n, 1), value=n, visible=n > 0, interactive=n > 1),
+           "scrub": gr.update(minimum=1, maximum=max(n, 2), value=n, visible=n > 0, interactive=n > 1),  # min < max
            **scrub_outputs(n, s),
            "download": str(result_zip(result, run_dir / "anomsynth-result.zip", frames)),
            "command": f"Equivalent command: `{result.command}`",
