@@ -270,6 +270,7 @@ class Trainer:
         tensors["rng"] = self.generator.get_state()
         tensors = {k: v.detach().cpu().contiguous() for k, v in tensors.items()}
         weights, meta = self.checkpoint_paths()
+        weights.parent.mkdir(parents=True, exist_ok=True)
         save_file(tensors, str(weights) + ".tmp")
         Path(str(weights) + ".tmp").replace(weights)
         meta.write_text(json.dumps({
