@@ -20,10 +20,10 @@ from tqdm.auto import tqdm
 
 from anomsynth.diffusion.loaders import Denoiser, build_network, load_model, save_model
 from anomsynth.diffusion.noise_schedule import NoiseSchedule, alpha_bar_at, q_sample, v_from_eps_x0
+from anomsynth.diffusion.training_data import find_images, load_training_images
 from anomsynth.errors import AnomsynthError
-from anomsynth.imageio import load_image, resize, to_model_range
+from anomsynth.imageio import to_model_range
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 LOSS_WEIGHTINGS = ("uniform", "min-snr")
 LR_SCHEDULES = ("constant", "cosine")
 
@@ -87,35 +87,6 @@ def unet_spec(config: TrainConfig) -> dict:
             "attention_head_dim": 32,
         },
     }
-
-
-def find_images(root: str | Path) -> list[Path]:
-    """In-distribution training images under ``root``.
-
-    A dataset in RUGD's layout (``RUGD_frames-with-annotations/``) contributes its training
-    scenes' frames without OOD pixels (see :func:`anomsynth.data.rugd.training_frames`); any other
-    folder contributes every image file below it.
-    """
-    root = Path(root)
-    if not root.is_dir():
-        raise AnomsynthError(f"no such data folder: {root}")
-    if (root / "RUGD_frames-with-annotations").is_dir():
-        from anomsynth.data.rugd import training_frames
-
-        files = training_frames(root)
-    else:
-        files = sorted(p for p in root.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
-    if not files:
-        raise AnomsynthError(f"no training images found under {root}")
-    return files
-
-
-def load_training_images(files: list[Path], size: tuple[int, int], progress: bool = True) -> torch.Tensor:
-    """Images resized to ``size`` -> (N, 3, H, W) uint8 (kept small in memory)."""
-    images = torch.empty((len(files), 3, *size), dtype=torch.uint8)
-    for k, path in enumerate(tqdm(files, desc="loading images", disable=not progress, leave=False)):
-        images[k] = resize(load_image(path), size).mul(255).round().to(torch.uint8)
-    return images
 
 
 def new_denoiser(config: TrainConfig) -> Denoiser:
