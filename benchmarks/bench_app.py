@@ -31,7 +31,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 MODEL_DEFAULTS = dict(source="built-in default", model_path="", ddpm_dim=64, ddpm_mults="1,2,4,8",
-                      ddpm_objective="pred_v", ddpm_schedule="sigmoid", ddpm_timesteps=1000, ddpm_size="152x240")
+                      ddpm_objective="pred_v", ddpm_schedule="sigmoid", ddpm_timesteps=1000, ddpm_size="176x216",
+                      configuration="built-in model (64x80 world)")
 
 
 def app_run(client, image) -> tuple[float, float, float]:
