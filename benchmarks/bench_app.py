@@ -30,9 +30,6 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-MODEL_DEFAULTS = dict(source="built-in default", model_path="", ddpm_dim=64, ddpm_mults="1,2,4,8",
-                      ddpm_objective="pred_v", ddpm_schedule="sigmoid", ddpm_timesteps=1000, ddpm_size="176x216",
-                      configuration="built-in model (64x80 world)")
 
 
 def app_run(client, image) -> tuple[float, float, float]:
@@ -41,8 +38,9 @@ def app_run(client, image) -> tuple[float, float, float]:
 
     import app
     from anomsynth.ui.controls import default_values
+    from anomsynth.ui.model_pool import model_defaults
 
-    values = dict(default_values(), compare=[], record=False, image=handle_file(str(image)), **MODEL_DEFAULTS)
+    values = dict(default_values(), compare=[], record=False, image=handle_file(str(image)), **model_defaults())
     anomaly = app.API_OUTPUT_NAMES.index("anomaly")
     x_t = app.API_OUTPUT_NAMES.index("x_t")
     started = time.perf_counter()

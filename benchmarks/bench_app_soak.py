@@ -33,9 +33,6 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-MODEL_DEFAULTS = dict(source="built-in default", model_path="", ddpm_dim=64, ddpm_mults="1,2,4,8",
-                      ddpm_objective="pred_v", ddpm_schedule="sigmoid", ddpm_timesteps=1000, ddpm_size="176x216",
-                      configuration="built-in model (64x80 world)")
 
 
 def rss_mb(pid: int) -> float:
@@ -83,9 +80,10 @@ class Soak:
 
         import app
         from anomsynth.ui.controls import default_values
+        from anomsynth.ui.model_pool import model_defaults
 
         image = self.examples[k % len(self.examples)]
-        values = dict(default_values(), compare=[], record=False, image=handle_file(str(image)), **MODEL_DEFAULTS)
+        values = dict(default_values(), compare=[], record=False, image=handle_file(str(image)), **model_defaults())
         values.update(self.overrides)
         started = time.perf_counter()
         out = dict(zip(app.API_OUTPUT_NAMES, client.predict(*[values[n] for n in app.INPUT_NAMES],

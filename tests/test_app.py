@@ -20,18 +20,15 @@ from anomsynth.imageio import load_image  # noqa: E402
 from anomsynth.pipeline import Detector  # noqa: E402
 from anomsynth.recording import read_blueprint, read_recording  # noqa: E402
 from anomsynth.ui.controls import default_values, detector_config, settings  # noqa: E402
+from anomsynth.ui.model_pool import model_defaults  # noqa: E402
 from anomsynth.ui.server import serving  # noqa: E402
 from anomsynth.world import render_scene  # noqa: E402
-
-MODEL_DEFAULTS = dict(source="built-in default", model_path="", ddpm_dim=64, ddpm_mults="1,2,4,8",
-                      ddpm_objective="pred_v", ddpm_schedule="sigmoid", ddpm_timesteps=1000, ddpm_size="152x240",
-                      configuration="built-in model (64x80 world)")
 
 
 def arguments(image, **overrides):
     import app
 
-    values = dict(default_values(), steps=4, embedding="pca", compare=[], record=False, **MODEL_DEFAULTS)
+    values = dict(default_values(), steps=4, embedding="pca", compare=[], record=False, **model_defaults())
     values.update(overrides)
     values["image"] = handle_file(str(image))
     assert set(values) == set(app.INPUT_NAMES), set(values) ^ set(app.INPUT_NAMES)

@@ -151,6 +151,7 @@ def test_step_scrubber_shows_earlier_steps(page):
     page.wait_for_selector("text=step 1/8: t = 600")  # the default: 8 steps (each of 6 samples)
     page.wait_for_function("s => { const i = document.querySelector('#live-xt img'); return i && i.src !== s; }",
                            arg=before)
+    assert _src(page, "live-xt") != before
     _wait_for_panels(page, ["live-grad"])
 
 

@@ -144,7 +144,8 @@ def test_registry_lists_every_space():
 def test_analysis_modules_import_alone():
     for module in ("anomsynth.analysis.unet_features", "anomsynth.analysis.features",
                    "anomsynth.analysis.registry", "anomsynth.analysis.analyze", "anomsynth.pipeline"):
-        subprocess.run([sys.executable, "-c", f"import {module}"], check=True)
+        done = subprocess.run([sys.executable, "-c", f"import {module}"], capture_output=True, text=True)
+        assert done.returncode == 0, f"import {module} failed alone: {done.stderr[-500:]}"
 
 
 def test_joint_features_weigh_spaces_alike():

@@ -13,7 +13,7 @@ import numpy as np
 
 from anomsynth.diffusion.guidance import GUIDANCE_MODES
 from anomsynth.diffusion.sampler import EVALUATION_POINTS, SAMPLERS
-from anomsynth.ui.model_pool import SOURCES
+from anomsynth.ui.model_pool import SOURCES, model_defaults
 from anomsynth.viz import resize_nearest, side_by_side
 
 log = logging.getLogger("anomsynth.app")
@@ -159,16 +159,19 @@ def edit_controls(c: dict, defaults: dict, feature_choices: list) -> None:
 def model_controls(c: dict, allow_model_paths: bool) -> None:
     """Which model: the built-in one, or (where the operator allows it) a path."""
     with gr.Accordion("model", open=False, visible=allow_model_paths):
-        c["source"] = gr.Radio(list(SOURCES), value="built-in default", label="model")
+        m = model_defaults()
+        c["source"] = gr.Radio(list(SOURCES), value=m["source"], label="model")
         c["model_path"] = gr.Textbox("", label="path (diffusers/anomsynth folder or model-N.pt)")
         with gr.Row():
-            c["ddpm_dim"] = gr.Number(64, precision=0, label="Unet dim")
-            c["ddpm_mults"] = gr.Textbox("1,2,4,8", label="dim_mults")
-            c["ddpm_timesteps"] = gr.Number(1000, precision=0, label="timesteps")
+            c["ddpm_dim"] = gr.Number(m["ddpm_dim"], precision=0, label="Unet dim")
+            c["ddpm_mults"] = gr.Textbox(m["ddpm_mults"], label="dim_mults")
+            c["ddpm_timesteps"] = gr.Number(m["ddpm_timesteps"], precision=0, label="timesteps")
         with gr.Row():
-            c["ddpm_objective"] = gr.Dropdown(["pred_v", "pred_noise", "pred_x0"], value="pred_v", label="objective")
-            c["ddpm_schedule"] = gr.Dropdown(["sigmoid", "cosine", "linear"], value="sigmoid", label="beta schedule")
-            c["ddpm_size"] = gr.Textbox("176x216", label="image size HxW")
+            c["ddpm_objective"] = gr.Dropdown(["pred_v", "pred_noise", "pred_x0"], value=m["ddpm_objective"],
+                                              label="objective")
+            c["ddpm_schedule"] = gr.Dropdown(["sigmoid", "cosine", "linear"], value=m["ddpm_schedule"],
+                                             label="beta schedule")
+            c["ddpm_size"] = gr.Textbox(m["ddpm_size"], label="image size HxW")
 
 
 def live_panels(c: dict) -> None:

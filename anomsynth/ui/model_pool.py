@@ -25,6 +25,18 @@ SOURCES = {"built-in default": "default", "diffusers folder": "folder",
            "denoising-diffusion-pytorch checkpoint": "ddpm-pytorch"}
 
 
+def model_defaults() -> dict:
+    """The page's model controls at their defaults, by input name: the built-in model, and for a
+    denoising-diffusion-pytorch checkpoint the architecture of :class:`DDPMPytorchSettings`."""
+    from anomsynth.ui.paper_mode import BUILTIN
+
+    ddpm = DDPMPytorchSettings()
+    return dict(source="built-in default", model_path="", ddpm_dim=ddpm.dim,
+                ddpm_mults=",".join(map(str, ddpm.dim_mults)), ddpm_objective=ddpm.objective,
+                ddpm_schedule=ddpm.beta_schedule, ddpm_timesteps=ddpm.timesteps,
+                ddpm_size="x".join(map(str, ddpm.image_size)), configuration=BUILTIN)
+
+
 def auto_device() -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
