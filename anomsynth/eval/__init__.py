@@ -7,15 +7,15 @@ JSON, PR curves). ``python -m anomsynth eval`` drives it."""
 
 from anomsynth.eval.bootstrap import intervals_separate, paired_difference
 from anomsynth.eval.metrics import (
-                                    ComponentCounts,
-                                    PixelHistogram,
-                                    SizeRules,
-                                    average_precision,
-                                    best_f1,
-                                    class_weights,
-                                    f1_star,
-                                    frame_components,
-                                    pr_auc_trapezoid,
+    ComponentCounts,
+    PixelHistogram,
+    SizeRules,
+    average_precision,
+    best_f1,
+    class_weights,
+    f1_star,
+    frame_components,
+    pr_auc_trapezoid,
 )
 
 __all__ = ["ComponentCounts", "PixelHistogram", "SizeRules", "average_precision", "best_f1", "class_weights",
