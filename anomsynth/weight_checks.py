@@ -16,8 +16,11 @@ from pathlib import Path
 
 import torch
 
+from anomsynth.diffusion.ddpm_checkpoints import AUTHORS_PRESETS, prefixed
+
 SAM_DIMS = {768: "vit_b", 1024: "vit_l", 1280: "vit_h"}
-AUTHORS_DIM, AUTHORS_MULTS = 64, (1, 2, 4, 8)
+_AUTHORS = AUTHORS_PRESETS["authors-rugd"]  # both presets share the architecture; only the image size differs
+AUTHORS_DIM, AUTHORS_MULTS = _AUTHORS.dim, _AUTHORS.dim_mults
 AUTHORS_SIZE = ("143 MB per float32 copy of its 35.7 M parameters; a Trainer checkpoint holds the model and EMA "
                 "copies, with Adam's state about 0.7 GB (an estimate: the release's size is not published)")
 FEATUP_DIM = 512  # MaskCLIP's feature channels
@@ -167,7 +170,7 @@ def check_authors(path: Path) -> str:
     state = read_state(path)
     if not isinstance(state, dict) or not isinstance(state.get("model"), dict):
         raise WrongFile("not a denoising-diffusion-pytorch Trainer checkpoint (no 'model' entry)")
-    found = {k[len("model."):]: v for k, v in shapes(state["model"]).items() if k.startswith("model.")}
+    found = prefixed(shapes(state["model"]), "model.")
     if any(k.endswith("block1.norm.g") for k in found):
         raise WrongFile("a denoising-diffusion-pytorch 2.x Unet (its blocks normalise with RMSNorm, block1.norm.g); "
                         "the authors' presets need 1.11.0's (GroupNorm): load it as a plain .pt model")
