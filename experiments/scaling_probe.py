@@ -82,7 +82,7 @@ def make_trainers(names, args) -> dict:
         size, channels, layers = CANDIDATES[name]
         root = Path(args.world64 if size == (64, 80) else args.world96)
         config = TrainConfig(image_size=size, channels=channels, attention_levels=(False, False, False, True),
-                             layers_per_block=layers, steps=10**9, seed=0)
+                             layers_per_block=layers, warmup_steps=args.warmup_steps, steps=10**9, seed=0)
         images = load_training_images(find_images(root), size, progress=False)
         trainer = Trainer(config, images, Path(args.out) / name, channels_last=args.channels_last)
         params = sum(p.numel() for p in trainer.model.network.parameters())
@@ -212,6 +212,9 @@ def main() -> None:
     parser.add_argument("--slice", type=float, default=1.0, help="CPU-minutes per turn (and between evaluations)")
     parser.add_argument("--n-val", type=int, default=32)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--warmup-steps", type=int, default=200,
+                        help="learning-rate warm-up (TrainConfig's 200 keeps the slower candidates inside it for a "
+                             "short budget)")
     parser.add_argument("--channels-last", action="store_true")
     parser.add_argument("--stop-at", default=None, help="UTC wall-clock time (ISO) to stop at, e.g. 2026-12-18T06:55")
     parser.add_argument("--out", default="runs/probe")

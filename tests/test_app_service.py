@@ -9,6 +9,7 @@ import threading
 import zipfile
 from dataclasses import fields
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -34,6 +35,7 @@ from anomsynth.ui.examples import SCENES, image_key, load_examples, render_examp
 from anomsynth.ui.model_pool import ModelChoice, ModelPool, parse_ddpm_settings
 from anomsynth.ui.panels import result_from_detection, result_zip, scores, shared_scale
 from anomsynth.ui.streaming import Live, Outcome, stream_detection
+from anomsynth.ui.views import bar_label
 from anomsynth.viz import to_uint8
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -205,6 +207,15 @@ def test_result_zip_holds_maps_settings_and_command(tiny_model_dir, tmp_path):
         np.testing.assert_allclose(anomaly, detection.anomaly, atol=1e-6)
         assert json.loads(archive.read("settings.json"))["settings"]["steps"] == 3
         assert archive.read("command.txt").decode().startswith("python -m anomsynth detect")
+
+
+def test_the_colourbar_says_when_its_scale_is_shared():
+    """The anomaly colourbar's caption: one result names its score; compared results say they share it."""
+    maskclip, rgb = (SimpleNamespace(settings={"features": f}) for f in ("maskclip", "rgb"))
+    assert bar_label([maskclip]) == "anomaly score: 1 − cosine similarity of the features"
+    assert bar_label([maskclip, maskclip]) == ("anomaly score: 1 − cosine similarity of the features,"
+                                               " shared by the compared results")
+    assert bar_label([maskclip, rgb]) == "anomaly score, shared by the compared results"
 
 
 @pytest.mark.parametrize("scene", [SCENES[0], SCENES[1]], ids=lambda s: s.name)

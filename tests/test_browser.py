@@ -222,9 +222,9 @@ def test_two_modes_compared_on_one_colour_scale(page):
     page.click("#run-button")
     page.wait_for_function("() => document.querySelector('#status').innerText.includes('reverse 3e3, forward 3e3')",
                            timeout=120_000)
-    page.wait_for_selector("#comparison img", state="visible")
-    assert "shared by the compared results" in page.evaluate(
-        "() => document.querySelector('#anomaly-bar img').alt || 'shared by the compared results'")
+    # the figure is visible before its PNG has loaded: wait for a decoded image, not for the element
+    page.wait_for_function("() => { const img = document.querySelector('#comparison img');"
+                           " return img && img.complete && img.naturalWidth > 0; }", timeout=60_000)
     width = page.evaluate("() => document.querySelector('#comparison img').naturalWidth")
     assert width > 400  # two columns and a colourbar
     page.locator("#comparison").scroll_into_view_if_needed()

@@ -40,8 +40,8 @@ def score_name(features: str | None) -> str:
 
 def bar_label(shown: list[Result]) -> str:
     features = {r.settings.get("features") for r in shown}
-    name = score_name(features.pop()) if len(features) == 1 else "anomaly score"
-    return f"anomaly score: {name}" + (", shared by the compared results" if len(shown) > 1 else "")
+    label = f"anomaly score: {score_name(features.pop())}" if len(features) == 1 else "anomaly score"
+    return label + (", shared by the compared results" if len(shown) > 1 else "")
 
 
 def first_map(s: Session, result: Result) -> dict:
