@@ -38,7 +38,6 @@ from anomsynth.imageio import resize, to_model_range  # noqa: E402
 
 BAND_T = (450, 550, 650)
 COMMON = (64, 80)
-WARMUP = TrainConfig().warmup_steps  # power laws are fitted only to points after the warm-up
 HISTORY = (  # the built-in model's runs (docs/experiments/model-history.md): steps, x0 MSE 350 < t <= 650 there
     ("v1", 2542, 0.0297),  # today's architecture and probe recipe (uniform loss, constant 3e-4), 10,000 images
     ("v2", 2542 + 2700, 0.0254),  # v1 + 2,700 min-SNR-5 cosine-lr steps
@@ -158,7 +157,8 @@ def plot(args) -> None:
         color = f"C{k}"
         params = next(r["params"] for r in rows if r["candidate"] == name)
         ax.plot(cpu, err, "o-", color=color, label=f"{name} ({params / 1e6:.1f} M)")
-        tail = [(r["cpu_min"], r["x0_band"]) for r in rows if r["candidate"] == name and r["step"] >= WARMUP]
+        tail = [(r["cpu_min"], r["x0_band"]) for r in rows
+                if r["candidate"] == name and r["step"] >= args.warmup_steps]
         tail = tail[len(tail) // 2:]
         if len(tail) < 2:  # no fit to a curve still in (or just out of) its learning-rate warm-up
             summary[name] = {"last_cpu_min": cpu[-1], "last_x0_band": err[-1], "fit": None}
@@ -180,7 +180,7 @@ def plot(args) -> None:
         for (name, *_), x, y in zip(HISTORY, xs, ys):
             ax.annotate(name, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=8)
         summary["history"] = {"cpu_min_per_step": per_step, "cpu_min": xs, "x0_band": ys}
-        points = [(r["cpu_min"], r["x0_band"]) for r in base if r["step"] >= WARMUP]
+        points = [(r["cpu_min"], r["x0_band"]) for r in base if r["step"] >= args.warmup_steps]
         if len(points) >= 4:  # base's tail and v1 (its recipe, run longer): one law
             a, slope = power_fit(*zip(*(points[len(points) // 2:] + [(xs[0], ys[0])])))
             summary["base+v1"] = {"a": a, "k": slope,
@@ -212,9 +212,9 @@ def main() -> None:
     parser.add_argument("--slice", type=float, default=1.0, help="CPU-minutes per turn (and between evaluations)")
     parser.add_argument("--n-val", type=int, default=32)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--warmup-steps", type=int, default=200,
-                        help="learning-rate warm-up (TrainConfig's 200 keeps the slower candidates inside it for a "
-                             "short budget)")
+    parser.add_argument("--warmup-steps", type=int, default=TrainConfig().warmup_steps,
+                        help="learning-rate warm-up steps (TrainConfig's 200 keeps the slower candidates inside it "
+                             "for a short budget); --plot fits power laws only to points after it")
     parser.add_argument("--channels-last", action="store_true")
     parser.add_argument("--stop-at", default=None, help="UTC wall-clock time (ISO) to stop at, e.g. 2026-12-18T06:55")
     parser.add_argument("--out", default="runs/probe")

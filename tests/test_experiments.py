@@ -1,0 +1,56 @@
+"""The pure parts of the research scripts: the frontier's table and Pareto set, the probe's power law."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _row(method, ap, f1):
+    return {"method": method, "weighted": {"ap": ap, "f1_star": f1, "ci95": {"ap": [ap - 0.1, ap + 0.1],
+                                                                         "f1_star": [f1 - 0.1, f1 + 0.1]}}}
+
+
+def test_frontier_rows_pair_each_point_with_the_default_and_sort_by_time():
+    frontier = _script("frontier")
+    results = {"methods": [_row("ours", 0.50, 0.20), _row("ours[samples=1,steps=8]", 0.40, 0.15),
+                           _row("ours[samples=12,steps=8]", 0.55, 0.22), _row("ours[samples=6,steps=4]", 0.45, 0.2)],
+               # eval's comparisons are ours minus the other method
+               "comparisons": [{"method": "ours[samples=1,steps=8]", "weighted.ap": {"difference": 0.10,
+                                                                                    "ci95": [0.05, 0.15]}},
+                               {"method": "ours[samples=12,steps=8]", "weighted.ap": {"difference": -0.05,
+                                                                                     "ci95": [-0.08, 0.01]}}]}
+    timings = {"methods": {"ours": {"cpu_s": 6.0, "samples": 6, "steps": 8},
+                           "ours[samples=1,steps=8]": {"cpu_s": 2.0, "samples": 1, "steps": 8},
+                           "ours[samples=12,steps=8]": {"cpu_s": 11.0, "samples": 12, "steps": 8},
+                           "ours[samples=6,steps=4]": {"cpu_s": 4.0, "samples": 6, "steps": 4}}}
+    rows = frontier.frontier_rows(results, timings)
+    assert [r["method"] for r in rows] == ["ours[samples=1,steps=8]", "ours[samples=6,steps=4]", "ours",
+                                           "ours[samples=12,steps=8]"]
+    one, twelve = rows[0], rows[-1]
+    assert one["ap_vs_default"] == pytest.approx(-0.10) and one["ap_vs_default_ci"] == pytest.approx([-0.15, -0.05])
+    assert twelve["ap_vs_default"] == pytest.approx(0.05) and twelve["ap_vs_default_ci"] == pytest.approx([-0.01, 0.08])
+    assert rows[2]["ap_vs_default"] is None  # the default itself
+    assert [r["method"] for r in frontier.pareto(rows)] == ["ours[samples=1,steps=8]", "ours[samples=6,steps=4]",
+                                                            "ours", "ours[samples=12,steps=8]"]
+    rows[1]["ap"] = 0.30  # now slower and worse than 1 x 8: off the frontier
+    assert "ours[samples=6,steps=4]" not in [r["method"] for r in frontier.pareto(rows)]
+    table = frontier.markdown("world-val", rows)
+    assert "| 6 × 8 (default) | 6.00 | 0.500 [0.40, 0.60] | 0.200 [0.10, 0.30] | – |" in table
+    assert "| 12 × 8 | 11.00 | 0.550 [0.45, 0.65] | 0.220 [0.12, 0.32] | +0.050 [-0.010, +0.080] |" in table
+
+
+def test_power_fit_recovers_a_power_law():
+    probe = _script("scaling_probe")
+    cpu = [1.0, 2.0, 4.0, 8.0, 16.0]
+    a, k = probe.power_fit(cpu, [0.3 * c ** -0.4 for c in cpu])
+    assert a == pytest.approx(0.3, rel=1e-4) and k == pytest.approx(0.4, rel=1e-4)
