@@ -1,5 +1,6 @@
 """The edit command end to end on a real (tiny, random) model loaded by path."""
 
+import argparse
 import json
 
 import numpy as np
@@ -89,6 +90,38 @@ def test_edit_options_are_editconfig_fields_and_cli_args_round_trip():
         EditConfig.from_dict({"stepz": 3})
     with pytest.raises(dataclasses.FrozenInstanceError):  # nobody mutates a caller's config
         config.steps = 3
+
+
+def test_the_quality_preset_fills_only_the_settings_not_given():
+    from anomsynth.cli import build_parser
+    from anomsynth.cli.common import edit_config_from_args
+    from anomsynth.diffusion.edit import EditConfig
+    from anomsynth.diffusion.edit_config import EDIT_PRESETS
+
+    quality = EDIT_PRESETS["quality"]
+    assert quality and set(quality) <= {"samples", "steps"}  # a point of the speed/quality frontier
+    parser = build_parser()
+
+    def config(*options):
+        return edit_config_from_args(parser.parse_args(["detect", "in.png", "-o", "out", *options]))
+
+    assert config() == EditConfig() == EditConfig.preset("default")
+    assert config("--preset", "quality") == EditConfig(**quality) == EditConfig.preset("quality")
+    # an option given explicitly wins, before or after --preset, even when it equals the default
+    assert config("--samples", "6", "--preset", "quality").samples == 6
+    assert config("--preset", "quality", "--samples", "6").samples == 6
+    assert config("--preset", "quality", "--steps", "4") == EditConfig(**{**quality, "steps": 4})
+    assert EditConfig.preset("quality", seed=5).seed == 5
+    with pytest.raises(AnomsynthError, match="unknown preset 'fast'; choose one of default, quality"):
+        EditConfig.preset("fast")
+    with pytest.raises(SystemExit):  # argparse refuses it with its usage line
+        parser.parse_args(["detect", "in.png", "-o", "out", "--preset", "fast"])
+    with pytest.raises(SystemExit):  # edit makes edits, not maps: no preset there
+        parser.parse_args(["edit", "in.png", "-o", "out", "--preset", "quality"])
+    # compare passes each mode's guidance by name (as detector_from_args does); the preset still applies
+    args = parser.parse_args(["compare", "in.png", "-o", "out", "--preset", "quality"])
+    mode = edit_config_from_args(argparse.Namespace(**{**vars(args), "guidance": "forward"}), given={"guidance"})
+    assert mode == EditConfig(**{**quality, "guidance": "forward"})
 
 
 def test_steps_are_resolved_per_sampler():

@@ -29,7 +29,7 @@ def add_parser(subparsers) -> None:
                         help="null pixels kept for the content null (0: only the global medians)")
     parser.add_argument("--neighbours", type=int, default=16, help="nearest null pixels averaged by the content null")
     add_model_args(parser)
-    add_edit_args(parser)
+    add_edit_args(parser, preset=False)
     add_analysis_args(parser)
     parser.set_defaults(func=run)
 

@@ -16,6 +16,7 @@ from anomsynth.analysis.results import SAMPLE_RULES
 from anomsynth.analysis.segments import SAM_KINDS, SamSettings
 from anomsynth.analysis.upsample import UPSAMPLERS
 from anomsynth.diffusion.edit import EditConfig
+from anomsynth.diffusion.edit_config import EDIT_PRESETS
 from anomsynth.diffusion.guidance import GUIDANCE_MODES
 from anomsynth.diffusion.loaders import DDPMPytorchSettings, load_model
 from anomsynth.errors import AnomsynthError
@@ -80,7 +81,16 @@ def add_settings_args(parser: argparse.ArgumentParser, title: str, names=None, c
         if names is not None and f.name not in names:
             continue
         group.add_argument(f"--{f.name.replace('_', '-')}", type=f.metadata["parse"], default=f.default,
-                           choices=(choices or {}).get(f.name, f.metadata["choices"]), help=f.metadata["help"])
+                           choices=(choices or {}).get(f.name, f.metadata["choices"]), help=f.metadata["help"],
+                           action=_Given)
+
+
+class _Given(argparse.Action):
+    """Store the value and note that it was given (a --preset fills only the settings not given)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, values)
+        namespace.given_settings = set(getattr(namespace, "given_settings", ())) | {self.dest}
 
 
 def settings_from_args(args: argparse.Namespace, names=None) -> dict:
@@ -88,12 +98,28 @@ def settings_from_args(args: argparse.Namespace, names=None) -> dict:
     return {f.name: getattr(args, f.name) for f in dataclasses.fields(EditConfig) if names is None or f.name in names}
 
 
-def add_edit_args(parser: argparse.ArgumentParser) -> None:
+def add_edit_args(parser: argparse.ArgumentParser, preset: bool = True) -> None:
+    """The EditConfig options, and (for the commands that make maps) --preset."""
     add_settings_args(parser, "synthesis", choices={"guidance": IMAGE_GUIDANCE_MODES})
+    if preset:
+        parser.add_argument("--preset", choices=tuple(EDIT_PRESETS), default="default",
+                            help=preset_help())
 
 
-def edit_config_from_args(args: argparse.Namespace) -> EditConfig:
-    config = EditConfig(**settings_from_args(args))
+def preset_help() -> str:
+    quality = ", ".join(f"{k} {v}" for k, v in EDIT_PRESETS["quality"].items())
+    return ("a named speed/quality point: default (6 samples x 8 steps, about 7 s a map on one CPU thread); "
+            f"quality ({quality}: better maps on validation scenes, about 3.5x the time). Options given "
+            "explicitly override the preset")
+
+
+def edit_config_from_args(args: argparse.Namespace, given=()) -> EditConfig:
+    """The EditConfig of the parsed options: the --preset's settings, except those given explicitly
+    (on the command line, or by name in ``given``)."""
+    values = settings_from_args(args)
+    explicit = set(getattr(args, "given_settings", ())) | set(given)
+    preset = EDIT_PRESETS[getattr(args, "preset", "default")]
+    config = EditConfig(**{**values, **{k: v for k, v in preset.items() if k not in explicit}})
     config.validate()
     return config
 
@@ -224,7 +250,7 @@ def detector_from_args(args: argparse.Namespace, **edit_overrides):
     from anomsynth.pipeline import Detector, DetectorConfig
 
     denoiser = model_from_args(args)
-    edit = edit_config_from_args(argparse.Namespace(**{**vars(args), **edit_overrides}))
+    edit = edit_config_from_args(argparse.Namespace(**{**vars(args), **edit_overrides}), given=edit_overrides)
     config = DetectorConfig(model=args.model, edit=edit, analysis=analyzer_config_from_args(args, str(denoiser.device)),
                             device=str(denoiser.device))
     return Detector(config, denoiser=denoiser)

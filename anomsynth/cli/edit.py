@@ -19,7 +19,7 @@ def add_parser(subparsers) -> None:
     parser.add_argument("-o", "--out", required=True, help="output folder")
     parser.add_argument("--rerun", default=None, metavar="FILE.rrd", help="record every reverse step to a Rerun file")
     add_model_args(parser)
-    add_edit_args(parser)
+    add_edit_args(parser, preset=False)
     # one edit per image unless asked (detect's default of 6 serves its mean map)
     parser.set_defaults(func=run, samples=1)
 

@@ -36,6 +36,9 @@ DEFAULT_STEPS = {"ddim": 50, "ddpm": None}  # the sampler's, for steps=None (Non
 DEFAULT_EDIT_STEPS = {"ddim": 8, "ddpm": None}
 DEFAULT_SAMPLES = 6
 MAX_SAMPLES = 64
+# named points of the speed/quality frontier, chosen on validation scenes (docs/experiments/frontier.md):
+# the settings each preset changes from EditConfig's defaults
+EDIT_PRESETS = {"default": {}, "quality": {"samples": 24}}
 MAX_STRENGTH = 1e9
 
 
@@ -182,6 +185,15 @@ class EditConfig:
         return SamplerConfig(guidance=self.guidance, lam=lam_from_strength(self.strength, values_per_sample),
                              sampler=self.sampler, steps=self.resolved_steps, t_start=self.t_start, eta=self.eta,
                              evaluate_at=self.evaluate_at, robust_scale=self.robust_scale)
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> EditConfig:
+        """A named point of the speed/quality frontier (:data:`EDIT_PRESETS`); ``overrides`` win.
+        ``"default"``: the defaults (about 7 s a map on one CPU thread); ``"quality"``: more samples,
+        better maps on validation scenes at about 3.5x the time."""
+        if name not in EDIT_PRESETS:
+            raise AnomsynthError(f"unknown preset {name!r}; choose one of {', '.join(EDIT_PRESETS)}")
+        return cls(**{**EDIT_PRESETS[name], **overrides})
 
     def to_dict(self) -> dict:
         """JSON-able field values."""
