@@ -209,6 +209,16 @@ def test_result_zip_holds_maps_settings_and_command(tiny_model_dir, tmp_path):
         assert archive.read("command.txt").decode().startswith("python -m anomsynth detect")
 
 
+def test_the_pages_preset_values_are_the_librarys():
+    from anomsynth.diffusion.edit_config import EDIT_PRESETS
+    from anomsynth.ui.controls import preset_values
+
+    assert preset_values("default") == (6, 0)  # 0 on the page: the sampler's default steps
+    assert preset_values("quality") == (EDIT_PRESETS["quality"]["samples"], 0)
+    with pytest.raises(AnomsynthError, match="unknown preset"):
+        preset_values("fast")
+
+
 def test_the_colourbar_says_when_its_scale_is_shared():
     """The anomaly colourbar's caption: one result names its score; compared results say they share it."""
     maskclip, rgb = (SimpleNamespace(settings={"features": f}) for f in ("maskclip", "rgb"))

@@ -232,6 +232,19 @@ def test_two_modes_compared_on_one_colour_scale(page):
     page.locator("#compare-modes label", has_text="forward").click()  # back to one mode
 
 
+def test_the_quality_preset_sets_the_samples_and_steps(page):
+    from anomsynth.diffusion.edit_config import EDIT_PRESETS
+
+    samples = page.locator("#samples input[type=number]")
+    page.locator("#preset label", has_text="quality").click()
+    page.wait_for_function("n => document.querySelector('#samples input[type=number]').value === n",
+                           arg=str(EDIT_PRESETS["quality"]["samples"]))
+    assert page.locator("#steps input[type=number]").input_value() == "0"  # the default steps
+    page.locator("#preset label", has_text="default").click()
+    page.wait_for_function("() => document.querySelector('#samples input[type=number]').value === '6'")
+    assert samples.input_value() == "6"
+
+
 def test_error_keeps_the_previous_result(page, tmp_path):
     before = _src(page, "panel-anomaly")
     assert before is not None

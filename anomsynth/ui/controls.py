@@ -97,6 +97,12 @@ def default_values() -> dict[str, Any]:
     return {name: TO_PAGE.get(name, lambda v: v)(value) for name, value in values.items()}
 
 
+def preset_values(name: str) -> tuple[int, int]:
+    """The page's (samples, steps) of an edit preset (:meth:`EditConfig.preset`)."""
+    edit = EditConfig.preset(name)
+    return edit.samples, TO_PAGE["steps"](edit.steps)
+
+
 def settings(**overrides) -> dict[str, Any]:
     """The defaults with some values changed by name (unknown names are refused)."""
     values = default_values()

@@ -11,6 +11,7 @@ import logging
 import gradio as gr
 import numpy as np
 
+from anomsynth.diffusion.edit_config import EDIT_PRESETS
 from anomsynth.diffusion.guidance import GUIDANCE_MODES
 from anomsynth.diffusion.sampler import EVALUATION_POINTS, SAMPLERS
 from anomsynth.ui.model_pool import SOURCES, model_defaults
@@ -18,6 +19,7 @@ from anomsynth.viz import resize_nearest, side_by_side
 
 log = logging.getLogger("anomsynth.app")
 GUIDANCE_CHOICES = [m for m in GUIDANCE_MODES if m != "ideal"]
+MAX_PAGE_SAMPLES = 32  # the samples slider's end (the library allows more)
 FEATURES_INFO = ("fused (CIELAB + texture + RGB difference, the default), lab, texture, unet, rgb, rgbdiff and ssim "
                  "always run here")
 
@@ -127,7 +129,11 @@ def edit_controls(c: dict, defaults: dict, feature_choices: list) -> None:
                               label="guidance strength, log10 (authors' scale: 4 = 1e4)")
     c["steps"] = gr.Slider(0, 1000, value=defaults["steps"], step=1, elem_id="steps",
                            label="reverse steps (0: the default, DDIM 8 per sample / DDPM all)")
-    c["samples"] = gr.Slider(1, 16, value=defaults["samples"], step=1, elem_id="samples",
+    c["preset"] = gr.Radio(list(EDIT_PRESETS), value="default", elem_id="preset",
+                           label=f"preset: default (about 7 s a map on one CPU thread) or quality "
+                                 f"({EDIT_PRESETS['quality']['samples']} samples: better maps on validation scenes, "
+                                 f"about 3.5x the time); sets the samples and steps below")
+    c["samples"] = gr.Slider(1, MAX_PAGE_SAMPLES, value=defaults["samples"], step=1, elem_id="samples",
                              label="samples (seeds; the map is their mean, the edit shown is the first)")
     with gr.Row():
         c["guidance"] = gr.Dropdown(GUIDANCE_CHOICES, value=defaults["guidance"], label="guidance mode")

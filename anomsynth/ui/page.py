@@ -17,7 +17,7 @@ import gradio as gr
 
 from anomsynth.errors import AnomsynthError
 from anomsynth.ui import feedback, followups, memory, run_events, views
-from anomsynth.ui.controls import OFFLINE_FEATURES, default_values, feature_availability
+from anomsynth.ui.controls import OFFLINE_FEATURES, default_values, feature_availability, preset_values
 from anomsynth.ui.examples import ground_truth_table, load_examples, twin_table
 from anomsynth.ui.followups import PerfectEdits
 from anomsynth.ui.layout import (
@@ -233,6 +233,8 @@ def wire_events(c: dict, server: Server) -> None:
                               [c["perfect"], c["perfect_status"]], api_name="perfect_edit", queue=False)
     pin_outputs = [c["mask"], c["scores"], c["comparison"], c["pins"]]
     c["pin_button"].click(lambda s: named(views.pin(s)), [c["state"]], pin_outputs, api_name="pin")
+    c["preset"].input(preset_values, [c["preset"]], [c["samples"], c["steps"]], api_visibility="private",
+                      queue=False)
     c["clear_button"].click(lambda s: named(views.clear_pins(s)), [c["state"]], pin_outputs, api_visibility="private")
 
     def check_features(name):
