@@ -140,6 +140,11 @@ def power_fit(cpu: list[float], err: list[float]) -> tuple[float, float]:
     return float((y.mean() - slope * x.mean()).exp()), -slope
 
 
+def cpu_minutes_to(a: float, k: float, target: float) -> float:
+    """CPU-minutes at which err = a * cpu^-k reaches ``target`` (inf for a curve that does not fall)."""
+    return (a / target) ** (1 / k) if k > 0 else float("inf")
+
+
 def plot(args) -> None:
     import matplotlib
 
@@ -149,6 +154,8 @@ def plot(args) -> None:
     rows = [json.loads(line) for path in args.plot.split(",") for line in Path(path).read_text().splitlines()]
     fig, ax = plt.subplots(figsize=(7, 4.5))
     summary, fitted = {}, False
+    goal = sorted(float(g) for g in args.goal.split(",")) if args.goal else None
+    grid = torch.logspace(-0.5, 5.5 if goal else 3.5, 80)
     for k, name in enumerate(dict.fromkeys(r["candidate"] for r in rows)):
         points = [(r["cpu_min"], r["x0_band"]) for r in rows if r["candidate"] == name and r["cpu_min"] > 0]
         if not points:
@@ -165,11 +172,10 @@ def plot(args) -> None:
             continue
         a, slope = power_fit(*zip(*tail))
         fitted = True
-        grid = torch.logspace(-0.5, 3.5, 60)
         ax.plot(grid, a * grid ** -slope, ":", color=color, alpha=0.7)
-        need = (a / args.reference) ** (1 / slope) if slope > 0 else float("inf")
         summary[name] = {"a": a, "k": slope, "last_cpu_min": cpu[-1], "last_x0_band": err[-1],
-                         "cpu_min_to_reference": need}
+                         "cpu_min_to_reference": cpu_minutes_to(a, slope, args.reference),
+                         **({"cpu_min_to_goal": [cpu_minutes_to(a, slope, g) for g in goal]} if goal else {})}
     ax.axhline(args.reference, color="k", lw=1, ls="--", label=f"built-in v3 ({args.reference:.4f})")
     base = [r for r in rows if r["candidate"] == "base" and r["step"] > 0]
     if base:  # history on the probe's axes: steps at base's CPU cost per step, errors scaled to this metric
@@ -183,8 +189,11 @@ def plot(args) -> None:
         points = [(r["cpu_min"], r["x0_band"]) for r in base if r["step"] >= args.warmup_steps]
         if len(points) >= 4:  # base's tail and v1 (its recipe, run longer): one law
             a, slope = power_fit(*zip(*(points[len(points) // 2:] + [(xs[0], ys[0])])))
-            summary["base+v1"] = {"a": a, "k": slope,
-                                  "cpu_min_to_reference": (a / args.reference) ** (1 / slope) if slope > 0 else None}
+            summary["base+v1"] = {"a": a, "k": slope, "cpu_min_to_reference": cpu_minutes_to(a, slope, args.reference),
+                                  **({"cpu_min_to_goal": [cpu_minutes_to(a, slope, g) for g in goal]} if goal else {})}
+            ax.plot(grid, a * grid ** -slope, "k-.", lw=1, alpha=0.6, label="base + v1, one power law")
+    if goal:  # the x0 error the AP goal would need, read off the model's history (docs/experiments/scaling-probe.md)
+        ax.axhspan(goal[0], goal[1], color="tab:green", alpha=0.15, label="x0 error the AP goal would need")
     ax.set(xscale="log", yscale="log", xlabel="training CPU-minutes (one thread)",
            ylabel="validation x0 MSE, 350 < t ≤ 650",
            title="Scaling probe at equal compute" + (" (dotted: power-law fits)" if fitted else ""))
@@ -222,6 +231,8 @@ def main() -> None:
     parser.add_argument("--plot", default=None, help="comma-separated logs to plot instead of training")
     parser.add_argument("--figure", default="docs/images/scaling-probe.png")
     parser.add_argument("--reference", type=float, default=None, help="built-in model's x0_band (for --plot)")
+    parser.add_argument("--goal", default=None, help="LO,HI: the x0_band range a goal would need; --plot shades it and "
+                                                      "prints each fit's CPU-minutes to reach it")
     parser.add_argument("--reference-model", default=None, help="print this model's x0_band and exit")
     args = parser.parse_args()
     if args.reference_model:

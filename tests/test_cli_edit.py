@@ -94,12 +94,17 @@ def test_edit_options_are_editconfig_fields_and_cli_args_round_trip():
 
 def test_the_quality_preset_fills_only_the_settings_not_given():
     from anomsynth.cli import build_parser
-    from anomsynth.cli.common import edit_config_from_args
+    from anomsynth.cli.common import edit_config_from_args, preset_help
     from anomsynth.diffusion.edit import EditConfig
-    from anomsynth.diffusion.edit_config import EDIT_PRESETS
+    from anomsynth.diffusion.edit_config import EDIT_PRESETS, PRESET_NOTES
 
     quality = EDIT_PRESETS["quality"]
     assert quality and set(quality) <= {"samples", "steps"}  # a point of the speed/quality frontier
+    # the notes that help texts and the page show describe the settings the presets hold
+    assert set(PRESET_NOTES) == set(EDIT_PRESETS)
+    assert PRESET_NOTES["quality"].startswith(f"{quality['samples']} samples x {quality.get('steps', 8)} steps")
+    assert PRESET_NOTES["default"].startswith(f"{EditConfig().samples} samples x {EditConfig().resolved_steps} DDIM")
+    assert "default (6 samples x 8 DDIM steps" in preset_help() and "quality (" in preset_help()
     parser = build_parser()
 
     def config(*options):

@@ -54,3 +54,6 @@ def test_power_fit_recovers_a_power_law():
     cpu = [1.0, 2.0, 4.0, 8.0, 16.0]
     a, k = probe.power_fit(cpu, [0.3 * c ** -0.4 for c in cpu])
     assert a == pytest.approx(0.3, rel=1e-4) and k == pytest.approx(0.4, rel=1e-4)
+    # where that law reaches an error: 0.3 * c^-0.4 = 0.075 at c = 4^(1/0.4) = 32
+    assert probe.cpu_minutes_to(a, k, 0.075) == pytest.approx(32.0, rel=1e-3)
+    assert probe.cpu_minutes_to(0.3, 0.0, 0.075) == float("inf")  # a flat curve never gets there

@@ -16,7 +16,7 @@ from anomsynth.analysis.results import SAMPLE_RULES
 from anomsynth.analysis.segments import SAM_KINDS, SamSettings
 from anomsynth.analysis.upsample import UPSAMPLERS
 from anomsynth.diffusion.edit import EditConfig
-from anomsynth.diffusion.edit_config import EDIT_PRESETS
+from anomsynth.diffusion.edit_config import EDIT_PRESETS, PRESET_NOTES
 from anomsynth.diffusion.guidance import GUIDANCE_MODES
 from anomsynth.diffusion.loaders import DDPMPytorchSettings, load_model
 from anomsynth.errors import AnomsynthError
@@ -107,10 +107,8 @@ def add_edit_args(parser: argparse.ArgumentParser, preset: bool = True) -> None:
 
 
 def preset_help() -> str:
-    quality = ", ".join(f"{k} {v}" for k, v in EDIT_PRESETS["quality"].items())
-    return ("a named speed/quality point: default (6 samples x 8 steps, about 7 s a map on one CPU thread); "
-            f"quality ({quality}: better maps on validation scenes, about 3.5x the time). Options given "
-            "explicitly override the preset")
+    points = "; ".join(f"{name} ({note})" for name, note in PRESET_NOTES.items())
+    return f"a named speed/quality point: {points}. Options given explicitly override the preset"
 
 
 def edit_config_from_args(args: argparse.Namespace, given=()) -> EditConfig:

@@ -39,6 +39,10 @@ MAX_SAMPLES = 64
 # named points of the speed/quality frontier, chosen on validation scenes (docs/experiments/frontier.md):
 # the settings each preset changes from EditConfig's defaults
 EDIT_PRESETS = {"default": {}, "quality": {"samples": 24}}
+PRESET_NOTES = {  # what each preset costs and buys, for help texts and labels (measured in that page)
+    "default": "6 samples x 8 DDIM steps, about 7 s a map on one CPU thread",
+    "quality": "24 samples x 8 steps, about 3.5x the time, better maps on validation scenes",
+}
 MAX_STRENGTH = 1e9
 
 
@@ -188,9 +192,8 @@ class EditConfig:
 
     @classmethod
     def preset(cls, name: str, **overrides) -> EditConfig:
-        """A named point of the speed/quality frontier (:data:`EDIT_PRESETS`); ``overrides`` win.
-        ``"default"``: the defaults (about 7 s a map on one CPU thread); ``"quality"``: more samples,
-        better maps on validation scenes at about 3.5x the time."""
+        """A named point of the speed/quality frontier (:data:`EDIT_PRESETS`, :data:`PRESET_NOTES`);
+        ``overrides`` win."""
         if name not in EDIT_PRESETS:
             raise AnomsynthError(f"unknown preset {name!r}; choose one of {', '.join(EDIT_PRESETS)}")
         return cls(**{**EDIT_PRESETS[name], **overrides})

@@ -11,7 +11,7 @@ import logging
 import gradio as gr
 import numpy as np
 
-from anomsynth.diffusion.edit_config import EDIT_PRESETS
+from anomsynth.diffusion.edit_config import EDIT_PRESETS, PRESET_NOTES
 from anomsynth.diffusion.guidance import GUIDANCE_MODES
 from anomsynth.diffusion.sampler import EVALUATION_POINTS, SAMPLERS
 from anomsynth.ui.model_pool import SOURCES, model_defaults
@@ -130,9 +130,8 @@ def edit_controls(c: dict, defaults: dict, feature_choices: list) -> None:
     c["steps"] = gr.Slider(0, 1000, value=defaults["steps"], step=1, elem_id="steps",
                            label="reverse steps (0: the default, DDIM 8 per sample / DDPM all)")
     c["preset"] = gr.Radio(list(EDIT_PRESETS), value="default", elem_id="preset",
-                           label=f"preset: default (about 7 s a map on one CPU thread) or quality "
-                                 f"({EDIT_PRESETS['quality']['samples']} samples: better maps on validation scenes, "
-                                 f"about 3.5x the time); sets the samples and steps below")
+                           label="preset (sets the samples and steps below): "
+                                 + "; ".join(f"{name}: {note}" for name, note in PRESET_NOTES.items()))
     c["samples"] = gr.Slider(1, MAX_PAGE_SAMPLES, value=defaults["samples"], step=1, elem_id="samples",
                              label="samples (seeds; the map is their mean, the edit shown is the first)")
     with gr.Row():
