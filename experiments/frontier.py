@@ -109,38 +109,57 @@ def markdown(split: str, rows: list[dict]) -> str:
 
 
 def plot(runs: list[str], timings: dict, figure: str) -> None:
+    """Left: AUC-PR against CPU seconds per map, the frontier and the default (star); right: each point's
+    paired AUC-PR difference to the default with its 95% interval (what the choice of a preset rests on)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FixedLocator, NullLocator
 
-    fig, ax = plt.subplots(figsize=(7, 4.2))
-    for run, colour in zip(runs, ("tab:blue", "tab:orange", "tab:green")):
+    fig, (ax, dax) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for k, (run, colour) in enumerate(zip(runs, ("tab:blue", "tab:orange", "tab:green"))):
         results = json.loads((Path(run) / "results.json").read_text())
         rows = frontier_rows(results, timings)
         split = Path(results["root"]).name
         print(markdown(f"{split} ({results['n_images']} images)", rows))
-        x = [r["cpu_s"] for r in rows]
-        y = [r["ap"] for r in rows]
-        err = [[r["ap"] - r["ap_ci"][0] for r in rows], [r["ap_ci"][1] - r["ap"] for r in rows]]
-        ax.errorbar(x, y, yerr=err, fmt="o", color=colour, alpha=0.45, capsize=2, label=f"{split}: all points")
+        ax.plot([r["cpu_s"] for r in rows], [r["ap"] for r in rows], "o", color=colour, alpha=0.5,
+                label=f"{split}: all points")
         front = pareto(rows)
         ax.plot([r["cpu_s"] for r in front], [r["ap"] for r in front], "-", color=colour, label=f"{split}: frontier")
         for r in rows:
             ax.annotate(f"{r['samples']}×{r['steps']}", (r["cpu_s"], r["ap"]), textcoords="offset points",
-                        xytext=(4, 4), fontsize=7, color=colour)
+                        xytext=(4, 4 if r["samples"] >= r["steps"] else -10), fontsize=7, color=colour)
         default = next(r for r in rows if r["method"] == "ours")
         ax.plot([default["cpu_s"]], [default["ap"]], "*", color=colour, markersize=14, markeredgecolor="black")
-    ax.axvline(BUDGET_S, color="grey", linestyle="--", linewidth=1)
+        paired = [r for r in rows if r["ap_vs_default"] is not None]
+        shift = 1.0 + 0.02 * (k - 0.5)  # the splits side by side at each time
+        dax.errorbar([r["cpu_s"] * shift for r in paired], [r["ap_vs_default"] for r in paired],
+                     yerr=[[r["ap_vs_default"] - r["ap_vs_default_ci"][0] for r in paired],
+                           [r["ap_vs_default_ci"][1] - r["ap_vs_default"] for r in paired]],
+                     fmt="o", color=colour, capsize=2, label=split)
+        for r in paired:
+            dax.annotate(f"{r['samples']}×{r['steps']}", (r["cpu_s"] * shift, r["ap_vs_default"]),
+                         textcoords="offset points", xytext=(4, 2), fontsize=7, color=colour)
+    dax.axhline(0.0, color="black", linewidth=1)
+    ticks = [2, 3, 5, 10, 20, 30]
+    for a in (ax, dax):
+        a.axvline(BUDGET_S, color="grey", linestyle="--", linewidth=1)
+        a.set_xscale("log")
+        a.xaxis.set_major_locator(FixedLocator(ticks))
+        a.xaxis.set_minor_locator(NullLocator())
+        a.set_xticklabels([str(t) for t in ticks])
+        a.set_xlabel(f"CPU seconds per map (one thread, {timings['size'][0]}×{timings['size'][1]} input)")
     ax.text(BUDGET_S, ax.get_ylim()[0], " 10 s", color="grey", va="bottom", fontsize=8)
-    ax.set_xscale("log")
-    ax.set_xlabel(f"CPU seconds per map (one thread, {timings['size'][0]}×{timings['size'][1]} input)")
     ax.set_ylabel("AUC-PR (class-frequency weighted)")
     ax.set_title("Built-in model v3: samples × DDIM steps (star: the default)", fontsize=10)
     ax.legend(fontsize=7, loc="lower right")
+    dax.set_ylabel("AUC-PR − default's, paired [95%]")
+    dax.set_title("Each point against the default, on the same images", fontsize=10)
+    dax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     Path(figure).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(figure, dpi=130)
+    fig.savefig(figure, dpi=120)
     print(f"wrote {figure}")
 
 

@@ -40,8 +40,8 @@ MAX_SAMPLES = 64
 # the settings each preset changes from EditConfig's defaults
 EDIT_PRESETS = {"default": {}, "quality": {"samples": 24}}
 PRESET_NOTES = {  # what each preset costs and buys, for help texts and labels (measured in that page)
-    "default": "6 samples x 8 DDIM steps, about 7 s a map on one CPU thread",
-    "quality": "24 samples x 8 steps, about 3.5x the time, better maps on validation scenes",
+    "default": "6 samples x 8 DDIM steps, under 10 s a 256x320 map on one CPU thread",
+    "quality": "24 samples x 8 steps, about 3.7x the time, a little better on validation scenes",
 }
 MAX_STRENGTH = 1e9
 
