@@ -40,7 +40,6 @@ def time_methods(methods: str, image_path: str, repeats: int) -> dict:
     import torch
 
     from anomsynth.diffusion.edit import EditConfig
-    from anomsynth.diffusion.edit_config import DEFAULT_EDIT_STEPS, resolve_steps
     from anomsynth.eval.method_names import resolve_all
     from anomsynth.imageio import load_image
     from anomsynth.pipeline import Detector, DetectorConfig
@@ -60,8 +59,7 @@ def time_methods(methods: str, image_path: str, repeats: int) -> dict:
             cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
             if cpu < best.get(m, {}).get("cpu_s", float("inf")):
                 edit = detector.config.edit
-                best[m] = {"cpu_s": cpu, "wall_s": wall, "samples": edit.samples,
-                           "steps": resolve_steps(edit.sampler, edit.steps, DEFAULT_EDIT_STEPS)}
+                best[m] = {"cpu_s": cpu, "wall_s": wall, "samples": edit.samples, "steps": edit.resolved_steps}
     return {"image": Path(image_path).name, "size": list(image.shape[-2:]), "threads": 1, "repeats": repeats,
             "load_1min": os.getloadavg()[0], "methods": best}
 

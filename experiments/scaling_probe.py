@@ -156,6 +156,11 @@ def plot(args) -> None:
     summary, fitted = {}, False
     goal = sorted(float(g) for g in args.goal.split(",")) if args.goal else None
     grid = torch.logspace(-0.5, 5.5 if goal else 3.5, 80)
+
+    def reach(a: float, slope: float) -> dict:  # where a fit meets v3's error (and the goal's band)
+        out = {"a": a, "k": slope, "cpu_min_to_reference": cpu_minutes_to(a, slope, args.reference)}
+        return {**out, "cpu_min_to_goal": [cpu_minutes_to(a, slope, g) for g in goal]} if goal else out
+
     for k, name in enumerate(dict.fromkeys(r["candidate"] for r in rows)):
         points = [(r["cpu_min"], r["x0_band"]) for r in rows if r["candidate"] == name and r["cpu_min"] > 0]
         if not points:
@@ -173,9 +178,7 @@ def plot(args) -> None:
         a, slope = power_fit(*zip(*tail))
         fitted = True
         ax.plot(grid, a * grid ** -slope, ":", color=color, alpha=0.7)
-        summary[name] = {"a": a, "k": slope, "last_cpu_min": cpu[-1], "last_x0_band": err[-1],
-                         "cpu_min_to_reference": cpu_minutes_to(a, slope, args.reference),
-                         **({"cpu_min_to_goal": [cpu_minutes_to(a, slope, g) for g in goal]} if goal else {})}
+        summary[name] = {"last_cpu_min": cpu[-1], "last_x0_band": err[-1], **reach(a, slope)}
     ax.axhline(args.reference, color="k", lw=1, ls="--", label=f"built-in v3 ({args.reference:.4f})")
     base = [r for r in rows if r["candidate"] == "base" and r["step"] > 0]
     if base:  # history on the probe's axes: steps at base's CPU cost per step, errors scaled to this metric
@@ -189,8 +192,7 @@ def plot(args) -> None:
         points = [(r["cpu_min"], r["x0_band"]) for r in base if r["step"] >= args.warmup_steps]
         if len(points) >= 4:  # base's tail and v1 (its recipe, run longer): one law
             a, slope = power_fit(*zip(*(points[len(points) // 2:] + [(xs[0], ys[0])])))
-            summary["base+v1"] = {"a": a, "k": slope, "cpu_min_to_reference": cpu_minutes_to(a, slope, args.reference),
-                                  **({"cpu_min_to_goal": [cpu_minutes_to(a, slope, g) for g in goal]} if goal else {})}
+            summary["base+v1"] = reach(a, slope)
             ax.plot(grid, a * grid ** -slope, "k-.", lw=1, alpha=0.6, label="base + v1, one power law")
     if goal:  # the x0 error the AP goal would need, read off the model's history (docs/experiments/scaling-probe.md)
         ax.axhspan(goal[0], goal[1], color="tab:green", alpha=0.15, label="x0 error the AP goal would need")

@@ -114,10 +114,10 @@ def preset_help() -> str:
 def edit_config_from_args(args: argparse.Namespace, given=()) -> EditConfig:
     """The EditConfig of the parsed options: the --preset's settings, except those given explicitly
     (on the command line, or by name in ``given``)."""
-    values = settings_from_args(args)
+    name = getattr(args, "preset", "default")
     explicit = set(getattr(args, "given_settings", ())) | set(given)
-    preset = EDIT_PRESETS[getattr(args, "preset", "default")]
-    config = EditConfig(**{**values, **{k: v for k, v in preset.items() if k not in explicit}})
+    config = EditConfig.preset(name, **{k: v for k, v in settings_from_args(args).items()
+                                        if k in explicit or k not in EDIT_PRESETS[name]})
     config.validate()
     return config
 
