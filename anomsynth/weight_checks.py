@@ -21,8 +21,8 @@ from anomsynth.diffusion.ddpm_checkpoints import AUTHORS_PRESETS, prefixed
 SAM_DIMS = {768: "vit_b", 1024: "vit_l", 1280: "vit_h"}
 _AUTHORS = AUTHORS_PRESETS["authors-rugd"]  # both presets share the architecture; only the image size differs
 AUTHORS_DIM, AUTHORS_MULTS = _AUTHORS.dim, _AUTHORS.dim_mults
-AUTHORS_SIZE = ("143 MB per float32 copy of its 35.7 M parameters; a Trainer checkpoint holds the model and EMA "
-                "copies, with Adam's state about 0.7 GB (an estimate: the release's size is not published)")
+AUTHORS_SIZE = ("about 0.57 GB (the release's size is not published; a 1.11.0 Trainer checkpoint of this "
+                "architecture, model, EMA and Adam state, measures 572 MB)")
 FEATUP_DIM = 512  # MaskCLIP's feature channels
 
 

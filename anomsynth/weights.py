@@ -11,6 +11,10 @@
 Every file found gets a cheap check: its state dict is read (``torch.load(weights_only=True,
 mmap=True)``, or a safetensors header) and its tensor names and shapes are compared with the
 architecture built on the ``meta`` device (no memory, no weights). Nothing is run.
+
+Each entry of :data:`EXPECTED` also says where the file is published (:class:`Download`: link,
+size and sha256 where known, and the :data:`BUNDLES` it belongs to); :mod:`anomsynth.fetch`
+downloads them.
 """
 
 from __future__ import annotations
@@ -21,9 +25,58 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from anomsynth import weight_checks as checks
+from anomsynth.errors import AnomsynthError
 
 ENV = "ANOMSYNTH_WEIGHTS"
 CLIP_HF_REPO = "timm/vit_base_patch16_clip_224.openai"
+
+
+@dataclass(frozen=True)
+class Download:
+    """Where one file is published and how to check it.
+
+    ``route`` is ``http`` (plain HTTPS, resumed with Range requests), ``hub`` (a Hugging Face repo
+    file, fetched with huggingface_hub) or ``drive`` (a Google Drive file, fetched with gdown).
+    ``url`` is the exact link a person can open; ``size_bytes`` and ``sha256`` are None where
+    nobody publishes them; ``checksums`` says where the figures come from.
+    """
+
+    route: str
+    url: str
+    bundles: tuple[str, ...]
+    size_bytes: int | None = None
+    sha256: str | None = None
+    checksums: str = ""
+    size_note: str = ""  # what is known of the size where no figure is published
+    hub_repo: str | None = None
+    hub_file: str | None = None
+    hub_revision: str | None = None
+    drive_id: str | None = None
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k) for k in ("route", "url", "bundles", "size_bytes", "sha256", "checksums",
+                                              "size_note", "hub_repo", "hub_file", "hub_revision", "drive_id")}
+
+
+SAM_BASE = "https://dl.fbaipublicfiles.com/segment_anything/"  # segment-anything's README, "Model Checkpoints"
+FEATUP_BASE = "https://marhamilresearch4.blob.core.windows.net/feature-upsampling-public/pretrained/"
+CLIP_HF_FILE = "open_clip_model.safetensors"
+CLIP_HF_REVISION = "977e3dd0ec55ab8da155f2fbeb6b5f54948b6e3d"
+AUTHORS_RUGD_DRIVE_ID = "1AESshTkt8ezzUwYuOYWObZdGRf4HKNYt"  # cloud/files.json, "rugd_full_id_train/model-10.pt"
+SAM_CHECKSUMS = ("size and sha256 not published by Meta; the values every public record of a download gives "
+                 "(the 6 hex digits in the name start the file's MD5)")
+# What --fetch BUNDLE downloads: everything the paper's configuration uses, or the same with the
+# smallest SAM (ViT-B, 0.38 GB and 3.6 GB of memory instead of ViT-H's 2.56 GB and 6.5 GB).
+BUNDLES = {"paper": ("authors-rugd", "clip", "featup-maskclip", "sam-vit-h"),
+           "paper-lite": ("authors-rugd", "clip", "featup-maskclip", "sam-vit-b")}
+
+
+def _bundles(key: str) -> tuple[str, ...]:
+    return tuple(name for name, keys in BUNDLES.items() if key in keys)
+
+
+def sam_download(name: str, size: int, sha256: str, key: str) -> Download:
+    return Download("http", SAM_BASE + name, _bundles(key), size, sha256, SAM_CHECKSUMS)
 
 
 @dataclass(frozen=True)
@@ -37,6 +90,7 @@ class Expected:
     size: str
     enables: str
     check: Callable[[Path], str]  # -> a one-line summary; raises checks.WrongFile
+    download: Download | None = None  # None: not published anywhere
 
 
 EXPECTED: tuple[Expected, ...] = (
@@ -46,7 +100,11 @@ EXPECTED: tuple[Expected, ...] = (
              "the authors' release rugd_full_id_train/model-10.pt (siddancha/anomalies-by-diffusion-synthesis, "
              "cloud/files.json)", checks.AUTHORS_SIZE,
              "--model authors-rugd:PATH (176x216): every detector row of Table I on RUGD (ours, the guidance and "
-             "feature ablations)", checks.check_authors),
+             "feature ablations)", checks.check_authors,
+             Download("drive", f"https://drive.google.com/file/d/{AUTHORS_RUGD_DRIVE_ID}/view?usp=sharing",
+                      _bundles("authors-rugd"), checksums="size and hash not published (cloud/files.json gives "
+                      "only the link)", size_note="size not published (about 0.57 GB: a 1.11.0 Trainer checkpoint of "
+                      "this architecture measures 572 MB)", drive_id=AUTHORS_RUGD_DRIVE_ID)),
     Expected("authors-rellis", "an authors'-architecture RELLIS-3D model (1.11.0 Trainer checkpoint)",
              ("authors-rellis/model-*.pt",),
              "not released by the authors (their cloud/files.json lists RUGD only): a model trained with their "
@@ -57,23 +115,37 @@ EXPECTED: tuple[Expected, ...] = (
              f"open_clip's 'openai' weights: the Hugging Face repo {CLIP_HF_REPO} (open_clip_model.safetensors) "
              "or OpenAI's ViT-B-16.pt", "599 MB (safetensors, float32) or 351 MB (OpenAI's ViT-B-16.pt, float16)",
              "--features maskclip / clip (--weights FILE): rows Ours w/ FeatUp (maskclip), Ours w/ CLIP, "
-             "GMM / nearest neighbour / normalizing flow w/ MaskCLIP + SAM", checks.check_clip),
+             "GMM / nearest neighbour / normalizing flow w/ MaskCLIP + SAM", checks.check_clip,
+             Download("hub", f"https://huggingface.co/{CLIP_HF_REPO}/resolve/{CLIP_HF_REVISION}/{CLIP_HF_FILE}",
+                      _bundles("clip"), 598_516_980,
+                      "4b8699299b1e8997753c64b052ba32031449d5d853f55a039148560ee02b820f",
+                      "the hub's record of the file (Git LFS sha256) at the pinned revision",
+                      hub_repo=CLIP_HF_REPO, hub_file=CLIP_HF_FILE, hub_revision=CLIP_HF_REVISION)),
     Expected("featup-maskclip", "FeatUp's JBU stack trained for MaskCLIP (no LayerNorm)",
              ("maskclip_jbu_stack_cocostuff.ckpt",),
              "FeatUp's pretrained no_norm/maskclip_jbu_stack_cocostuff.ckpt (mhamilton723/FeatUp README, torch.hub "
              "name maskclip)", "size not published (the JBU stack itself is 0.3 M parameters)",
              "--upsample jbu --jbu-checkpoint FILE with maskclip: the row Ours w/ FeatUp (without it: Ours w/o "
-             "FeatUp, bilinear)", checks.check_featup),
+             "FeatUp, bilinear)", checks.check_featup,
+             Download("http", FEATUP_BASE + "no_norm/maskclip_jbu_stack_cocostuff.ckpt", _bundles("featup-maskclip"),
+                      checksums="size and hash not published (FeatUp's README gives only the link)",
+                      size_note="size not published (the JBU stack in it has 0.3 M parameters)")),
     Expected("sam-vit-h", "SAM ViT-H (the paper's segments)", ("sam_vit_h_4b8939.pth",),
              "segment-anything's release sam_vit_h_4b8939.pth (the authors' cloud/files.json names it)", "2.56 GB",
              "--segments sam --sam-kind vit_h: the rows with + SAM and Ours (without SAM: Ours w/o SAM, or "
-             "superpixels)", checks.sam_checker("vit_h")),
+             "superpixels)", checks.sam_checker("vit_h"),
+             sam_download("sam_vit_h_4b8939.pth", 2_564_550_879,
+                          "a7bf3b02f3ebf1267aba913ff637d9a2d5c33d3173bb679e46d9f338c26f262e", "sam-vit-h")),
     Expected("sam-vit-l", "SAM ViT-L", ("sam_vit_l_0b3195.pth",), "segment-anything's release sam_vit_l_0b3195.pth",
-             "1.25 GB", "--segments sam --sam-kind vit_l (between ViT-B and ViT-H)", checks.sam_checker("vit_l")),
+             "1.25 GB", "--segments sam --sam-kind vit_l (between ViT-B and ViT-H)", checks.sam_checker("vit_l"),
+             sam_download("sam_vit_l_0b3195.pth", 1_249_524_607,
+                          "3adcc4315b642a4d2101128f611684e8734c41232a17c648ed1693702a49a622", "sam-vit-l")),
     Expected("sam-vit-b", "SAM ViT-B (the cheapest SAM)", ("sam_vit_b_01ec64.pth",),
              "segment-anything's release sam_vit_b_01ec64.pth", "375 MB",
              "--segments sam --sam-kind vit_b: the + SAM rows with the smallest SAM (the paper used ViT-H)",
-             checks.sam_checker("vit_b")),
+             checks.sam_checker("vit_b"),
+             sam_download("sam_vit_b_01ec64.pth", 375_042_383,
+                          "ec2df62732614e57411cdcf32a23ffdf28910380d03139ee0f4fcbe91eb8c912", "sam-vit-b")),
 )
 BY_KEY = {e.key: e for e in EXPECTED}
 
@@ -152,7 +224,22 @@ class WeightsInventory:
         return {"folder": self.folder, "paper_ready": self.paper_ready, "paper_model_spec": self.paper_model_spec,
                 "paper_needs": self.paper_needs(),
                 "paper_analysis": self.paper_analysis() if self.paper_ready else None,
-                "items": [i.to_dict() for i in self.items], "extra": [i.to_dict() for i in self.extra]}
+                "items": [i.to_dict() for i in self.items], "extra": [i.to_dict() for i in self.extra],
+                "downloads": {e.key: e.download.to_dict() for e in EXPECTED if e.download},
+                "bundles": {name: list(keys) for name, keys in BUNDLES.items()}}
+
+
+def fetch_targets(name: str, table: Sequence[Expected] | None = None) -> list[Expected]:
+    """The entries ``--fetch NAME`` downloads: a bundle of :data:`BUNDLES` or one entry's key."""
+    table = EXPECTED if table is None else table
+    by_key = {e.key: e for e in table}
+    keys = BUNDLES.get(name, (name,))
+    missing = [k for k in keys if k not in by_key or by_key[k].download is None]
+    if missing:
+        choices = ", ".join(list(BUNDLES) + [e.key for e in table if e.download])
+        raise AnomsynthError(f"nothing to fetch for {name!r}: "
+                             + ("not published anywhere" if name in by_key else f"choose one of {choices}"))
+    return [by_key[k] for k in keys]
 
 
 def expected_text(spec: Expected, folder: str | None) -> str:
