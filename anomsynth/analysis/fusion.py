@@ -13,7 +13,8 @@ over the image's pixels), which ranks pixels within an image but not across imag
 
 A calibration is stored as JSON beside a model (``calibration.json`` in its folder, see
 :func:`calibration_path`) or anywhere (``--calibration FILE``); its content null, if any, in a
-safetensors file beside it that the JSON names.
+safetensors file beside it that the JSON names; its operating point (the final maps' scores on the
+ID images, :mod:`anomsynth.analysis.operating_point`) under ``"operating_point"``.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from anomsynth.analysis.content_null import ContentNull
+from anomsynth.analysis.operating_point import OperatingPoint
 from anomsynth.errors import AnomsynthError
 
 FUSION_RULES = ("mean", "max")
@@ -83,6 +85,7 @@ class Calibration:
     spaces: dict[str, NullStats]
     source: dict = field(default_factory=dict)  # data, number of images, edit settings
     content: ContentNull | None = None  # the expected score given the input's content, if measured
+    operating_point: OperatingPoint | None = None  # the final maps' scores on the ID images (None: not measured)
 
     def stats(self, space: str) -> NullStats | None:
         return self.spaces.get(space)
@@ -96,6 +99,8 @@ class Calibration:
             content_file = path.with_name(f"{path.stem}-content.safetensors")
             self.content.save(content_file)
             payload["content_null"] = content_file.name
+        if self.operating_point is not None:
+            payload["operating_point"] = self.operating_point.to_json()
         path.write_text(json.dumps(payload, indent=1))
         return path
 
@@ -111,7 +116,20 @@ class Calibration:
             raise AnomsynthError(f"{path} is not an anomsynth calibration file") from None
         content_file = payload.get("content_null")
         content = ContentNull.load(path.with_name(Path(str(content_file)).name)) if content_file else None
-        return cls(spaces, payload.get("source", {}), content)
+        point = payload.get("operating_point")
+        point = None if point is None else OperatingPoint.from_json(point)
+        return cls(spaces, payload.get("source", {}), content, point)
+
+
+def save_operating_point(path: str | Path, point: OperatingPoint) -> Path:
+    """Add (or replace) the ``"operating_point"`` of the calibration file at ``path``; every other
+    field and the content null file stay as they are."""
+    path = Path(path)
+    Calibration.load(path)  # a clear error for a missing or foreign file
+    payload = json.loads(path.read_text())
+    payload["operating_point"] = point.to_json()
+    path.write_text(json.dumps(payload, indent=1))
+    return path
 
 
 def calibration_path(model_spec: str | Path) -> Path | None:
