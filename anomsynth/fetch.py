@@ -141,33 +141,43 @@ def http_fetch(p: Plan, progress: Callable[[int, int | None], None] | None = Non
     return "resumed" if have else "downloaded"
 
 
-def hub_fetch(p: Plan, spec: Expected) -> str:
-    """huggingface_hub into ``DIR/.hub`` (resumable there), then checked and moved into place."""
+def first_line(error: Exception) -> str:
+    text = str(error).strip()
+    return f"{type(error).__name__}: {text.splitlines()[0]}" if text else type(error).__name__
+
+
+def hub_fetch(p: Plan, spec: Expected, endpoint: str | None = None) -> str:
+    """huggingface_hub into ``DIR/.hub`` (resumable there), then checked and moved into place.
+    ``endpoint``: another hub than huggingface_hub's default (``$HF_ENDPOINT``, else huggingface.co)."""
     from huggingface_hub import hf_hub_download
 
     d = spec.download
     staging = p.target.parent / ".hub"
     try:
-        path = hf_hub_download(d.hub_repo, d.hub_file, revision=d.hub_revision, local_dir=staging)
-    except Exception as error:  # offline mode, unreachable host, missing file: all one line
+        path = hf_hub_download(d.hub_repo, d.hub_file, revision=d.hub_revision, local_dir=staging, endpoint=endpoint)
+    except Exception as error:  # huggingface_hub's offline, HTTP and network errors alike: one line
+        if staging.is_dir() and not any(staging.rglob("*.incomplete")):
+            shutil.rmtree(staging, ignore_errors=True)  # nothing worth resuming
         hint = " (HF_HUB_OFFLINE is set: unset it while fetching)" if os.environ.get("HF_HUB_OFFLINE") else ""
         raise FetchError(f"{p.key}: huggingface_hub could not fetch {d.hub_repo}/{d.hub_file}: "
-                         f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}{hint}") from None
+                         f"{first_line(error)}{hint}") from None
     check_and_place(p, Path(path))
     shutil.rmtree(staging, ignore_errors=True)
     return "downloaded"
 
 
-def drive_fetch(p: Plan, spec: Expected) -> str:
-    """gdown (it handles Drive's confirmation page and resumes its own ``.part``), then checked."""
+def drive_fetch(p: Plan, spec: Expected, url: str | None = None) -> str:
+    """gdown (it handles Drive's confirmation page and resumes its own ``.part``), then checked.
+    ``url``: a plain link for gdown instead of the Drive id (tests use a local server)."""
     import gdown
 
     staged = p.target.with_name(p.target.name + ".drive")
+    source = {"url": url} if url else {"id": spec.download.drive_id}
     try:
-        out = gdown.download(id=spec.download.drive_id, output=str(staged), quiet=False, resume=True, retries=2)
-    except Exception as error:
+        out = gdown.download(output=str(staged), quiet=False, resume=True, retries=2, **source)
+    except Exception as error:  # gdown's retrieval, HTTP and network errors alike: one line
         raise FetchError(f"{p.key}: gdown could not fetch Drive file {spec.download.drive_id}: "
-                         f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}") from None
+                         f"{first_line(error)}") from None
     if not out or not staged.is_file():
         raise FetchError(f"{p.key}: gdown returned no file for Drive id {spec.download.drive_id}")
     check_and_place(p, staged)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import threading
 from functools import partial
 from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
@@ -17,8 +18,8 @@ import pytest
 
 from anomsynth import weights
 from anomsynth.cli import main
-from anomsynth.fetch import FetchError, fetch, http_fetch, plan
-from anomsynth.weights import BUNDLES, fetch_targets
+from anomsynth.fetch import FetchError, drive_fetch, fetch, http_fetch, hub_fetch, plan
+from anomsynth.weights import BUNDLES, CLIP_HF_REVISION, fetch_targets
 
 EMPTY_HOME = {"HOME": "/nonexistent-home", "HF_HUB_CACHE": "/nonexistent-hub", "TORCH_HOME": "/nonexistent-torch"}
 
@@ -50,6 +51,18 @@ class RangeHandler(SimpleHTTPRequestHandler):
         self.end_headers()
         self.wfile.write(data[start:])
         self.server.bytes_sent += len(data) - start
+
+    def do_HEAD(self):  # noqa: N802 (what huggingface_hub asks before a download)
+        path = Path(self.translate_path(self.path))
+        self.server.requests.append((f"HEAD {self.path}", None))
+        if not path.is_file():
+            self.send_error(404)
+            return
+        self.send_response(200)
+        self.send_header("Content-Length", str(path.stat().st_size))
+        self.send_header("ETag", f'"{hashlib.sha256(path.read_bytes()).hexdigest()}"')
+        self.send_header("X-Repo-Commit", CLIP_HF_REVISION)  # the hub names the commit it resolved
+        self.end_headers()
 
     def log_message(self, *args):
         pass
@@ -219,6 +232,49 @@ def test_http_error_is_one_line(server, tmp_path):
         http_fetch(plan(spec, tmp_path, url))
 
 
+def test_hub_route_through_huggingface_hub(server, tmp_path, monkeypatch):
+    """The real hf_hub_download at the pinned revision, from a local server laid out as the hub's
+    resolve URLs (HEAD for the metadata, then GET), staged in DIR/.hub and checked by sha256."""
+    import huggingface_hub.constants
+
+    url, httpd, table, root = server
+    spec = next(s for s in table if s.key == "clip")
+    d = spec.download
+    hub_path = root / d.hub_repo / "resolve" / d.hub_revision / d.hub_file
+    hub_path.parent.mkdir(parents=True)
+    hub_path.write_bytes((root / d.hub_file).read_bytes())
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", False)  # only this local "hub" is asked
+    out = tmp_path / "w"
+    out.mkdir()
+    assert hub_fetch(plan(spec, out), spec, endpoint=url) == "downloaded"
+    assert (out / "open_clip_model.safetensors").read_bytes() == hub_path.read_bytes()
+    assert sorted(p.name for p in out.iterdir()) == ["open_clip_model.safetensors"]  # staging removed
+    resolve = f"/{d.hub_repo}/resolve/{d.hub_revision}/{d.hub_file}"
+    assert (f"HEAD {resolve}", None) in httpd.requests and any(r[0] == resolve for r in httpd.requests)
+
+
+def test_hub_route_offline_is_one_line(tmp_path, monkeypatch):
+    import huggingface_hub.constants
+
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    [spec] = fetch_targets("clip")
+    with pytest.raises(FetchError, match=r"^clip: huggingface_hub could not fetch .*HF_HUB_OFFLINE is set") as error:
+        hub_fetch(plan(spec, tmp_path), spec)
+    assert "\n" not in str(error.value) and list(tmp_path.iterdir()) == []
+
+
+def test_drive_route_through_gdown(server, tmp_path):
+    """The real gdown.download, given the local server's link in place of the Drive id."""
+    url, httpd, table, root = server
+    spec = next(s for s in table if s.key == "authors-rugd")
+    out = tmp_path / "w"
+    (out / "authors-rugd").mkdir(parents=True)
+    assert drive_fetch(plan(spec, out), spec, url=f"{url}/authors-rugd/model-10.pt") == "downloaded"
+    assert (out / "authors-rugd/model-10.pt").read_bytes() == (root / "authors-rugd/model-10.pt").read_bytes()
+    assert sorted(p.name for p in (out / "authors-rugd").iterdir()) == ["model-10.pt"]
+
+
 def test_fetch_needs_a_folder(monkeypatch, capsys):
     monkeypatch.delenv(weights.ENV, raising=False)
     assert main(["weights", "--fetch", "paper"]) == 2
@@ -231,14 +287,13 @@ def test_listing_prints_each_link_and_size(tmp_path, monkeypatch, capsys):
     assert main(["weights", "--dir", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "https://drive.google.com/file/d/1AESshTkt8ezzUwYuOYWObZdGRf4HKNYt/view?usp=sharing" in out
-    assert "https://dl.fbaipublicfiles.com/segment_anything/sam_vit_h_4b8939.pth\n           2.56 GB (2,564,550,879 bytes)" in out
+    assert ("https://dl.fbaipublicfiles.com/segment_anything/sam_vit_h_4b8939.pth\n"
+            "           2.56 GB (2,564,550,879 bytes)") in out
     assert ("https://marhamilresearch4.blob.core.windows.net/feature-upsampling-public/pretrained/no_norm/"
             "maskclip_jbu_stack_cocostuff.ckpt") in out
     assert "Hugging Face timm/vit_base_patch16_clip_224.openai, file open_clip_model.safetensors" in out
     assert f"--fetch paper-lite --dir {tmp_path}" in out
     assert main(["weights", "--dir", str(tmp_path), "--json"]) == 0
-    import json
-
     data = json.loads(capsys.readouterr().out)
     assert data["downloads"]["sam-vit-b"]["size_bytes"] == 375_042_383
     assert data["bundles"]["paper"] == list(BUNDLES["paper"])
