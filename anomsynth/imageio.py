@@ -152,6 +152,19 @@ def resize(images: torch.Tensor, size: tuple[int, int], clamp: bool = True) -> t
     return batch[0] if single else batch
 
 
+def limit_side(image: torch.Tensor, max_side: int | None) -> torch.Tensor:
+    """``(3, H, W)`` -> the same image downscaled (bilinear, antialiased, aspect kept) so that its
+    long side is at most ``max_side`` (the app's uploads, ``detect --max-side``); unchanged when it
+    fits or ``max_side`` is None."""
+    h, w = image.shape[-2:]
+    if max_side is None or max(h, w) <= max_side:
+        return image
+    if max_side < 1:
+        raise AnomsynthError(f"the largest side must be at least 1 pixel, got {max_side}")
+    scale = max_side / max(h, w)
+    return resize(image, (max(1, round(h * scale)), max(1, round(w * scale))))
+
+
 def to_model_range(images: torch.Tensor) -> torch.Tensor:
     """[0, 1] -> [-1, 1], the range the diffusion models work in."""
     return images * 2.0 - 1.0

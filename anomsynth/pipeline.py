@@ -8,6 +8,7 @@ per Detector, and are reused across calls.
 from __future__ import annotations
 
 import dataclasses
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -18,7 +19,8 @@ import torch
 
 from anomsynth.analysis.analyze import Analyzer
 from anomsynth.analysis.analyzer_config import AnalyzerConfig
-from anomsynth.analysis.results import AnalysisResult, analyze_samples, combine_analyses
+from anomsynth.analysis.operating_point import OperatingPoint
+from anomsynth.analysis.results import AnalysisResult, PreparedInput
 from anomsynth.diffusion.edit import EditConfig, edit_images, sample_batch
 from anomsynth.diffusion.loaders import Denoiser, load_model
 from anomsynth.diffusion.sampler import StepRecord
@@ -61,7 +63,7 @@ class Detection:
     """One image's result. Images (3, H, W) in [0, 1] at the input's size.
 
     With N samples (``EditConfig.samples``) the edit shown (``edited``, ``composite``) is sample
-    0's; ``analysis`` is the mean of the N analyses (its ``anomaly`` the mean map);
+    0's; ``analysis`` is the N analyses combined by the analysis' ``sample_rule`` (the mean by default);
     ``sample_edits`` (N, 3, h, w), ``sample_edited`` (N x (3, H, W)) and ``sample_maps`` (N, H, W)
     hold every sample.
     """
@@ -78,10 +80,11 @@ class Detection:
     sample_maps: np.ndarray | None = None  # (N, H, W) float32 every sample's map
     seeds: list[int] = field(default_factory=list)  # the N samples' seeds
     domain: DomainReport | None = None  # is the input in the model's world? (None: the model has no domain.json)
+    prepared: PreparedInput | None = None  # the input as the analysis prepared it (Analyzer.prepare), for more edits
 
     @property
     def anomaly(self) -> np.ndarray:
-        """(H, W) float32 anomaly score, higher = more anomalous (the mean over samples)."""
+        """(H, W) float32 anomaly score, higher = more anomalous (the samples combined)."""
         return self.analysis.anomaly
 
     @property
@@ -98,6 +101,7 @@ class Detector:
         self._denoiser = denoiser
         self._analyzer = analyzer
         self._domain = ...  # the model's DomainCalibration or None, read once
+        self._operating_point = ...  # the calibration's OperatingPoint or None, read once
 
     @property
     def denoiser(self) -> Denoiser:
@@ -117,6 +121,18 @@ class Detector:
         """Is ``image`` ((3, H, W) in [0, 1]) in the model's world? None: the model has no domain.json."""
         calibration = self.domain_calibration
         return None if calibration is None else check_domain(image, self.denoiser, calibration)
+
+    @property
+    def operating_point(self) -> OperatingPoint | None:
+        """The calibration's operating point (thresholds at ID pixel false-positive rates), or None
+        where the analysis is not fused, has no calibration, or its calibration has none."""
+        from anomsynth.analysis.fusion import Calibration
+
+        if self._operating_point is ...:
+            analysis = self.analysis_config()
+            fused = analysis.features == "fused" and analysis.calibration is not None  # a map the point describes
+            self._operating_point = Calibration.load(analysis.calibration).operating_point if fused else None
+        return self._operating_point
 
     def analysis_config(self) -> AnalyzerConfig:
         """The analysis settings as this detector runs them (see :func:`resolve_analysis`)."""
@@ -143,7 +159,8 @@ class Detector:
     def detect_many(self, images: Sequence[torch.Tensor | str | Path], seeds: Sequence[int] | None = None,
                     callback: Callable[[StepRecord], bool | None] | None = None) -> list[Detection]:
         """Edit a batch together (one sampler run of every image's samples), then analyse each
-        image: its segments once, each sample's edit, the mean (see :class:`Detection`)."""
+        image: prepared once (:meth:`Analyzer.prepare`), its samples' edits scored and combined
+        (:meth:`Analyzer.analyze_edits`; see :class:`Detection`)."""
         tensors = [image if isinstance(image, torch.Tensor) else load_image(image) for image in images]
         edit = self.config.edit
         seeds = [edit.seed + k for k in range(len(tensors))] if seeds is None else [int(s) for s in seeds]
@@ -158,8 +175,8 @@ class Detector:
         for k, image in enumerate(tensors):
             analysis_started = time.perf_counter()
             rows = slice(k * n, (k + 1) * n)
-            analyses = analyze_samples(self.analyzer, image, result.edited_model[rows])
-            analysis = combine_analyses(analyses, self.analyzer.config.sample_rule)
+            prepared = self.analyzer.prepare(image, tuple(result.edited_model.shape[-2:]))
+            analysis = self.analyzer.analyze_edits(prepared, result.edited_model[rows])
             timings = {"load_model": loaded - started, "edit": (edited_at - loaded) / len(tensors),
                        **analysis.timings, "analysis": time.perf_counter() - analysis_started}
             first = k * n
@@ -169,7 +186,7 @@ class Detector:
             detections.append(Detection(
                 image, result.edited[first], result.edited_model[first], analysis, timings, result.stopped,
                 result.composites[first], sample_edits=result.edited_model[rows], sample_edited=result.edited[rows],
-                sample_maps=np.stack([a.anomaly for a in analyses]), seeds=batch_seeds[rows], domain=domain))
+                sample_maps=analysis.sample_maps, seeds=batch_seeds[rows], domain=domain, prepared=prepared))
         return detections
 
     def with_edit(self, **changes) -> Detector:
@@ -186,7 +203,9 @@ def calibrate(detector: Detector, images: Sequence[torch.Tensor | str | Path], s
     """Null statistics of every space the detector fuses, from *in-distribution* images and
     their edits (nothing to find there): a :class:`~anomsynth.analysis.fusion.Calibration`, with
     a content null of ``content_pixels`` null pixels (0: none; see
-    :mod:`anomsynth.analysis.content_null`) measured at the resolution the spaces compare at.
+    :mod:`anomsynth.analysis.content_null`) measured at the resolution the spaces compare at, and
+    the operating point of the final maps those images get with this new calibration (their
+    edits analysed again with it, :class:`~anomsynth.analysis.operating_point.OperatingPoint`).
 
     The images are edited one by one with the detector's settings (seed k for image k by
     default); ``callback(done, total)`` reports progress.
@@ -199,8 +218,10 @@ def calibrate(detector: Detector, images: Sequence[torch.Tensor | str | Path], s
         raise AnomsynthError("calibration needs at least one in-distribution image")
     maps: dict[str, list[np.ndarray]] = {}
     compared_images, compared_maps = [], {}
+    edits = []  # per image: its samples' edits (N, 3, h, w) and segment levels, analysed again below
     for k, image in enumerate(images):
         detection = detector.detect(image, seed=k if seeds is None else seeds[k])
+        edits.append((detection.sample_edits, detection.analysis.segment_levels))
         compared = detector.analyzer.compared_pair(image, detection.edited_model)[0]  # the input as the spaces see it
         compared_images.append(compared)
         for space, raw in detection.analysis.space_scores.items():
@@ -218,4 +239,31 @@ def calibrate(detector: Detector, images: Sequence[torch.Tensor | str | Path], s
     info = {"images": len(images), "edit": dataclasses.asdict(edit), **(source or {})}
     if content is not None:
         info["content_null"] = {"pixels": len(content.descriptors), "neighbours": content.neighbours}
-    return Calibration({space: null_stats(raw) for space, raw in maps.items()}, info, content)
+    calibration = Calibration({space: null_stats(raw) for space, raw in maps.items()}, info, content)
+    with tempfile.TemporaryDirectory() as folder:  # the maps as a detector that loads this file makes them
+        saved = str(calibration.save(Path(folder) / "calibration.json"))
+        config = dataclasses.replace(detector.config, analysis=dataclasses.replace(detector.config.analysis,
+                                                                                   calibration=saved))
+        analyzer = Detector(config, denoiser=detector.denoiser).analyzer
+        final = [analyzer.analyze_edits(analyzer.prepare(image, tuple(sample_edits.shape[-2:]), levels),
+                                        sample_edits, embedding="none").anomaly
+                 for image, (sample_edits, levels) in zip(images, edits)]
+    calibration.operating_point = OperatingPoint.from_maps(final)
+    return calibration
+
+
+def operating_point(detector: Detector, images: Sequence[torch.Tensor | str | Path],
+                    seeds: Sequence[int] | None = None,
+                    callback: Callable[[int, int], None] | None = None) -> OperatingPoint:
+    """The operating point of the detector as it is (its calibration unchanged): the final maps
+    (``Detection.anomaly``) of *in-distribution* images, edited one by one (seed k for image k
+    by default, as :func:`calibrate`)."""
+    images = [image if isinstance(image, torch.Tensor) else load_image(image) for image in images]
+    if not images:
+        raise AnomsynthError("an operating point needs at least one in-distribution image")
+    final = []
+    for k, image in enumerate(images):
+        final.append(detector.detect(image, seed=k if seeds is None else seeds[k]).anomaly)
+        if callback is not None:
+            callback(k + 1, len(images))
+    return OperatingPoint.from_maps(final)

@@ -120,9 +120,10 @@ def score_run(run: Path, calibration: Calibration, variants: dict) -> dict:
     maps, truth = {}, []
     for item in items:
         image, label = source.load(item)
-        results = [analyzer(image, e, embedding="none") for e in torch.from_numpy(np.load(edits / f"{item.name}.npy"))]
-        ids = results[0].segment_ids
-        raw = {s: np.mean([r.space_scores[s] for r in results], 0) for s in SPACES}
+        samples = torch.from_numpy(np.load(edits / f"{item.name}.npy"))
+        result = analyzer.analyze_edits(analyzer.prepare(image, tuple(samples.shape[-2:])), samples)
+        ids = result.segment_ids
+        raw = result.space_scores  # the mean over the samples (the default sample rule)
         h, w = image.shape[-2:]
         descriptors = content_descriptor(image)
         calibrated = {"global median": fuse([calibrate(raw[s], calibration.stats(s)) for s in SPACES])}

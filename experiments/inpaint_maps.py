@@ -39,7 +39,6 @@ from skimage.color import rgb2lab  # noqa: E402
 from sklearn.metrics import average_precision_score  # noqa: E402
 
 from anomsynth.analysis.analyzer_config import AnalyzerConfig  # noqa: E402
-from anomsynth.analysis.results import analyze_samples, combine_analyses  # noqa: E402
 from anomsynth.analysis.segments import segment_mean  # noqa: E402
 from anomsynth.data.classes import ood_mask  # noqa: E402
 from anomsynth.data.rugd import RUGDDataset  # noqa: E402
@@ -136,7 +135,7 @@ def main() -> None:
             hot = first >= np.quantile(first, 1.0 - args.fraction)
             fills = inpaint_images(denoiser, [image] * 3, [torch.from_numpy(hot)] * 3, FILL,
                                    seeds=[100 * k + j for j in range(3)]).inpainted_model
-            refined = combine_analyses(analyze_samples(analyzer, image, fills), analyzer.config.sample_rule).anomaly
+            refined = analyzer.analyze_edits(detection.prepared, fills).anomaly  # the input prepared once
             maps.setdefault("refine", []).append(refined)
             maps.setdefault("first + refine", []).append(first + refined)
             edit_errors["refine"].append(error(fills[0]))
@@ -145,7 +144,8 @@ def main() -> None:
                 denoiser, small, groups, args.fills if "plausible" in variants else 1, 1000 * k
             )
         if "leaveout" in variants:
-            left_out = analyzer(image, composites[0], segment_ids=segments, embedding="none").anomaly
+            shown_only = analyzer.prepare(image, size, segment_levels=segments)  # the shown level's segments
+            left_out = analyzer.analyze_edits(shown_only, composites[:1], embedding="none").anomaly
             maps.setdefault("leaveout", []).append(left_out)
             maps.setdefault("first + leaveout", []).append(first + left_out)
         if "plausible" in variants:

@@ -350,10 +350,11 @@ def test_analyze_cli_bad_input_exit_2_one_line(tmp_path, capsys):
     assert rc == 2
     assert err.startswith("error:") and err.count("\n") == 1 and "bad.png" in err
     assert not (tmp_path / "o" / "anomaly.npy").exists()
-    rc = main(["analyze", str(tmp_path / "ok.png"), str(tmp_path / "ok.png"), "-o", str(tmp_path / "o"),
-               "--superpixel-scales", "1,x"])
+    with pytest.raises(SystemExit) as exit_:  # argparse refuses it, naming the option and the value
+        main(["analyze", str(tmp_path / "ok.png"), str(tmp_path / "ok.png"), "-o", str(tmp_path / "o"),
+              "--superpixel-scales", "1,x"])
     err = capsys.readouterr().err
-    assert rc == 2 and "--superpixel-scales takes numbers" in err and err.count("\n") == 1
+    assert exit_.value.code == 2 and "argument --superpixel-scales: cannot read '1,x'" in err
 
 
 def test_analyze_cli_missing_weights_exit_2(tmp_path, capsys):
@@ -399,6 +400,126 @@ def test_hottest_segment_share_counts_the_segment_where_the_map_peaks():
     assert hottest_segment_share(anomaly * 0 + mask, np.full((4, 4), -1), mask) == 1.0
 
 
+def _calibrated_analyzer(**changes) -> Analyzer:
+    """The default analysis with the built-in model's calibration (its content null included)."""
+    from anomsynth.analysis.fusion import CALIBRATION_FILE
+    from anomsynth.diffusion.loaders import DEFAULT_MODEL_DIR
+
+    return Analyzer(AnalyzerConfig(calibration=str(DEFAULT_MODEL_DIR / CALIBRATION_FILE), embedding="none",
+                                   **changes))
+
+
+def _scene_and_edits(n=3, size=(40, 48), edit_size=(20, 24)):
+    from anomsynth.world import render_scene
+
+    image = torch.from_numpy(render_scene(7, size=size, n_anomalies=1).image).permute(2, 0, 1).float() / 255
+    small = torch.nn.functional.interpolate(image[None], size=edit_size, mode="bilinear", align_corners=False)[0]
+    noise = torch.Generator().manual_seed(0)
+    return image, [(small + 0.1 * torch.randn(small.shape, generator=noise)).clamp(0, 1) for _ in range(n)]
+
+
+@pytest.mark.parametrize("rule", ["mean", "median"])
+def test_analyze_edits_is_each_edit_analysed_then_combined_exactly(rule):
+    """prepare once + analyze_edits = every edit analysed alone (``analyzer(image, edit)``) and
+    combined by the config's sample rule, bit for bit; every edit's own map kept."""
+    from anomsynth.analysis.results import combine_analyses
+
+    analyzer = _calibrated_analyzer(sample_rule=rule)
+    image, edits = _scene_and_edits()
+    prepared = analyzer.prepare(image, tuple(edits[0].shape[-2:]))
+    combined = analyzer.analyze_edits(prepared, torch.stack(edits))
+    alone = [analyzer(image, e) for e in edits]
+    by_hand = combine_analyses(alone, rule)
+    np.testing.assert_array_equal(combined.anomaly, by_hand.anomaly)
+    np.testing.assert_array_equal(combined.raw_score, by_hand.raw_score)
+    np.testing.assert_array_equal(combined.sample_maps, np.stack([a.anomaly for a in alone]))
+    for space in analyzer.spaces:
+        np.testing.assert_array_equal(combined.space_scores[space], by_hand.space_scores[space])
+    assert combined.anomaly.shape == (40, 48) and combined.sample_maps.shape == (3, 40, 48)
+    assert combined.anomaly.std() > 1e-3  # a map with something in it
+    assert {"segments", "content null", "align"} <= set(combined.timings)
+
+
+def test_prepare_holds_what_depends_on_the_input_and_computes_it_once():
+    analyzer = _calibrated_analyzer()
+    image, edits = _scene_and_edits()
+    content = analyzer._calibration.content
+    calls = []
+    original = content.expected_and_spread
+
+    def counted(*args, **kwargs):  # the real content null, its calls counted
+        calls.append(1)
+        return original(*args, **kwargs)
+
+    content.expected_and_spread = counted
+    prepared = analyzer.prepare(image, (20, 24))
+    assert len(calls) == 1
+    assert prepared.edit_size == (20, 24) and tuple(prepared.guide.shape) == (3, 20, 24)
+    assert set(prepared.expected) == set(analyzer.spaces)
+    assert all(v.shape == (20, 24) for v in prepared.expected.values())
+    assert prepared.segment_levels.shape == (len(analyzer.config.superpixel_scales), 40, 48)
+    np.testing.assert_array_equal(prepared.segment_ids, analyzer.shown_level(prepared.segment_levels))
+    analyzer.analyze_edits(prepared, edits)
+    analyzer.analyze_edits(prepared, edits[:1])
+    assert len(calls) == 1  # no more content-null queries for more edits of the same input
+    one_segment = np.zeros((40, 48), dtype=np.int64)  # known segments are used as given
+    flat = analyzer.analyze_edits(analyzer.prepare(image, (20, 24), segment_levels=one_segment), edits[:1])
+    assert np.ptp(flat.anomaly) == 0 and flat.segment_levels.shape == (1, 40, 48)
+    with pytest.raises(AnomsynthError, match="prepared for 20x24 edits"):
+        analyzer.analyze_edits(prepared, [torch.rand(3, 30, 36)])
+    with pytest.raises(AnomsynthError, match="at least one edit"):
+        analyzer.analyze_edits(prepared, [])
+    with pytest.raises(AnomsynthError, match=r"input image must be \(3, H, W\)"):
+        analyzer.prepare(torch.rand(1, 40, 48))
+
+
+def test_the_package_has_no_import_cycle():
+    """Every module's imports of anomsynth modules (top level, TYPE_CHECKING blocks included) form
+    no cycle: dependencies run one way. (Importing a submodule initialises its parent package
+    first, which Python allows; a name taken from a package's ``__init__`` counts as a dependency
+    on it.)"""
+    import ast
+    from pathlib import Path
+
+    import anomsynth
+
+    root = Path(anomsynth.__file__).parent
+    modules = {".".join(("anomsynth", *p.relative_to(root).with_suffix("").parts)).removesuffix(".__init__"): p
+               for p in root.rglob("*.py")}
+    graph = {}
+    for name, path in modules.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        found = set()
+        for node in ast.parse(path.read_text()).body:  # module level only: imports inside functions are lazy
+            blocks = node.body if isinstance(node, ast.If) else [node]
+            for child in blocks:
+                if isinstance(child, ast.Import):
+                    found |= {a.name for a in child.names}
+                elif isinstance(child, ast.ImportFrom):
+                    base = child.module or ""
+                    if child.level:
+                        base = ".".join(package.split(".")[: len(package.split(".")) - child.level + 1] + [base]).strip(".")
+                    # a submodule where the name is one, else a name the module (or package) defines
+                    found |= {f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base for a in child.names}
+        graph[name] = sorted(m for m in found if m in modules and m != name)
+    assert len(graph) > 50 and "anomsynth.analysis.results" in graph["anomsynth.analysis.analyze"]
+    state, cycles = {}, []
+
+    def visit(node, trail):
+        state[node] = "open"
+        for nxt in graph[node]:
+            if state.get(nxt) == "open":
+                cycles.append(trail[trail.index(nxt):] + [nxt])
+            elif nxt not in state:
+                visit(nxt, trail + [nxt])
+        state[node] = "done"
+
+    for name in sorted(graph):
+        if name not in state:
+            visit(name, [name])
+    assert not cycles, "import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
+
+
 def test_flag_threshold_is_half_the_maximum_also_for_calibrated_maps_with_negative_scores():
     from anomsynth.analysis.score import flag_threshold
 
@@ -408,7 +529,7 @@ def test_flag_threshold_is_half_the_maximum_also_for_calibrated_maps_with_negati
 
 
 def test_sample_rules_combine_the_raw_scores_of_several_edits():
-    from anomsynth.analysis.results import analyze_samples, combine_analyses
+    from anomsynth.analysis.results import combine_analyses
 
     img = torch.zeros(3, 40, 48)
     img[:, :, 24:] = 1.0
@@ -418,7 +539,7 @@ def test_sample_rules_combine_the_raw_scores_of_several_edits():
     edits[1][1, 10:20, 5:15] = 0.0
     edits[2][:, 30:36, 30:44] = 0.5
     analyzer = Analyzer(AnalyzerConfig(superpixels=20, embedding="none"))
-    results = analyze_samples(analyzer, img, edits)
+    results = [analyzer(img, e) for e in edits]
     raws = np.stack([r.raw_score for r in results])
     mean = combine_analyses(results, "mean")
     np.testing.assert_allclose(mean.raw_score, raws.mean(0), rtol=1e-5, atol=1e-6)
@@ -438,15 +559,17 @@ def test_sample_rules_combine_the_raw_scores_of_several_edits():
     )
     with pytest.raises(AnomsynthError, match="sample rule"):
         combine_analyses(results, "mode")
-    with pytest.raises(AnomsynthError, match="sample rule"):
+    with pytest.raises(AnomsynthError, match="unknown sample_rule 'mode'; choose one of mean, median"):
         Analyzer(AnalyzerConfig(sample_rule="mode"))
 
 
 @pytest.mark.parametrize("bad, message", [
     (dict(segments="sam2"), "unknown segments"), (dict(upsample="nearest"), "unknown upsample"),
-    (dict(compare_at="model"), "compare_at must be"), (dict(null="local"), "null must be"),
+    (dict(compare_at="model"), "unknown compare_at 'model'; choose one of edit, input"),
+    (dict(null="local"), "unknown null 'local'; choose one of content, content-spread, global"),
     (dict(superpixel_compactness=0), "superpixel_compactness"), (dict(superpixel_scales=(0,)), "superpixel_scales"),
-    (dict(sample_rule="mode"), "unknown sample rule"), (dict(fusion_rule="sum"), "unknown fusion rule"),
+    (dict(sample_rule="mode"), "unknown sample_rule"),
+    (dict(fusion_rule="sum"), "unknown fusion_rule 'sum'; choose one of mean, max"),
     (dict(fusion=()), "fused features need"),
 ])
 def test_analyzer_config_validates_itself(bad, message):

@@ -104,7 +104,7 @@ def test_fused_analysis_subtracts_the_expected_score(tmp_path):
     by_median = fuse([(plain.space_scores[s] - stats[s].median) / stats[s].scale for s in ("lab", "texture")])
     np.testing.assert_allclose(plain.anomaly, by_median, rtol=1e-4, atol=1e-5)
     assert not np.allclose(plain.anomaly, with_content.anomaly, atol=1e-3)
-    with pytest.raises(AnomsynthError, match="null must be one of"):
+    with pytest.raises(AnomsynthError, match="unknown null 'local'; choose one of content"):
         Analyzer(AnalyzerConfig(null="local"))
 
 

@@ -15,7 +15,6 @@ from anomsynth.diffusion.sampler import SamplerConfig, guided_steps
 from anomsynth.errors import AnomsynthError
 from anomsynth.explore.anytime import anytime_points, detect_anytime
 from anomsynth.explore.compare import compare_modes, parse_modes, rms_per_step
-from anomsynth.explore.input_analysis import InputAnalysis
 from anomsynth.explore.sweep import sweep
 from anomsynth.explore.uncertainty import detect_samples
 from anomsynth.imageio import to_model_range
@@ -38,17 +37,15 @@ def detector(tiny_model_dir):
     return Detector(config)
 
 
-def test_shared_analysis_equals_the_analyzer(detector):
+def test_one_preparation_scores_each_edit_as_the_analyzer_alone(detector):
     image, _ = scene()
     edits = [torch.rand(3, 16, 20, generator=torch.Generator().manual_seed(k)) for k in range(3)]
-    shared = InputAnalysis(detector.analyzer, image)
-    for edit, fast in zip(edits, shared.maps(edits)):
+    prepared = detector.analyzer.prepare(image, (16, 20))
+    each = detector.analyzer.analyze_edits(prepared, edits).sample_maps
+    for edit, fast in zip(edits, each):
         exact = detector.analyzer(image, edit).anomaly
-        np.testing.assert_allclose(fast, exact, atol=ATOL)
+        np.testing.assert_array_equal(fast, exact)  # the same computation
         assert exact.std() > 1e-3  # not a constant map: the comparison means something
-    previews = shared.preview_maps(edits)
-    exact = [detector.analyzer(image, e).anomaly for e in edits]
-    assert np.corrcoef(previews[0].ravel(), exact[0].ravel())[0, 1] > 0.5  # an approximation, but of the same thing
 
 
 @pytest.mark.parametrize("rule", ["median", "min"])
@@ -59,8 +56,8 @@ def test_instruments_combine_samples_like_detect(detector, rule):
     ruled = Detector(config, denoiser=detector.denoiser)
     image, _ = scene()
     detection = ruled.detect(image, seed=2)
-    shared = InputAnalysis(ruled.analyzer, image)
-    np.testing.assert_allclose(shared.sample_map(list(detection.sample_edits)), detection.anomaly, atol=ATOL)
+    again = ruled.analyzer.analyze_edits(detection.prepared, detection.sample_edits)  # the detection's preparation
+    np.testing.assert_array_equal(again.anomaly, detection.anomaly)
     assert not np.allclose(detection.anomaly, detection.sample_maps.mean(0), atol=1e-3)  # the rule matters here
     cell = sweep(ruled, image, [config.edit.strength], [config.edit.t_start], seed=2).cells[0]
     np.testing.assert_allclose(cell.anomaly, detection.anomaly, atol=ATOL)

@@ -247,7 +247,7 @@ def test_exploding_guidance_names_the_step_and_the_fix(tiny_model_dir):
 
 @pytest.mark.parametrize("bad, message", [
     (dict(sampler="euler"), "unknown sampler"), (dict(guidance="magic"), "unknown guidance"),
-    (dict(t_start=0), "t_start must be between"), (dict(steps=0), "steps must be"),
+    (dict(t_start=0), r"t_start must be at least 1 \(or None\), got 0"), (dict(steps=0), "steps must be"),
     (dict(eta=2.0), "eta must be"), (dict(lam=float("nan")), "finite"), (dict(evaluate_at="x0"), "evaluate_at"),
     (dict(robust_scale=0.0), r"robust_scale must be in \(0, 10\]"), (dict(robust_scale=-1.0), "robust_scale must be"),
     (dict(evaluate_at="mean", sampler="ddim"), r"evaluate_at='mean' with ddim misses the target.*valid: "),

@@ -16,6 +16,7 @@ accumulated over chunks of channels, so full-resolution features are never held 
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -26,7 +27,7 @@ from anomsynth.analysis.embed import joint_embedding, joint_features
 from anomsynth.analysis.extractor import FeatureExtractor
 from anomsynth.analysis.fusion import Calibration, calibrate, fuse
 from anomsynth.analysis.registry import load_features
-from anomsynth.analysis.results import SAMPLE_RULES, AnalysisResult, analyze_samples, combine_analyses
+from anomsynth.analysis.results import SAMPLE_RULES, AnalysisResult, PreparedInput, combine_analyses
 from anomsynth.analysis.score import cosine_from_sums, feature_distance, orthonormal_span, rgb_difference
 from anomsynth.analysis.segments import (
     disjoint_masks,
@@ -42,13 +43,16 @@ from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import resize
 
 __all__ = [  # the Analyzer; the names of analyzer_config, results, score, embed and segments it re-exports
-    "Analyzer", "AnalyzerConfig", "AnalysisResult", "SAMPLE_RULES", "analyze_samples", "combine_analyses",
+    "Analyzer", "AnalyzerConfig", "AnalysisResult", "PreparedInput", "SAMPLE_RULES", "combine_analyses",
     "COMPARE_AT", "FUSED", "NULLS", "SEGMENTERS", "orthonormal_span", "joint_features", "superpixel_count",
 ]
 
 
 class Analyzer:
-    """``Analyzer(config)(input (3, H, W), edited (3, h, w)) -> AnalysisResult``; models load lazily.
+    """Set the input once, score many edits: ``prepared = analyzer.prepare(image (3, H, W), (h, w))``
+    (segments, the compared input, the content null's expectation), then
+    ``analyzer.analyze_edits(prepared, edits (N, 3, h, w)) -> AnalysisResult`` (combined by the
+    config's ``sample_rule``); ``analyzer(image, edited)`` does both for one edit. Models load lazily.
 
     ``extractors`` (name -> FeatureExtractor) supplies ready extractors, e.g. the detector's
     ``unet`` features on the model it already loaded; ``extractor`` is the one of a single space.
@@ -66,7 +70,6 @@ class Analyzer:
             self._extractors[extractor.name if c.features == FUSED else c.features] = extractor
         self._sam, self._jbu = sam, jbu
         self._calibration = Calibration.load(c.calibration) if c.calibration else None
-        self._expected_for: tuple[bytes, tuple[dict, dict]] | None = None  # the last input's (see expected)
 
     @property
     def spaces(self) -> tuple[str, ...]:
@@ -156,17 +159,13 @@ class Analyzer:
     def expected(self, compared: torch.Tensor) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         """The content null's expected raw score per space ``(h, w)`` for the input as compared
         ``(3, h, w)``, and (``null="content-spread"``) its relative spread; empty without a content
-        null (or with ``null="global"``). The last input's result is kept, so the N samples of one
-        input ask once."""
+        null (or with ``null="global"``)."""
         content = self._calibration.content if self._calibration is not None else None
         if content is None or self.config.null == "global" or self.config.features != FUSED:
             return {}, {}
-        key = compared.float().contiguous().numpy().tobytes()
-        if self._expected_for is None or self._expected_for[0] != key:
-            expected, spread = content.expected_and_spread(compared, spread=self.config.null == "content-spread")
-            self._expected_for = (key, ({s: expected[s] for s in self.spaces if s in expected},
-                                        {s: spread[s] for s in self.spaces if s in spread}))
-        return self._expected_for[1]
+        expected, spread = content.expected_and_spread(compared, spread=self.config.null == "content-spread")
+        return ({s: expected[s] for s in self.spaces if s in expected},
+                {s: spread[s] for s in self.spaces if s in spread})
 
     def to_input_size(self, scores: torch.Tensor, image: torch.Tensor) -> np.ndarray:
         """Score maps ``(S, h, w)`` at the pair's resolution -> ``(S, H, W)`` float32 at the
@@ -184,14 +183,48 @@ class Analyzer:
             return torch.stack([resize(image, tuple(edited.shape[-2:])), edited])
         return torch.stack([image, resize(edited, tuple(image.shape[-2:]))])
 
-    def __call__(self, image: torch.Tensor, edited: torch.Tensor, segment_ids: np.ndarray | None = None,
-                 embedding: str | None = None) -> AnalysisResult:
-        """``segment_ids`` of this input, ``(L, H, W)`` levels (``AnalysisResult.segment_levels``) or
-        one ``(H, W)`` segmentation, when already computed, are reused;
-        ``embedding`` overrides the config's feature view (e.g. ``"none"`` for many edits)."""
-        for name, t in (("input", image), ("edited", edited)):
-            if t.ndim != 3 or t.shape[0] != 3:
-                raise AnomsynthError(f"{name} image must be (3, H, W), got {tuple(t.shape)}")
+    def prepare(self, image: torch.Tensor, edit_size: tuple[int, int] | None = None,
+                segment_levels: np.ndarray | None = None) -> PreparedInput:
+        """What depends on the input alone, computed once for all its edits: ``image (3, H, W)`` in
+        [0, 1], its segments (``segment_levels`` ``(L, H, W)`` or ``(H, W)`` when already known),
+        the input as the spaces compare it (at ``edit_size`` ``(h, w)``, the size of the edits to
+        come, with ``compare_at="edit"``; None: the input's own) and the content null's
+        expectation there."""
+        _check_image("input", image)
+        clock = time.perf_counter()
+        image = image.float().clamp(0, 1)
+        size = tuple(image.shape[-2:]) if edit_size is None else (int(edit_size[0]), int(edit_size[1]))
+        guide = resize(image, size) if self.config.compare_at == "edit" else image
+        levels = self.segment_levels(image) if segment_levels is None else np.asarray(segment_levels)
+        levels = levels[None] if levels.ndim == 2 else levels
+        segmented = time.perf_counter()
+        expected, spread = self.expected(guide)
+        timings = {"segments": segmented - clock, "content null": time.perf_counter() - segmented}
+        return PreparedInput(image, levels, self.shown_level(levels), guide, expected, spread, timings)
+
+    def __call__(self, image: torch.Tensor, edited: torch.Tensor, embedding: str | None = None) -> AnalysisResult:
+        """One edit ``(3, h, w)`` of ``image (3, H, W)``: ``analyze_edits(prepare(image), [edited])``."""
+        _check_image("edited", edited)
+        return self.analyze_edits(self.prepare(image, tuple(edited.shape[-2:])), [edited], embedding)
+
+    def analyze_edits(self, prepared: PreparedInput, edits, embedding: str | None = None) -> AnalysisResult:
+        """Several edits ``(N, 3, h, w)`` (or a list of ``(3, h, w)``) of one prepared input ->
+        one result: their analyses combined by the config's ``sample_rule``
+        (:func:`~anomsynth.analysis.results.combine_analyses`), every edit's map in
+        ``sample_maps``. ``embedding`` overrides the config's feature view, drawn for the first edit only."""
+        edits = list(edits)
+        if not edits:
+            raise AnomsynthError("analyze_edits needs at least one edit")
+        results = [self._analyze_one(prepared, e, embedding if k == 0 else "none") for k, e in enumerate(edits)]
+        combined = combine_analyses(results, self.config.sample_rule)
+        timings = dict(prepared.timings)
+        for stage, seconds in combined.timings.items():
+            timings[stage] = timings.get(stage, 0.0) + seconds
+        return dataclasses.replace(combined, timings=timings, sample_maps=np.stack([r.anomaly for r in results]))
+
+    def _analyze_one(self, prepared: PreparedInput, edited: torch.Tensor, embedding: str | None) -> AnalysisResult:
+        """One edit ``(3, h, w)`` of the prepared input."""
+        _check_image("edited", edited)
         c, times = self.config, {}
         clock = time.perf_counter()
 
@@ -201,14 +234,16 @@ class Analyzer:
             times[stage] = times.get(stage, 0.0) + now - clock
             clock = now
 
-        image = image.float().clamp(0, 1)
+        image, guide = prepared.image, prepared.guide
         edited = edited.float().clamp(0, 1)
-        pair = self.compared_pair(image, edited)
+        if c.compare_at == "edit" and tuple(edited.shape[-2:]) != tuple(guide.shape[-2:]):
+            raise AnomsynthError(f"the edit is {edited.shape[-2]}x{edited.shape[-1]}, the input was prepared for "
+                                 f"{guide.shape[-2]}x{guide.shape[-1]} edits: prepare(image, edit_size=...)")
+        pair = torch.stack([guide, edited if c.compare_at == "edit" else resize(edited, tuple(image.shape[-2:]))])
         edited_aligned = pair[1] if c.compare_at == "input" else resize(edited, tuple(image.shape[-2:]))
         lap("align")
         raw_maps, shown = {}, {}
-        guide = pair[0]  # spaces are scored at the pair's resolution, then the map is upsampled
-        for space in self.spaces:
+        for space in self.spaces:  # spaces are scored at the pair's resolution, then the map is upsampled
             extractor = self.extractor_for(space)  # loading counts as its own stage
             lap("load")
             feats = extractor(pair)  # (2, C, h, w)
@@ -217,8 +252,7 @@ class Analyzer:
                 raw_maps[space] = self.score(feats, guide.to(feats.device), extractor).float().cpu()
             lap(f"upsample+score {space}")
             shown[space] = feats
-        expected, spread = self.expected(guide)
-        lap("content null")
+        expected, spread = prepared.expected, prepared.spread
         maps = list(raw_maps.values()) + [torch.from_numpy(v) for v in (*expected.values(), *spread.values())]
         upsampled = list(self.to_input_size(torch.stack(maps), image))
         raw_maps = dict(zip(raw_maps, upsampled[:len(raw_maps)]))
@@ -233,10 +267,7 @@ class Analyzer:
             lap("calibrate+fuse")
         else:
             raw = raw_maps[c.features]
-        levels = self.segment_levels(image) if segment_ids is None else np.asarray(segment_ids)
-        levels = levels[None] if levels.ndim == 2 else levels
-        lap("segments")
-        anomaly = segment_mean(raw, levels).astype(np.float32)
+        anomaly = segment_mean(raw, prepared.segment_levels).astype(np.float32)
         lap("segment_mean")
         rgb = rgb_difference(image[None], edited_aligned[None])[0].numpy().astype(np.float32)
         lap("rgb_difference")
@@ -246,7 +277,12 @@ class Analyzer:
             both = joint_features(shown, tuple(pair.shape[-2:]))
             emb_a, emb_b = joint_embedding(both[0], both[1], method=method)
         lap("embedding")
-        return AnalysisResult(anomaly=anomaly, raw_score=raw.astype(np.float32), segment_ids=self.shown_level(levels),
+        return AnalysisResult(anomaly=anomaly, raw_score=raw.astype(np.float32), segment_ids=prepared.segment_ids,
                               rgb_difference=rgb, embedding_input=emb_a, embedding_edited=emb_b,
                               edited_aligned=edited_aligned, timings=times, space_scores=raw_maps,
-                              segment_levels=levels)
+                              segment_levels=prepared.segment_levels)
+
+
+def _check_image(name: str, image: torch.Tensor) -> None:
+    if image.ndim != 3 or image.shape[0] != 3:
+        raise AnomsynthError(f"{name} image must be (3, H, W), got {tuple(image.shape)}")

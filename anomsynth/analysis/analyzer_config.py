@@ -1,55 +1,82 @@
-"""The analysis settings: :class:`AnalyzerConfig`, which checks itself on creation (one clear
-:class:`~anomsynth.errors.AnomsynthError` per bad value), and the names of its choices."""
+"""The analysis settings: :class:`AnalyzerConfig`, each field declared once (help, choices, bounds,
+option name; :mod:`anomsynth.settings`), checked on creation (one clear
+:class:`~anomsynth.errors.AnomsynthError` per bad value) and saved / read as JSON."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from pathlib import Path
 
+from anomsynth import settings
 from anomsynth.analysis.fusion import FUSION_RULES
 from anomsynth.analysis.results import SAMPLE_RULES
-from anomsynth.analysis.segments import SamArch, SamSettings
+from anomsynth.analysis.segments import SAM_KINDS, SamArch, SamSettings
 from anomsynth.analysis.upsample import UPSAMPLERS
 from anomsynth.errors import AnomsynthError
+from anomsynth.settings import format_list, parse_list, setting
 
 SEGMENTERS = ("sam", "superpixel", "none")
 NULLS = ("content", "content-spread", "global")
 COMPARE_AT = ("edit", "input")
+EMBEDDINGS = ("tsne", "pca", "none")
 FUSED = "fused"
+FEATURE_NAMES = "lab, texture, unet, rgb, ssim, maskclip, clip, dinov2, dino, vit, resnet"
+
+
+def parse_sam_kind(value) -> str | SamArch:
+    """A SAM kind's name, or a custom architecture (its fields as a JSON object)."""
+    return SamArch(**{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()}) \
+        if isinstance(value, dict) else value if isinstance(value, SamArch) else str(value)
 
 
 @dataclass
 class AnalyzerConfig:
     """Settings of the analysis. ``features`` is a registry name (see ``available_features()``) or
     ``"fused"``: the spaces in ``fusion``, each calibrated (``calibration``: a file, else each image
-    by itself), combined by ``fusion_rule``."""
+    by itself), combined by ``fusion_rule``. Defaults chosen on validation scenes
+    (docs/experiments/analysis-defaults.md)."""
 
-    features: str = FUSED
-    # chosen on validation scenes (docs/experiments/analysis-defaults.md)
-    fusion: tuple[str, ...] = ("lab", "texture", "rgbdiff")
-    fusion_rule: str = "mean"
-    calibration: str | None = None  # calibration JSON (see fusion.py)
-    null: str = "content"  # "content": the calibration's content null where it has one; "global": its medians;
-    # "content-spread": the content null's expectation, and its neighbours' spread scaling the null's scale
-    compare_at: str = "edit"  # "edit": both images at the edit's resolution; "input": the edit upscaled
-    weights: str | None = None  # local weights file for the feature network
-    upsample: str = "bilateral"  # "bilateral" (parameter-free) | "bilinear" | "jbu" (FeatUp weights)
-    jbu_checkpoint: str | None = None  # FeatUp JBU-stack state dict (needed by "jbu")
-    segments: str = "superpixel"  # "sam" | "superpixel" | "none"
-    sam_checkpoint: str | None = None
-    sam_kind: str | SamArch = "vit_b"
-    sam_settings: SamSettings = field(default_factory=SamSettings)
-    superpixels: int | None = None  # None: about one per 120 pixels, 24 to 300 (see superpixel_count)
-    superpixel_scales: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)  # the map is the mean of the segment
-    # means of superpixels at these multiples of ``superpixels`` (chosen on validation scenes,
-    # docs/experiments/analysis-defaults.md)
-    superpixel_compactness: float = 10.0  # SLIC's colour / space trade-off (lower: segments follow colour edges)
-    min_segment_area: int | None = None  # pixels; smaller segments are dropped (their pixels keep raw
-    # scores); None: H*W / 2500, at least 4
-    sample_rule: str = "mean"  # how the raw maps of several edits combine (SAMPLE_RULES)
-    embedding: str = "tsne"  # "tsne" | "pca" | "none"
-    channel_chunk: int = 64
-    upsample_rank: int | None = None  # keep the top-r feature directions before upsampling (faster JBU)
-    device: str = "cpu"
+    features: str = setting(FUSED, "feature space: fused (default: the --fusion spaces, calibrated and combined), "
+                                   f"or one of {FEATURE_NAMES}")
+    fusion: tuple[str, ...] = setting(("lab", "texture", "rgbdiff"), "spaces fused by --features fused",
+                                      parse=parse_list(str), format=format_list)
+    fusion_rule: str = setting("mean", "how the calibrated spaces combine", choices=FUSION_RULES)
+    calibration: str | None = setting(None, "null statistics per space (default: calibration.json beside the "
+                                            "model; else each image by itself)", parse=str, metavar="FILE")
+    null: str = setting("content", "content: subtract the score expected of ID content like each pixel's (the "
+                                   "calibration's content null, where it has one); global: the calibration's median; "
+                                   "content-spread: also scale by the spread of the pixel's neighbours", choices=NULLS)
+    compare_at: str = setting("edit", "edit: compare both images at the edit's resolution; input: the edit upscaled "
+                                      "to the input", choices=COMPARE_AT)
+    weights: str | None = setting(None, "weights for the feature network (for unet: a model spec, default the "
+                                        "built-in)", parse=str)
+    upsample: str = setting("bilateral", "bilateral: parameter-free joint bilateral filter; jbu: FeatUp's learned "
+                                         "JBU (--jbu-checkpoint)", choices=UPSAMPLERS)
+    jbu_checkpoint: str | None = setting(None, "FeatUp JBU-stack state dict (needed by --upsample jbu)", parse=str)
+    upsample_rank: int | None = setting(None, "upsample only the top-R feature directions (approximate; ~C/R x "
+                                              "faster JBU)", parse=int, min=1)
+    segments: str = setting("superpixel", "segments whose mean the map is", choices=SEGMENTERS)
+    sam_checkpoint: str | None = setting(None, "SAM checkpoint file (for --segments sam)", parse=str)
+    sam_kind: str | SamArch = setting("vit_b", "SAM architecture", parse=parse_sam_kind, choices=SAM_KINDS)
+    sam_settings: SamSettings = setting(help="SAM's automatic-mask settings", default_factory=SamSettings,
+                                        parse=lambda v: v if isinstance(v, SamSettings) else SamSettings(**v),
+                                        cli=None)
+    superpixels: int | None = setting(None, "number of superpixels (default: by image size, about one per 120 "
+                                            "pixels, 24 to 300)", parse=int, min=1)
+    superpixel_scales: tuple[float, ...] = setting(
+        (0.5, 1.0, 2.0, 4.0), "the map is the mean of the segment means of superpixels at these multiples of "
+                              "--superpixels (1: one segmentation)",
+        parse=parse_list(float), format=format_list, min=0.0, min_open=True, max=64.0)
+    superpixel_compactness: float = setting(10.0, "SLIC compactness: lower makes superpixels follow colour edges, "
+                                                  "higher makes them square", min=0.0, min_open=True, max=1000.0)
+    min_segment_area: int | None = setting(None, "drop smaller segments, in pixels; their pixels keep raw scores "
+                                                 "(default: by image size, H*W / 2500, at least 4)", parse=int, min=0)
+    sample_rule: str = setting("mean", "how the raw maps of several edits (--samples) combine: mean; median; "
+                                       "trimmed (without the lowest and highest); min (changed in every edit); "
+                                       "lcb (mean - std over the edits)", choices=tuple(SAMPLE_RULES))
+    embedding: str = setting("tsne", "the joint picture of both images' features", choices=EMBEDDINGS)
+    channel_chunk: int = setting(64, "feature channels scored at a time (memory)", min=1, cli=None)
+    device: str = setting("cpu", "where the feature networks run", cli=None)
 
     def __post_init__(self):
         self.validate()
@@ -57,22 +84,29 @@ class AnalyzerConfig:
     def validate(self) -> None:
         """Every check that needs no model or file, each a one-line AnomsynthError (run on creation;
         the learned JBU's weights are checked by the Analyzer, which may be given them)."""
-        if self.segments not in SEGMENTERS:
-            raise AnomsynthError(f"unknown segments {self.segments!r}; choose one of {', '.join(SEGMENTERS)}")
-        if self.upsample not in UPSAMPLERS:
-            raise AnomsynthError(f"unknown upsample {self.upsample!r}; choose one of {', '.join(UPSAMPLERS)}")
-        if self.compare_at not in COMPARE_AT:
-            raise AnomsynthError(f"compare_at must be one of {', '.join(COMPARE_AT)}, got {self.compare_at!r}")
-        if self.null not in NULLS:
-            raise AnomsynthError(f"null must be one of {', '.join(NULLS)}, got {self.null!r}")
-        if not 0 < self.superpixel_compactness <= 1000:
-            raise AnomsynthError(f"superpixel_compactness must be in (0, 1000], got {self.superpixel_compactness!r}")
-        if not self.superpixel_scales or any(not (0 < float(x) <= 64) for x in self.superpixel_scales):
-            raise AnomsynthError(f"superpixel_scales must be one or more numbers in (0, 64], "
-                                 f"got {self.superpixel_scales!r}")
-        if self.sample_rule not in SAMPLE_RULES:
-            raise AnomsynthError(f"unknown sample rule {self.sample_rule!r}; choose one of {', '.join(SAMPLE_RULES)}")
-        if self.fusion_rule not in FUSION_RULES:
-            raise AnomsynthError(f"unknown fusion rule {self.fusion_rule!r}; choose one of {', '.join(FUSION_RULES)}")
+        if isinstance(self.sam_kind, SamArch):  # a custom architecture instead of a kind's name
+            settings.check_value("sam_kind", {"optional": False}, self.sam_kind)
+            checked = [f for f in settings.declared(type(self)) if f.name != "sam_kind"]
+        else:
+            checked = settings.declared(type(self))
+        for f in checked:
+            settings.check_value(f.name, f.metadata, getattr(self, f.name))
         if self.features == FUSED and (not self.fusion or FUSED in self.fusion):
             raise AnomsynthError("fused features need a list of feature spaces (e.g. lab,texture,unet)")
+
+    def to_dict(self) -> dict:
+        """JSON-able field values (``sam_settings`` and a custom ``sam_kind`` as objects)."""
+        return settings.to_dict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> AnalyzerConfig:
+        """Inverse of :meth:`to_dict`; values may be strings (parsed as the CLI parses them)."""
+        return settings.from_dict(cls, values, "analysis setting")
+
+    def to_json(self) -> str:
+        return settings.dumps(self.to_dict())
+
+    @classmethod
+    def from_json(cls, source: str | Path) -> AnalyzerConfig:
+        """From :meth:`to_json`'s text or a file holding it."""
+        return cls.from_dict(settings.read_json(source))

@@ -1,12 +1,12 @@
-"""What an analysis returns (:class:`AnalysisResult`) and how the analyses of one input's several
-edits (samples) combine into one: :data:`SAMPLE_RULES`, :func:`combine_analyses` -- the one
-function ``detect`` and the explore tools use."""
+"""What an analysis takes and returns: one input made ready for its edits (:class:`PreparedInput`),
+the result (:class:`AnalysisResult`), and how the analyses of one input's several edits (samples)
+combine into one (:data:`SAMPLE_RULES`, :func:`combine_analyses`, which
+:meth:`Analyzer.analyze_edits <anomsynth.analysis.analyze.Analyzer.analyze_edits>` applies)."""
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -14,8 +14,24 @@ import torch
 from anomsynth.analysis.segments import segment_mean
 from anomsynth.errors import AnomsynthError
 
-if TYPE_CHECKING:
-    from anomsynth.analysis.analyze import Analyzer
+
+@dataclass
+class PreparedInput:
+    """One input made ready for any number of its edits (:meth:`Analyzer.prepare
+    <anomsynth.analysis.analyze.Analyzer.prepare>`): what depends on the input alone."""
+
+    image: torch.Tensor  # (3, H, W) float32 in [0, 1]
+    segment_levels: np.ndarray  # (L, H, W) int64 disjoint segment ids per level (-1 = none)
+    segment_ids: np.ndarray  # (H, W) the level shown
+    guide: torch.Tensor  # (3, h, w) the input as the spaces compare it (at the edits' size or its own)
+    expected: dict[str, np.ndarray]  # space -> (h, w) the content null's expected raw score ({}: no content null)
+    spread: dict[str, np.ndarray]  # space -> (h, w) its relative spread (null="content-spread" only)
+    timings: dict[str, float]  # seconds: "segments", "content null"
+
+    @property
+    def edit_size(self) -> tuple[int, int]:
+        """``(h, w)``: the size of the image the spaces compare with the edits."""
+        return tuple(self.guide.shape[-2:])
 
 
 @dataclass
@@ -32,15 +48,7 @@ class AnalysisResult:
     timings: dict[str, float]  # seconds per stage
     space_scores: dict[str, np.ndarray] = field(default_factory=dict)  # (H, W) raw score per space (before calibration)
     segment_levels: np.ndarray | None = None  # (L, H, W) every segmentation the map is pooled over
-
-
-def analyze_samples(analyzer: Analyzer, image: torch.Tensor, edits,
-                    embedding: str | None = None) -> list[AnalysisResult]:
-    """Each of several edits ``(3, h, w)`` of one ``image`` analysed: the input's segments computed
-    once (by the first), the feature view (``embedding``; None: the config's) only for the first."""
-    edits = list(edits)
-    first = analyzer(image, edits[0], embedding=embedding)
-    return [first] + [analyzer(image, e, segment_ids=first.segment_levels, embedding="none") for e in edits[1:]]
+    sample_maps: np.ndarray | None = None  # (N, H, W) float32 each edit's own anomaly map (Analyzer.analyze_edits)
 
 
 SAMPLE_RULES = {  # how the raw maps of one input's several edits combine, (N, H, W) -> (H, W)

@@ -25,6 +25,7 @@ import torch
 import torch.nn.functional as F
 
 from anomsynth.errors import AnomsynthError
+from anomsynth.settings import setting
 
 SAM_KINDS = ("vit_b", "vit_l", "vit_h")
 
@@ -99,7 +100,7 @@ def load_sam(checkpoint: str | Path, kind: str | SamArch = "vit_b", device: str 
 class SamSettings:
     """SAM automatic-mask settings chosen to be bearable on CPU (SAM's own defaults in comments)."""
 
-    points_per_side: int = 16  # 32
+    points_per_side: int = setting(16, "SAM points per side", min=1, cli="--sam-points")  # SAM's: 32
     points_per_batch: int = 64  # 64
     max_side: int = 512  # the image is downscaled to this long side before mask generation
     pred_iou_thresh: float = 0.86  # 0.88

@@ -16,7 +16,13 @@ import numpy as np
 from anomsynth.analysis.analyze import Analyzer
 from anomsynth.analysis.analyzer_config import FUSED, AnalyzerConfig
 from anomsynth.analysis.fusion import calibration_path
-from anomsynth.cli.common import add_analysis_args, analyzer_config_from_args, output_folder
+from anomsynth.cli.common import (
+    add_analysis_args,
+    add_device_arg,
+    analyzer_config_from_args,
+    output_folder,
+    resolve_device,
+)
 from anomsynth.imageio import load_image
 
 
@@ -27,7 +33,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("edited", help="edited image file (any size; resized to the input)")
     p.add_argument("-o", "--outdir", required=True, help="output folder")
     add_analysis_args(p)
-    p.add_argument("--device", default="cpu")
+    add_device_arg(p)
     p.set_defaults(func=run)
 
 
@@ -54,7 +60,7 @@ def write_outputs(out: Path, image, result) -> None:
 def run(args: argparse.Namespace) -> int:
     image = load_image(args.input)
     edited = load_image(args.edited)
-    config = analyzer_config_from_args(args, args.device)
+    config = analyzer_config_from_args(args, str(resolve_device(args.device)))
     if config.features == FUSED and config.calibration is None:
         found = calibration_path(args.weights or "default")
         config = AnalyzerConfig(**{**config.__dict__, "calibration": None if found is None else str(found)})

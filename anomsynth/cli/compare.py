@@ -19,7 +19,8 @@ import numpy as np
 
 from anomsynth.analysis.score import rgb_difference
 from anomsynth.cli.common import add_analysis_args, add_edit_args, add_model_args, detector_from_args, output_folder
-from anomsynth.imageio import load_image, save_image
+from anomsynth.cli.detect import add_max_side_arg, load_input
+from anomsynth.imageio import save_image
 
 DEFAULT_MODES = "reverse,forward,mismatched"
 
@@ -30,6 +31,7 @@ def add_parser(subparsers) -> None:
     parser.add_argument("input", metavar="INPUT")
     parser.add_argument("-o", "--out", required=True, help="output folder")
     parser.add_argument("--rerun", default=None, metavar="FILE.rrd", help="record every mode's steps to one Rerun file")
+    add_max_side_arg(parser)
     add_model_args(parser)
     add_edit_args(parser)
     parser.add_argument(
@@ -46,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     from anomsynth.explore.figures import compare_figure, divergence_figure
 
     modes = parse_modes(args.guidance)
-    image = load_image(args.input)
+    image = load_input(args)
     detector = detector_from_args(args, guidance=modes[0])
     recorder = None
     if args.rerun:

@@ -10,6 +10,12 @@ of the N maps; with N > 1 also ``uncertainty.npy`` their per-pixel standard devi
 ``samples/`` every edit and map and ``samples.png`` the panel. ``--anytime K``: also the map after
 K evenly spaced numbers of steps (``anytime/step_NNN.npy``, NNN = steps done; the last is the
 final map) and ``anytime.png``.
+
+``mask.png``: the pixels scoring above a threshold (white), by default the score above which 1 %
+of the ID calibration images' pixels lie (the calibration's operating point, ``calibrate``);
+``--fpr 0.05`` another such rate, ``--threshold X`` a score of your own. The threshold, its
+false-positive rate on the ID calibration images and the fraction flagged go to ``detect.json``.
+``--max-side N`` downscales a larger input first, as the app does (its ``command.txt`` says 512).
 """
 
 from __future__ import annotations
@@ -21,7 +27,9 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
+from anomsynth.analysis.operating_point import DEFAULT_FPR, OperatingPoint, format_fpr
 from anomsynth.cli.analyze import write_outputs
 from anomsynth.cli.common import (
     add_analysis_args,
@@ -32,7 +40,7 @@ from anomsynth.cli.common import (
     step_observer,
 )
 from anomsynth.errors import AnomsynthError
-from anomsynth.imageio import load_image, save_image
+from anomsynth.imageio import limit_side, load_image, save_image
 
 
 def add_parser(subparsers) -> None:
@@ -50,18 +58,54 @@ def add_parser(subparsers) -> None:
     )
     parser.add_argument("--anytime-exact", action="store_true",
                         help="score the intermediate anytime maps exactly like the final one (slower)")
+    add_max_side_arg(parser)
+    mask = parser.add_mutually_exclusive_group()
+    mask.add_argument("--fpr", type=float, default=None, metavar="RATE",
+                      help=f"mask.png flags the pixels above the score that this fraction of the ID calibration "
+                           f"pixels exceed (default {DEFAULT_FPR:g}, where the calibration has an operating point)")
+    mask.add_argument("--threshold", type=float, default=None, metavar="X",
+                      help="mask.png flags the pixels scoring above X instead")
     add_model_args(parser)
     add_edit_args(parser)
     add_analysis_args(parser)
     parser.set_defaults(func=run)
 
 
+def add_max_side_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--max-side", type=int, default=None, metavar="N",
+                        help="downscale an input whose longer side exceeds N pixels (the app: 512)")
+
+
+def load_input(args: argparse.Namespace):
+    """The input file as ``(3, H, W)`` in [0, 1], downscaled to ``--max-side`` as the app's uploads are."""
+    if args.max_side is not None and args.max_side < 1:
+        raise AnomsynthError(f"--max-side must be at least 1, got {args.max_side}")
+    return limit_side(load_image(args.input), args.max_side)
+
+
+def mask_threshold(args: argparse.Namespace, point: OperatingPoint | None) -> tuple[float | None, float | None, str]:
+    """``(threshold, its ID false-positive rate, how it was chosen)`` for ``mask.png``; None
+    where nothing asks for a mask and the calibration has no operating point."""
+    if args.threshold is not None:
+        return args.threshold, None if point is None else point.fpr_at(args.threshold), "--threshold"
+    if args.fpr is not None and not 0.0 < args.fpr < 1.0:
+        raise AnomsynthError(f"--fpr is a fraction between 0 and 1 (0.01 = 1 %), got {args.fpr:g}")
+    if point is None:
+        if args.fpr is not None:
+            raise AnomsynthError("--fpr needs a calibration with an operating point (python -m anomsynth calibrate "
+                                 "... writes one); give --threshold X instead")
+        return None, None, "none"
+    fpr = DEFAULT_FPR if args.fpr is None else args.fpr
+    return point.threshold_at(fpr), fpr, f"ID pixel FPR {fpr:g}"
+
+
 def run(args: argparse.Namespace) -> int:
     if args.anytime < 0:
         raise AnomsynthError(f"--anytime must be at least 1, got {args.anytime}")
-    image = load_image(args.input)
+    image = load_input(args)
     detector = detector_from_args(args)
     config = detector.config
+    threshold, id_fpr, chosen = mask_threshold(args, detector.operating_point)  # errors before the edit
     started = time.perf_counter()
     anytime = None
     with step_observer(config.edit, args.rerun, "anomsynth-detect") as (on_step, recorder):
@@ -82,6 +126,11 @@ def run(args: argparse.Namespace) -> int:
         (out / "domain.json").write_text(json.dumps(detection.domain.to_dict(), indent=2) + "\n")
     if len(detection.seeds) > 1:
         write_samples(out, detection, args.sample_rule)
+    flagged = None
+    if threshold is not None:
+        mask = detection.anomaly > threshold
+        flagged = float(mask.mean())
+        Image.fromarray(mask.astype(np.uint8) * 255).save(out / "mask.png")
     if recorder is not None:
         recorder.log_images(inputs=detection.input[None], edited=detection.edited[None])
         recorder.log_maps(anomaly=detection.anomaly, rgbdiff=detection.analysis.rgb_difference,
@@ -94,12 +143,19 @@ def run(args: argparse.Namespace) -> int:
         "input": str(args.input), "model": str(args.model), "edit": asdict(config.edit), "seeds": detection.seeds,
         "mean_std": float(detection.uncertainty.mean()),
         "analysis": {k: v for k, v in asdict(config.analysis).items() if k != "sam_settings"},
-        "timings": detection.timings, "seconds": elapsed,
+        "timings": detection.timings, "seconds": elapsed, "max_side": args.max_side,
+        "mask": {"threshold": threshold, "id_fpr": id_fpr, "chosen_by": chosen, "flagged": flagged},
         **({"anytime": {"steps_done": anytime.steps_done, "t": anytime.timesteps, "exact": anytime.exact,
                         "correlation_with_final": anytime.agreement(),
                         "mean": [float(m.mean()) for m in anytime.maps]}}
            if anytime is not None else {})}, indent=2, default=str) + "\n")
     print(f"anomaly map {detection.anomaly.shape[1]}x{detection.anomaly.shape[0]} in {elapsed:.1f} s -> {out}")
+    if threshold is None:
+        print("no mask.png: the calibration has no operating point (python -m anomsynth calibrate writes one); "
+              "give --threshold X for one")
+    else:
+        rate = "" if id_fpr is None else f", {format_fpr(id_fpr)} of the ID calibration pixels score above it"
+        print(f"mask.png: {100 * flagged:.1f} % of the pixels flagged (score > {threshold:.4g}{rate})")
     if detection.domain is not None and not detection.domain.in_domain:
         print(f"*** OUT OF DOMAIN (score {detection.domain.score:.1f} > threshold {detection.domain.threshold:.1f}): "
               f"{detection.domain.message}")

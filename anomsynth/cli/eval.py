@@ -19,7 +19,7 @@ EDIT_OPTIONS = ("strength", "sampler", "steps", "t_start", "eta", "evaluate_at",
 
 
 def add_parser(subparsers) -> None:
-    from anomsynth.cli.common import add_settings_args
+    from anomsynth.cli.common import add_device_arg, add_settings_args
     from anomsynth.eval.config import METRIC_VARIANTS
     from anomsynth.eval.methods import BUILTIN, DEFAULT_METHODS
     from anomsynth.eval.metrics import DEFAULT_BINS
@@ -39,7 +39,7 @@ def add_parser(subparsers) -> None:
                    help="RUGD: all (default), train, val or test scenes; RELLIS-3D: test (default), val, train")
     p.add_argument("--include-water", action="store_true", help="RUGD: count water as OOD (paper's appendix)")
     p.add_argument("--model", default="default", help="diffusion model: 'default' or a model folder / checkpoint")
-    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, auto")
+    add_device_arg(p)
     add_settings_args(p, "synthesis (base settings of 'ours'; methods override what they change; defaults: detect's)",
                       names=EDIT_OPTIONS)
     p.add_argument("--seed", type=int, default=0, help="image i of the list is edited with seed + i")
@@ -52,6 +52,9 @@ def add_parser(subparsers) -> None:
                         "AUC-PR against the steps in results.json, table.md and anytime.png")
     m = p.add_argument_group("metrics")
     m.add_argument("--bins", type=int, default=DEFAULT_BINS, help="score bins of the streaming histograms")
+    m.add_argument("--fpr", type=float, default=0.01,
+                   help="the calibrated-threshold figures use the model's threshold at this pixel false-positive "
+                        "rate on its ID calibration images (default 0.01)")
     m.add_argument("--min-pred-size", type=int, default=None,
                    help="F1* (SMIYC rules): discard predicted components below this many pixels (default: SMIYC's "
                         "500 px at 2048x1024 scaled to the image area, at least 4)")
@@ -82,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from anomsynth.cli.common import resolve_device, settings_from_args
-    from anomsynth.diffusion.edit import EditConfig
+    from anomsynth.diffusion.edit_config import EditConfig
     from anomsynth.eval.config import EvalConfig
     from anomsynth.eval.runner import run as run_eval
 
@@ -97,7 +100,8 @@ def run(args: argparse.Namespace) -> int:
         split=args.split, include_water=args.include_water, model=args.model, device=str(resolve_device(args.device)),
         edit=edit,
         seed=args.seed, bins=args.bins, min_pred_size=args.min_pred_size, min_gt_size=args.min_gt_size,
-        metric_variant=args.metric_variant, bootstrap=args.bootstrap, bootstrap_seed=args.bootstrap_seed,
+        metric_variant=args.metric_variant, calibrated_fpr=args.fpr, bootstrap=args.bootstrap,
+        bootstrap_seed=args.bootstrap_seed,
         attribution=not args.no_attribution, samples=args.samples, anytime=args.anytime,
         weight_frames=args.weight_frames or None, fit_images=args.fit_images, fit_samples=args.fit_samples,
         workers=args.workers, ray_address=args.ray_address, gpus_per_worker=args.gpus_per_worker,

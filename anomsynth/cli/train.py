@@ -10,9 +10,10 @@ from __future__ import annotations
 import argparse
 import json
 
-from anomsynth.cli.common import parse_size, resolve_device
+from anomsynth.cli.common import add_device_arg, resolve_device
 from anomsynth.diffusion.train import TrainConfig, train
 from anomsynth.errors import AnomsynthError
+from anomsynth.imageio import parse_size
 
 
 def int_list(text: str) -> list[int]:
@@ -52,7 +53,7 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--save-every", type=int, default=1000, help="checkpoint every N steps")
     parser.add_argument("--sample-every", type=int, default=0, help="sample grid every N steps (0: only at the end)")
     parser.add_argument("--max-minutes", type=float, default=None, help="stop (checkpointed, exported) after this long")
-    parser.add_argument("--device", default="auto")
+    add_device_arg(parser)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--channels-last", action="store_true",
                         help="channels-last memory format (a speed option; same result up to float rounding)")

@@ -12,7 +12,7 @@ Exit code 0 either way; ``--json`` for the inventory as JSON.
 ``--fetch paper`` downloads the authors' RUGD checkpoint (Google Drive, with gdown), CLIP ViT-B/16
 (Hugging Face, with huggingface_hub), FeatUp's JBU for MaskCLIP and SAM ViT-H (plain HTTPS);
 ``--fetch paper-lite`` the same with SAM ViT-B; ``--fetch KEY`` one entry. Downloads resume, are
-checked (size, and sha256 where published) and renamed into place only when complete; files
+checked (size, and sha256 where known) and renamed into place only when complete; files
 already there are skipped; a failure prints one ``error: ...`` line and the others go on (exit
 code 2 if any failed). It ends with the inventory of DIR.
 """

@@ -18,34 +18,57 @@ from __future__ import annotations
 import pickle
 import warnings
 import zipfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from torch import nn
 
+from anomsynth import settings
 from anomsynth.diffusion.denoiser import Denoiser
 from anomsynth.diffusion.noise_schedule import NoiseSchedule
 from anomsynth.errors import AnomsynthError
+from anomsynth.imageio import parse_size
+from anomsynth.settings import format_list, parse_list, setting
 
 DDPM_PYTORCH_OBJECTIVES = {"pred_noise": "epsilon", "pred_v": "v", "pred_x0": "x0"}
 V1_TYPE, V2_TYPE = "anomsynth.UnetV1", "denoising_diffusion_pytorch.Unet"
 
 
+def parse_image_size(value) -> tuple[int, int]:
+    """``"176x216"`` or ``[176, 216]`` -> ``(176, 216)``."""
+    if isinstance(value, str):
+        return parse_size(value)
+    h, w = (int(v) for v in value)
+    return h, w
+
+
 @dataclass
 class DDPMPytorchSettings:
     """What a denoising-diffusion-pytorch checkpoint does not record. Defaults: the authors'
-    architecture (dim 64, mults 1,2,4,8, pred_v, sigmoid, T = 1000) at their RELLIS-3D size."""
+    architecture (dim 64, mults 1,2,4,8, pred_v, sigmoid, T = 1000) at their RUGD size, 176x216.
+    Each field declared once (:mod:`anomsynth.settings`): its ``--ddpm-*`` option and the app's
+    model controls come from it; checked on creation."""
 
-    dim: int = 64
-    dim_mults: tuple[int, ...] = (1, 2, 4, 8)
-    objective: str = "pred_v"
-    beta_schedule: str = "sigmoid"
-    timesteps: int = 1000
-    image_size: tuple[int, int] = (176, 216)  # the authors' RUGD script's H x W
-    use_ema: bool = True
-    unet_kwargs: dict = field(default_factory=dict)
-    name: str = ""  # a preset's name, for messages
+    dim: int = setting(64, "denoising-diffusion-pytorch Unet dim (authors: 64)", min=1, cli="--ddpm-dim")
+    dim_mults: tuple[int, ...] = setting((1, 2, 4, 8), "Unet dim_mults (authors: 1,2,4,8)", parse=parse_list(int),
+                                         format=format_list, min=1, cli="--ddpm-dim-mults")
+    objective: str = setting("pred_v", "what the network predicts (authors: pred_v)",
+                             choices=("pred_v", "pred_noise", "pred_x0"),
+                             cli="--ddpm-objective")
+    beta_schedule: str = setting("sigmoid", "noise schedule (authors: sigmoid)",
+                                 choices=("sigmoid", "cosine", "linear"), cli="--ddpm-schedule")
+    timesteps: int = setting(1000, "diffusion timesteps T (authors: 1000)", min=1, cli="--ddpm-timesteps")
+    image_size: tuple[int, int] = setting((176, 216), "HxW the checkpoint was trained at (default: the authors' "
+                                                      "RUGD size)", parse=parse_image_size,
+                                          format=lambda size: "x".join(map(str, size)), min=1,
+                                          cli="--ddpm-image-size")
+    use_ema: bool = setting(True, "use the checkpoint's EMA weights", cli=None)
+    unet_kwargs: dict = setting(help="further Unet arguments", default_factory=dict, cli=None)
+    name: str = setting("", "a preset's name, for messages", cli=None)
+
+    def __post_init__(self):
+        settings.check(self)
 
 
 # The authors' training scripts (siddancha/anomalies-by-diffusion-synthesis, diffunc/train/):

@@ -21,12 +21,13 @@ analytic model; ``none`` has no evaluation point, so any is accepted).
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from pathlib import Path
 
-import numpy as np
-
-from anomsynth.diffusion.guidance import GUIDANCE_MODES, get_guidance, lam_from_strength
+from anomsynth import settings
+from anomsynth.diffusion.guidance import GUIDANCE_MODES, lam_from_strength
 from anomsynth.errors import AnomsynthError
+from anomsynth.settings import setting
 
 SAMPLERS = ("ddim", "ddpm")
 EVALUATION_POINTS = ("x_t", "mean")
@@ -114,11 +115,6 @@ def check_samples(samples: int, name: str = "samples") -> None:
         raise AnomsynthError(f"{name} must be between 1 and {MAX_SAMPLES}, got {samples}")
 
 
-def setting(default, help: str, parse=None, choices=None):
-    """A dataclass field carrying its CLI help, value parser and choices."""
-    return field(default=default, metadata={"help": help, "parse": parse or type(default), "choices": choices})
-
-
 def optional_int(text) -> int | None:
     return None if text is None or str(text).lower() == "none" else int(text)
 
@@ -129,55 +125,48 @@ def optional_float(text) -> float | None:
 
 @dataclass(frozen=True)
 class EditConfig:
-    """Settings of an edit (frozen: derive variants with ``dataclasses.replace``)."""
+    """Settings of an edit (frozen: derive variants with ``dataclasses.replace``); checked on
+    creation against each field's declaration (one-line AnomsynthError naming the field)."""
 
-    guidance: str = setting("reverse", "guidance mode (see guidance.py)", str, tuple(GUIDANCE_MODES))
+    guidance: str = setting("reverse", "guidance mode (see guidance.py)", choices=GUIDANCE_MODES)
     strength: float = setting(
         3e3,
         "authors' scale: objective = -strength * mean squared difference in [-1, 1] "
         "(default chosen on validation scenes with t_start 600; the authors' figures: 1e4-3e4 "
         "from pure noise)",
-        float,
+        parse=float, min=0.0, max=MAX_STRENGTH, unit="authors' scale", typical=(1e2, 1e6),
     )
-    sampler: str = setting("ddim", "reverse sampler", str, SAMPLERS)
+    sampler: str = setting("ddim", "reverse sampler", choices=SAMPLERS)
     steps: int | None = setting(None, "reverse steps; None: 8 for DDIM (with 6 samples: chosen on validation scenes), "
-                                      "every timestep for DDPM", optional_int)
+                                      "every timestep for DDPM", parse=int, min=1, typical=(1, 1000))
     t_start: int | None = setting(600, "start from the input noised to this t (1..T); None: from pure noise at T "
-                                       "(the paper); default 600, chosen on validation scenes", optional_int)
-    eta: float = setting(0.0, "DDIM eta (0 deterministic, 1 DDPM-like)", float)
+                                       "(the paper); default 600, chosen on validation scenes",
+                                  parse=int, optional=True, min=1)
+    eta: float = setting(0.0, "DDIM eta (0 deterministic, 1 DDPM-like)", parse=float, min=0.0, max=1.0)
     evaluate_at: str = setting("x_t", "where g is evaluated: x_t (any sampler), or the step's mean (the authors; "
-                                      "DDPM over every timestep only)", str, EVALUATION_POINTS)
-    seed: int = setting(0, "seed of the first sample; sample k uses seed + k", int)
+                                      "DDPM over every timestep only)", choices=EVALUATION_POINTS)
+    seed: int = setting(0, "seed of the first sample; sample k uses seed + k", min=0)
     samples: int = setting(
         DEFAULT_SAMPLES,
         "edits per image (seeds seed .. seed + N - 1, one sampler batch); the anomaly "
         "map is the mean of their maps (default 6 x 8 steps, the denoiser calls of "
         "1 x 50, chosen on validation scenes)",
-        int,
+        min=1, max=MAX_SAMPLES, typical=(1, 32),
     )
     robust_scale: float | None = setting(
         None,
         "None: the paper's squared difference; c > 0 ([-1, 1] units): a robust "
         "(Geman-McClure) similarity that stops pulling pixels differing from the "
         "input by much more than c",
-        optional_float,
+        parse=float, min=0.0, min_open=True, max=10.0, unit="[-1, 1] units",
     )
 
+    def __post_init__(self):
+        self.validate()
+
     def validate(self) -> None:
-        """Checks that need no model (the sampler checks the rest: t_start, the combination)."""
-        get_guidance(self.guidance)
-        if self.sampler not in SAMPLERS:
-            raise AnomsynthError(f"unknown sampler {self.sampler!r}; choose one of {', '.join(SAMPLERS)}")
-        if self.evaluate_at not in EVALUATION_POINTS:
-            raise AnomsynthError(f"evaluate_at must be one of {', '.join(EVALUATION_POINTS)}, got {self.evaluate_at!r}")
-        if not (0 <= float(self.strength) <= MAX_STRENGTH):
-            raise AnomsynthError(f"strength must be between 0 and {MAX_STRENGTH:g}, got {self.strength}")
-        if self.steps is not None and self.steps < 1:
-            raise AnomsynthError(f"steps must be at least 1, got {self.steps}")
-        check_samples(self.samples)
-        check_eta(self.eta)
-        if self.robust_scale is not None and not 0.0 < float(self.robust_scale) <= 10.0:
-            raise AnomsynthError(f"robust_scale must be in (0, 10] or None, got {self.robust_scale}")
+        """Checks that need no model (the sampler checks the rest: t_start <= T, the combination)."""
+        settings.check(self)
 
     @property
     def resolved_steps(self) -> int | None:
@@ -200,22 +189,20 @@ class EditConfig:
 
     def to_dict(self) -> dict:
         """JSON-able field values."""
-        return dataclasses.asdict(self)
+        return settings.to_dict(self)
 
     @classmethod
     def from_dict(cls, values: dict) -> EditConfig:
         """Inverse of :meth:`to_dict`; values may be strings (parsed as the CLI parses them)."""
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - set(fields))
-        if unknown:
-            raise AnomsynthError(f"unknown edit setting(s) {', '.join(unknown)}; valid: {', '.join(fields)}")
-        parsed = {}
-        for name, value in values.items():
-            try:
-                parsed[name] = None if value is None else fields[name].metadata["parse"](value)
-            except (TypeError, ValueError):
-                raise AnomsynthError(f"edit setting {name} cannot be {value!r}") from None
-        return cls(**parsed)
+        return settings.from_dict(cls, values, "edit setting")
+
+    def to_json(self) -> str:
+        return settings.dumps(self.to_dict())
+
+    @classmethod
+    def from_json(cls, source: str | Path) -> EditConfig:
+        """From :meth:`to_json`'s text or a file holding it."""
+        return cls.from_dict(settings.read_json(source))
 
     def cli_args(self) -> list[str]:
         """The ``python -m anomsynth edit``/``detect`` options that give this config."""
@@ -227,27 +214,35 @@ class EditConfig:
         return args
 
 
+def _as_edit(name: str, default=dataclasses.MISSING) -> dataclasses.Field:
+    """A field declared as EditConfig's ``name`` (its default unless ``default`` is given)."""
+    f = settings.field_of(EditConfig, name)
+    meta = {**f.metadata, "optional": f.metadata["optional"] or default is None}
+    return dataclasses.field(default=f.default if default is dataclasses.MISSING else default, metadata=meta)
+
+
 @dataclass(frozen=True)
 class SamplerConfig:
-    """An EditConfig in the sampler's units (lam in [-1, 1] units, see guidance.py); the
-    defaults are EditConfig's."""
+    """An EditConfig in the sampler's units (lam in [-1, 1] units, see guidance.py); the fields and
+    their bounds are EditConfig's (checked on creation; t_start against T by :meth:`validate`)."""
 
-    guidance: str = EditConfig.guidance
-    lam: float = 0.0
-    sampler: str = EditConfig.sampler
-    steps: int | None = EditConfig.steps  # None: resolve_steps (DDIM 50, DDPM every timestep)
-    t_start: int | None = None  # paper units 1..T; None: start from pure noise at T (an edit's default: EditConfig)
-    eta: float = EditConfig.eta  # DDIM only
-    evaluate_at: str = EditConfig.evaluate_at
-    robust_scale: float | None = EditConfig.robust_scale
+    guidance: str = _as_edit("guidance")
+    lam: float = setting(0.0, "guidance strength in the sampler's units: strength / values per sample",
+                         parse=float, min=0.0, cli=None)
+    sampler: str = _as_edit("sampler")
+    steps: int | None = _as_edit("steps")  # None: resolve_steps (DDIM 50, DDPM every timestep)
+    t_start: int | None = _as_edit("t_start", None)  # paper units 1..T; None: from pure noise at T
+    eta: float = _as_edit("eta")  # DDIM only
+    evaluate_at: str = _as_edit("evaluate_at")
+    robust_scale: float | None = _as_edit("robust_scale")
+
+    def __post_init__(self):
+        settings.check(self)
 
     @property
     def resolved_steps(self) -> int | None:
         return resolve_steps(self.sampler, self.steps)
 
     def validate(self, timesteps: int) -> None:
-        EditConfig(guidance=self.guidance, sampler=self.sampler, steps=self.steps, eta=self.eta,
-                   evaluate_at=self.evaluate_at, robust_scale=self.robust_scale).validate()
+        settings.check(self)
         check_t_start(self.t_start, timesteps)
-        if not np.isfinite(self.lam) or self.lam < 0:
-            raise AnomsynthError(f"guidance strength must be a finite number >= 0, got lam = {self.lam}")

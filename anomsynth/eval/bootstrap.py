@@ -72,14 +72,55 @@ def auc_trapezoid_binned(pos: np.ndarray, neg: np.ndarray) -> np.ndarray:
         return np.where(total > 0, (p * (precision + previous) / 2).sum(-1) / total, np.nan)
 
 
+def _descending_rates(pos: np.ndarray, neg: np.ndarray):
+    """(TPR, FPR) after each bin from the highest score down, ``(..., bins)``, and the totals."""
+    tp, fp = np.cumsum(pos[..., ::-1], -1), np.cumsum(neg[..., ::-1], -1)
+    n_pos, n_neg = tp[..., -1:], fp[..., -1:]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return tp / n_pos, fp / n_neg, n_pos[..., 0], n_neg[..., 0]
+
+
+def auroc_binned(pos: np.ndarray, neg: np.ndarray) -> np.ndarray:
+    """Area under the ROC curve of histograms ``(..., bins)`` -> ``(...)``: the trapezoid through
+    (0, 0) and each bin's (FPR, TPR), as SegmentMeIfYouCan's ``np.trapz(tpr, fpr)`` (tied scores,
+    one bin, count half); nan without positives or negatives."""
+    tpr, fpr, n_pos, n_neg = _descending_rates(np.asarray(pos, np.float64), np.asarray(neg, np.float64))
+    zeros = np.zeros_like(tpr[..., :1])
+    tpr, fpr = np.concatenate([zeros, tpr], -1), np.concatenate([zeros, fpr], -1)
+    area = (np.diff(fpr, axis=-1) * (tpr[..., 1:] + tpr[..., :-1]) / 2).sum(-1)
+    return np.where((n_pos > 0) & (n_neg > 0), area, np.nan)
+
+
+def fpr_at_tpr_binned(pos: np.ndarray, neg: np.ndarray, tpr_level: float = 0.95) -> np.ndarray:
+    """False-positive rate at the highest threshold whose TPR reaches ``tpr_level`` (FPR95 for
+    0.95), as SegmentMeIfYouCan's ``fp_rates[searchsorted(tp_rates, 0.95)]``, of histograms
+    ``(..., bins)`` -> ``(...)``; nan without positives or negatives."""
+    tpr, fpr, n_pos, n_neg = _descending_rates(np.asarray(pos, np.float64), np.asarray(neg, np.float64))
+    reached = tpr >= tpr_level
+    first = np.argmax(reached, axis=-1)  # every curve ends at TPR 1, so some bin reaches the level
+    value = np.take_along_axis(fpr, first[..., None], -1)[..., 0]
+    return np.where((n_pos > 0) & (n_neg > 0), value, np.nan)
+
+
+def ratio_of_sums(numerator: np.ndarray, denominator: np.ndarray) -> np.ndarray:
+    """``numerator / denominator`` elementwise, nan where the denominator is 0 (a mean over
+    components pooled from per-image sums: mean sIoU, mean PPV)."""
+    n, d = np.asarray(numerator, np.float64), np.asarray(denominator, np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(d > 0, n / np.where(d > 0, d, 1.0), np.nan)
+
+
+def f1_per_threshold_from_tallies(tallies: np.ndarray) -> np.ndarray:
+    """``(..., 3, T)`` TP / FN / FP per sIoU threshold -> F1 ``(..., T)`` (nan where a threshold has
+    no component at all)."""
+    tp, fn, fp = (np.asarray(tallies, np.float64)[..., k, :] for k in range(3))
+    return ratio_of_sums(2 * tp, 2 * tp + fn + fp)
+
+
 def f1_star_from_tallies(tallies: np.ndarray) -> np.ndarray:
     """``(..., 3, T)`` TP / FN / FP per sIoU threshold -> F1* ``(...)`` (mean of F1 over T; nan
     when some threshold has no component at all)."""
-    tp, fn, fp = (np.asarray(tallies, np.float64)[..., k, :] for k in range(3))
-    denominator = 2 * tp + fn + fp
-    with np.errstate(invalid="ignore", divide="ignore"):
-        f1 = np.where(denominator > 0, 2 * tp / denominator, np.nan)
-    return f1.mean(-1)
+    return f1_per_threshold_from_tallies(tallies).mean(-1)
 
 
 def interval(samples: np.ndarray, level: float = LEVEL) -> list[float]:
@@ -111,4 +152,6 @@ def paired_difference(a_point: float, b_point: float, a_samples: np.ndarray, b_s
 
 
 __all__ = ["N_RESAMPLES", "COARSE_BINS", "resample_counts", "pooled", "average_precision_binned",
-           "auc_trapezoid_binned", "f1_star_from_tallies", "interval", "intervals_separate", "paired_difference"]
+           "auc_trapezoid_binned", "auroc_binned", "fpr_at_tpr_binned", "ratio_of_sums",
+           "f1_per_threshold_from_tallies", "f1_star_from_tallies", "interval", "intervals_separate",
+           "paired_difference"]

@@ -60,6 +60,11 @@ class FrameComponents:
     gt_ids: np.ndarray | None = None  # (n_gt,) id of each kept GT component in ``gt_labels``
     gt_labels: np.ndarray | None = None  # (H, W) int 8-connected GT components (0 = none)
 
+    def sums(self) -> np.ndarray:
+        """``(4,)`` sum of sIoU, GT components, sum of PPV, predicted components (a mean over
+        the components of many frames is a ratio of these sums)."""
+        return np.array([self.siou.sum(), len(self.siou), self.ppv.sum(), len(self.ppv)], np.float64)
+
     def tallies(self, thresholds: np.ndarray = SIOU_THRESHOLDS) -> np.ndarray:
         """``(3, T)`` TP / FN / FP counts of this frame at each sIoU threshold."""
         t = np.asarray(thresholds)[:, None]
@@ -168,8 +173,8 @@ class ComponentCounts:
         f1 = self.f1_per_threshold()
         return {"f1_star": self.f1_star(), "f1_25": float(f1[0]), "f1_50": float(f1[len(f1) // 2]),
                 "f1_75": float(f1[-1]),
-                "mean_siou": self.siou_sum / self.n_gt if self.n_gt else float("nan"),
-                "mean_ppv": self.ppv_sum / self.n_pred if self.n_pred else float("nan"),
+                "siou_gt": self.siou_sum / self.n_gt if self.n_gt else float("nan"),
+                "ppv": self.ppv_sum / self.n_pred if self.n_pred else float("nan"),
                 "n_gt_components": self.n_gt, "n_pred_components": self.n_pred,
                 "tp_mean": float(self.tp.mean()), "fn_mean": float(self.fn.mean()), "fp_mean": float(self.fp.mean())}
 

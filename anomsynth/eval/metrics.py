@@ -20,6 +20,12 @@ Conventions (every function here):
   (``sum_n (R_n - R_{n-1}) P_n`` over the thresholds, no interpolation); ``auc_trapz`` is the
   trapezoid area under the same (recall, precision) points plus (0, 1) — the convention of
   SegmentMeIfYouCan's code and anomalib. Tables lead with ``ap``.
+- **AUROC** and **FPR95** (SegmentMeIfYouCan's pixel figures, ``road_anomaly_benchmark/metrics/
+  pixel_classification_curves.py`` ``curves_from_cmats``): from the highest threshold down, one
+  point per distinct score (tied scores enter together), TPR = TP / P and FPR = FP / N; AUROC is
+  the trapezoid area through (0, 0) and those points (``np.trapz(tpr, fpr)``; equal to
+  scikit-learn's ``roc_auc_score``); FPR95 is the FPR at the first point whose TPR reaches 0.95
+  (``fp_rates[searchsorted(tp_rates, 0.95)]``). Weighted like AUC-PR (P and N are weight sums).
 - **Best pixel F1**: ``max over thresholds of 2PR / (P + R)`` (weighted like AUC-PR). Reported
   separately from F1*, never under its name.
 - **F1\\*** (SegmentMeIfYouCan, Chan et al. 2021, component level): the map is thresholded at the
@@ -34,7 +40,10 @@ Conventions (every function here):
   and per predicted component ``p``: ``PPV(p) = |p ∩ GT| / |p|``. At each sIoU threshold
   ``tau`` in 0.25, 0.30, ..., 0.75 (11 values): TP = #GT components with sIoU >= tau,
   FN = the others, FP = #predicted components with PPV < tau, summed over all frames;
-  ``F1(tau) = 2 TP / (2 TP + FN + FP)``; F1* is the mean over tau. Weighted F1* replaces every
+  ``F1(tau) = 2 TP / (2 TP + FN + FP)``; F1* is the mean over tau; ``f1_25``, ``f1_50``,
+  ``f1_75`` are F1 at tau = 0.25, 0.5, 0.75. ``siou_gt`` is the mean sIoU over all GT components
+  of all frames and ``ppv`` the mean PPV over all predicted components (SMIYC's ``sIoU_gt`` and
+  ``prec_pred``, ``road_anomaly_benchmark/metrics/instance_segmentation.py``). Weighted F1* replaces every
   pixel count ``|.|`` by the sum of the pixels' weights (GT pixels weigh 1, so only predicted
   pixels on ID classes are re-weighted); with unit weights it is exactly SMIYC's number.
 - **Size rules at the evaluated resolution** (:class:`SizeRules`): ``smiyc`` = SMIYC's 500 / 100 px
@@ -54,6 +63,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from anomsynth.eval import bootstrap as B
 from anomsynth.eval.component_f1 import (  # noqa: F401 (re-exported: the F1* half lives there)
     AUTHORS_FRAME_PIXELS,
     AUTHORS_SEGMENT_SIZE,
@@ -148,6 +158,28 @@ def pr_auc_trapezoid(scores, ood, weight=None) -> float:
         return float("nan")
     precision, recall, _ = pr_curve(s, y, w)
     return float(auc(recall, precision))
+
+
+def auroc(scores, ood, weight=None) -> float:
+    """scikit-learn's ROC AUC (nan without OOD or without ID pixels)."""
+    from sklearn.metrics import roc_auc_score
+
+    s, y, w = _flat(scores, ood, weight)
+    if not y.any() or y.all():
+        return float("nan")
+    return float(roc_auc_score(y, s, sample_weight=w))
+
+
+def fpr_at_tpr(scores, ood, weight=None, tpr_level: float = 0.95) -> float:
+    """FPR at the highest threshold whose TPR reaches ``tpr_level``, from scikit-learn's full ROC
+    curve (every distinct score a point; nan without OOD or without ID pixels)."""
+    from sklearn.metrics import roc_curve
+
+    s, y, w = _flat(scores, ood, weight)
+    if not y.any() or y.all():
+        return float("nan")
+    fpr, tpr, _ = roc_curve(y, s, sample_weight=w, drop_intermediate=False)
+    return float(fpr[int(np.argmax(tpr >= tpr_level))])
 
 
 def best_f1(scores, ood, weight=None) -> tuple[float, float]:
@@ -253,6 +285,12 @@ class PixelHistogram:
         precision = np.concatenate([[1.0], c["precision"]])
         return float(np.sum(np.diff(recall) * (precision[1:] + precision[:-1]) / 2))
 
+    def auroc(self) -> float:
+        return float(B.auroc_binned(self.pos, self.neg))
+
+    def fpr_at_tpr(self, tpr_level: float = 0.95) -> float:
+        return float(B.fpr_at_tpr_binned(self.pos, self.neg, tpr_level))
+
     def best_f1(self) -> tuple[float, int, float]:
         """(best pixel F1, its threshold bin, its threshold value)."""
         if self.n_positive <= 0:
@@ -266,7 +304,8 @@ class PixelHistogram:
 
     def summary(self) -> dict[str, float]:
         f1, k, t = self.best_f1()
-        return {"ap": self.average_precision(), "auc_trapz": self.auc_trapezoid(), "best_pixel_f1": f1,
+        return {"ap": self.average_precision(), "auc_trapz": self.auc_trapezoid(), "auroc": self.auroc(),
+                "fpr95": self.fpr_at_tpr(0.95), "best_pixel_f1": f1,
                 "best_f1_threshold": t, "best_f1_bin": k, "ood_mass": self.n_positive,
                 "id_mass": float(self.neg.sum())}
 
@@ -284,6 +323,8 @@ __all__ = [
     "average_precision",
     "pr_auc_trapezoid",
     "pr_curve",
+    "auroc",
+    "fpr_at_tpr",
     "best_f1",
     "frame_components",
     "f1_star",

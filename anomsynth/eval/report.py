@@ -2,12 +2,16 @@
 ``ours`` against every other method, failure attribution; results.json, table.md, pr_curves.png
 and ``failures/``. The figures of one method come from :mod:`anomsynth.eval.statistics`.
 
-results.json, per method (``methods[i]``): ``weighted`` / ``unweighted`` hold ``ap``,
-``auc_trapz``, ``best_pixel_f1``, ``f1_star`` (SMIYC rules), ``f1_star_paper`` (paper rules) ...
-and ``ci95: {figure: [lo, hi]}``; ``size_rules``; with ``--metric-variant authors`` also
-``authors`` (their AUC-PR, its normalised form, their segment F1, with ``ci95``). Top level:
-``comparisons`` (``ours`` minus each other method, paired bootstrap), ``failure_attribution`` and
-``instruments`` (``eval --samples`` / ``--anytime``: :mod:`anomsynth.eval.sample_curves`; anytime.png).
+results.json, per method (``methods[i]``): ``weighted`` / ``unweighted`` hold the pixel figures
+``ap``, ``auc_trapz``, ``auroc``, ``fpr95``, ``best_pixel_f1`` (and its threshold), the component
+figures (SMIYC rules) ``f1_star``, ``f1_25``, ``f1_50``, ``f1_75``, ``siou_gt``, ``ppv``,
+``f1_star_paper`` (paper rules), ``ci95: {figure: [lo, hi]}``, and ``calibrated`` (precision,
+recall, F1, F1* and the measured ID false-positive rate ``id_fpr`` at the model's operating point,
+with their ``ci95``; None for maps on another scale); ``size_rules``; with ``--metric-variant
+authors`` also ``authors`` (their AUC-PR, its normalised form, their segment F1, with ``ci95``).
+Top level: ``operating_point`` (the calibrated threshold and its rate), ``comparisons`` (``ours``
+minus each other method, paired bootstrap), ``failure_attribution`` and ``instruments`` (``eval
+--samples`` / ``--anytime``: :mod:`anomsynth.eval.sample_curves`; anytime.png).
 """
 
 from __future__ import annotations
@@ -36,10 +40,10 @@ def _fmt(value, digits: int = 3) -> str:
     return "–" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
 
 
-def _with_ci(value, ci) -> str:
+def _with_ci(value, ci, digits: int = 3) -> str:
     if ci is None or not all(math.isfinite(v) for v in ci):
-        return _fmt(value)
-    return f"{_fmt(value)} [{ci[0]:.2f}, {ci[1]:.2f}]"
+        return _fmt(value, digits)
+    return f"{_fmt(value, digits)} [{ci[0]:.{digits - 1}f}, {ci[1]:.{digits - 1}f}]"
 
 
 def _figure(row: dict, path: str):
@@ -72,87 +76,158 @@ def compare(rows: list[dict], target: str = "ours", authors: bool = False) -> li
     return out
 
 
-def markdown_table(results: dict) -> str:
-    rows = results["methods"]
-    if not rows:
-        return "(no methods)\n"
-    rules = rows[0]["size_rules"]
+def _header(results: dict) -> list[str]:
+    rules = results["methods"][0]["size_rules"]
     boot = results.get("bootstrap") or {}
     intervals = (f"[95% bootstrap interval over images, {boot['resamples']} resamples, seed {boot['seed']}]"
                  if boot.get("resamples") else "(no intervals: --bootstrap 0)")
-    lines = [
+    return [
         f"Dataset: {results['dataset']} ({results['subset']}), {results['n_images']} images, "
         f"model `{results['model']}`. "
         f"Each figure {intervals}. AUC-PR = average precision (scikit-learn), class-frequency weighted. "
         f"F1* = SegmentMeIfYouCan component F1 at the best-pixel-F1 threshold; SMIYC rules (500 / 100 px at "
         f"2048x1024 scaled by area, floor 4 px): pred >= {rules['smiyc']['min_pred_size']} px, GT >= "
         f"{rules['smiyc']['min_gt_size']} px; paper rules (authors' 500 px at 550x688 scaled, floor 4 px): "
-        f"pred >= {rules['paper']['min_pred_size']} px, GT >= {rules['paper']['min_gt_size']} px.",
+        f"pred >= {rules['paper']['min_pred_size']} px, GT >= {rules['paper']['min_gt_size']} px. "
+        "AUROC and FPR95 (false-positive rate at 95% true-positive rate) are SegmentMeIfYouCan's pixel figures.",
+    ]
+
+
+def _main_table(rows: list[dict]) -> list[str]:
+    """The compact table: the headline figures (weighted, SMIYC rules) with intervals."""
+    lines = ["", "| # | Method | AUC-PR | F1* (SMIYC rules) | F1* (paper rules) | AUROC | FPR95 | s/img "
+                 "| paper RUGD AUC-PR / F1* |", "|---|---|---|---|---|---|---|---|---|"]
+    for k, r in enumerate(rows, 1):
+        w = r["weighted"]
+        c = w.get("ci95") or {}
+        paper = f"{r['paper']['rugd_auc_pr']:.3f} / {r['paper']['rugd_f1_star']:.3f}" if r["paper"] else "–"
+        cells = [_with_ci(w.get(key), c.get(key)) for key in ("ap", "f1_star", "f1_star_paper", "auroc", "fpr95")]
+        lines.append(f"| {k} | {r['label']} (`{r['method']}`) | " + " | ".join(cells) +
+                     f" | {r['seconds_per_image']['total']:.2f} | {paper} |")
+    return lines
+
+
+FULL_COLUMNS = (("ap", "AUC-PR"), ("auc_trapz", "AUC-PR (trapz)"), ("auroc", "AUROC"), ("fpr95", "FPR95"),
+                ("best_pixel_f1", "best pixel F1"), ("siou_gt", "sIoU (GT)"), ("ppv", "PPV"), ("f1_25", "F1 @0.25"),
+                ("f1_50", "F1 @0.5"), ("f1_75", "F1 @0.75"), ("f1_star", "F1*"), ("f1_star_paper", "F1* (paper rules)"))
+
+
+def _full_table(rows: list[dict]) -> list[str]:
+    """Every figure, weighted and unweighted, with its interval."""
+    lines = ["", "Every figure, class-frequency weighted and unweighted (SegmentMeIfYouCan's own numbers are the "
+                 "unweighted ones): pixel AUC-PR, AUROC, FPR95, best pixel F1; per component (SMIYC rules) the mean "
+                 "sIoU of the GT components, the mean PPV (precision) of the predicted components, F1 at sIoU "
+                 "0.25 / 0.5 / 0.75 and F1* (their mean over 0.25 ... 0.75).", "",
+             "| Method | kind | " + " | ".join(name for _, name in FULL_COLUMNS) + " |",
+             "|---|---|" + "---|" * len(FULL_COLUMNS)]
+    for r in rows:
+        for kind in ("weighted", "unweighted"):
+            block = r[kind]
+            c = block.get("ci95") or {}
+            cells = [_with_ci(block.get(key), c.get(key)) for key, _ in FULL_COLUMNS]
+            lines.append(f"| `{r['method']}` | {kind} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _calibrated_table(results: dict) -> list[str]:
+    """The figures at the model's operating point beside those at the best (test-label) threshold."""
+    point = results.get("operating_point") or {}
+    if point.get("threshold") is None:
+        return ["", f"Calibrated threshold: n/a ({point.get('missing', 'no operating point')})."]
+    lines = ["", f"At the calibrated threshold {point['threshold']:.4g}: the map score above which "
+                 f"{100 * point['fpr']:g}% of the pixels of the model's ID calibration images lie "
+                 f"({point['id_images']} images; chosen without test labels), pixels above it predicted anomalous; "
+                 "beside it the best-threshold figures (threshold chosen on the test labels). Precision, recall, "
+                 "F1 and F1* class-frequency weighted; 'ID FPR' = the measured share of this split's ID pixels "
+                 "above the threshold (unweighted; the calibration promises "
+                 f"{100 * point['fpr']:g}%). n/a: maps on another scale than the detector's (other analyses, "
+                 "baselines) have no calibrated threshold.", "",
+             "| Method | precision | recall | pixel F1 | F1* | ID FPR (measured) | best pixel F1 "
+             "| F1* (best threshold) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in results["methods"]:
+        w = r["weighted"]
+        best = f"{_fmt(w['best_pixel_f1'])} | {_fmt(w['f1_star'])}"
+        cal, uncal = w.get("calibrated"), r["unweighted"].get("calibrated")
+        if cal is None:
+            lines.append(f"| `{r['method']}` | n/a | n/a | n/a | n/a | n/a | {best} |")
+            continue
+        c, uc = cal.get("ci95") or {}, uncal.get("ci95") or {}
+        cells = [_with_ci(cal[key], c.get(key)) for key in ("precision", "recall", "f1", "f1_star")]
+        lines.append(f"| `{r['method']}` | " + " | ".join(cells) +
+                     f" | {_with_ci(uncal['id_fpr'], uc.get('id_fpr'), 4)} | {best} |")
+    return lines
+
+
+def _authors_table(rows: list[dict]) -> list[str]:
+    lines = [
         "",
-        "| # | Method | AUC-PR | F1* (SMIYC rules) | F1* (paper rules) | AUC-PR (trapz) | best pixel F1 "
-        "| AUC-PR unweighted | F1* unweighted | s/img | paper RUGD AUC-PR / F1* |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "Authors' definitions (`--metric-variant authors`, see anomsynth/eval/authors.py): soft labels "
+        "1 - image frequency; AUC-PR = trapezoid under the interpolated weighted PR curve; normalised = "
+        "divided by a perfect map's; segment F1 = best over thresholds 0.2...0.9 of label segments "
+        f">= {rows[0]['authors']['segment_size']} px.",
+        "",
+        "| # | Method | AUC-PR (authors) | AUC-PR (authors, normalised) | segment F1 (authors) | best threshold |",
+        "|---|---|---|---|---|---|",
     ]
     for k, r in enumerate(rows, 1):
-        w, u = r["weighted"], r["unweighted"]
-        wc, uc = w.get("ci95") or {}, u.get("ci95") or {}
-        paper = f"{r['paper']['rugd_auc_pr']:.3f} / {r['paper']['rugd_f1_star']:.3f}" if r["paper"] else "–"
-        lines.append(
-            f"| {k} | {r['label']} (`{r['method']}`) | {_with_ci(w['ap'], wc.get('ap'))} | "
-            f"{_with_ci(w['f1_star'], wc.get('f1_star'))} | {_with_ci(w['f1_star_paper'], wc.get('f1_star_paper'))} | "
-            f"{_with_ci(w['auc_trapz'], wc.get('auc_trapz'))} | {_fmt(w['best_pixel_f1'])} | "
-            f"{_with_ci(u['ap'], uc.get('ap'))} | {_with_ci(u['f1_star'], uc.get('f1_star'))} | "
-            f"{r['seconds_per_image']['total']:.2f} | {paper} |"
-        )
+        a, c = r["authors"], r["authors"].get("ci95") or {}
+        lines.append(f"| {k} | `{r['method']}` | {_with_ci(a['auc_pr'], c.get('auc_pr'))} | "
+                     f"{_with_ci(a['auc_pr_norm'], c.get('auc_pr_norm'))} | "
+                     f"{_with_ci(a['segment_f1'], c.get('segment_f1'))} | {a['segment_threshold']:.1f} |")
+    return lines
+
+
+def _comparisons_table(comparisons: list[dict]) -> list[str]:
+    lines = [
+        "",
+        "`ours` minus each method, paired bootstrap (same resampled images); 'yes' = the difference's "
+        "95% interval excludes 0 / the two methods' own intervals separate.",
+        "",
+        "| Method | Δ AUC-PR | excl. 0 / separate | Δ F1* (SMIYC rules) | excl. 0 / separate |",
+        "|---|---|---|---|---|",
+    ]
+    for c in comparisons:
+        cells = []
+        for path in ("weighted.ap", "weighted.f1_star"):
+            d = c.get(path)
+            if d is None:
+                cells += ["–", "–"]
+                continue
+            cells += [_with_ci(d["difference"], d["ci95"]),
+                      f"{'yes' if d['excludes_zero'] else 'no'} / {'yes' if d['intervals_separate'] else 'no'}"]
+        lines.append(f"| `{c['method']}` | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _attribution_table(fa: dict) -> list[str]:
+    if "counts" not in fa:
+        return ["", f"Failure attribution: skipped ({fa.get('skipped')})."]
+    lines = [
+        "",
+        f"Failure attribution of `{fa['method']}`: {fa['n_missed']} of {fa['n_gt_components']} GT components "
+        f"missed (sIoU < {fa['siou_missed']} at threshold {fa['threshold']:.4g}); crops in `failures/`.",
+        "",
+        "| cause | components | meaning |",
+        "|---|---|---|",
+    ]
+    return lines + [f"| {c} | {fa['counts'][c]} | {FA.CAUSE_TEXT[c]} |" for c in FA.CAUSES]
+
+
+def markdown_table(results: dict) -> str:
+    """table.md: the compact main table, every figure, the calibrated threshold's figures, then the
+    authors' figures, the paired comparisons, the instruments and the failure attribution."""
+    rows = results["methods"]
+    if not rows:
+        return "(no methods)\n"
+    lines = _header(results) + _main_table(rows) + _full_table(rows) + _calibrated_table(results)
     if results.get("metric_variant") == "authors":
-        lines += [
-            "",
-            "Authors' definitions (`--metric-variant authors`, see anomsynth/eval/authors.py): soft labels "
-            "1 - image frequency; AUC-PR = trapezoid under the interpolated weighted PR curve; normalised = "
-            "divided by a perfect map's; segment F1 = best over thresholds 0.2...0.9 of label segments "
-            f">= {rows[0]['authors']['segment_size']} px.",
-            "",
-            "| # | Method | AUC-PR (authors) | AUC-PR (authors, normalised) | segment F1 (authors) | best threshold |",
-            "|---|---|---|---|---|---|",
-        ]
-        for k, r in enumerate(rows, 1):
-            a, c = r["authors"], r["authors"].get("ci95") or {}
-            lines.append(f"| {k} | `{r['method']}` | {_with_ci(a['auc_pr'], c.get('auc_pr'))} | "
-                         f"{_with_ci(a['auc_pr_norm'], c.get('auc_pr_norm'))} | "
-                         f"{_with_ci(a['segment_f1'], c.get('segment_f1'))} | {a['segment_threshold']:.1f} |")
+        lines += _authors_table(rows)
     if results.get("comparisons"):
-        lines += [
-            "",
-            "`ours` minus each method, paired bootstrap (same resampled images); 'yes' = the difference's "
-            "95% interval excludes 0 / the two methods' own intervals separate.",
-            "",
-            "| Method | Δ AUC-PR | excl. 0 / separate | Δ F1* (SMIYC rules) | excl. 0 / separate |",
-            "|---|---|---|---|---|",
-        ]
-        for c in results["comparisons"]:
-            cells = []
-            for path in ("weighted.ap", "weighted.f1_star"):
-                d = c.get(path)
-                if d is None:
-                    cells += ["–", "–"]
-                    continue
-                cells += [_with_ci(d["difference"], d["ci95"]),
-                          f"{'yes' if d['excludes_zero'] else 'no'} / {'yes' if d['intervals_separate'] else 'no'}"]
-            lines.append(f"| `{c['method']}` | " + " | ".join(cells) + " |")
+        lines += _comparisons_table(results["comparisons"])
     lines += INS.markdown(results.get("instruments") or {}, _with_ci)
-    fa = results.get("failure_attribution")
-    if fa and "counts" in fa:
-        lines += [
-            "",
-            f"Failure attribution of `{fa['method']}`: {fa['n_missed']} of {fa['n_gt_components']} GT components "
-            f"missed (sIoU < {fa['siou_missed']} at threshold {fa['threshold']:.4g}); crops in `failures/`.",
-            "",
-            "| cause | components | meaning |",
-            "|---|---|---|",
-        ]
-        lines += [f"| {c} | {fa['counts'][c]} | {FA.CAUSE_TEXT[c]} |" for c in FA.CAUSES]
-    elif fa:
-        lines += ["", f"Failure attribution: skipped ({fa.get('skipped')})."]
+    if results.get("failure_attribution"):
+        lines += _attribution_table(results["failure_attribution"])
     return "\n".join(lines) + "\n"
 
 
@@ -250,6 +325,26 @@ def _attribution_target(methods: list[Method]) -> Method | None:
     return next((m for m in detectors if m.name == "ours"), detectors[0] if detectors else None)
 
 
+def operating_point(model: str, fpr: float) -> dict:
+    """The model's calibrated threshold at ID pixel false-positive rate ``fpr``: ``{"threshold",
+    "fpr", "id_images", "pixels"}`` from the operating point in the calibration beside the model
+    (the one ``Detector.operating_point`` reads), or ``{"threshold": None, "missing": why}``."""
+    from anomsynth.analysis.fusion import Calibration, calibration_path
+
+    path = calibration_path(model)
+    point = None if path is None else Calibration.load(path).operating_point
+    if point is None:
+        why = "the model has no calibration" if path is None else "the model's calibration has no operating point"
+        return {"threshold": None, "fpr": fpr, "missing": why}
+    return {"threshold": point.threshold_at(fpr), "fpr": fpr, "id_images": point.id_images, "pixels": point.pixels}
+
+
+def on_detector_scale(method: Method) -> bool:
+    """Is the method's map on the detector's calibrated scale (the run's analysis, unchanged)? Only
+    then does the operating point's threshold apply to it."""
+    return not method.is_baseline and not method.analysis
+
+
 def _rules(config) -> SizeRules | None:
     if config.min_pred_size is None and config.min_gt_size is None:
         return None
@@ -273,8 +368,11 @@ def write_report(config, methods: list[Method], items, frequencies: dict, cache,
         np.zeros((0, len(names)), np.int64)
     target = _attribution_target(methods) if getattr(config, "attribution", True) else None
     collector = _Attribution(target, items, cache, source) if target else None
+    point = operating_point(config.model, config.calibrated_fpr)
+    calibrated = None if point["threshold"] is None else (point["threshold"], point["fpr"])
     rows = [evaluate_method(m, names, cache, source, table, config.bins, _rules(config), draws, soft,
-                            collector if m is target else None) for m in methods]
+                            collector if m is target else None, calibrated if on_detector_scale(m) else None)
+            for m in methods]
     out = Path(config.out)
     comparisons = compare(rows, target.name if target else "ours", authors)
     class_names = source.class_names
@@ -290,6 +388,7 @@ def write_report(config, methods: list[Method], items, frequencies: dict, cache,
         "class_frequency_frames": frequencies.get("frames"),
         "wall_seconds": wall_seconds, "images_computed": n_computed, "workers": config.workers,
         "created": time.strftime("%Y-%m-%d %H:%M:%S"), "host": platform.node(),
+        "operating_point": point,
         "methods": [{k: v for k, v in r.items() if k != "_samples"} for r in rows],
         "comparisons": comparisons,
     }
@@ -307,4 +406,4 @@ def write_report(config, methods: list[Method], items, frequencies: dict, cache,
     return results
 
 
-__all__ = ["compare", "markdown_table", "plot_curves", "write_report"]
+__all__ = ["compare", "markdown_table", "plot_curves", "write_report", "operating_point", "on_detector_scale"]

@@ -6,8 +6,9 @@ n_k = round(k S / K), k = 1..K: the last one is n = S, and its map is the final 
 computed from the final edited image by the detector's full analysis. (The last step's mu0 is
 *not* the final image under guidance: the last DDIM step still adds the guidance correction.)
 
-Intermediate maps are scored by :class:`InputAnalysis` (the detector's analyzer, no t-SNE, the
-input's segments reused), the edit's samples combined by the sample rule like the final map;
+Intermediate maps are scored by the detector's analyzer on the input the detection prepared
+(:meth:`Analyzer.analyze_edits <anomsynth.analysis.analyze.Analyzer.analyze_edits>`: the input's
+segments and content null reused, no t-SNE), the edit's samples combined by the sample rule like the final map;
 ``preview_maps`` and ``exact=True`` give the same maps since the analysis runs at the model's
 resolution (the flag is kept for callers that pass it).
 """
@@ -23,7 +24,6 @@ import torch
 
 from anomsynth.diffusion.sampler import StepRecord
 from anomsynth.errors import AnomsynthError
-from anomsynth.explore.input_analysis import InputAnalysis
 from anomsynth.imageio import from_model_range
 from anomsynth.pipeline import Detection, Detector
 
@@ -79,10 +79,12 @@ def detect_anytime(detector: Detector, image: torch.Tensor, k: int, seed: int | 
     detection = detector.detect(image, seed=seed, callback=on_step)
     started = time.perf_counter()
     points = sorted(kept)
-    shared = InputAnalysis(detector.analyzer, detection.input, segment_levels=detection.analysis.segment_levels)
+    analyzer = detector.analyzer
+    prepared = detection.prepared or analyzer.prepare(detection.input, tuple(detection.edited_model.shape[-2:]),
+                                                      detection.analysis.segment_levels)
     previews = [kept[n][1][0] for n in points]  # sample 0's
     # every sample's mu0 scored like the final edits (``exact`` changes nothing), then combined as detect does
-    maps = [shared.sample_map(list(kept[n][1])) for n in points]
+    maps = [analyzer.analyze_edits(prepared, kept[n][1], embedding="none").anomaly for n in points]
     steps_done = points + [last[0]]  # the final image: after every step (or the stop)
     return AnytimeResult(detection, steps_done, [kept[n][0] for n in points] + [0], maps + [detection.anomaly],
                          previews + [detection.edited_model], exact, {"anytime": time.perf_counter() - started})

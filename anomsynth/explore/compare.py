@@ -25,7 +25,6 @@ from anomsynth.diffusion.edit import edit_images, sample_batch
 from anomsynth.diffusion.guidance import get_guidance
 from anomsynth.diffusion.sampler import StepRecord
 from anomsynth.errors import AnomsynthError
-from anomsynth.explore.input_analysis import InputAnalysis
 from anomsynth.pipeline import Detector
 
 ModeCallback = Callable[[str, StepRecord], "bool | None"]
@@ -94,8 +93,8 @@ def parse_modes(text: str | Sequence[str]) -> list[str]:
 def compare_modes(detector: Detector, image: torch.Tensor, modes: Sequence[str], seed: int | None = None,
                   callback: ModeCallback | None = None) -> CompareResult:
     """Edit ``image`` (3, H, W) in [0, 1] with each guidance mode (the detector's other edit
-    settings, one seed), analyse every edit against the input (input features and segments
-    computed once). ``callback(mode, record)`` sees every step; True stops the whole comparison
+    settings, one seed), analyse every edit against the input (prepared once: its segments
+    and content null). ``callback(mode, record)`` sees every step; True stops the whole comparison
     (modes not run are left out)."""
     modes = parse_modes(modes)
     seed = detector.config.edit.seed if seed is None else int(seed)
@@ -120,9 +119,11 @@ def compare_modes(detector: Detector, image: torch.Tensor, modes: Sequence[str],
             stopped = True
             break
     edited_at = time.perf_counter()
-    shared = InputAnalysis(detector.analyzer, image)
-    maps = [shared.sample_map(list(edits[m].edited_model)) for m in edits]  # over the samples, as detect
+    analyzer = detector.analyzer
+    prepared = analyzer.prepare(image, tuple(next(iter(edits.values())).edited_model.shape[-2:]))
+    maps = [analyzer.analyze_edits(prepared, edits[m].edited_model, embedding="none").anomaly  # as detect does
+            for m in edits]
     runs = {m: ModeRun(m, edits[m].edited[0], edits[m].edited_model[0], maps[k], *trajectories[m])
             for k, m in enumerate(edits)}
     timings = {"edit": edited_at - started, "analysis": time.perf_counter() - edited_at}
-    return CompareResult(image, seed, runs, shared.segment_ids, timings, stopped)
+    return CompareResult(image, seed, runs, prepared.segment_ids, timings, stopped)

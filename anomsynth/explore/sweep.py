@@ -7,8 +7,8 @@ the edit shown is sample 0's.
 ``t_start = None`` means "from pure noise at T" (the library's convention, as in
 :class:`~anomsynth.diffusion.edit_config.EditConfig`); otherwise the input is noised to t_start
 (paper units 1..T) and denoised from there. Each cell's sample 0 is
-exactly an ``edit`` run with those settings and the seed; its map is scored against the input with the
-input's features and segments computed once. Per cell: the anomaly map's and the RGB change's
+exactly an ``edit`` run with those settings and the seed; its map is scored against the input prepared
+once (its segments and content null). Per cell: the anomaly map's and the RGB change's
 mean over the image, and inside / outside a ground-truth mask when one is given, with the map's
 average precision against the mask (scikit-learn's ``average_precision_score``).
 """
@@ -22,11 +22,9 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
-from anomsynth.analysis.score import rgb_difference
 from anomsynth.diffusion.edit import edit_images, sample_batch
 from anomsynth.diffusion.sampler import StepRecord
 from anomsynth.errors import AnomsynthError
-from anomsynth.explore.input_analysis import InputAnalysis, change_outside_inside
 from anomsynth.pipeline import Detector
 
 
@@ -71,6 +69,15 @@ def parse_numbers(text: str, kind=float, name: str = "values") -> list:
     return values
 
 
+def change_outside_inside(values: np.ndarray, mask: np.ndarray | None) -> dict[str, float]:
+    """Mean of a map ``(H, W)`` over all pixels, and inside / outside a boolean ``mask`` (H, W)."""
+    out = {"mean": float(values.mean())}
+    if mask is not None:
+        out["inside"] = float(values[mask].mean()) if mask.any() else float("nan")
+        out["outside"] = float(values[~mask].mean()) if (~mask).any() else float("nan")
+    return out
+
+
 def cell_stats(anomaly: np.ndarray, rgb_change: np.ndarray, mask: np.ndarray | None) -> dict:
     """Summary numbers of one cell (see the module docstring)."""
     stats = {"anomaly": change_outside_inside(anomaly, mask), "rgb_change": change_outside_inside(rgb_change, mask)}
@@ -102,12 +109,11 @@ def sweep(detector: Detector, image: torch.Tensor, strengths: Sequence[float], t
             batch, seeds = sample_batch([image], [seed], config.samples)
             edits.append(edit_images(detector.denoiser, batch, config, seeds, callback))
     edited_at = time.perf_counter()
-    shared = InputAnalysis(detector.analyzer, image)
-    maps = [shared.sample_map(list(e.edited_model)) for e in edits]  # over the samples, as detect
-    rgb = []
-    for e in edits:
-        aligned = shared.aligned(list(e.edited_model))
-        rgb.append(rgb_difference(shared.image[None].expand_as(aligned), aligned).numpy().mean(0).astype(np.float32))
+    analyzer = detector.analyzer
+    prepared = analyzer.prepare(image, tuple(edits[0].edited_model.shape[-2:]))
+    analyses = [analyzer.analyze_edits(prepared, e.edited_model, embedding="none") for e in edits]  # as detect
+    maps = [a.anomaly for a in analyses]
+    rgb = [a.rgb_difference for a in analyses]  # the mean over the samples
     cells, k = [], 0
     for strength in strengths:
         for t in t_starts:

@@ -27,7 +27,7 @@ import torch
 from anomsynth.analysis.analyze import AnalyzerConfig
 from anomsynth.diffusion.edit import EditConfig
 from anomsynth.errors import AnomsynthError
-from anomsynth.imageio import load_image, resize
+from anomsynth.imageio import limit_side, load_image
 from anomsynth.pipeline import DetectorConfig, default_analysis
 
 MAX_SIDE = 512  # larger inputs are downscaled (keeping the aspect) before the edit and the analysis
@@ -137,10 +137,13 @@ def analysis_cli_args(analysis: AnalyzerConfig) -> list[str]:
     return [arg for name in ANALYSIS_FIELDS for arg in (f"--{name}", str(getattr(analysis, name)))]
 
 
-def command_line(config: DetectorConfig, image: str = "INPUT.png", out: str = "OUT", model_args=()) -> str:
-    """The equivalent ``python -m anomsynth detect ...`` command of one run."""
+def command_line(config: DetectorConfig, image: str = "INPUT.png", out: str = "OUT", model_args=(),
+                 max_side: int | None = MAX_SIDE) -> str:
+    """The equivalent ``python -m anomsynth detect ...`` command of one run (``--max-side``: the
+    app's downscale of large uploads, :func:`prepare_input`)."""
     args = ["python", "-m", "anomsynth", "detect", image, "-o", out, *model_args,
-            *config.edit.cli_args(), *analysis_cli_args(config.analysis)]
+            *config.edit.cli_args(), *analysis_cli_args(config.analysis),
+            *(["--max-side", str(max_side)] if max_side is not None else [])]
     return shlex.join(args)
 
 
@@ -176,11 +179,10 @@ def prepare_input(value: Any, max_side: int = MAX_SIDE) -> tuple[torch.Tensor, l
         raise AnomsynthError(message) from None
     notes = conversion_notes(source, name)
     h, w = image.shape[-2:]
-    if max(h, w) > max_side:
-        scale = max_side / max(h, w)
-        size = (max(1, round(h * scale)), max(1, round(w * scale)))
-        image = resize(image, size)
-        notes.append(f"{name} is {w}x{h}; downscaled to {size[1]}x{size[0]} for the edit and the analysis")
+    image = limit_side(image, max_side)  # the same function as detect --max-side
+    if tuple(image.shape[-2:]) != (h, w):
+        notes.append(f"{name} is {w}x{h}; downscaled to {image.shape[-1]}x{image.shape[-2]} for the edit and "
+                     "the analysis")
     return image, notes
 
 

@@ -127,8 +127,9 @@ class PerfectEdits:
             segment_levels = np.asarray(segment_levels, dtype=np.int64)
         image, twin = load_image(example.image_path), load_image(example.twin_path)
         with self.pool.lease(choice) as denoiser:
-            ideal = Detector(config, denoiser=denoiser).analyzer(image, twin, segment_ids=segment_levels,
-                                                                 embedding="none")
+            analyzer = Detector(config, denoiser=denoiser).analyzer
+            prepared = analyzer.prepare(image, tuple(twin.shape[-2:]), segment_levels)
+            ideal = analyzer.analyze_edits(prepared, [twin], embedding="none")
         memory.release()
         return twin, SimpleNamespace(anomaly=ideal.anomaly, segment_ids=ideal.segment_ids)  # the two maps drawn
 

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from anomsynth.analysis.operating_point import OperatingPoint, format_fpr
 from anomsynth.pipeline import Detection
 from anomsynth.viz import heatmap, overlay, resize_nearest, segment_boundaries, side_by_side, to_uint8
 
@@ -45,6 +46,7 @@ class Result:
     segment_levels: np.ndarray | None = None  # (L, H, W) int32 the segmentations the map is pooled over
     library_settings: dict = field(default_factory=dict)  # the settings in the library's units (command.txt's)
     domain: dict | None = None  # the domain check's report (DomainReport.to_dict()), where there is one
+    operating_point: OperatingPoint | None = None  # the calibration's ID score distribution (None: not measured)
 
     @property
     def shown_edit(self) -> np.ndarray:
@@ -53,8 +55,10 @@ class Result:
 
 
 def result_from_detection(detection: Detection, label: str, settings: dict, command: str,
-                          ground_truth: np.ndarray | None = None, library_settings: dict | None = None) -> Result:
-    """What the page keeps of a :class:`Detection` (``settings``: the page's values)."""
+                          ground_truth: np.ndarray | None = None, library_settings: dict | None = None,
+                          operating_point: OperatingPoint | None = None) -> Result:
+    """What the page keeps of a :class:`Detection` (``settings``: the page's values;
+    ``operating_point``: the detector's, :attr:`Detector.operating_point`)."""
     a = detection.analysis
     image = to_uint8(detection.input)
     h, w = image.shape[:2]
@@ -74,7 +78,8 @@ def result_from_detection(detection: Detection, label: str, settings: dict, comm
                   dict(detection.timings), None if detection.composite is None else to_uint8(detection.composite),
                   uncertainty=detection.uncertainty if several else None, segment_levels=levels,
                   library_settings=dict(library_settings or {}),
-                  domain=domain.to_dict() if domain is not None and hasattr(domain, "to_dict") else None)
+                  domain=domain.to_dict() if domain is not None and hasattr(domain, "to_dict") else None,
+                  operating_point=operating_point)
 
 
 def uncertainty_picture(values: np.ndarray) -> tuple[np.ndarray, tuple[float, float]]:
@@ -156,14 +161,23 @@ def scores(anomaly: np.ndarray, truth: np.ndarray | None, threshold: float) -> d
             "precision": precision, "recall": recall, "flagged": float(predicted.mean())}
 
 
+def id_rate_text(point: OperatingPoint | None, threshold: float) -> str:
+    """The threshold's false-positive rate on the ID calibration images, as the page writes it."""
+    if point is None:
+        return "no ID false-positive rate: the model's calibration has none (python -m anomsynth calibrate)"
+    return f"{format_fpr(point.fpr_at(threshold))} of ID pixels above (the calibration images' false-positive rate)"
+
+
 def scores_text(result: Result, threshold: float) -> str:
     s = scores(result.anomaly, result.ground_truth, threshold)
     flagged = float((result.anomaly >= threshold).mean())
+    rate = id_rate_text(result.operating_point, threshold)
     if s is None:
-        return (f"threshold {threshold:.3f}: {100 * flagged:.1f}% of the pixels flagged (no ground truth for "
-                "this image: pick an example to see AP and F1)")
-    return (f"**AP {s['ap']:.3f}** (all thresholds) · at threshold {threshold:.3f}: **F1 {s['f1']:.3f}** "
-            f"(precision {s['precision']:.2f}, recall {s['recall']:.2f}), {100 * flagged:.1f}% flagged")
+        return (f"threshold {threshold:.3f}: **{rate}**; {100 * flagged:.1f}% of this image's pixels flagged "
+                "(no ground truth for this image: pick an example to see AP and F1)")
+    return (f"**AP {s['ap']:.3f}** (all thresholds) · at threshold {threshold:.3f} (**{rate}**): "
+            f"**F1 {s['f1']:.3f}** (precision {s['precision']:.2f}, recall {s['recall']:.2f}), "
+            f"{100 * flagged:.1f}% flagged")
 
 
 def comparison_figure(results: list[Result], threshold: float) -> np.ndarray:

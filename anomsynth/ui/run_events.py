@@ -12,6 +12,7 @@ import logging
 import shutil
 import tempfile
 import threading
+import time
 import traceback
 from collections.abc import Iterator
 from pathlib import Path
@@ -80,6 +81,9 @@ def _modes(values: dict) -> list[str]:
 
 
 def _label(config) -> str:
+    """``reverse 3e3``; ``none`` alone (without guidance a strength means nothing)."""
+    if config.edit.guidance == "none":
+        return "none"
     return f"{config.edit.guidance} {config.edit.strength:.0e}".replace("e+0", "e")
 
 
@@ -116,6 +120,7 @@ def paper_requested(server, values: dict):
 
 
 def _run(server, values, s: Session, stop, progress) -> Iterator[dict]:
+    clicked = time.perf_counter()  # the summary's time: click to done, over every mode
     pool, device, stream_every = server.pool, server.device, server.stream_every
     paper = paper_requested(server, values)
     choice, model_args = (ModelChoice("paper", paper.model_spec), paper_cli_args(paper)) if paper \
@@ -171,7 +176,7 @@ def _run(server, values, s: Session, stop, progress) -> Iterator[dict]:
                 command = command_line(config, image=_file_name(values["image"]), model_args=model_args)
                 result = result_from_detection(outcome.detection, _label(config),
                                                dict(settings, guidance=config.edit.guidance), command, truth,
-                                               library_settings(config))
+                                               library_settings(config), detector.operating_point)
                 results.append(result)
                 outcomes.append(outcome)
                 if k == 0:
@@ -189,7 +194,7 @@ def _run(server, values, s: Session, stop, progress) -> Iterator[dict]:
     if server.perfect is not None and paper is None:  # an example: its perfect edit is ready before the click
         server.perfect.get(key, choice, results[0].settings, results[0].segment_levels)
     out = map_outputs(s, results[0])
-    out.update(_final_outputs(s, results[0], outcomes[0], run_dir, recorder, notes, device))
+    out.update(_final_outputs(s, results[0], outcomes, run_dir, recorder, notes, device, clicked))
     yield out
 
 
@@ -216,8 +221,9 @@ def _finish_recording(recorder, outcomes) -> None:
     recorder.close()
 
 
-def _final_outputs(s: Session, result, outcome: Outcome, run_dir: Path, recorder, notes, device) -> dict:
-    frames = outcome.frames
+def _final_outputs(s: Session, result, outcomes: list[Outcome], run_dir: Path, recorder, notes, device,
+                   clicked: float) -> dict:
+    frames = outcomes[0].frames
     n = len(frames)
     out = {"tsne": result.tsne, "segment_view": result.segments,
            "rgb": heatmap(result.rgb_difference, vmin=0.0, vmax=1.0, cmap="inferno"),
@@ -229,7 +235,7 @@ def _final_outputs(s: Session, result, outcome: Outcome, run_dir: Path, recorder
            "stop": gr.update(interactive=False), "state": s,
            "inpainted": None, "inpaint_status": "",  # an earlier run's inpainting is not this one's
            "perfect": None, "perfect_status": "",  # nor its perfect-edit comparison
-           "status": _summary(s, outcome, device, notes),
+           "status": _summary(s, outcomes, device, notes, time.perf_counter() - clicked),
            **uncertainty_outputs(result), "domain_notice": domain_notice(result.domain)}
     if recorder is not None:
         out["rrd"] = str(recorder.path) if hasattr(recorder, "path") else str(run_dir / "steps.rrd")
@@ -258,14 +264,17 @@ def domain_notice(report: dict | None):
     return gr.update(value=f"### ⚠ Outside the model's world{numbers}\n{report.get('message', '')}", visible=True)
 
 
-def _summary(s: Session, outcome: Outcome, device: str, notes) -> str:
-    d, result = outcome.detection, s.results[0]
-    t = d.timings
+def _summary(s: Session, outcomes: list[Outcome], device: str, notes, elapsed: float) -> str:
+    """The status line: ``elapsed`` is click to done, over every mode; edit and analysis summed over them."""
+    result = s.results[0]
     st = result.settings
     modes = ", ".join(r.label for r in s.results)
-    parts = [f"**{'stopped' if d.stopped else 'done'}** in {outcome.elapsed:.1f} s on {device}: "
-             f"{outcome.steps_done} {str(st['sampler']).upper()} steps, {modes}, features {st['features']}, "
-             f"seed {st['seed']}; edit {t.get('edit', 0):.1f} s, analysis {t.get('analysis', 0):.1f} s; anomaly score "
+    stopped = any(o.detection.stopped for o in outcomes)
+    edit, analysis = (sum(o.detection.timings.get(k, 0.0) for o in outcomes) for k in ("edit", "analysis"))
+    parts = [f"**{'stopped' if stopped else 'done'}** in {elapsed:.1f} s on {device}"
+             f"{f' (click to done, {len(outcomes)} modes)' if len(outcomes) > 1 else ''}: "
+             f"{outcomes[0].steps_done} {str(st['sampler']).upper()} steps, {modes}, features {st['features']}, "
+             f"seed {st['seed']}; edit {edit:.1f} s, analysis {analysis:.1f} s; anomaly score "
              f"range {float(np.min(result.anomaly)):.3f}–{float(np.max(result.anomaly)):.3f}."]
     parts += [f"*{n}*" for n in notes]
     return "  \n".join(parts)

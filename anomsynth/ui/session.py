@@ -10,7 +10,7 @@ from anomsynth.ui.model_pool import ModelChoice
 from anomsynth.ui.panels import Result
 from anomsynth.ui.streaming import Frames
 
-MAX_PINNED = 3
+MAX_PINNED = 6  # more than the guidance modes, so a compare of all of them pins whole
 
 
 @dataclass

@@ -7,6 +7,7 @@ import math
 
 import gradio as gr
 
+from anomsynth.analysis.operating_point import DEFAULT_FPR
 from anomsynth.analysis.score import flag_threshold
 from anomsynth.ui.panels import (
     Result,
@@ -25,9 +26,13 @@ SCORE_NAMES = {
 }
 
 
-def default_threshold(maps) -> float:
-    """The flag threshold (:func:`~anomsynth.analysis.score.flag_threshold`) of the maps' shared
-    colour scale, rounded for the slider."""
+def default_threshold(maps, point=None) -> float:
+    """Where the threshold slider starts: the score above which 1 % of the ID calibration pixels
+    lie (``point``, the calibration's :class:`~anomsynth.analysis.operating_point.OperatingPoint`);
+    without one the flag threshold (:func:`~anomsynth.analysis.score.flag_threshold`) of the maps'
+    shared colour scale, rounded for the slider."""
+    if point is not None:
+        return point.threshold_at(DEFAULT_FPR)
     return round(flag_threshold(shared_scale(maps)[1]), 4)
 
 
@@ -56,13 +61,26 @@ def map_outputs(s: Session, result: Result) -> dict:
     """The main panels of ``result``: its map on the scale shared with the compared results."""
     shown = s.shown()
     scale = shared_scale([r.anomaly for r in shown])
-    s.threshold = default_threshold([result.anomaly])  # half the main map's maximum
+    point = result.operating_point
+    s.threshold = default_threshold([result.anomaly], point)  # 1 % ID pixel FPR; else half the map's maximum
+    low, high = min(scale[0], s.threshold), max(scale[1], s.threshold)  # the start lies on the slider
     return {"results": gr.update(visible=True), "input": result.input, "edited": result.shown_edit,
             "anomaly": map_picture(result.anomaly, scale),
             "anomaly_bar": colourbar(scale, bar_label(shown)),
-            "threshold": gr.update(minimum=math.floor(scale[0] * 1e4) / 1e4, maximum=math.ceil(scale[1] * 1e4) / 1e4,
-                                   value=s.threshold, step=max(1e-4, round((scale[1] - scale[0]) / 200, 4))),
+            "threshold": gr.update(minimum=math.floor(low * 1e4) / 1e4, maximum=math.ceil(high * 1e4) / 1e4,
+                                   value=s.threshold, step=max(1e-4, round((scale[1] - scale[0]) / 200, 4)),
+                                   info=slider_info(point)),
             **threshold_outputs(s.threshold, s)}
+
+
+def slider_info(point) -> str:
+    """The slider's scale in words: where it starts, and what the rate beside it means."""
+    if point is None:
+        return ("anomaly score; starts at half the map's maximum (the model's calibration has no ID "
+                "false-positive rates)")
+    return (f"anomaly score; starts at {point.threshold_at(DEFAULT_FPR):.3f}, the score that "
+            f"{100 * DEFAULT_FPR:g} % of the pixels of the {point.id_images} in-distribution calibration images "
+            "exceed; beside the mask: the rate of the chosen threshold")
 
 
 def threshold_outputs(threshold, state) -> dict:
@@ -84,16 +102,17 @@ def threshold_outputs(threshold, state) -> dict:
 
 
 def pin(state) -> dict:
+    """Pin the last run: every mode of a compare."""
     s = session(state)
     if not s.results:
         gr.Warning("run first, then pin the result to compare it with the next run")
         return {}
-    current = s.results[0]
-    if id(current) in s.pinned_from:
+    new = [r for r in s.results if id(r) not in s.pinned_from]
+    if not new:
         gr.Info("this result is pinned already")
         return {}
-    s.pinned = (s.pinned + [Result(**{**current.__dict__, "label": current.label + " (pinned)"})])[-MAX_PINNED:]
-    s.pinned_from.add(id(current))
+    s.pinned = (s.pinned + [Result(**{**r.__dict__, "label": r.label + " (pinned)"}) for r in new])[-MAX_PINNED:]
+    s.pinned_from.update(id(r) for r in new)
     out = threshold_outputs(s.threshold, s)
     out["pins"] = f"{len(s.pinned)} pinned: " + ", ".join(r.label for r in s.pinned)
     return out
