@@ -10,5 +10,5 @@ Layout: ``diffusion`` (schedules, denoisers, guidance, samplers, training), ``an
 
 from anomsynth.errors import AnomsynthError
 
-__version__ = "0.1.0"
+__version__ = "0.4.0"  # the one version string (pyproject.toml reads it)
 __all__ = ["AnomsynthError", "__version__"]
