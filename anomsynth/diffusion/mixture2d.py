@@ -29,7 +29,7 @@ import torch
 from torch import nn
 
 from anomsynth.diffusion.denoiser import Denoiser
-from anomsynth.diffusion.noise_schedule import NoiseSchedule, broadcast
+from anomsynth.diffusion.noise_schedule import NoiseSchedule
 from anomsynth.errors import AnomsynthError
 
 
@@ -185,7 +185,7 @@ class MixtureOptimalDenoiser(nn.Module):
         i = int(torch.as_tensor(index).reshape(-1)[0])
         if i not in self._levels:
             a = float(self.alpha_bar[i])
-            m, s = self.mixture.means, self.mixture.covs
+            s = self.mixture.covs
             noisy = self.mixture.noisy(a)
             inv = torch.linalg.inv(noisy.covs)
             gain = math.sqrt(a) * s @ inv  # G_k = sqrt(a) S_k C_k^-1

@@ -181,18 +181,20 @@ def directions(dims: int, count: int = DIRECTIONS) -> torch.Tensor:
 def sliced_distance(samples: torch.Tensor, target: GaussianMixture, seed: int = 0,
                     quantiles: torch.Tensor | None = None) -> tuple[float, float]:
     """Sliced W1 between samples (N, D) and the exact target, and its bootstrap 95 % half-width;
-    ``quantiles`` (L, N): the target's projected quantiles, when already computed."""
+    ``quantiles`` (L, N): the target's projected quantiles, when already computed.
+
+    A resample's sorted projections are the sorted projections taken at the resample's sorted
+    indices, so each resample sorts N integers once, not N values per direction."""
     u = directions(target.dims)
     n = samples.shape[0]
     quantiles = projected_quantiles(target, u, n) if quantiles is None else quantiles  # (L, N)
-    projected = (samples @ u.T).T.contiguous()  # (L, N)
-
-    def distance(values: torch.Tensor) -> torch.Tensor:  # (..., L, N) -> (...)
-        return (values.sort(dim=-1).values - quantiles).abs().mean(dim=(-2, -1))
-
-    index = torch.randint(n, (BOOTSTRAP, 1, n), generator=torch.Generator().manual_seed(seed))
-    spread = float(distance(torch.take_along_dim(projected[None], index, dim=-1)).std())
-    return float(distance(projected)), Z95 * spread
+    ordered = (samples @ u.T).T.sort(dim=-1).values  # (L, N)
+    distance = float((ordered - quantiles).abs().mean())
+    generator = torch.Generator().manual_seed(seed)
+    picks = torch.randint(n, (BOOTSTRAP, n), generator=generator).sort(dim=-1).values  # (B, N)
+    resampled = ordered[:, picks].transpose(0, 1)  # (B, L, N), each row sorted
+    spread = float((resampled - quantiles).abs().mean(dim=(-2, -1)).std())
+    return distance, Z95 * spread
 
 
 def summarise(samples: np.ndarray, target: GaussianMixture, seed: int = 0, quantiles=None) -> dict:
