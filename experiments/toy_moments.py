@@ -28,7 +28,8 @@ M, S, Y, LAM = 0.5, 0.3, -0.5, 2.0
 STEP_COUNTS = (10, 20, 50, 100, 200, 500, 1000)
 
 
-def final_moments(alpha_bar: list[float], sampler: str, steps: int | None, rule: str, lam: float) -> tuple[float, float]:
+def final_moments(alpha_bar: list[float], sampler: str, steps: int | None, rule: str,
+                  lam: float) -> tuple[float, float]:
     """(mean, variance) of the final sample of the default problem (see scalar_moments)."""
     return scalar_moments(alpha_bar, M, S, Y, lam, sampler, steps, rule)
 

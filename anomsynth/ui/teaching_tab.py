@@ -4,15 +4,16 @@ from __future__ import annotations
 
 import gradio as gr
 
-from anomsynth.diffusion.sampler import SAMPLERS
+from anomsynth.diffusion.edit_config import SAMPLERS
 from anomsynth.errors import AnomsynthError
 from anomsynth.ui.teaching import EXPLANATION, toy_comparison
 
 TEACHING_INTRO = """### Guidance on a 1-D Gaussian, against the exact answer
-The prior is q(x) = N(m, s²) and the denoiser is its closed form, so the only error left is the
-guidance's. Every mode runs with the same noise; the red curve is the exact target
-q(x)·exp(−λ(x−y)²) and `ideal` the exact guidance (closed form, only possible here). Change
-anything: the plot and the table update."""
+The prior is q(x) = N(m, s²) and the denoiser is its closed form, so no network error enters.
+Two errors are left: the sampler's own (a finite number of steps; even `ideal`, the exact
+guidance, misses the target's variance — the right-hand plot, in closed form) and each guidance
+mode's. Every mode runs with the same noise; the red curve is the exact target
+q(x)·exp(−λ(x−y)²). Change anything: the plots and the table update."""
 
 
 def toy_outputs(lam, prior_mean, prior_std, y, sampler, steps, samples):
