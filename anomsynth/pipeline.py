@@ -17,16 +17,21 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from anomsynth import settings
 from anomsynth.analysis.analyze import Analyzer
 from anomsynth.analysis.analyzer_config import AnalyzerConfig
 from anomsynth.analysis.operating_point import OperatingPoint
 from anomsynth.analysis.results import AnalysisResult, PreparedInput
-from anomsynth.diffusion.edit import EditConfig, edit_images, sample_batch
-from anomsynth.diffusion.loaders import Denoiser, load_model
+from anomsynth.devices import AUTO, DEVICE_HELP
+from anomsynth.diffusion.denoiser import Denoiser
+from anomsynth.diffusion.edit import edit_images, sample_batch
+from anomsynth.diffusion.edit_config import EditConfig
+from anomsynth.diffusion.loaders import load_model
 from anomsynth.diffusion.sampler import StepRecord
 from anomsynth.domain import DomainReport, check_domain, load_domain_calibration, model_directory
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import load_image, resize
+from anomsynth.settings import setting
 
 
 def default_analysis() -> AnalyzerConfig:
@@ -51,11 +56,33 @@ def resolve_analysis(analysis: AnalyzerConfig, model: str | Path, device: str | 
 
 
 @dataclass
-class DetectorConfig:
-    model: str = "default"
-    edit: EditConfig = field(default_factory=EditConfig)
-    analysis: AnalyzerConfig = field(default_factory=default_analysis)
-    device: str = "cpu"
+class DetectorConfig(settings.JsonSettings):
+    """The whole method's settings: the model (a spec for :func:`load_model`), the edit, the
+    analysis, the device (``auto``: the first CUDA GPU, else the CPU). Saved and read as JSON
+    (``to_json`` / ``from_json`` / ``save``); ``detect`` writes it into ``detect.json``, which
+    :func:`load_detect_settings` reads back."""
+
+    model: str = setting("default", "the model: default (built-in), a model folder, a model-N.pt, a hub id")
+    edit: EditConfig = setting(help="the edit's settings", default_factory=EditConfig, cli=None)
+    analysis: AnalyzerConfig = setting(help="the analysis' settings", default_factory=default_analysis, cli=None)
+    device: str = setting(AUTO, DEVICE_HELP)
+
+    _what = "detector setting"
+
+    def __post_init__(self):
+        if isinstance(self.model, Path):
+            self.model = str(self.model)
+        settings.check(self)
+
+
+def load_detect_settings(source: str | Path) -> DetectorConfig:
+    """The :class:`DetectorConfig` of a ``detect.json`` (a file or its text): its ``model``,
+    ``edit``, ``analysis`` and ``device`` entries (the rest of it is the run's record)."""
+    record = settings.read_json(source)
+    if not isinstance(record, dict):
+        raise AnomsynthError(f"{source} holds no detect settings (a JSON object is needed)")
+    names = [f.name for f in dataclasses.fields(DetectorConfig)]
+    return DetectorConfig.from_dict({name: record[name] for name in names if name in record})
 
 
 @dataclass

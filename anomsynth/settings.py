@@ -9,7 +9,9 @@ From that one declaration come the config's checks on construction (:func:`check
 (:func:`to_dict` / :func:`from_dict`), the command line's options (:func:`add_options`,
 :func:`option_values`) and the app's controls and their bounds (``anomsynth.ui``).
 
-Metadata keys (all optional): ``help``; ``parse`` (text or JSON value -> value); ``format``
+Metadata keys (all optional): ``help``; ``parse`` (text or JSON value -> value); ``kind`` (the
+value's type, int, float, str or bool, from the default or ``parse``: checked on construction, so
+``samples=2.5`` or ``strength="3e3"`` is refused, not carried to the sampler); ``format``
 (value -> the option's text, e.g. ``(0.5, 1.0)`` -> ``"0.5,1"``); ``choices``; ``min`` / ``max``
 (inclusive; ``min_open`` makes the lower one exclusive), checked on every element of a tuple;
 ``optional`` (None is allowed); ``cli`` (the option's name, ``None``: no option); ``metavar``;
@@ -22,6 +24,8 @@ import argparse
 import dataclasses
 import json
 import math
+import numbers
+import os
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
@@ -42,13 +46,19 @@ def setting(default: Any = dataclasses.MISSING, help: str = "", *, parse: Callab
     if parse is None:
         known = default if default_factory is None else default_factory()
         parse = _parser_for(known)
-    metadata = {"help": help, "parse": _or_none(parse) if optional else parse, "format": format,
+    metadata = {"help": help, "parse": _or_none(parse) if optional else parse, "kind": _kind_of(parse),
+                "format": format,
                 "choices": None if choices is None else tuple(choices), "min": min, "max": max,
                 "min_open": min_open, "optional": optional, "cli": cli, "metavar": metavar, "unit": unit,
                 "typical": typical}
     if default_factory is not None:
         return dataclasses.field(default_factory=default_factory, metadata=metadata)
     return dataclasses.field(default=default, metadata=metadata)
+
+
+def _kind_of(parse: Callable) -> type | None:
+    """The type a field's values have (checked by :func:`check_value`), from its parser."""
+    return {int: int, float: float, str: str, parse_bool: bool}.get(parse)
 
 
 def _parser_for(value) -> Callable:
@@ -126,6 +136,10 @@ def check_value(name: str, meta: dict, value) -> None:
         if meta.get("optional"):
             return
         raise AnomsynthError(f"{name} must be given (it cannot be None)")
+    kind = meta.get("kind")
+    if kind is not None and not _is_kind(value, kind):
+        wanted = {int: "a whole number", float: "a number", str: "a text", bool: "true or false"}[kind]
+        raise AnomsynthError(f"{name} must be {wanted}, got {value!r}")
     choices = meta.get("choices")
     if choices is not None and value not in choices:
         raise AnomsynthError(f"unknown {name} {value!r}; choose one of {', '.join(map(str, choices))}")
@@ -148,10 +162,30 @@ def check_value(name: str, meta: dict, value) -> None:
             raise AnomsynthError(f"{name} must be {allowed}, got {value!r}")
 
 
+def _is_kind(value, kind: type) -> bool:
+    if kind is bool:
+        return isinstance(value, bool)
+    if kind is int:
+        return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+    if kind is float:
+        return isinstance(value, numbers.Real) and not isinstance(value, bool)
+    return isinstance(value, kind)
+
+
 def check(config) -> None:
     """Every declared field of ``config`` against its declaration (run by the configs on creation)."""
     for f in declared(type(config)):
         check_value(f.name, f.metadata, getattr(config, f.name))
+
+
+def settle(config) -> None:
+    """Run on creation: file paths (``os.PathLike``) given for text fields become ``str`` (so the
+    config saves as JSON), then :func:`check`."""
+    for f in declared(type(config)):
+        value = getattr(config, f.name)
+        if f.metadata.get("kind") is str and isinstance(value, os.PathLike):
+            object.__setattr__(config, f.name, os.fspath(value))  # frozen configs too
+    check(config)
 
 
 # --- JSON ---------------------------------------------------------------------------------------
@@ -207,6 +241,40 @@ def dumps(values: dict) -> str:
     return json.dumps(values, indent=2) + "\n"
 
 
+class JsonSettings:
+    """Saving and reading a config as JSON (mixed into the configs): ``to_dict`` / ``from_dict``,
+    ``to_json`` / ``from_json`` (text or a file), ``save(path)``; ``from_dict(c.to_dict()) == c``.
+    ``_what`` names the settings in messages (``unknown edit setting(s) ...``)."""
+
+    _what = "setting"
+
+    def to_dict(self) -> dict:
+        """JSON-able field values (nested configs as dicts)."""
+        return to_dict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict):
+        """Inverse of :meth:`to_dict`; values may be strings (parsed as the command line parses them)."""
+        return from_dict(cls, values, cls._what)
+
+    def to_json(self) -> str:
+        return dumps(self.to_dict())
+
+    @classmethod
+    def from_json(cls, source: str | Path):
+        """From :meth:`to_json`'s text or a file holding it."""
+        return cls.from_dict(read_json(source))
+
+    def save(self, path: str | Path) -> Path:
+        """Write :meth:`to_json` to ``path``; returns it."""
+        path = Path(path)
+        try:
+            path.write_text(self.to_json())
+        except OSError as error:
+            raise AnomsynthError(f"cannot write settings file {path} ({error.strerror})") from None
+        return path
+
+
 # --- command line -------------------------------------------------------------------------------
 
 
@@ -245,7 +313,8 @@ def add_options(group, cls, names: Iterable[str] | None = None, choices: dict | 
                 action: type[argparse.Action] | None = None, nested: bool = True) -> list[str]:
     """One option per declared field of ``cls`` (or those in ``names``), its default, help,
     choices and bounds from the field; ``choices`` narrows them per field; fields of a nested
-    config without an option of its own (e.g. ``sam_settings``) that declare one are added too. Returns the dest names."""
+    config without an option of its own (e.g. ``sam_settings``) that declare one are added too.
+    Returns the dest names."""
     dests = []
     for f in dataclasses.fields(cls):
         if names is not None and f.name not in names:
@@ -266,7 +335,7 @@ def add_options(group, cls, names: Iterable[str] | None = None, choices: dict | 
 def _add_option(group, f: dataclasses.Field, default, narrowed, action) -> str:
     meta = f.metadata
     shown = meta["format"](default) if meta.get("format") and default is not None else default
-    kwargs = dict(type=OptionType(f.name, meta), default=shown, help=meta["help"])
+    kwargs = dict(type=OptionType(f.name, meta), default=shown, help=option_help(meta))
     if narrowed is not None or meta.get("choices") is not None:
         kwargs["choices"] = tuple(narrowed if narrowed is not None else meta["choices"])
     if meta.get("metavar"):
@@ -275,6 +344,34 @@ def _add_option(group, f: dataclasses.Field, default, narrowed, action) -> str:
         kwargs["action"] = action
     group.add_argument(option_name(f), **kwargs)
     return dest_of(f)
+
+
+def option_help(meta: dict) -> str:
+    """A field's help with its allowed range and unit: ``eta ... (in [0, 1])``."""
+    extra = []
+    if meta.get("min") is not None or meta.get("max") is not None:
+        extra.append(interval(meta))
+    if meta.get("unit"):
+        extra.append(meta["unit"])
+    return meta["help"] + (f" ({'; '.join(extra)})" if extra else "")
+
+
+def command_args(config, names: Iterable[str] | None = None) -> list[str]:
+    """The options that give ``config``'s values (fields with an option, None values left out),
+    as :func:`add_options` reads them: ``["--strength", "3000.0", ...]``."""
+    args = []
+    for f in declared(type(config)):
+        value = getattr(config, f.name)
+        if (names is not None and f.name not in names) or option_name(f) is None:
+            continue
+        if value is None:  # "none" where the option's default is not None (t_start: from pure noise)
+            if default_of(f) is not None:
+                args += [option_name(f), "none"]
+            continue
+        text = f.metadata["format"](value) if f.metadata.get("format") else (
+            repr(value) if isinstance(value, float) else str(value))
+        args += [option_name(f), text]
+    return args
 
 
 def dest_of(f: dataclasses.Field) -> str:

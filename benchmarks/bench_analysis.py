@@ -20,7 +20,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
-from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig  # noqa: E402
+from anomsynth.analysis.analyze import Analyzer  # noqa: E402
+from anomsynth.analysis.analyzer_config import AnalyzerConfig  # noqa: E402
 from anomsynth.analysis.embed import joint_embedding  # noqa: E402
 from anomsynth.analysis.fusion import CALIBRATION_FILE, Calibration  # noqa: E402
 from anomsynth.analysis.registry import load_features  # noqa: E402

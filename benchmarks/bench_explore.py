@@ -26,13 +26,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from anomsynth.explore.input_analysis import InputAnalysis  # noqa: E402
 
 from anomsynth.analysis.score import flag_threshold  # noqa: E402
-from anomsynth.diffusion.edit import EditConfig  # noqa: E402
+from anomsynth.diffusion.edit_config import EditConfig  # noqa: E402
 from anomsynth.diffusion.inpaint import inpaint_images  # noqa: E402
 from anomsynth.explore.anytime import detect_anytime  # noqa: E402
 from anomsynth.explore.compare import compare_modes  # noqa: E402
-from anomsynth.explore.input_analysis import InputAnalysis  # noqa: E402
 from anomsynth.explore.uncertainty import detect_samples  # noqa: E402
 from anomsynth.imageio import load_image  # noqa: E402
 from anomsynth.pipeline import Detector, DetectorConfig, default_analysis  # noqa: E402

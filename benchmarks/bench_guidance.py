@@ -20,9 +20,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
-from anomsynth.diffusion.edit import EditConfig, edit_images  # noqa: E402
+from anomsynth.diffusion.edit import edit_images  # noqa: E402
+from anomsynth.diffusion.edit_config import EditConfig, SamplerConfig  # noqa: E402
 from anomsynth.diffusion.guidance import lam_from_strength  # noqa: E402
-from anomsynth.diffusion.sampler import SamplerConfig, guided_steps  # noqa: E402
+from anomsynth.diffusion.sampler import guided_steps  # noqa: E402
 from anomsynth.diffusion.train import TrainConfig, new_denoiser  # noqa: E402
 
 MODES = ("reverse", "reverse-approx", "forward", "mismatched")

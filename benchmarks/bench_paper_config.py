@@ -33,15 +33,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
-from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig  # noqa: E402
+from anomsynth.analysis.analyze import Analyzer  # noqa: E402
+from anomsynth.analysis.analyzer_config import AnalyzerConfig  # noqa: E402
 from anomsynth.analysis.features import CLIP_ARCH, ClipFeatures  # noqa: E402
 from anomsynth.diffusion.ddpm_checkpoints import AUTHORS_PRESETS, V1_TYPE  # noqa: E402
 from anomsynth.diffusion.ddpm_v1_unet import UnetV1  # noqa: E402
 from anomsynth.diffusion.denoiser import Denoiser  # noqa: E402
-from anomsynth.diffusion.edit import EditConfig  # noqa: E402
+from anomsynth.diffusion.edit_config import EditConfig, SamplerConfig  # noqa: E402
 from anomsynth.diffusion.guidance import lam_from_strength  # noqa: E402
 from anomsynth.diffusion.noise_schedule import NoiseSchedule  # noqa: E402
-from anomsynth.diffusion.sampler import SamplerConfig, guided_steps  # noqa: E402
+from anomsynth.diffusion.sampler import guided_steps  # noqa: E402
 from anomsynth.pipeline import Detector, DetectorConfig  # noqa: E402
 
 GOAL_S = 60.0

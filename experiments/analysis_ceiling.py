@@ -26,7 +26,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from sklearn.metrics import average_precision_score  # noqa: E402
 
-from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig  # noqa: E402
+from anomsynth.analysis.analyze import Analyzer  # noqa: E402
+from anomsynth.analysis.analyzer_config import AnalyzerConfig  # noqa: E402
 from anomsynth.data.classes import ood_mask  # noqa: E402
 from anomsynth.data.world import WorldDataset  # noqa: E402
 from anomsynth.imageio import load_image  # noqa: E402

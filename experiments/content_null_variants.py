@@ -33,7 +33,8 @@ from sklearn.ensemble import HistGradientBoostingRegressor  # noqa: E402
 from sklearn.metrics import average_precision_score  # noqa: E402
 from sklearn.neighbors import KNeighborsRegressor  # noqa: E402
 
-from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig  # noqa: E402
+from anomsynth.analysis.analyze import Analyzer  # noqa: E402
+from anomsynth.analysis.analyzer_config import AnalyzerConfig  # noqa: E402
 from anomsynth.analysis.content_null import content_descriptor  # noqa: E402
 from anomsynth.analysis.fusion import CALIBRATION_FILE, Calibration, calibrate, fuse  # noqa: E402
 from anomsynth.analysis.segments import segment_mean  # noqa: E402

@@ -32,8 +32,8 @@ import torch.nn.functional as F  # noqa: E402
 
 from anomsynth.data.classes import ood_mask  # noqa: E402
 from anomsynth.data.rugd import RUGDDataset  # noqa: E402
-from anomsynth.diffusion.edit import EditConfig, edit_images  # noqa: E402
-from anomsynth.diffusion.edit_config import optional_float, optional_int  # noqa: E402
+from anomsynth.diffusion.edit import edit_images  # noqa: E402
+from anomsynth.diffusion.edit_config import EditConfig, optional_float, optional_int  # noqa: E402
 from anomsynth.diffusion.inpaint import InpaintConfig, inpaint_images  # noqa: E402
 from anomsynth.diffusion.loaders import load_model  # noqa: E402
 from anomsynth.imageio import load_image, resize  # noqa: E402

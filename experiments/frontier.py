@@ -39,7 +39,7 @@ def time_methods(methods: str, image_path: str, repeats: int) -> dict:
     """{method: {"cpu_s", "wall_s", "samples", "steps"}} for one map at the image's size, one thread."""
     import torch
 
-    from anomsynth.diffusion.edit import EditConfig
+    from anomsynth.diffusion.edit_config import EditConfig
     from anomsynth.eval.method_names import resolve_all
     from anomsynth.imageio import load_image
     from anomsynth.pipeline import Detector, DetectorConfig

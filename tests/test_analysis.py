@@ -11,7 +11,8 @@ import torch
 from PIL import Image
 
 from anomsynth import viz
-from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig
+from anomsynth.analysis.analyze import Analyzer
+from anomsynth.analysis.analyzer_config import AnalyzerConfig
 from anomsynth.analysis.embed import joint_embedding
 from anomsynth.analysis.registry import load_features
 from anomsynth.analysis.score import cosine_distance_map, orthonormal_span, rgb_difference, ssim_map

@@ -11,7 +11,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig
+from anomsynth.analysis.analyze import Analyzer
+from anomsynth.analysis.analyzer_config import AnalyzerConfig
 from anomsynth.analysis.clip_features import CLIP_MEAN, CLIP_STD, ClipFeatures
 from anomsynth.analysis.registry import load_features
 from anomsynth.analysis.segments import SamArch, SamSettings, load_sam, sam_masks

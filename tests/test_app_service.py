@@ -16,7 +16,7 @@ import pytest
 import torch
 from PIL import Image
 
-from anomsynth.diffusion.edit import EditConfig
+from anomsynth.diffusion.edit_config import EditConfig
 from anomsynth.errors import AnomsynthError
 from anomsynth.pipeline import Detector
 from anomsynth.ui.controls import (

@@ -25,9 +25,9 @@ import pytest
 import torch
 
 from anomsynth.diffusion import sampler as sampler_module
-from anomsynth.diffusion.ddpm_checkpoints import V1_TYPE, prefixed
+from anomsynth.diffusion.ddpm_checkpoints import V1_TYPE, DDPMPytorchSettings, prefixed
 from anomsynth.diffusion.edit_config import EditConfig, SamplerConfig
-from anomsynth.diffusion.loaders import DDPMPytorchSettings, load_model, load_own_model, save_model
+from anomsynth.diffusion.loaders import load_model, load_own_model, save_model
 from anomsynth.errors import AnomsynthError
 
 TESTS = Path(__file__).resolve().parent

@@ -71,7 +71,7 @@ def test_edit_options_are_editconfig_fields_and_cli_args_round_trip():
 
     from anomsynth.cli import build_parser
     from anomsynth.cli.common import edit_config_from_args
-    from anomsynth.diffusion.edit import EditConfig
+    from anomsynth.diffusion.edit_config import EditConfig
 
     parser = build_parser()
     defaults = edit_config_from_args(parser.parse_args(["detect", "in.png", "-o", "out"]))
@@ -95,8 +95,7 @@ def test_edit_options_are_editconfig_fields_and_cli_args_round_trip():
 def test_the_quality_preset_fills_only_the_settings_not_given():
     from anomsynth.cli import build_parser
     from anomsynth.cli.common import edit_config_from_args, preset_help
-    from anomsynth.diffusion.edit import EditConfig
-    from anomsynth.diffusion.edit_config import EDIT_PRESETS, PRESET_NOTES
+    from anomsynth.diffusion.edit_config import EDIT_PRESETS, PRESET_NOTES, EditConfig
 
     quality = EDIT_PRESETS["quality"]
     assert quality and set(quality) <= {"samples", "steps"}  # a point of the speed/quality frontier
@@ -130,7 +129,7 @@ def test_the_quality_preset_fills_only_the_settings_not_given():
 
 
 def test_steps_are_resolved_per_sampler():
-    from anomsynth.diffusion.edit import EditConfig
+    from anomsynth.diffusion.edit_config import EditConfig
 
     assert EditConfig().resolved_steps == 8 and EditConfig().samples == 6  # the validated default
     assert EditConfig().sampler_config(960).steps == 8

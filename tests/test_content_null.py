@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig
+from anomsynth.analysis.analyze import Analyzer
+from anomsynth.analysis.analyzer_config import AnalyzerConfig
 from anomsynth.analysis.content_null import DESCRIPTOR_SIZE, ContentNull, content_descriptor
 from anomsynth.analysis.fusion import Calibration, NullStats, fuse
 from anomsynth.errors import AnomsynthError

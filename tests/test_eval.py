@@ -9,7 +9,7 @@ import pytest
 import torch
 from PIL import Image
 
-from anomsynth.diffusion.edit import EditConfig
+from anomsynth.diffusion.edit_config import EditConfig
 from anomsynth.errors import AnomsynthError
 from anomsynth.eval.baselines import (
     FeatureMapBaseline,

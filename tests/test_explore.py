@@ -8,10 +8,11 @@ import pytest
 import torch
 from PIL import Image
 
-from anomsynth.analysis.analyze import AnalyzerConfig
+from anomsynth.analysis.analyzer_config import AnalyzerConfig
 from anomsynth.cli import main
-from anomsynth.diffusion.edit import EditConfig, edit_images
-from anomsynth.diffusion.sampler import SamplerConfig, guided_steps
+from anomsynth.diffusion.edit import edit_images
+from anomsynth.diffusion.edit_config import EditConfig, SamplerConfig
+from anomsynth.diffusion.sampler import guided_steps
 from anomsynth.errors import AnomsynthError
 from anomsynth.explore.anytime import anytime_points, detect_anytime
 from anomsynth.explore.compare import compare_modes, parse_modes, rms_per_step

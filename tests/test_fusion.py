@@ -10,14 +10,15 @@ import pytest
 import torch
 from skimage.color import deltaE_cie76, rgb2lab
 
-from anomsynth.analysis.analyze import Analyzer, AnalyzerConfig
+from anomsynth.analysis.analyze import Analyzer
+from anomsynth.analysis.analyzer_config import AnalyzerConfig
 from anomsynth.analysis.embed import joint_features
 from anomsynth.analysis.fusion import Calibration, NullStats, calibrate, fuse, null_stats
 from anomsynth.analysis.image_spaces import LabFeatures, TextureFeatures
 from anomsynth.analysis.registry import available_features, load_features
 from anomsynth.analysis.upsample import JBUStack, upsample
 from anomsynth.cli import main
-from anomsynth.diffusion.edit import EditConfig
+from anomsynth.diffusion.edit_config import EditConfig
 from anomsynth.errors import AnomsynthError
 from anomsynth.pipeline import Detector, DetectorConfig
 from anomsynth.pipeline import calibrate as calibrate_detector

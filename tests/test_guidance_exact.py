@@ -13,10 +13,10 @@ import pytest
 import torch
 
 from anomsynth.diffusion.analytic import gaussian_denoiser
-from anomsynth.diffusion.edit_config import EditConfig
+from anomsynth.diffusion.edit_config import EditConfig, SamplerConfig
 from anomsynth.diffusion.guidance import Guidance, get_guidance
 from anomsynth.diffusion.noise_schedule import alpha_bar_at
-from anomsynth.diffusion.sampler import SamplerConfig, guided_steps
+from anomsynth.diffusion.sampler import guided_steps
 from anomsynth.diffusion.toy import SHARED_SETTINGS, ToyExperiment, run_toy
 from anomsynth.errors import AnomsynthError
 

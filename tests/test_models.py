@@ -9,7 +9,8 @@ from denoising_diffusion_pytorch import GaussianDiffusion, Trainer, Unet
 from diffusers import DDPMScheduler, UNet2DModel
 from PIL import Image
 
-from anomsynth.diffusion.loaders import DDPMPytorchSettings, load_model, save_model
+from anomsynth.diffusion.ddpm_checkpoints import DDPMPytorchSettings
+from anomsynth.diffusion.loaders import load_model, save_model
 from anomsynth.errors import AnomsynthError
 
 

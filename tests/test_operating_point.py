@@ -9,7 +9,7 @@ import torch
 
 from anomsynth.analysis.fusion import Calibration, NullStats, save_operating_point
 from anomsynth.analysis.operating_point import OperatingPoint, format_fpr
-from anomsynth.diffusion.edit import EditConfig
+from anomsynth.diffusion.edit_config import EditConfig
 from anomsynth.errors import AnomsynthError
 from anomsynth.pipeline import Detector, DetectorConfig, calibrate
 

@@ -7,11 +7,11 @@ import pytest
 import torch
 from PIL import Image
 
-from anomsynth.analysis.analyze import AnalyzerConfig
+from anomsynth.analysis.analyzer_config import AnalyzerConfig
 from anomsynth.analysis.registry import load_features
 from anomsynth.analysis.unet_features import UNetFeatures
 from anomsynth.cli import main
-from anomsynth.diffusion.edit import EditConfig
+from anomsynth.diffusion.edit_config import EditConfig
 from anomsynth.diffusion.loaders import load_model
 from anomsynth.errors import AnomsynthError
 from anomsynth.pipeline import Detector, DetectorConfig

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from anomsynth.diffusion.edit import EditConfig, edit_images
+from anomsynth.diffusion.edit import edit_images
+from anomsynth.diffusion.edit_config import EditConfig
 from anomsynth.diffusion.loaders import load_model
 from anomsynth.errors import AnomsynthError
 from anomsynth.recording import StepRecorder, read_blueprint, read_recording, read_scalars

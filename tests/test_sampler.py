@@ -8,12 +8,12 @@ from diffusers import DDIMScheduler, DDPMScheduler
 
 from anomsynth.diffusion.analytic import gaussian_denoiser
 from anomsynth.diffusion.denoiser import Prediction
-from anomsynth.diffusion.edit_config import start_index
+from anomsynth.diffusion.edit_config import SamplerConfig, start_index
 from anomsynth.diffusion.guidance import GUIDANCE_MODES, get_guidance, l2_gradient, lam_from_strength, penalty
 from anomsynth.diffusion.loaders import load_model
 from anomsynth.diffusion.noise_schedule import NoiseSchedule, alpha_bar_at
 from anomsynth.diffusion.reverse_steps import DDIMStep, DDPMStep, make_step
-from anomsynth.diffusion.sampler import SamplerConfig, guided_steps, run_sampler, timestep_indices
+from anomsynth.diffusion.sampler import guided_steps, run_sampler, timestep_indices
 from anomsynth.diffusion.toy import ToyExperiment, run_toy
 from anomsynth.errors import AnomsynthError
 
@@ -298,7 +298,8 @@ def test_robust_reverse_guidance_on_a_real_network(tiny_model_dir):
 
 
 def test_robust_scale_flows_from_the_edit_settings(tiny_model_dir):
-    from anomsynth.diffusion.edit import EditConfig, edit_images
+    from anomsynth.diffusion.edit import edit_images
+    from anomsynth.diffusion.edit_config import EditConfig
 
     denoiser = load_model(tiny_model_dir)
     image = torch.rand(3, 16, 20, generator=torch.Generator().manual_seed(3))

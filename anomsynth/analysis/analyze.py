@@ -22,7 +22,7 @@ import time
 import numpy as np
 import torch
 
-from anomsynth.analysis.analyzer_config import COMPARE_AT, FUSED, NULLS, SEGMENTERS, AnalyzerConfig
+from anomsynth.analysis.analyzer_config import FUSED, AnalyzerConfig
 from anomsynth.analysis.embed import joint_embedding, joint_features
 from anomsynth.analysis.extractor import FeatureExtractor
 from anomsynth.analysis.fusion import Calibration, calibrate, fuse
@@ -42,9 +42,9 @@ from anomsynth.analysis.upsample import JBUStack, load_featup_jbu, upsample
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import resize
 
-__all__ = [  # the Analyzer; the names of analyzer_config, results, score, embed and segments it re-exports
-    "Analyzer", "AnalyzerConfig", "AnalysisResult", "PreparedInput", "SAMPLE_RULES", "combine_analyses",
-    "COMPARE_AT", "FUSED", "NULLS", "SEGMENTERS", "orthonormal_span", "joint_features", "superpixel_count",
+__all__ = [  # the Analyzer; the names of results, score, embed and segments it re-exports
+    "Analyzer", "AnalysisResult", "PreparedInput", "SAMPLE_RULES", "combine_analyses",
+    "orthonormal_span", "joint_features", "superpixel_count",
 ]
 
 

@@ -4,8 +4,8 @@ option name; :mod:`anomsynth.settings`), checked on creation (one clear
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
-from pathlib import Path
 
 from anomsynth import settings
 from anomsynth.analysis.fusion import FUSION_RULES
@@ -30,7 +30,7 @@ def parse_sam_kind(value) -> str | SamArch:
 
 
 @dataclass
-class AnalyzerConfig:
+class AnalyzerConfig(settings.JsonSettings):
     """Settings of the analysis. ``features`` is a registry name (see ``available_features()``) or
     ``"fused"``: the spaces in ``fusion``, each calibrated (``calibration``: a file, else each image
     by itself), combined by ``fusion_rule``. Defaults chosen on validation scenes
@@ -76,7 +76,10 @@ class AnalyzerConfig:
                                        "lcb (mean - std over the edits)", choices=tuple(SAMPLE_RULES))
     embedding: str = setting("tsne", "the joint picture of both images' features", choices=EMBEDDINGS)
     channel_chunk: int = setting(64, "feature channels scored at a time (memory)", min=1, cli=None)
-    device: str = setting("cpu", "where the feature networks run", cli=None)
+    device: str = setting("auto", "where the feature networks run: auto (the first CUDA GPU when there is one, "
+                                  "else the CPU), cpu, cuda, cuda:1", cli=None)
+
+    _what = "analysis setting"
 
     def __post_init__(self):
         self.validate()
@@ -84,29 +87,11 @@ class AnalyzerConfig:
     def validate(self) -> None:
         """Every check that needs no model or file, each a one-line AnomsynthError (run on creation;
         the learned JBU's weights are checked by the Analyzer, which may be given them)."""
-        if isinstance(self.sam_kind, SamArch):  # a custom architecture instead of a kind's name
-            settings.check_value("sam_kind", {"optional": False}, self.sam_kind)
-            checked = [f for f in settings.declared(type(self)) if f.name != "sam_kind"]
-        else:
-            checked = settings.declared(type(self))
-        for f in checked:
-            settings.check_value(f.name, f.metadata, getattr(self, f.name))
+        for f in settings.declared(type(self)):
+            value = getattr(self, f.name)
+            if isinstance(value, os.PathLike) and f.metadata.get("kind") is str:
+                setattr(self, f.name, os.fspath(value))  # a file path given as a Path: saved as text
+            if not (f.name == "sam_kind" and isinstance(value, SamArch)):  # a custom architecture: no choices
+                settings.check_value(f.name, f.metadata, getattr(self, f.name))
         if self.features == FUSED and (not self.fusion or FUSED in self.fusion):
             raise AnomsynthError("fused features need a list of feature spaces (e.g. lab,texture,unet)")
-
-    def to_dict(self) -> dict:
-        """JSON-able field values (``sam_settings`` and a custom ``sam_kind`` as objects)."""
-        return settings.to_dict(self)
-
-    @classmethod
-    def from_dict(cls, values: dict) -> AnalyzerConfig:
-        """Inverse of :meth:`to_dict`; values may be strings (parsed as the CLI parses them)."""
-        return settings.from_dict(cls, values, "analysis setting")
-
-    def to_json(self) -> str:
-        return settings.dumps(self.to_dict())
-
-    @classmethod
-    def from_json(cls, source: str | Path) -> AnalyzerConfig:
-        """From :meth:`to_json`'s text or a file holding it."""
-        return cls.from_dict(settings.read_json(source))

@@ -17,6 +17,7 @@ from anomsynth.analysis import image_spaces, unet_features
 from anomsynth.analysis.extractor import FeatureExtractor
 from anomsynth.analysis.feature_weights import OFFLINE_ALTERNATIVES
 from anomsynth.analysis.features import builtin_factories
+from anomsynth.devices import AUTO, resolve_device
 from anomsynth.errors import AnomsynthError
 
 Factory = Callable[..., FeatureExtractor]
@@ -40,10 +41,12 @@ def available_features() -> list[str]:
 
 def load_features(name: str, weights: str | os.PathLike | None = None, device: str = "cpu",
                   **options) -> FeatureExtractor:
-    """Build the extractor ``name`` with weights from ``weights`` (a file), the cache, or online."""
+    """Build the extractor ``name`` with weights from ``weights`` (a file), the cache, or online,
+    on ``device`` (``auto``: :func:`anomsynth.devices.resolve_device`)."""
     if name not in _REGISTRY:
         raise AnomsynthError(f"unknown features {name!r}; choose one of {', '.join(available_features())}")
     if weights is not None and not Path(weights).exists():
         raise AnomsynthError(f"weights file for features {name!r} not found: {weights} "
                              f"(offline alternatives: {OFFLINE_ALTERNATIVES})")
+    device = str(resolve_device(device)) if str(device) == AUTO else device
     return _REGISTRY[name](weights=None if weights is None else str(weights), device=device, **options)

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from anomsynth.devices import resolve_device
 from anomsynth.errors import AnomsynthError
 from anomsynth.settings import setting
 
@@ -77,7 +78,9 @@ def build_sam(kind: str | SamArch = "vit_b"):
 
 
 def load_sam(checkpoint: str | Path, kind: str | SamArch = "vit_b", device: str = "cpu"):
-    """SAM with weights from a local state-dict file (``torch.load(weights_only=True)``, strict)."""
+    """SAM with weights from a local state-dict file (``torch.load(weights_only=True)``, strict), on
+    ``device`` (``auto``: :func:`anomsynth.devices.resolve_device`)."""
+    device = resolve_device(device)
     path = Path(checkpoint)
     if not path.is_file():
         raise AnomsynthError(

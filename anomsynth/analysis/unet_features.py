@@ -16,7 +16,8 @@ import torch
 import torch.nn.functional as F
 
 from anomsynth.analysis.extractor import FeatureExtractor
-from anomsynth.diffusion.loaders import Denoiser, DiffusersUNet, load_model
+from anomsynth.diffusion.denoiser import Denoiser
+from anomsynth.diffusion.loaders import DiffusersUNet, load_model
 from anomsynth.diffusion.noise_schedule import alpha_bar_at, q_sample
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import resize, to_model_range

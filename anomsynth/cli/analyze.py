@@ -21,8 +21,8 @@ from anomsynth.cli.common import (
     add_device_arg,
     analyzer_config_from_args,
     output_folder,
-    resolve_device,
 )
+from anomsynth.devices import resolve_device
 from anomsynth.imageio import load_image
 
 
@@ -37,23 +37,27 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def write_outputs(out: Path, image, result) -> None:
-    """anomaly.npy/png, overlay.png, segments.png, rgbdiff.png, tsne.png, timings.json."""
+def write_outputs(out: Path, image, result, out_of_domain: bool = False) -> None:
+    """anomaly.npy/png, overlay.png, segments.png, rgbdiff.png, tsne.png, timings.json;
+    ``out_of_domain``: the map PNGs carry the mark burned in (:func:`anomsynth.viz.mark`)."""
     from anomsynth import viz
+
+    def maybe_marked(picture):
+        return viz.mark(picture) if out_of_domain else picture
 
     output_folder(out)
     np.save(out / "anomaly.npy", result.anomaly.astype(np.float32))
     heat = viz.heatmap(result.anomaly)
-    viz.save_png(heat, out / "anomaly.png")
-    viz.save_png(viz.overlay(image, heat), out / "overlay.png")
+    viz.save_png(maybe_marked(heat), out / "anomaly.png")
+    viz.save_png(maybe_marked(viz.overlay(image, heat)), out / "overlay.png")
     viz.save_png(viz.segment_boundaries(image, result.segment_ids), out / "segments.png")
-    viz.save_png(viz.heatmap(result.rgb_difference, vmin=0.0), out / "rgbdiff.png")
+    viz.save_png(maybe_marked(viz.heatmap(result.rgb_difference, vmin=0.0)), out / "rgbdiff.png")
     if result.embedding_input is not None:
         h, w = image.shape[-2:]
         scale = max(1, round(min(h, w) / min(result.embedding_input.shape[:2])))
         size = (result.embedding_input.shape[0] * scale, result.embedding_input.shape[1] * scale)
         panels = [viz.resize_nearest(e, size) for e in (result.embedding_input, result.embedding_edited)]
-        viz.save_png(viz.side_by_side(*panels), out / "tsne.png")
+        viz.save_png(maybe_marked(viz.side_by_side(*panels)), out / "tsne.png")
     (out / "timings.json").write_text(json.dumps(result.timings, indent=1))
 
 

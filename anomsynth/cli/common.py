@@ -6,23 +6,21 @@ import argparse
 from contextlib import contextmanager
 from pathlib import Path
 
-import torch
 from tqdm.auto import tqdm
 
 from anomsynth import settings
 from anomsynth.analysis.analyzer_config import AnalyzerConfig
+from anomsynth.devices import AUTO, DEVICE_HELP, resolve_device
 from anomsynth.diffusion.ddpm_checkpoints import DDPMPytorchSettings
 from anomsynth.diffusion.edit_config import EDIT_PRESETS, PRESET_NOTES, EditConfig
 from anomsynth.diffusion.guidance import GUIDANCE_MODES
 from anomsynth.diffusion.loaders import load_model
 from anomsynth.errors import AnomsynthError
 
-DEVICE_HELP = "auto: the first CUDA GPU when there is one, else the CPU (every command's default); or cpu, cuda, cuda:1"
-
 
 def add_device_arg(parser) -> None:
     """``--device``, the same default (``auto``) in every command."""
-    parser.add_argument("--device", default="auto", help=DEVICE_HELP)
+    parser.add_argument("--device", default=AUTO, help=DEVICE_HELP)
 
 
 def add_model_args(parser: argparse.ArgumentParser) -> None:
@@ -38,18 +36,6 @@ def add_model_args(parser: argparse.ArgumentParser) -> None:
     add_device_arg(group)
     group.add_argument("--autocast", action="store_true", help="bfloat16 autocast of the network on CUDA")
     settings.add_options(group, DDPMPytorchSettings)
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except RuntimeError:
-        raise AnomsynthError(f"unknown device {name!r}") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise AnomsynthError("CUDA was asked for but no GPU is available; use --device cpu")
-    return device
 
 
 def model_from_args(args: argparse.Namespace):

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -139,10 +138,9 @@ def run(args: argparse.Namespace) -> int:
             recorder.log_maps(anomaly=values, segments=detection.analysis.segment_ids, image=detection.input,
                               sample=k, batch=len(detection.seeds))
         recorder.close()
-    (out / "detect.json").write_text(json.dumps({
-        "input": str(args.input), "model": str(args.model), "edit": asdict(config.edit), "seeds": detection.seeds,
+    (out / "detect.json").write_text(json.dumps({  # the settings read back by load_detect_settings
+        **config.to_dict(), "input": str(args.input), "seeds": detection.seeds,
         "mean_std": float(detection.uncertainty.mean()),
-        "analysis": {k: v for k, v in asdict(config.analysis).items() if k != "sam_settings"},
         "timings": detection.timings, "seconds": elapsed, "max_side": args.max_side,
         "mask": {"threshold": threshold, "id_fpr": id_fpr, "chosen_by": chosen, "flagged": flagged},
         **({"anytime": {"steps_done": anytime.steps_done, "t": anytime.timesteps, "exact": anytime.exact,

@@ -84,7 +84,8 @@ def add_parser(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from anomsynth.cli.common import resolve_device, settings_from_args
+    from anomsynth.cli.common import settings_from_args
+    from anomsynth.devices import resolve_device
     from anomsynth.diffusion.edit_config import EditConfig
     from anomsynth.eval.config import EvalConfig
     from anomsynth.eval.runner import run as run_eval

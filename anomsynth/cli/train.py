@@ -10,7 +10,8 @@ from __future__ import annotations
 import argparse
 import json
 
-from anomsynth.cli.common import add_device_arg, resolve_device
+from anomsynth.cli.common import add_device_arg
+from anomsynth.devices import resolve_device
 from anomsynth.diffusion.train import TrainConfig, train
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import parse_size

@@ -44,7 +44,7 @@ def parse_image_size(value) -> tuple[int, int]:
 
 
 @dataclass
-class DDPMPytorchSettings:
+class DDPMPytorchSettings(settings.JsonSettings):
     """What a denoising-diffusion-pytorch checkpoint does not record. Defaults: the authors'
     architecture (dim 64, mults 1,2,4,8, pred_v, sigmoid, T = 1000) at their RUGD size, 176x216.
     Each field declared once (:mod:`anomsynth.settings`): its ``--ddpm-*`` option and the app's
@@ -67,8 +67,10 @@ class DDPMPytorchSettings:
     unet_kwargs: dict = setting(help="further Unet arguments", default_factory=dict, cli=None)
     name: str = setting("", "a preset's name, for messages", cli=None)
 
+    _what = "model setting"
+
     def __post_init__(self):
-        settings.check(self)
+        settings.settle(self)
 
 
 # The authors' training scripts (siddancha/anomalies-by-diffusion-synthesis, diffunc/train/):

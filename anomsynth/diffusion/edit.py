@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from anomsynth.diffusion.denoiser import Denoiser
-from anomsynth.diffusion.edit_config import MAX_STRENGTH, EditConfig  # noqa: F401 (re-exported)
+from anomsynth.diffusion.edit_config import EditConfig
 from anomsynth.diffusion.sampler import StepRecord, run_sampler
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import from_model_range, resize, to_model_range

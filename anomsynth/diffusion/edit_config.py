@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from pathlib import Path
 
 from anomsynth import settings
 from anomsynth.diffusion.guidance import GUIDANCE_MODES, lam_from_strength
@@ -104,15 +103,14 @@ def start_index(t_start: int | None, timesteps: int) -> int:
 
 
 def check_eta(eta: float) -> None:
-    """DDIM eta in [0, 1], or a one-line AnomsynthError."""
-    if not 0.0 <= eta <= 1.0:
-        raise AnomsynthError(f"eta must be in [0, 1], got {eta}")
+    """DDIM eta against EditConfig's declaration ([0, 1]), or a one-line AnomsynthError."""
+    settings.check_value("eta", settings.field_of(EditConfig, "eta").metadata, eta)
 
 
 def check_samples(samples: int, name: str = "samples") -> None:
-    """A number of samples (seeds) in 1..MAX_SAMPLES, or a one-line AnomsynthError naming ``name``."""
-    if not 1 <= int(samples) <= MAX_SAMPLES:
-        raise AnomsynthError(f"{name} must be between 1 and {MAX_SAMPLES}, got {samples}")
+    """A number of samples (seeds) against EditConfig's declaration (1..MAX_SAMPLES), or a
+    one-line AnomsynthError naming ``name``."""
+    settings.check_value(name, settings.field_of(EditConfig, "samples").metadata, samples)
 
 
 def optional_int(text) -> int | None:
@@ -124,7 +122,7 @@ def optional_float(text) -> float | None:
 
 
 @dataclass(frozen=True)
-class EditConfig:
+class EditConfig(settings.JsonSettings):
     """Settings of an edit (frozen: derive variants with ``dataclasses.replace``); checked on
     creation against each field's declaration (one-line AnomsynthError naming the field)."""
 
@@ -161,12 +159,14 @@ class EditConfig:
         parse=float, min=0.0, min_open=True, max=10.0, unit="[-1, 1] units",
     )
 
+    _what = "edit setting"
+
     def __post_init__(self):
         self.validate()
 
     def validate(self) -> None:
         """Checks that need no model (the sampler checks the rest: t_start <= T, the combination)."""
-        settings.check(self)
+        settings.settle(self)
 
     @property
     def resolved_steps(self) -> int | None:
@@ -187,31 +187,9 @@ class EditConfig:
             raise AnomsynthError(f"unknown preset {name!r}; choose one of {', '.join(EDIT_PRESETS)}")
         return cls(**{**EDIT_PRESETS[name], **overrides})
 
-    def to_dict(self) -> dict:
-        """JSON-able field values."""
-        return settings.to_dict(self)
-
-    @classmethod
-    def from_dict(cls, values: dict) -> EditConfig:
-        """Inverse of :meth:`to_dict`; values may be strings (parsed as the CLI parses them)."""
-        return settings.from_dict(cls, values, "edit setting")
-
-    def to_json(self) -> str:
-        return settings.dumps(self.to_dict())
-
-    @classmethod
-    def from_json(cls, source: str | Path) -> EditConfig:
-        """From :meth:`to_json`'s text or a file holding it."""
-        return cls.from_dict(settings.read_json(source))
-
     def cli_args(self) -> list[str]:
         """The ``python -m anomsynth edit``/``detect`` options that give this config."""
-        args = []
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            if value is not None:
-                args += [f"--{f.name.replace('_', '-')}", repr(value) if isinstance(value, float) else str(value)]
-        return args
+        return settings.command_args(self)
 
 
 def _as_edit(name: str, default=dataclasses.MISSING) -> dataclasses.Field:
@@ -228,7 +206,7 @@ class SamplerConfig:
 
     guidance: str = _as_edit("guidance")
     lam: float = setting(0.0, "guidance strength in the sampler's units: strength / values per sample",
-                         parse=float, min=0.0, cli=None)
+                         parse=float, min=settings.field_of(EditConfig, "strength").metadata["min"], cli=None)
     sampler: str = _as_edit("sampler")
     steps: int | None = _as_edit("steps")  # None: resolve_steps (DDIM 50, DDPM every timestep)
     t_start: int | None = _as_edit("t_start", None)  # paper units 1..T; None: from pure noise at T
@@ -237,7 +215,7 @@ class SamplerConfig:
     robust_scale: float | None = _as_edit("robust_scale")
 
     def __post_init__(self):
-        settings.check(self)
+        settings.settle(self)
 
     @property
     def resolved_steps(self) -> int | None:

@@ -1,4 +1,4 @@
-"""Loading and saving denoisers (:class:`~anomsynth.diffusion.denoiser.Denoiser`, re-exported here).
+"""Loading and saving denoisers (:class:`~anomsynth.diffusion.denoiser.Denoiser`).
 
 Networks come from three places:
 
@@ -21,17 +21,15 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from anomsynth.diffusion.ddpm_checkpoints import (  # noqa: F401 (re-exported)
-    AUTHORS_PRESETS,
-    DDPM_PYTORCH_OBJECTIVES,
+from anomsynth.devices import resolve_device
+from anomsynth.diffusion.ddpm_checkpoints import (
     V1_TYPE,
     DDPMPytorchSettings,
     load_ddpm_pytorch_checkpoint,
     load_state,
-    read_torch_checkpoint,
     split_preset,
 )
-from anomsynth.diffusion.denoiser import PREDICTIONS, Denoiser, Prediction  # noqa: F401 (re-exported)
+from anomsynth.diffusion.denoiser import Denoiser
 from anomsynth.diffusion.noise_schedule import NoiseSchedule
 from anomsynth.errors import AnomsynthError
 
@@ -231,8 +229,9 @@ def load_model(
     a denoising-diffusion-pytorch 1.x or 2.x Trainer checkpoint (architecture from ``ddpm_settings``);
     ``authors-rugd:PATH`` / ``authors-rellis:PATH``: such a checkpoint at the authors' architecture
     (:data:`AUTHORS_PRESETS`; ``ddpm_settings`` is ignored); ``owner/name`` not on disk: a diffusers
-    hub repo (when online).
+    hub repo (when online). ``device``: a torch device or its name, ``auto`` (:mod:`anomsynth.devices`).
     """
+    device = resolve_device(device)
     if spec is None or str(spec) == "default":
         if not (DEFAULT_MODEL_DIR / CONFIG_NAME).is_file():
             raise AnomsynthError(f"the built-in model is missing: expected {DEFAULT_MODEL_DIR / CONFIG_NAME}")

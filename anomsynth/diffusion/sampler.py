@@ -23,13 +23,7 @@ import numpy as np
 import torch
 
 from anomsynth.diffusion.denoiser import Denoiser
-from anomsynth.diffusion.edit_config import (  # noqa: F401 (re-exported: SAMPLERS, EVALUATION_POINTS, SamplerConfig)
-    EVALUATION_POINTS,
-    SAMPLERS,
-    SamplerConfig,
-    check_combination,
-    start_index,
-)
+from anomsynth.diffusion.edit_config import SamplerConfig, check_combination, start_index
 from anomsynth.diffusion.guidance import Guidance, get_guidance
 from anomsynth.diffusion.noise_schedule import alpha_bar_at, q_sample
 from anomsynth.diffusion.reverse_steps import DDPMStep, ReverseStep, make_step

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from anomsynth.analysis.analyzer_config import AnalyzerConfig
-from anomsynth.diffusion.edit import EditConfig
+from anomsynth.diffusion.edit_config import EditConfig
 from anomsynth.eval.datasets import Source
 from anomsynth.eval.metrics import DEFAULT_BINS
 

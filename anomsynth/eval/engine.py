@@ -20,7 +20,7 @@ import torch
 
 from anomsynth.analysis.analyze import Analyzer
 from anomsynth.analysis.analyzer_config import AnalyzerConfig
-from anomsynth.diffusion.edit import EditConfig
+from anomsynth.diffusion.edit_config import EditConfig
 from anomsynth.errors import AnomsynthError
 from anomsynth.eval.datasets import Item, Source
 from anomsynth.eval.method_names import config_key, resolve_all

@@ -10,8 +10,7 @@ import json
 import re
 
 from anomsynth.analysis.analyzer_config import AnalyzerConfig
-from anomsynth.diffusion.edit import EditConfig
-from anomsynth.diffusion.edit_config import MAX_SAMPLES
+from anomsynth.diffusion.edit_config import MAX_SAMPLES, EditConfig
 from anomsynth.errors import AnomsynthError
 from anomsynth.eval.methods import (
     ANALYSIS_KEYS,

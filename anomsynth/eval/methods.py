@@ -1,7 +1,7 @@
 """The methods of Table I by name: how each one turns an image into an anomaly map.
 
 A :class:`Method` is data. Detector methods (ours, guidance baselines, analysis ablations, SSIM)
-are an :class:`~anomsynth.diffusion.edit.EditConfig` and an
+are an :class:`~anomsynth.diffusion.edit_config.EditConfig` and an
 :class:`~anomsynth.analysis.analyzer_config.AnalyzerConfig`, both given as overrides of the run's base
 settings (the base is "ours": reverse timestep matching, the fused CIELAB + texture + RGB-difference
 analysis, superpixels at 4 scales);
@@ -30,7 +30,7 @@ import re
 from dataclasses import dataclass, field
 
 from anomsynth.analysis.analyzer_config import AnalyzerConfig
-from anomsynth.diffusion.edit import EditConfig
+from anomsynth.diffusion.edit_config import EditConfig
 
 # Table I of the paper: (RUGD AUC-PR, RUGD F1*, RELLIS AUC-PR, RELLIS F1*)
 PAPER = {

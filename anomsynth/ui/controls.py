@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from anomsynth.analysis.analyze import AnalyzerConfig
-from anomsynth.diffusion.edit import EditConfig
+from anomsynth.analysis.analyzer_config import AnalyzerConfig
+from anomsynth.diffusion.edit_config import EditConfig
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import limit_side, load_image
 from anomsynth.pipeline import DetectorConfig, default_analysis

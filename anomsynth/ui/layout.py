@@ -11,9 +11,8 @@ import logging
 import gradio as gr
 import numpy as np
 
-from anomsynth.diffusion.edit_config import EDIT_PRESETS, PRESET_NOTES
+from anomsynth.diffusion.edit_config import EDIT_PRESETS, EVALUATION_POINTS, PRESET_NOTES, SAMPLERS
 from anomsynth.diffusion.guidance import GUIDANCE_MODES
-from anomsynth.diffusion.sampler import EVALUATION_POINTS, SAMPLERS
 from anomsynth.ui.model_pool import SOURCES, model_defaults
 from anomsynth.viz import resize_nearest, side_by_side
 

@@ -18,7 +18,9 @@ from pathlib import Path
 
 import torch
 
-from anomsynth.diffusion.loaders import DDPMPytorchSettings, Denoiser, load_model
+from anomsynth.diffusion.ddpm_checkpoints import DDPMPytorchSettings
+from anomsynth.diffusion.denoiser import Denoiser
+from anomsynth.diffusion.loaders import load_model
 from anomsynth.errors import AnomsynthError
 
 SOURCES = {"built-in default": "default", "diffusers folder": "folder",
