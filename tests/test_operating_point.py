@@ -154,11 +154,27 @@ def test_detect_mask_options_and_their_errors(tiny_model_dir, calibrated_model, 
     assert detect(calibrated_model, scene_file, tmp_path / "b", "--fpr", "5") == 2
     assert "--fpr is a fraction between 0 and 1" in capsys.readouterr().err
     assert detect(tiny_model_dir, scene_file, tmp_path / "c") == 0  # no operating point: the map, no mask
-    assert "no mask.png: the calibration has no operating point" in capsys.readouterr().out
+    assert "no mask.png: the model has no calibration" in capsys.readouterr().out
     assert not (tmp_path / "c" / "mask.png").exists() and (tmp_path / "c" / "anomaly.npy").is_file()
     assert detect(tiny_model_dir, scene_file, tmp_path / "d", "--threshold", "0.1") == 0  # a score of one's own
     assert (tmp_path / "d" / "mask.png").is_file()
     assert json.loads((tmp_path / "d" / "detect.json").read_text())["mask"]["id_fpr"] is None
+    assert detect(calibrated_model, scene_file, tmp_path / "e", "--features", "lab") == 0  # a point is for fused
+    assert "no mask.png: operating points are measured for the fused analysis, not --features lab" in \
+        capsys.readouterr().out
+    assert detect(calibrated_model, scene_file, tmp_path / "f", "--max-side", "0") == 2
+    assert "error: --max-side must be at least 1, got 0" in capsys.readouterr().err
+
+
+def test_max_side_downscales_like_the_app():
+    from anomsynth.imageio import limit_side
+
+    image = torch.rand(3, 150, 600)
+    small = limit_side(image, 512)
+    assert small.shape == (3, 128, 512) and 0.0 <= float(small.min()) and float(small.max()) <= 1.0
+    assert limit_side(image, 600) is image and limit_side(image, None) is image  # fits: unchanged
+    assert limit_side(torch.rand(3, 700, 300), 350).shape == (3, 350, 150)  # the long side, whichever it is
+    np.testing.assert_allclose(float(small.mean()), float(image.mean()), atol=5e-3)  # a downscale, not a crop
 
 
 def test_the_shipped_calibration_carries_its_operating_point():

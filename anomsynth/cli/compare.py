@@ -44,7 +44,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from anomsynth.explore.compare import compare_modes, parse_modes
+    from anomsynth.explore.compare import compare_modes, mode_label, parse_modes
     from anomsynth.explore.figures import compare_figure, divergence_figure
 
     modes = parse_modes(args.guidance)
@@ -83,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
                 "input": str(args.input),
                 "model": str(args.model),
                 "modes": modes,
+                "labels": {m: mode_label(m, detector.config.edit.strength) for m in modes},  # none: no strength
                 "seed": result.seed,
                 "edit": asdict(detector.config.edit),
                 "mean_anomaly": {m: float(r.anomaly.mean()) for m, r in result.runs.items()},
@@ -94,5 +95,6 @@ def run(args: argparse.Namespace) -> int:
         )
         + "\n"
     )
-    print(f"{len(result.runs)} modes compared in {elapsed:.1f} s -> {out}")
+    labels = ", ".join(mode_label(m, detector.config.edit.strength) for m in result.runs)
+    print(f"{len(result.runs)} modes compared in {elapsed:.1f} s ({labels}) -> {out}")
     return 0

@@ -98,6 +98,17 @@ def mask_threshold(args: argparse.Namespace, point: OperatingPoint | None) -> tu
     return point.threshold_at(fpr), fpr, f"ID pixel FPR {fpr:g}"
 
 
+def no_point_reason(detector) -> str:
+    """Why a detector has no operating point, in words."""
+    analysis = detector.analysis_config()
+    if analysis.features != "fused":
+        return f"operating points are measured for the fused analysis, not --features {analysis.features}"
+    if analysis.calibration is None:
+        return "the model has no calibration (python -m anomsynth calibrate writes one, with its operating point)"
+    return ("the calibration has no operating point (python -m anomsynth calibrate ... --operating-point-only "
+            "adds one)")
+
+
 def run(args: argparse.Namespace) -> int:
     if args.anytime < 0:
         raise AnomsynthError(f"--anytime must be at least 1, got {args.anytime}")
@@ -149,8 +160,7 @@ def run(args: argparse.Namespace) -> int:
            if anytime is not None else {})}, indent=2, default=str) + "\n")
     print(f"anomaly map {detection.anomaly.shape[1]}x{detection.anomaly.shape[0]} in {elapsed:.1f} s -> {out}")
     if threshold is None:
-        print("no mask.png: the calibration has no operating point (python -m anomsynth calibrate writes one); "
-              "give --threshold X for one")
+        print(f"no mask.png: {no_point_reason(detector)}; give --threshold X for one")
     else:
         rate = "" if id_fpr is None else f", {format_fpr(id_fpr)} of the ID calibration pixels score above it"
         print(f"mask.png: {100 * flagged:.1f} % of the pixels flagged (score > {threshold:.4g}{rate})")

@@ -30,6 +30,14 @@ from anomsynth.pipeline import Detector
 ModeCallback = Callable[[str, StepRecord], "bool | None"]
 
 
+def mode_label(mode: str, strength: float) -> str:
+    """A guidance mode with its strength, as the app and ``compare`` label runs: ``reverse 3e3``;
+    ``none`` alone (without guidance a strength means nothing)."""
+    if mode == "none":
+        return "none"
+    return f"{mode} {strength:.0e}".replace("e+0", "e")
+
+
 @dataclass
 class ModeRun:
     """One mode's run: the edit (3, H, W) in [0, 1] at the input's size and at the model's

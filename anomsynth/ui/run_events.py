@@ -22,11 +22,13 @@ import numpy as np
 import torch
 
 from anomsynth.errors import AnomsynthError
+from anomsynth.explore.compare import mode_label
 from anomsynth.pipeline import Detector
 from anomsynth.ui import memory
 from anomsynth.ui.controls import (
     ANALYSIS_FIELDS,
     EDIT_FIELDS,
+    MAX_SIDE,
     command_line,
     detector_config,
     hide_paths,
@@ -67,6 +69,16 @@ def model_spec(pool: ModelPool, choice: ModelChoice):
     return pool.builtin if choice.source == "default" else choice.path
 
 
+def builtin_model_args(pool: ModelPool) -> list[str]:
+    """The command-line model of "built-in default": none for the shipped model, else ``--model``
+    with what the server was started with (``app.py --model M``, ``$ANOMSYNTH_MODEL``); an
+    absolute path by its last part only (a page never shows where the server keeps its files)."""
+    if pool.builtin == "default":
+        return []
+    path = Path(pool.builtin)
+    return ["--model", path.name if path.is_absolute() else pool.builtin]
+
+
 def _file_name(value) -> str:
     name = value.get("orig_name") if isinstance(value, dict) else None
     return Path(str(name or (value.get("path") if isinstance(value, dict) else value) or "INPUT.png")).name
@@ -81,10 +93,8 @@ def _modes(values: dict) -> list[str]:
 
 
 def _label(config) -> str:
-    """``reverse 3e3``; ``none`` alone (without guidance a strength means nothing)."""
-    if config.edit.guidance == "none":
-        return "none"
-    return f"{config.edit.guidance} {config.edit.strength:.0e}".replace("e+0", "e")
+    """``reverse 3e3``; ``none`` alone (:func:`~anomsynth.explore.compare.mode_label`)."""
+    return mode_label(config.edit.guidance, config.edit.strength)
 
 
 def run(server, values: dict, state, progress) -> Iterator[dict]:
@@ -125,13 +135,15 @@ def _run(server, values, s: Session, stop, progress) -> Iterator[dict]:
     paper = paper_requested(server, values)
     choice, model_args = (ModelChoice("paper", paper.model_spec), paper_cli_args(paper)) if paper \
         else model_choice(values)
+    if choice.source == "default" and not paper:
+        model_args = builtin_model_args(pool)
     settings = {name: values[name] for name in EDIT_FIELDS + ANALYSIS_FIELDS if name in values}
     spec = model_spec(pool, choice)
     configs = [detector_config(dict(settings, guidance=mode), model=spec, device=device) for mode in _modes(values)]
     if paper:
         configs = [paper_config(config, paper) for config in configs]
         settings.update(features=configs[0].analysis.features, upsample=configs[0].analysis.upsample, segments=True)
-    tensor, notes = prepare_input(values["image"])
+    tensor, notes = prepare_input(values["image"], MAX_SIDE)  # command.txt says --max-side MAX_SIDE
     for note in notes:
         gr.Warning(note)
     key = image_key(to_uint8(tensor))
@@ -173,10 +185,12 @@ def _run(server, values, s: Session, stop, progress) -> Iterator[dict]:
                 if stop.is_set() and outcome.detection.stopped:
                     gr.Warning(f"stopped after {outcome.steps_done} steps; the result uses the last mu0 estimate")
                 config.analysis.embedding = embedding
-                command = command_line(config, image=_file_name(values["image"]), model_args=model_args)
+                command = command_line(config, image=_file_name(values["image"]), model_args=model_args,
+                                       max_side=MAX_SIDE)
                 result = result_from_detection(outcome.detection, _label(config),
                                                dict(settings, guidance=config.edit.guidance), command, truth,
-                                               library_settings(config), detector.operating_point)
+                                               {**library_settings(config), "max_side": MAX_SIDE},
+                                               detector.operating_point)
                 results.append(result)
                 outcomes.append(outcome)
                 if k == 0:

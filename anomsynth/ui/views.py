@@ -69,18 +69,23 @@ def map_outputs(s: Session, result: Result) -> dict:
             "anomaly_bar": colourbar(scale, bar_label(shown)),
             "threshold": gr.update(minimum=math.floor(low * 1e4) / 1e4, maximum=math.ceil(high * 1e4) / 1e4,
                                    value=s.threshold, step=max(1e-4, round((scale[1] - scale[0]) / 200, 4)),
-                                   info=slider_info(point)),
+                                   info=slider_info(point, result.settings.get("features"))),
             **threshold_outputs(s.threshold, s)}
 
 
-def slider_info(point) -> str:
-    """The slider's scale in words: where it starts, and what the rate beside it means."""
+def slider_info(point, features: str | None = None) -> str:
+    """The slider's scale in words: the score, where the slider starts, and what the rate beside
+    the mask means (``point``: the calibration's operating point, or None)."""
+    scale = f"anomaly score ({score_name(features)})"
+    if features == "fused":
+        scale = ("anomaly score (calibrated distance: 0 = the change expected of in-distribution content, "
+                 "1 = one null spread above it)")
     if point is None:
-        return ("anomaly score; starts at half the map's maximum (the model's calibration has no ID "
-                "false-positive rates)")
-    return (f"anomaly score; starts at {point.threshold_at(DEFAULT_FPR):.3f}, the score that "
-            f"{100 * DEFAULT_FPR:g} % of the pixels of the {point.id_images} in-distribution calibration images "
-            "exceed; beside the mask: the rate of the chosen threshold")
+        return (f"{scale}; starts at half the map's maximum: this model's calibration has no in-distribution "
+                "false-positive rates")
+    return (f"{scale}; starts at {point.threshold_at(DEFAULT_FPR):.3f}, the score {100 * DEFAULT_FPR:g} % of the "
+            f"pixels of the {point.id_images} in-distribution calibration images lie above. Under the mask: the "
+            "chosen threshold's false-positive rate on those images")
 
 
 def threshold_outputs(threshold, state) -> dict:
