@@ -33,7 +33,7 @@ from anomsynth.ui.model_pool import ModelPool, auto_device, env_flag
 from anomsynth.ui.paper_mode import PAPER_EDIT, PaperMode, PaperNetworks, paper_mode
 from anomsynth.ui.pictures import PictureFiles, as_files
 from anomsynth.ui.session import Session
-from anomsynth.ui.teaching_tab import teaching_tab
+from anomsynth.ui.teaching_tab import teaching2d_tab, teaching_tab
 
 log = logging.getLogger("anomsynth.app")
 SESSIONS = 64  # browser sessions whose last results the server keeps
@@ -144,6 +144,8 @@ def build_app(model: str | Path | None = None, device: str | None = None, concur
         c = detect_tab(server)
         with gr.Tab("Teaching: 1-D Gaussian"):
             teaching_tab(demo)
+        with gr.Tab("Teaching: 2-D mixture"):
+            teaching2d_tab(demo)
         wire_events(c, server)
     demo.queue(default_concurrency_limit=server.concurrency, max_size=64)
     demo.pool = server.pool  # for tests and benchmarks

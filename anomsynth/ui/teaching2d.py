@@ -78,7 +78,7 @@ def samples_figure(result, box, target_grid, prior_grid):
     from matplotlib.figure import Figure
 
     modes = list(result.runs)
-    fig = Figure(figsize=(12.5, 6.2), dpi=90, layout="constrained")
+    fig = Figure(figsize=(12.5, 6.2), dpi=72, layout="constrained")
     columns = math.ceil(len(modes) / 2)
     mosaic = [[*modes[r * columns:(r + 1) * columns], *(["."] * (columns - len(modes[r * columns:(r + 1) * columns]))),
                "mass"] for r in range(2)]
@@ -188,19 +188,21 @@ def trajectory_figure(state: dict, step: int):
     result, box = state["result"], state["box"]
     modes = list(result.runs)
     columns = math.ceil(len(modes) / 2)
-    fig = Figure(figsize=(12.5, 5.6), dpi=80, layout="constrained")
+    fig = Figure(figsize=(12.5, 5.6), dpi=72, layout="constrained")
     axes = fig.subplots(2, columns, squeeze=False).ravel()
     schedule = NoiseSchedule.named(result.experiment.schedule, result.experiment.timesteps)
     total = _steps(result)
     step = int(min(max(step, 0), total))
     y = result.experiment.input
+    noisy_grids = {}  # t -> the noisy prior's grid (every mode shares the noise levels)
     for ax, mode in zip(axes, modes):
         run = result.runs[mode]
         s = min(step, len(run.t))
         t = int(run.t[s]) if s < len(run.t) else 0
         if t > 0:
-            noisy = result.prior.noisy(float(schedule.alpha_bar[t - 1]))
-            _contours(ax, density_grid(noisy, box, 60), "#1f77b4", linewidths=0.7, alpha=0.7)
+            if t not in noisy_grids:
+                noisy_grids[t] = density_grid(result.prior.noisy(float(schedule.alpha_bar[t - 1])), box, 50)
+            _contours(ax, noisy_grids[t], "#1f77b4", linewidths=0.7, alpha=0.7)
         _contours(ax, state["target_grid"], "#d62728", linewidths=1.1)
         if run.x_t is not None:
             lines = np.nan_to_num(run.x_t[:s + 1, :TRACES], nan=0.0, posinf=1e6, neginf=-1e6)
@@ -224,3 +226,28 @@ def trajectory_figure(state: dict, step: int):
     fig.suptitle(f"paths of {run.x_t.shape[1] if run.x_t is not None else 0} samples per mode: x_t grey, "
                  "mu0(x_t) in the mode's colour; blue: the noisy prior at t, red: the exact target", fontsize=9)
     return fig
+
+
+LESSON = """**A lesson in five experiments** (docs/teaching.md has it with figures)
+1. **y between two modes** (preset *two modes, y between*). The exact target keeps both modes and
+   reweights them. Which guidance keeps both? `reverse` evaluates r at mu0(x_t), early on a
+   blurry point between the modes that no sample is near; pulling it to y decides the mode for
+   every sample at once. `ideal` weighs each mode by how well its samples can meet y.
+2. **Raise λ** (5, 10, 15, 20). When do `forward` and `mismatched` diverge (the titles say at
+   which step), and what does `reverse` do to the mass?
+3. **reverse against reverse-approx.** The Jacobian of mu0(x_t) (below 1 at every noisy step)
+   is what keeps `reverse`'s steps in scale; without it the samples leave the data.
+4. **Steps** (10, 50, 200; DDIM and DDPM). `ideal`'s distance falls to the exact sample's floor:
+   the gap at few steps is the sampler's own error, not the guidance's.
+5. **The image model.** An edit is this problem in 64×80×3 dimensions: the components are the
+   kinds of content a region can have, y the test image; the mode an edit picks is what it
+   restores, and a mode dragged off the data is an edit that invents content."""
+
+
+def write_paths_recording(result, folder) -> str:
+    """The Rerun recording (``.rrd``) of the kept paths, in ``folder``; its path."""
+    from pathlib import Path
+
+    from anomsynth.diffusion.toy2d import write_recording
+
+    return str(write_recording(result, Path(folder) / "toy2d-steps.rrd"))

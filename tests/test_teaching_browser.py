@@ -1,0 +1,111 @@
+"""A real browser (headless Chromium via Playwright, as tests/test_browser.py) drives the 2-D
+teaching tab on the app's page: the first draw, λ raised until forward matching diverges, a
+preset, the step scrubber, the Rerun recording and a bad mixture answered in one line.
+Screenshots land in ``test-artifacts/``."""
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+sync_api = pytest.importorskip("playwright.sync_api")
+pytest.importorskip("gradio")
+
+from anomsynth.ui.server import serving  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+ARTIFACTS = ROOT / "test-artifacts"
+CHROMIUM = os.environ.get("CHROMIUM", shutil.which("chromium") or "/usr/bin/chromium")
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no Chromium at {CHROMIUM}")]
+
+
+@pytest.fixture(scope="module")
+def page(tiny_model_dir):
+    import app
+
+    demo = app.build_app(model=tiny_model_dir, device="cpu", concurrency=2, examples_dir=None, preload=False)
+    ARTIFACTS.mkdir(exist_ok=True)
+    with serving(demo) as url, sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
+        page = browser.new_page(viewport={"width": 1440, "height": 1000})
+        page.set_default_timeout(60_000)
+        page.goto(url)
+        page.get_by_role("tab", name="Teaching: 2-D mixture").click()
+        yield page
+        browser.close()
+
+
+def _set_number(page, elem_id: str, value) -> None:
+    box = page.locator(f"#{elem_id} input[type=number]")
+    box.fill(str(value))
+    box.press("Enter")
+
+
+def _table(page) -> str:
+    return page.inner_text("#toy2d-table")
+
+
+def _image_src(page, elem_id: str):
+    return page.evaluate("""id => { const img = document.querySelector('#' + id + ' img');
+                                    return img && img.complete && img.naturalWidth > 0 ? img.src : null; }""", elem_id)
+
+
+def _wait_for(page, text: str, timeout=90_000) -> None:
+    page.wait_for_function("t => document.querySelector('#toy2d-table').innerText.includes(t)", arg=text,
+                           timeout=timeout)
+
+
+def test_the_tab_draws_every_mode_against_the_exact_target(page):
+    page.wait_for_selector("#toy2d-table table", timeout=90_000)
+    text = _table(page)
+    assert "exact target" in text and "0.29 / 0.71" in text  # the exact target's component weights
+    for mode in ("ideal", "reverse", "reverse-approx", "forward", "mismatched", "none"):
+        assert f"\n{mode}\t" in text, mode  # a row of its own (cells are tab-separated)
+    assert "an exact sample of this size" in text
+    page.wait_for_function("() => { const img = document.querySelector('#toy2d-paths img');"
+                           " return img && img.naturalWidth > 0; }", timeout=90_000)
+    assert _image_src(page, "toy2d-plot") is not None
+    assert "five experiments" in page.inner_text("#toy2d-lesson")
+    page.screenshot(path=str(ARTIFACTS / "app-teaching2d.png"), full_page=True)
+
+
+def test_the_step_scrubber_redraws_the_paths(page):
+    before = _image_src(page, "toy2d-paths")
+    _set_number(page, "toy2d-step", 3)
+    page.wait_for_function("s => { const img = document.querySelector('#toy2d-paths img');"
+                           " return img && img.naturalWidth > 0 && img.src !== s; }", arg=before, timeout=60_000)
+
+
+def test_raising_lam_labels_forward_matching_diverged(page):
+    _set_number(page, "toy2d-lam", 15)
+    _wait_for(page, "diverged at step")
+    rows = [line for line in _table(page).splitlines() if "diverged" in line]
+    assert any(line.startswith("forward") for line in rows)
+    assert not any(line.startswith("ideal") for line in rows)
+    page.screenshot(path=str(ARTIFACTS / "app-teaching2d-diverged.png"), full_page=False)
+
+
+def test_a_preset_sets_the_mixture_and_the_target(page):
+    page.locator("#toy2d-preset input").click()
+    page.get_by_role("option", name="three modes, elongated").click()
+    page.wait_for_function("() => document.querySelector('#toy2d-mixture textarea').value.includes('0.35')")
+    _wait_for(page, "mass on components 1…3")
+
+
+def test_the_rerun_recording_is_offered_for_download(page):
+    page.locator("#toy2d-record input[type=checkbox]").check()
+    page.wait_for_selector("#toy2d-rrd a", timeout=90_000)
+    assert ".rrd" in page.inner_text("#toy2d-rrd")
+
+
+def test_a_bad_mixture_gets_one_line_in_place_of_the_figure(page):
+    box = page.locator("#toy2d-mixture textarea")
+    box.fill('[{"weight": 1, "mean": [0, 0], "cov": [[1, 2], [2, 1]]}]')
+    box.press("Tab")  # a textbox's change fires on blur
+    _wait_for(page, "positive definite")
+    assert _table(page).startswith("⚠")
+    assert not page.locator("#toy2d-plot").is_visible()
