@@ -17,6 +17,7 @@ COMMANDS = (
     "edit",
     "inpaint",
     "toy",
+    "toy2d",
     "world",
     "novel",
     "train",
