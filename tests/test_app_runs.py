@@ -2,6 +2,7 @@
 page's map, the summary's time, labels, pins, and the threshold slider at the calibrated
 operating point."""
 
+import dataclasses
 import io
 import json
 import re
@@ -18,6 +19,7 @@ pytest.importorskip("gradio")
 
 from anomsynth.analysis.fusion import Calibration, NullStats  # noqa: E402
 from anomsynth.analysis.operating_point import OperatingPoint  # noqa: E402
+from anomsynth.diffusion.edit_config import EditConfig  # noqa: E402
 from anomsynth.ui import run_events, views  # noqa: E402
 from anomsynth.ui.controls import MAX_SIDE, default_values  # noqa: E402
 from anomsynth.ui.model_pool import model_defaults  # noqa: E402
@@ -58,7 +60,8 @@ def calibrated_model(tiny_model_dir, tmp_path_factory):
     shutil.copytree(tiny_model_dir, folder)
     spaces = {space: NullStats(0.02, 0.2) for space in ("lab", "texture", "rgbdiff")}
     point = OperatingPoint.from_maps([np.linspace(0.0, 2.0, 100001)])
-    Calibration(spaces, {"images": 1}, None, point).save(folder / "calibration.json")
+    Calibration(spaces, {"images": 1, "edit": dataclasses.asdict(EditConfig())}, None, point).save(
+        folder / "calibration.json")  # measured with the default edit
     return folder
 
 
@@ -132,6 +135,9 @@ def test_the_slider_starts_at_the_calibrated_threshold_and_shows_its_id_rate(cal
         in slider["info"]
     assert "calibrated distance: 0 = the change expected of in-distribution content" in slider["info"]
     assert "1.0 % of ID pixels above" in out["scores"]
+    # measured with the default edit (6 samples of 8 steps); this run's 1 sample of 2 steps is said
+    caveat = "(measured with other settings, a guide only: steps 2 (measured: None), samples 1 (measured: 6))"
+    assert slider["info"].endswith(caveat) and out["scores"].endswith(caveat)
     # live: any other threshold gets its own rate (75 % of the scores over [0, 2] lie above 0.5)
     moved = views.threshold_outputs(0.5, s)
     assert "75.0 % of ID pixels above" in moved["scores"] and "threshold 0.500" in moved["scores"]

@@ -1,5 +1,6 @@
 """The operating point: thresholds at ID pixel false-positive rates, from the final maps of ID images."""
 
+import dataclasses
 import json
 import shutil
 
@@ -8,7 +9,7 @@ import pytest
 import torch
 
 from anomsynth.analysis.fusion import Calibration, NullStats, save_operating_point
-from anomsynth.analysis.operating_point import OperatingPoint, format_fpr
+from anomsynth.analysis.operating_point import OperatingPoint, format_fpr, measured_edit, settings_differ
 from anomsynth.diffusion.edit_config import EditConfig
 from anomsynth.errors import AnomsynthError
 from anomsynth.pipeline import Detector, DetectorConfig, calibrate
@@ -99,8 +100,8 @@ def calibrated_model(tiny_model_dir, tmp_path_factory):
     folder = tmp_path_factory.mktemp("calibrated") / "model"
     shutil.copytree(tiny_model_dir, folder)
     spaces = {space: NullStats(0.02, 0.2) for space in ("lab", "texture", "rgbdiff")}
-    Calibration(spaces, {"images": 1}, None, OperatingPoint.from_maps([np.linspace(0.0, 2.0, 100001)])).save(
-        folder / "calibration.json")
+    Calibration(spaces, {"images": 1, "edit": dataclasses.asdict(EditConfig())}, None,  # measured with the defaults
+                OperatingPoint.from_maps([np.linspace(0.0, 2.0, 100001)])).save(folder / "calibration.json")
     return folder
 
 
@@ -141,6 +142,10 @@ def test_detect_writes_the_mask_at_the_calibrated_threshold(calibrated_model, sc
         assert record["flagged"] == pytest.approx(float((anomaly > threshold).mean()))
         assert f"mask.png: {100 * record['flagged']:.1f} % of the pixels flagged" in printed
         assert "of the ID calibration pixels score above it" in printed
+        # the rate was measured with the default edit; this run's differs, and detect says so
+        differ = ["steps 2 (measured: None)", "t_start 300 (measured: 600)", "samples 1 (measured: 6)"]
+        assert f"measured with other settings, a guide only: {', '.join(differ)}" in printed
+        assert record["settings_differ"] == differ
 
 
 def test_detect_mask_options_and_their_errors(tiny_model_dir, calibrated_model, scene_file, tmp_path, capsys):
@@ -191,3 +196,46 @@ def test_the_shipped_calibration_carries_its_operating_point():
     assert payload["spaces"]["lab"] == {"median": 0.06298577040433884, "q99": 0.19047249332070354}
     assert payload["spaces"]["rgbdiff"] == {"median": 0.07278713583946228, "q99": 0.3287147784233102}
     assert Detector().operating_point == point
+
+
+def test_the_settings_a_point_was_measured_with(tmp_path):
+    point = OperatingPoint.from_maps([np.arange(10.0)])
+    default = dataclasses.asdict(EditConfig())
+    assert settings_differ(default, dict(default, seed=5)) == []  # the seed does not shape the scores
+    assert settings_differ(default, dict(default, samples=1, strength=1e4)) == [
+        "strength 10000.0 (measured: 3000.0)", "samples 1 (measured: 6)"]
+    assert settings_differ({}, default) == []  # nothing recorded: nothing to say
+    # its own record first, else the calibration file's null settings, else nothing
+    path = Calibration({"lab": NullStats(0.0, 1.0)}, {"edit": dict(default, samples=3)}).save(tmp_path / "c.json")
+    assert measured_edit(point, path)["samples"] == 3
+    recorded = dataclasses.replace(point, source={"edit": dict(default, samples=12)})
+    assert measured_edit(recorded, path)["samples"] == 12 and recorded == point  # the record is not compared
+    assert OperatingPoint.from_json(recorded.to_json()).source["edit"]["samples"] == 12
+    assert measured_edit(point, tmp_path / "missing.json") == {} and measured_edit(point, None) == {}
+
+
+def test_calibrate_adds_an_operating_point_and_keeps_the_null(calibrated_model, tmp_path, capsys):
+    from PIL import Image
+
+    from anomsynth.cli import main
+    from anomsynth.world import render_scene
+
+    folder = tmp_path / "id"
+    folder.mkdir()
+    for k in range(2):
+        Image.fromarray(render_scene(20 + k, (24, 30)).image).save(folder / f"{k}.png")
+    out = shutil.copy(calibrated_model / "calibration.json", tmp_path / "calibration.json")
+    before = json.loads(out.read_text())
+    options = ["--model", str(calibrated_model), "--n", "2", "--steps", "2", "--samples", "1", "--device", "cpu"]
+    assert main(["calibrate", str(folder), "-o", str(out), "--operating-point-only", *options]) == 0
+    assert "operating point over 1440 pixels of 2 ID images: score" in capsys.readouterr().out
+    after = json.loads(out.read_text())
+    assert {k: v for k, v in after.items() if k != "operating_point"} == {
+        k: v for k, v in before.items() if k != "operating_point"}  # the null as it was
+    point = Calibration.load(out).operating_point
+    assert (point.id_images, point.pixels) == (2, 2 * 24 * 30)
+    assert point.source["data"] == str(folder) and point.source["edit"]["samples"] == 1  # what it was measured with
+    assert point.thresholds["0.01"] >= point.thresholds["0.05"]
+    assert main(["calibrate", str(folder), "-o", str(tmp_path / "none.json"), "--operating-point-only",
+                 *options]) == 2
+    assert "--operating-point-only adds to an existing calibration file; there is no" in capsys.readouterr().err

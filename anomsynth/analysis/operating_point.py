@@ -11,7 +11,9 @@ model's ``calibration.json`` (:mod:`anomsynth.analysis.fusion`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -30,12 +32,14 @@ def _key(fpr: float) -> str:
 class OperatingPoint:
     """ID pixel scores summarised: ``thresholds`` (``"0.01"`` -> score at pixel FPR 1 %, ...),
     ``score_quantiles`` (1001 evenly spaced quantiles, levels 0 .. 1), over ``pixels`` pixels of
-    ``id_images`` images."""
+    ``id_images`` images; ``source``: what the maps were made with (``"data"``, ``"edit"``: the
+    edit settings as ``dataclasses.asdict(EditConfig)``), {} where not recorded."""
 
     id_images: int
     pixels: int
     thresholds: dict[str, float]
     score_quantiles: tuple[float, ...]
+    source: dict = field(default_factory=dict, compare=False)
 
     @classmethod
     def from_maps(cls, maps: list[np.ndarray]) -> OperatingPoint:
@@ -80,19 +84,46 @@ class OperatingPoint:
 
     def to_json(self) -> dict:
         return {"id_images": self.id_images, "pixels": self.pixels, "thresholds": dict(self.thresholds),
-                "score_quantiles": list(self.score_quantiles)}
+                "score_quantiles": list(self.score_quantiles), **({"source": self.source} if self.source else {})}
 
     @classmethod
     def from_json(cls, payload: dict) -> OperatingPoint:
         try:
             quantiles = tuple(float(q) for q in payload["score_quantiles"])
             point = cls(int(payload["id_images"]), int(payload["pixels"]),
-                        {str(k): float(v) for k, v in payload["thresholds"].items()}, quantiles)
+                        {str(k): float(v) for k, v in payload["thresholds"].items()}, quantiles,
+                        dict(payload.get("source") or {}))
         except (KeyError, TypeError, ValueError, AttributeError):
             raise AnomsynthError("the calibration's operating point is malformed") from None
         if len(quantiles) < 2 or np.any(np.diff(quantiles) < 0):
             raise AnomsynthError("the calibration's operating point needs increasing score quantiles")
         return point
+
+
+EDIT_KEYS = ("guidance", "strength", "sampler", "steps", "t_start", "eta", "evaluate_at", "samples",
+             "robust_scale")  # the edit settings that shape the maps' scores (not the seed)
+
+
+def measured_edit(point: OperatingPoint, calibration_file: str | Path | None) -> dict:
+    """The edit settings ``point``'s maps were made with: its own record, else those of the
+    calibration file it lies in (``source.edit``: the null's settings, which ``calibrate`` also
+    measures the point with); {} where neither says."""
+    if point.source.get("edit"):
+        return dict(point.source["edit"])
+    try:
+        return dict(json.loads(Path(calibration_file).read_text()).get("source", {}).get("edit") or {})
+    except (OSError, TypeError, ValueError, AttributeError):
+        return {}
+
+
+def settings_differ(measured: dict, used: dict) -> list[str]:
+    """The edit settings (``dataclasses.asdict(EditConfig)`` dicts) in which a run ``used`` others
+    than the operating point was ``measured`` with, as ``"samples 1 (measured: 6)"``; [] where
+    they agree or nothing was recorded."""
+    if not measured:
+        return []
+    return [f"{key} {used.get(key)} (measured: {measured.get(key)})" for key in EDIT_KEYS
+            if key in measured and measured.get(key) != used.get(key)]
 
 
 def format_fpr(fpr: float) -> str:

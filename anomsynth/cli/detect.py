@@ -21,6 +21,7 @@ false-positive rate on the ID calibration images and the fraction flagged go to 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -28,7 +29,13 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from anomsynth.analysis.operating_point import DEFAULT_FPR, OperatingPoint, format_fpr
+from anomsynth.analysis.operating_point import (
+    DEFAULT_FPR,
+    OperatingPoint,
+    format_fpr,
+    measured_edit,
+    settings_differ,
+)
 from anomsynth.cli.analyze import write_outputs
 from anomsynth.cli.common import (
     add_analysis_args,
@@ -116,6 +123,9 @@ def run(args: argparse.Namespace) -> int:
     detector = detector_from_args(args)
     config = detector.config
     threshold, id_fpr, chosen = mask_threshold(args, detector.operating_point)  # errors before the edit
+    point = detector.operating_point
+    differ = [] if point is None else settings_differ(measured_edit(point, detector.analysis_config().calibration),
+                                                      dataclasses.asdict(config.edit))
     started = time.perf_counter()
     anytime = None
     with step_observer(config.edit, args.rerun, "anomsynth-detect") as (on_step, recorder):
@@ -153,7 +163,8 @@ def run(args: argparse.Namespace) -> int:
         **config.to_dict(), "input": str(args.input), "seeds": detection.seeds,
         "mean_std": float(detection.uncertainty.mean()),
         "timings": detection.timings, "seconds": elapsed, "max_side": args.max_side,
-        "mask": {"threshold": threshold, "id_fpr": id_fpr, "chosen_by": chosen, "flagged": flagged},
+        "mask": {"threshold": threshold, "id_fpr": id_fpr, "chosen_by": chosen, "flagged": flagged,
+                 "settings_differ": differ},  # the edit settings the ID rate was not measured with
         **({"anytime": {"steps_done": anytime.steps_done, "t": anytime.timesteps, "exact": anytime.exact,
                         "correlation_with_final": anytime.agreement(),
                         "mean": [float(m.mean()) for m in anytime.maps]}}
@@ -163,6 +174,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"no mask.png: {no_point_reason(detector)}; give --threshold X for one")
     else:
         rate = "" if id_fpr is None else f", {format_fpr(id_fpr)} of the ID calibration pixels score above it"
+        if differ and id_fpr is not None:
+            rate += f"; measured with other settings, a guide only: {', '.join(differ)}"
         print(f"mask.png: {100 * flagged:.1f} % of the pixels flagged (score > {threshold:.4g}{rate})")
     if detection.domain is not None and not detection.domain.in_domain:
         print(f"*** OUT OF DOMAIN (score {detection.domain.score:.1f} > threshold {detection.domain.threshold:.1f}): "

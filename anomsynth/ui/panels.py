@@ -47,6 +47,7 @@ class Result:
     library_settings: dict = field(default_factory=dict)  # the settings in the library's units (command.txt's)
     domain: dict | None = None  # the domain check's report (DomainReport.to_dict()), where there is one
     operating_point: OperatingPoint | None = None  # the calibration's ID score distribution (None: not measured)
+    id_rate_caveat: str = ""  # the edit settings the ID rate was not measured with ("" = measured with these)
 
     @property
     def shown_edit(self) -> np.ndarray:

@@ -8,6 +8,7 @@ replaces the results on the page: it becomes a warning and a status line.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import shutil
 import tempfile
@@ -21,6 +22,7 @@ import gradio as gr
 import numpy as np
 import torch
 
+from anomsynth.analysis.operating_point import measured_edit, settings_differ
 from anomsynth.errors import AnomsynthError
 from anomsynth.explore.compare import mode_label
 from anomsynth.pipeline import Detector
@@ -90,6 +92,16 @@ def _modes(values: dict) -> list[str]:
         if mode not in modes:
             modes.append(mode)
     return modes
+
+
+def id_rate_caveat(detector: Detector) -> str:
+    """The edit settings of this run that its operating point was not measured with, in words ("":
+    none, or no operating point): its ID false-positive rates are then a guide only."""
+    point = detector.operating_point
+    if point is None:
+        return ""
+    measured = measured_edit(point, detector.analysis_config().calibration)
+    return ", ".join(settings_differ(measured, dataclasses.asdict(detector.config.edit)))
 
 
 def _label(config) -> str:
@@ -191,6 +203,7 @@ def _run(server, values, s: Session, stop, progress) -> Iterator[dict]:
                                                dict(settings, guidance=config.edit.guidance), command, truth,
                                                {**library_settings(config), "max_side": MAX_SIDE},
                                                detector.operating_point)
+                result.id_rate_caveat = id_rate_caveat(detector)
                 results.append(result)
                 outcomes.append(outcome)
                 if k == 0:

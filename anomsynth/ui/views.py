@@ -69,13 +69,14 @@ def map_outputs(s: Session, result: Result) -> dict:
             "anomaly_bar": colourbar(scale, bar_label(shown)),
             "threshold": gr.update(minimum=math.floor(low * 1e4) / 1e4, maximum=math.ceil(high * 1e4) / 1e4,
                                    value=s.threshold, step=max(1e-4, round((scale[1] - scale[0]) / 200, 4)),
-                                   info=slider_info(point, result.settings.get("features"))),
+                                   info=slider_info(point, result.settings.get("features"), result.id_rate_caveat)),
             **threshold_outputs(s.threshold, s)}
 
 
-def slider_info(point, features: str | None = None) -> str:
+def slider_info(point, features: str | None = None, caveat: str = "") -> str:
     """The slider's scale in words: the score, where the slider starts, and what the rate beside
-    the mask means (``point``: the calibration's operating point, or None)."""
+    the mask means (``point``: the calibration's operating point, or None; ``caveat``: the
+    settings of the run the point was not measured with)."""
     scale = f"anomaly score ({score_name(features)})"
     if features == "fused":
         scale = ("anomaly score (calibrated distance: 0 = the change expected of in-distribution content, "
@@ -85,7 +86,12 @@ def slider_info(point, features: str | None = None) -> str:
                 "false-positive rates")
     return (f"{scale}; starts at {point.threshold_at(DEFAULT_FPR):.3f}, the score {100 * DEFAULT_FPR:g} % of the "
             f"pixels of the {point.id_images} in-distribution calibration images lie above. Under the mask: the "
-            "chosen threshold's false-positive rate on those images")
+            "chosen threshold's false-positive rate on those images" + caveat_text(caveat))
+
+
+def caveat_text(caveat: str) -> str:
+    """`` (measured with other settings ...)`` after an ID rate, or "" where there is none."""
+    return f" (measured with other settings, a guide only: {caveat})" if caveat else ""
 
 
 def threshold_outputs(threshold, state) -> dict:
@@ -97,7 +103,7 @@ def threshold_outputs(threshold, state) -> dict:
     s.threshold = threshold
     main = s.results[0]
     out = {"mask": mask_picture(main.input, main.anomaly >= threshold, main.ground_truth),
-           "scores": scores_text(main, threshold)}
+           "scores": scores_text(main, threshold) + caveat_text(main.id_rate_caveat)}
     shown = s.shown()
     if len(shown) > 1:
         out["comparison"] = gr.update(value=comparison_figure(shown, threshold), visible=True)
