@@ -192,8 +192,17 @@ def settle(config) -> None:
 
 
 def to_dict(config) -> dict:
-    """JSON-able field values (nested configs as dicts, tuples as lists when written)."""
-    return dataclasses.asdict(config)
+    """JSON values of the fields: nested configs as dicts, tuples as lists (what reading the
+    JSON back gives; :func:`from_dict` turns them into the fields' types again)."""
+    return _json_value(dataclasses.asdict(config))
+
+
+def _json_value(value):
+    if isinstance(value, dict):
+        return {k: _json_value(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_value(v) for v in value]
+    return value
 
 
 def from_dict(cls, values: dict, what: str = "setting"):

@@ -53,10 +53,11 @@ def test_settings_are_named_after_the_library_fields():
     assert config.analysis.segments == "none" and config.model == "default"
     with pytest.raises(AnomsynthError, match="unknown settings: bogus"):
         settings(bogus=1)
-    for overrides, message in (({"strength": 12}, "between -3 and 9"), ({"steps": 2.5}, "whole number"),
-                               ({"seed": -1}, "at least 0"), ({"strength": "x"}, "must be a number"),
-                               ({"samples": 0}, "samples must be at least 1"),
-                               ({"robust_scale": "x"}, "robust similarity scale must be a number")):
+    # the bounds are the fields' declarations (log10 of the strength's maximum, 1e9, for the slider's unit)
+    for overrides, message in (({"strength": 12}, "log10 strength must be at most 9"), ({"steps": 2.5}, "whole number"),
+                               ({"seed": -1}, "seed must be at least 0"), ({"strength": "x"}, "must be a number"),
+                               ({"samples": 0}, r"samples must be in \[1, 64\]"),
+                               ({"robust_scale": "x"}, "robust_scale must be a number")):
         with pytest.raises(AnomsynthError, match=message):
             detector_config(settings(**overrides))
     config = detector_config(settings(samples=3, robust_scale=0.25))

@@ -12,8 +12,7 @@ from anomsynth import settings
 from anomsynth.analysis.analyzer_config import AnalyzerConfig
 from anomsynth.devices import AUTO, DEVICE_HELP, resolve_device
 from anomsynth.diffusion.ddpm_checkpoints import DDPMPytorchSettings
-from anomsynth.diffusion.edit_config import EDIT_PRESETS, PRESET_NOTES, EditConfig
-from anomsynth.diffusion.guidance import GUIDANCE_MODES
+from anomsynth.diffusion.edit_config import EDIT_PRESETS, IMAGE_GUIDANCE_MODES, PRESET_NOTES, EditConfig
 from anomsynth.diffusion.loaders import load_model
 from anomsynth.errors import AnomsynthError
 
@@ -43,9 +42,6 @@ def model_from_args(args: argparse.Namespace):
     denoiser = load_model(args.model, resolve_device(args.device), ddpm)
     denoiser.autocast = bool(args.autocast)
     return denoiser
-
-
-IMAGE_GUIDANCE_MODES = tuple(m for m in GUIDANCE_MODES if m != "ideal")  # ideal: the analytic model only
 
 
 def add_settings_args(parser: argparse.ArgumentParser, title: str, names=None, choices: dict | None = None) -> None:

@@ -44,6 +44,7 @@ PRESET_NOTES = {  # what each preset costs and buys, for help texts and labels (
     "quality": "24 samples x 8 steps, about 3.7x the time, a little better on validation scenes",
 }
 MAX_STRENGTH = 1e9
+IMAGE_GUIDANCE_MODES = tuple(m for m in GUIDANCE_MODES if m != "ideal")  # ideal needs the analytic model
 
 
 @dataclass(frozen=True)

@@ -1,12 +1,16 @@
 """The app's settings, by name, derived from the library's configs; input checks; the CLI command.
 
-The controls of the page are named after the fields of :class:`EditConfig` (``guidance``,
-``strength``, ``sampler``, ``steps``, ``t_start``, ``eta``, ``evaluate_at``, ``seed``, ``samples``,
-``robust_scale``) and of the
-analysis (``features``, ``upsample``, ``segments``, ``embedding``). Values arrive as a
+The controls of the page are named after the fields of :class:`EditConfig` (every declared one:
+:data:`EDIT_FIELDS`) and of the analysis (:data:`ANALYSIS_FIELDS`); :data:`SETTING_NAMES` is both,
+the order of the settings among the page's inputs. A control's range and choices come from its
+field's declaration (:func:`control_range`, :func:`control_choices`; :mod:`anomsynth.settings`);
+the page's units differ from the library's in three derived ways (:func:`to_library`,
+:func:`to_page`): the strength is shown as log10 (its slider spans the declared typical range,
+1e2..1e6 -> 2..6), an optional number's None is 0 on the page (``steps``, ``t_start``,
+``robust_scale``), ``segments`` is a checkbox (superpixel or none). Values arrive as a
 ``{name: value}`` dict; :func:`detector_config` turns them into the library's
-:class:`DetectorConfig`. A field the engine adds to ``EditConfig`` later keeps its library
-default until the page gets a control of that name.
+:class:`DetectorConfig`, whose configs check every value on creation. A field the engine adds to
+``EditConfig`` later appears here by itself.
 """
 
 from __future__ import annotations
@@ -16,25 +20,43 @@ import dataclasses
 import math
 import re
 import shlex
-from collections.abc import Callable
-from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from anomsynth import settings as declarations
 from anomsynth.analysis.analyzer_config import AnalyzerConfig
-from anomsynth.diffusion.edit_config import EditConfig
+from anomsynth.diffusion.ddpm_checkpoints import DDPMPytorchSettings
+from anomsynth.diffusion.edit_config import IMAGE_GUIDANCE_MODES, EditConfig
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import limit_side, load_image
 from anomsynth.pipeline import DetectorConfig, default_analysis
 
 MAX_SIDE = 512  # larger inputs are downscaled (keeping the aspect) before the edit and the analysis
-EDIT_FIELDS = tuple(f.name for f in fields(EditConfig))
-ANALYSIS_FIELDS = ("features", "upsample", "segments", "embedding")
+EDIT_FIELDS = tuple(f.name for f in declarations.declared(EditConfig))
+ANALYSIS_FIELDS = ("features", "upsample", "segments", "embedding")  # the analysis settings the page offers
+SETTING_NAMES = EDIT_FIELDS + ANALYSIS_FIELDS
+LOG_SCALE = ("strength",)  # shown as log10 on the page
+PAGE_CHOICES = {  # where the page offers fewer choices than the library
+    "guidance": IMAGE_GUIDANCE_MODES,  # ideal needs the analytic model
+    "upsample": ("bilateral", "bilinear"),  # jbu needs FeatUp's checkpoint
+}
 OFFLINE_FEATURES = ("fused", "lab", "texture", "unet", "rgb", "rgbdiff", "ssim")
 ONLINE_FEATURES = ("maskclip", "clip", "dino", "dinov2", "vit", "resnet")
+
+
+def _field(name: str) -> dataclasses.Field:
+    for cls in (EditConfig, AnalyzerConfig):
+        if name in {f.name for f in dataclasses.fields(cls)}:
+            return declarations.field_of(cls, name)
+    raise AnomsynthError(f"unknown setting {name!r}")
+
+
+def declaration(name: str) -> dict:
+    """The declaration (field metadata) of a page setting: EditConfig's field, else AnalyzerConfig's."""
+    return dict(_field(name).metadata)
 
 
 def _number(value, name: str) -> float:
@@ -47,46 +69,75 @@ def _number(value, name: str) -> float:
     return number
 
 
-def _whole(value, name: str, low: int | None = None) -> int:
-    number = _number(value, name)
+def _whole(number: float, name: str, value) -> int:
     if number != int(number):
         raise AnomsynthError(f"{name} must be a whole number, got {value!r}")
-    if low is not None and number < low:
-        raise AnomsynthError(f"{name} must be at least {low}, got {int(number)}")
     return int(number)
 
 
-def _strength(log10_value) -> float:
-    """The page shows the strength as log10 (authors' scale: 4 = 1e4)."""
-    number = _number(log10_value, "guidance strength")
-    if not -3.0 <= number <= 9.0:
-        raise AnomsynthError(f"log10 guidance strength must be between -3 and 9, got {log10_value!r}")
-    value = 10.0 ** number
-    rounded = float(f"{value:.3g}")  # the page shows log10 to 4 decimals: 3.4771 -> 3e3, not 2999.99
-    return rounded if abs(math.log10(rounded) - number) < 5e-5 else value
+def _from_log10(value, name: str, meta: dict) -> float:
+    """A log10 page value -> the library's, rounded to what the page shows (4 decimals: 3.4771 ->
+    3e3, not 2999.99); above log10 of the declared maximum is refused naming the page's unit."""
+    number = _number(value, f"log10 {name}")
+    if meta.get("max") is not None and number > math.log10(meta["max"]):
+        raise AnomsynthError(f"log10 {name} must be at most {math.log10(meta['max']):g}, got {value!r}")
+    library = 10.0 ** number
+    rounded = float(f"{library:.3g}")
+    return rounded if rounded > 0 and abs(math.log10(rounded) - number) < 5e-5 else library
 
 
-# page value -> library value, by field name; fields not listed pass through unchanged
-TO_LIBRARY: dict[str, Callable[[Any], Any]] = {
-    "strength": _strength,
-    "steps": lambda v: _whole(v or 0, "steps", 0) or None,  # 0 on the page: the sampler's default
-    "t_start": lambda v: _whole(v or 0, "t_start", 0) or None,  # 0 on the page: from pure noise at T
-    "seed": lambda v: _whole(v or 0, "seed", 0),
-    "samples": lambda v: _whole(v, "samples", 1),
-    "robust_scale": lambda v: _number(v or 0, "robust similarity scale") or None,  # 0 on the page: squared difference
-    "eta": lambda v: _number(v, "DDIM eta"),
-    "guidance": str, "sampler": str, "evaluate_at": str,
-    "features": str, "upsample": str, "embedding": str,
-    "segments": lambda v: "superpixel" if v else "none",  # a checkbox on the page
-}
-# library value -> page value (for the controls' defaults)
-TO_PAGE: dict[str, Callable[[Any], Any]] = {
-    "strength": lambda v: round(math.log10(v), 4),
-    "t_start": lambda v: v or 0,
-    "steps": lambda v: v or 0,
-    "robust_scale": lambda v: v or 0,
-    "segments": lambda v: v != "none",
-}
+def to_library(name: str, value):
+    """A page value -> the library's, by the field's declaration (the library checks its bounds)."""
+    if name == "segments":
+        return "superpixel" if value else "none"  # a checkbox on the page
+    meta = declaration(name)
+    kind = meta.get("kind")
+    if name in LOG_SCALE:
+        return _from_log10(value, name, meta)
+    if kind not in (int, float):
+        return value if kind is None else kind(value)
+    if value is None or value == "" or (meta.get("optional") and not value):  # an empty box; 0 for an optional
+        return None if meta.get("optional") else declarations.default_of(_field(name))
+    number = _number(value, name)
+    return _whole(number, name, value) if kind is int else number
+
+
+def to_page(name: str, value):
+    """A library value -> the page's (for the controls' values)."""
+    if name == "segments":
+        return value != "none"
+    if name in LOG_SCALE:
+        return round(math.log10(value), 4)
+    if value is None and declaration(name).get("kind") in (int, float):
+        return 0
+    return value
+
+
+def control_range(name: str) -> dict[str, float]:
+    """``{"minimum": ..., "maximum": ...}`` of a page control in the page's units: the declared
+    typical range where there is one (a slider's ends), else the declared bounds; 0 for an
+    optional number (its None)."""
+    meta = declaration(name)
+    low, high = meta.get("typical") or (meta.get("min"), meta.get("max"))
+    out = {}
+    if low is not None:
+        out["minimum"] = 0 if meta.get("optional") and meta.get("kind") in (int, float) else to_page(name, low)
+    if high is not None:
+        out["maximum"] = to_page(name, high)
+    return out
+
+
+def model_choices(name: str) -> list:
+    """The choices of a model control: :class:`DDPMPytorchSettings`' declared ones (``objective``,
+    ``beta_schedule``)."""
+    return list(declarations.field_of(DDPMPytorchSettings, name).metadata["choices"])
+
+
+def control_choices(name: str) -> list:
+    """The choices a page control offers: the declared ones, narrowed by :data:`PAGE_CHOICES`."""
+    declared = declaration(name).get("choices") or ()
+    narrowed = PAGE_CHOICES.get(name)
+    return [c for c in declared if narrowed is None or c in narrowed]
 
 
 def default_values() -> dict[str, Any]:
@@ -94,13 +145,13 @@ def default_values() -> dict[str, Any]:
     edit, analysis = EditConfig(), default_analysis()
     values = {name: getattr(edit, name) for name in EDIT_FIELDS}
     values.update({name: getattr(analysis, name) for name in ANALYSIS_FIELDS})
-    return {name: TO_PAGE.get(name, lambda v: v)(value) for name, value in values.items()}
+    return {name: to_page(name, value) for name, value in values.items()}
 
 
 def preset_values(name: str) -> tuple[int, int]:
     """The page's (samples, steps) of an edit preset (:meth:`EditConfig.preset`)."""
     edit = EditConfig.preset(name)
-    return edit.samples, TO_PAGE["steps"](edit.steps)
+    return edit.samples, to_page("steps", edit.steps)
 
 
 def settings(**overrides) -> dict[str, Any]:
@@ -113,14 +164,10 @@ def settings(**overrides) -> dict[str, Any]:
     return values
 
 
-def _convert(name: str, value):
-    return TO_LIBRARY.get(name, lambda v: v)(value)
-
-
-def detector_config(values: dict[str, Any], model: str = "default", device: str = "cpu") -> DetectorConfig:
+def detector_config(values: dict[str, Any], model: str = "default", device: str = "auto") -> DetectorConfig:
     """``{name: page value}`` -> the library's config (values checked here or by the library)."""
-    edit = EditConfig(**{name: _convert(name, values[name]) for name in EDIT_FIELDS if name in values})
-    changes = {name: _convert(name, values[name]) for name in ANALYSIS_FIELDS if name in values}
+    edit = EditConfig(**{name: to_library(name, values[name]) for name in EDIT_FIELDS if name in values})
+    changes = {name: to_library(name, values[name]) for name in ANALYSIS_FIELDS if name in values}
     analysis = dataclasses.replace(default_analysis(), device=device, **changes)
     return DetectorConfig(model=model, edit=edit, analysis=analysis, device=device)
 
@@ -134,7 +181,8 @@ def library_settings(config: DetectorConfig) -> dict[str, Any]:
 
 
 def analysis_cli_args(analysis: AnalyzerConfig) -> list[str]:
-    return [arg for name in ANALYSIS_FIELDS for arg in (f"--{name}", str(getattr(analysis, name)))]
+    """The options of the page's analysis settings (:data:`ANALYSIS_FIELDS`)."""
+    return declarations.command_args(analysis, ANALYSIS_FIELDS)
 
 
 def command_line(config: DetectorConfig, image: str = "INPUT.png", out: str = "OUT", model_args=(),

@@ -11,14 +11,13 @@ import logging
 import gradio as gr
 import numpy as np
 
-from anomsynth.diffusion.edit_config import EDIT_PRESETS, EVALUATION_POINTS, PRESET_NOTES, SAMPLERS
-from anomsynth.diffusion.guidance import GUIDANCE_MODES
+from anomsynth.diffusion.edit_config import EDIT_PRESETS, PRESET_NOTES
+from anomsynth.ui.controls import control_choices, control_range, model_choices
 from anomsynth.ui.model_pool import SOURCES, model_defaults
 from anomsynth.viz import resize_nearest, side_by_side
 
 log = logging.getLogger("anomsynth.app")
-GUIDANCE_CHOICES = [m for m in GUIDANCE_MODES if m != "ideal"]
-MAX_PAGE_SAMPLES = 32  # the samples slider's end (the library allows more)
+GUIDANCE_CHOICES = control_choices("guidance")
 FEATURES_INFO = ("fused (CIELAB + texture + RGB difference, the default), lab, texture, unet, rgb, rgbdiff and ssim "
                  "always run here")
 
@@ -124,40 +123,42 @@ def configuration_controls(c: dict, paper) -> None:
 
 def edit_controls(c: dict, defaults: dict, feature_choices: list) -> None:
     """The edit's and the analysis' settings, named after the library's fields."""
-    c["strength"] = gr.Slider(2.0, 6.0, value=defaults["strength"], step=0.1, elem_id="strength",
+    # ranges and choices from the fields' declarations (anomsynth.ui.controls)
+    c["strength"] = gr.Slider(**control_range("strength"), value=defaults["strength"], step=0.1, elem_id="strength",
                               label="guidance strength, log10 (authors' scale: 4 = 1e4)")
-    c["steps"] = gr.Slider(0, 1000, value=defaults["steps"], step=1, elem_id="steps",
+    c["steps"] = gr.Slider(**control_range("steps"), value=defaults["steps"], step=1, elem_id="steps",
                            label="reverse steps (0: the default, DDIM 8 per sample / DDPM all)")
     c["preset"] = gr.Radio(list(EDIT_PRESETS), value="default", elem_id="preset",
                            label="preset (sets the samples and steps below): "
                                  + "; ".join(f"{name}: {note}" for name, note in PRESET_NOTES.items()))
-    c["samples"] = gr.Slider(1, MAX_PAGE_SAMPLES, value=defaults["samples"], step=1, elem_id="samples",
+    c["samples"] = gr.Slider(**control_range("samples"), value=defaults["samples"], step=1, elem_id="samples",
                              label="samples (seeds; the map is their mean, the edit shown is the first)")
     with gr.Row():
         c["guidance"] = gr.Dropdown(GUIDANCE_CHOICES, value=defaults["guidance"], label="guidance mode")
-        c["sampler"] = gr.Dropdown(list(SAMPLERS), value=defaults["sampler"], label="sampler")
+        c["sampler"] = gr.Dropdown(control_choices("sampler"), value=defaults["sampler"], label="sampler")
     c["compare"] = gr.CheckboxGroup(GUIDANCE_CHOICES, value=[], elem_id="compare-modes",
                                     label="compare: also run these modes (same seed, same noise; one colour scale)")
     with gr.Row():
-        c["t_start"] = gr.Number(defaults["t_start"], precision=0, minimum=0, label="t_start (0 = pure noise at T)")
-        c["seed"] = gr.Number(defaults["seed"], precision=0, minimum=0, label="seed", elem_id="seed")
+        c["t_start"] = gr.Number(defaults["t_start"], precision=0, **control_range("t_start"),
+                                 label="t_start (0 = pure noise at T)")
+        c["seed"] = gr.Number(defaults["seed"], precision=0, **control_range("seed"), label="seed", elem_id="seed")
     with gr.Row():
         c["features"] = gr.Dropdown(feature_choices, value=defaults["features"], label="feature space",
                                     elem_id="features", info=FEATURES_INFO)
-        c["upsample"] = gr.Dropdown(["bilateral", "bilinear"], value=defaults["upsample"],
+        c["upsample"] = gr.Dropdown(control_choices("upsample"), value=defaults["upsample"],
                                     label="upsampler (bilateral: parameter-free, not FeatUp)")
     with gr.Row():
         c["segments"] = gr.Checkbox(defaults["segments"], label="segments (superpixel mean)")
         c["record"] = gr.Checkbox(False, label="Rerun recording", elem_id="record")
     with gr.Accordion("more settings", open=False):
         with gr.Row():
-            c["eta"] = gr.Slider(0.0, 1.0, value=defaults["eta"], step=0.05, label="DDIM eta")
-            c["robust_scale"] = gr.Number(defaults["robust_scale"], minimum=0, maximum=10,
+            c["eta"] = gr.Slider(**control_range("eta"), value=defaults["eta"], step=0.05, label="DDIM eta")
+            c["robust_scale"] = gr.Number(defaults["robust_scale"], **control_range("robust_scale"),
                                           label="robust similarity scale c ([-1, 1] units; 0: the paper's squared "
                                                 "difference)")
-            c["evaluate_at"] = gr.Dropdown(list(EVALUATION_POINTS), value=defaults["evaluate_at"],
+            c["evaluate_at"] = gr.Dropdown(control_choices("evaluate_at"), value=defaults["evaluate_at"],
                                            label="guidance evaluated at")
-        c["embedding"] = gr.Dropdown(["tsne", "pca", "none"], value=defaults["embedding"], label="feature view")
+        c["embedding"] = gr.Dropdown(control_choices("embedding"), value=defaults["embedding"], label="feature view")
 
 
 def model_controls(c: dict, allow_model_paths: bool) -> None:
@@ -171,9 +172,9 @@ def model_controls(c: dict, allow_model_paths: bool) -> None:
             c["ddpm_mults"] = gr.Textbox(m["ddpm_mults"], label="dim_mults")
             c["ddpm_timesteps"] = gr.Number(m["ddpm_timesteps"], precision=0, label="timesteps")
         with gr.Row():
-            c["ddpm_objective"] = gr.Dropdown(["pred_v", "pred_noise", "pred_x0"], value=m["ddpm_objective"],
+            c["ddpm_objective"] = gr.Dropdown(model_choices("objective"), value=m["ddpm_objective"],
                                               label="objective")
-            c["ddpm_schedule"] = gr.Dropdown(["sigmoid", "cosine", "linear"], value=m["ddpm_schedule"],
+            c["ddpm_schedule"] = gr.Dropdown(model_choices("beta_schedule"), value=m["ddpm_schedule"],
                                              label="beta schedule")
             c["ddpm_size"] = gr.Textbox(m["ddpm_size"], label="image size HxW")
 

@@ -17,7 +17,13 @@ import gradio as gr
 
 from anomsynth.errors import AnomsynthError
 from anomsynth.ui import feedback, followups, memory, run_events, views
-from anomsynth.ui.controls import OFFLINE_FEATURES, default_values, feature_availability, preset_values
+from anomsynth.ui.controls import (
+    OFFLINE_FEATURES,
+    SETTING_NAMES,
+    default_values,
+    feature_availability,
+    preset_values,
+)
 from anomsynth.ui.examples import ground_truth_table, load_examples, twin_table
 from anomsynth.ui.followups import PerfectEdits
 from anomsynth.ui.layout import (
@@ -44,8 +50,6 @@ SESSION_TTL_S = 3600  # and for how long after their last run
 HEAD = """<meta http-equiv="Content-Security-Policy" content="connect-src 'self' data: blob:">"""
 EXAMPLES_DIR = Path(__file__).resolve().parents[2] / "assets" / "examples"
 
-SETTING_NAMES = ("strength", "steps", "samples", "guidance", "sampler", "t_start", "seed", "eta", "robust_scale",
-                 "evaluate_at", "features", "upsample", "segments", "embedding")
 INPUT_NAMES = ("image", *SETTING_NAMES, "compare", "record", "source", "model_path", "ddpm_dim", "ddpm_mults",
                "ddpm_objective", "ddpm_schedule", "ddpm_timesteps", "ddpm_size", "configuration")
 OUTPUT_NAMES = ("status", "stop", "live", "results", "x_t", "mu0", "grad", "scrub", "scrub_caption", "input", "edited",
