@@ -1,6 +1,7 @@
 """SegmentMeIfYouCan's full metric set and the calibrated-threshold figures, on hand-made maps
 whose values are worked out by hand in the comments (ties, weights, empty maps)."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -8,8 +9,10 @@ import pytest
 
 from anomsynth.analysis.fusion import Calibration
 from anomsynth.analysis.operating_point import OperatingPoint
+from anomsynth.errors import AnomsynthError
 from anomsynth.eval import bootstrap as B
 from anomsynth.eval.cache import Cache
+from anomsynth.eval.config import eval_analysis_base
 from anomsynth.eval.datasets import Source
 from anomsynth.eval.method_names import resolve
 from anomsynth.eval.metrics import (
@@ -184,41 +187,82 @@ def test_calibrated_figures_by_hand_with_a_tie_at_the_threshold():
     assert (w["precision"], w["recall"], w["f1"], w["id_fpr"]) == pytest.approx((0.2, 0.5, 2 / 7, 1 / 3))
 
 
-def test_evaluate_method_on_a_hand_made_cache(tmp_path):
-    """The whole row of results.json from cached maps: the new keys, their intervals, the
-    calibrated block."""
+def _hand_made_cache(tmp_path, n=6, with_ood=True):
+    """``n`` cached 16 x 20 maps of ``ours``; a vehicle (OOD) in 4 of 6 frames when ``with_ood``."""
     cache, method = Cache(tmp_path), resolve("ours")
     rng = np.random.default_rng(1)
     names = []
-    for i in range(6):
+    for i in range(n):
         label = np.ones((16, 20), np.uint8)  # RUGD class 1 (dirt): ID
-        label[4:9, 5:11] = 8 if i % 3 else 1  # vehicle (OOD) in 4 of 6 frames
+        label[4:9, 5:11] = 8 if (i % 3 and with_ood) else 1  # vehicle (OOD)
         anomaly = rng.random((16, 20)).astype(np.float32) * 0.5 + (label == 8) * 0.4
         t = {"edit": 1.0, "analysis": 0.1, "edit_key": "k"}
         cache.write({"name": f"im{i}", "label": label, "maps": {"ours": anomaly}, "timings": {"ours": t}, "edits": {}},
                     {"ours": method})
         names.append(f"im{i}")
-    source = Source("world", str(tmp_path))
+    return cache, method, names, Source("world", str(tmp_path))
+
+
+def _results(rows, point):
+    return json.loads(json.dumps({"dataset": "world", "subset": "ood", "n_images": 6, "model": "m",
+                                  "bootstrap": {"resamples": 50, "seed": 0}, "operating_point": point,
+                                  "methods": [{k: v for k, v in r.items() if k != "_samples"} for r in rows]}))
+
+
+def test_evaluate_method_on_a_hand_made_cache(tmp_path):
+    """The whole row of results.json from cached maps: the new keys, their intervals, the
+    calibrated blocks at two rates."""
+    cache, method, names, source = _hand_made_cache(tmp_path)
     table = np.ones(256)
     counts = B.resample_counts(len(names), 50, seed=0)
-    row = evaluate_method(method, names, cache, source, table, 1024, None, counts, calibrated=(0.45, 0.01))
+    row = evaluate_method(method, names, cache, source, table, 1024, None, counts,
+                          calibrated={"0.01": 0.45, "0.05": 0.3})
     for kind in KINDS:
         block = row[kind]
         for key in ("ap", "auc_trapz", "auroc", "fpr95", "siou_gt", "ppv", "f1_25", "f1_50", "f1_75", "f1_star"):
             assert np.isfinite(block[key]), key
             lo, hi = block["ci95"][key]
+            assert lo <= block[key] + 1e-9 or key == "fpr95", key
             assert lo <= hi, key
         assert 0.5 < block["auroc"] <= 1.0 and 0.0 <= block["fpr95"] <= 1.0
-        assert block["calibrated"]["threshold"] == 0.45 and 0.0 < block["calibrated"]["id_fpr"] < 1.0
+        strict, loose = block["calibrated"]["0.01"], block["calibrated"]["0.05"]
+        assert strict["threshold"] == 0.45 and strict["fpr_target"] == 0.01 and 0.0 < strict["id_fpr"] < 1.0
+        # a lower threshold flags more: recall and the ID false-positive rate rise
+        assert loose["recall"] >= strict["recall"] and loose["id_fpr"] > strict["id_fpr"]
+    # unweighted: ID scores uniform on [0, 0.5) -> 10 % above 0.45, 40 % above 0.3 (within sampling)
+    assert row["unweighted"]["calibrated"]["0.01"]["id_fpr"] == pytest.approx(0.1, abs=0.03)
+    assert row["unweighted"]["calibrated"]["0.05"]["id_fpr"] == pytest.approx(0.4, abs=0.05)
     none = evaluate_method(method, names, cache, source, table, 1024, None, counts)
     assert none["weighted"]["calibrated"] is None
     assert none["weighted"]["ap"] == row["weighted"]["ap"]  # the calibrated figures change nothing else
-    results = {"dataset": "world", "subset": "ood", "n_images": 6, "model": "m", "bootstrap": {"resamples": 50,
-               "seed": 0}, "methods": [{k: v for k, v in row.items() if k != "_samples"}],
-               "operating_point": {"threshold": 0.45, "fpr": 0.01, "id_images": 3, "pixels": 900}}
-    text = markdown_table(json.loads(json.dumps(results)))
+    point = {"fprs": [0.01, 0.05], "thresholds": {"0.01": 0.45, "0.05": 0.3}, "id_images": 3, "pixels": 900}
+    text = markdown_table(_results([row], point))
     assert "| AUROC | FPR95 |" in text and "sIoU (GT)" in text and "F1 @0.75" in text
-    assert "calibrated threshold 0.45" in text and "| `ours` | unweighted |" in text
+    assert "1% -> 0.45, 5% -> 0.3" in text and "| `ours` | unweighted |" in text
+    assert "| `ours` | 1% | 0.45 |" in text and "| `ours` | 5% | 0.3 |" in text
+    missing = markdown_table(_results([none], {"fprs": [0.01], "thresholds": None, "missing": "no calibration"}))
+    assert "Calibrated thresholds: n/a (no calibration)" in missing
+
+
+def test_id_images_alone_give_the_measured_false_positive_rate(tmp_path):
+    """``--subset id``: no OOD pixel, so no AP, AUROC or F1*; the calibrated blocks still give
+    the share of ID pixels above each threshold."""
+    cache, method, names, source = _hand_made_cache(tmp_path, with_ood=False)
+    maps = [cache.load_map(method, name)[0] for name in names]
+    expected = float(np.mean(np.concatenate([m.ravel() for m in maps]) > 0.45))
+    row = evaluate_method(method, names, cache, source, np.ones(256), 1024, None,
+                          B.resample_counts(len(names), 20, seed=0), calibrated={"0.01": 0.45})
+    block = row["unweighted"]
+    assert all(np.isnan(block[k]) for k in ("ap", "auroc", "fpr95", "f1_star", "siou_gt"))
+    assert block["calibrated"]["0.01"]["id_fpr"] == pytest.approx(expected)
+    assert np.isnan(block["calibrated"]["0.01"]["recall"])
+    lo, hi = block["calibrated"]["0.01"]["ci95"]["id_fpr"]
+    assert lo <= expected <= hi
+    text = markdown_table(_results([row], {"fprs": [0.01], "thresholds": {"0.01": 0.45}, "id_images": 3,
+                                           "pixels": 900}))
+    assert f"| {expected:.4f} [" in text
+    with pytest.raises(AnomsynthError, match="subset id"):
+        Source("rugd", str(tmp_path), subset="id")
 
 
 def test_calibrated_threshold_only_for_the_detectors_maps(tmp_path):
@@ -226,12 +270,15 @@ def test_calibrated_threshold_only_for_the_detectors_maps(tmp_path):
     assert on_detector_scale(resolve("forward")) and on_detector_scale(resolve("ours[samples=3]"))
     assert not on_detector_scale(resolve("rgb")) and not on_detector_scale(resolve("gmm"))
     assert not on_detector_scale(resolve("ssim"))
-    assert operating_point(str(tmp_path), 0.01) == {"threshold": None, "fpr": 0.01,
-                                                    "missing": "the model has no calibration"}
+    assert operating_point(str(tmp_path), [0.01]) == {"fprs": [0.01], "thresholds": None,
+                                                      "missing": "the model has no calibration"}
     Calibration({}).save(tmp_path / "calibration.json")
-    assert "no operating point" in operating_point(str(tmp_path), 0.01)["missing"]
+    assert "no operating point" in operating_point(str(tmp_path), [0.01])["missing"]
     point = OperatingPoint.from_maps([np.arange(100, dtype=np.float32).reshape(10, 10)])
     Calibration({}, operating_point=point).save(tmp_path / "calibration.json")
-    found = operating_point(str(tmp_path), 0.01)
-    assert found["threshold"] == pytest.approx(point.threshold_at(0.01)) and found["id_images"] == 1
-    assert found["pixels"] == 100
+    found = operating_point(str(tmp_path), [0.01, 0.05, 0.2])
+    assert found["thresholds"]["0.01"] == pytest.approx(point.threshold_at(0.01))
+    assert found["thresholds"]["0.2"] == pytest.approx(79.2)  # the 0.8 quantile of 0 .. 99
+    assert found["id_images"] == 1 and found["pixels"] == 100
+    lab = dataclasses.replace(eval_analysis_base(), features="lab")
+    assert "not the fused one" in operating_point(str(tmp_path), [0.01], lab)["missing"]

@@ -18,6 +18,14 @@ from anomsynth.errors import AnomsynthError
 EDIT_OPTIONS = ("strength", "sampler", "steps", "t_start", "eta", "evaluate_at", "robust_scale")
 
 
+def _rates(text: str) -> tuple[float, ...]:
+    """``"0.01,0.05"`` -> ``(0.01, 0.05)``."""
+    try:
+        return tuple(float(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--fpr takes rates like 0.01,0.05, got {text!r}") from None
+
+
 def add_parser(subparsers) -> None:
     from anomsynth.cli.common import add_device_arg, add_settings_args
     from anomsynth.eval.config import METRIC_VARIANTS
@@ -33,8 +41,9 @@ def add_parser(subparsers) -> None:
                    help=f"comma-separated, NAME or NAME[key=value,...]; known: {', '.join(BUILTIN)} "
                         f"(default: {','.join(DEFAULT_METHODS)})")
     p.add_argument("--n", type=int, default=None, help="evaluate N images spread evenly over the list (default all)")
-    p.add_argument("--subset", choices=("ood", "all"), default="ood",
-                   help="ood: images with anomalies (default); all: also the ID test images")
+    p.add_argument("--subset", choices=("ood", "all", "id"), default="ood",
+                   help="ood: images with anomalies (default); all: also the ID test images; id (world): only "
+                        "the ID test images (their false-positive rate at the calibrated thresholds)")
     p.add_argument("--split", default=None,
                    help="RUGD: all (default), train, val or test scenes; RELLIS-3D: test (default), val, train")
     p.add_argument("--include-water", action="store_true", help="RUGD: count water as OOD (paper's appendix)")
@@ -52,9 +61,9 @@ def add_parser(subparsers) -> None:
                         "AUC-PR against the steps in results.json, table.md and anytime.png")
     m = p.add_argument_group("metrics")
     m.add_argument("--bins", type=int, default=DEFAULT_BINS, help="score bins of the streaming histograms")
-    m.add_argument("--fpr", type=float, default=0.01,
-                   help="the calibrated-threshold figures use the model's threshold at this pixel false-positive "
-                        "rate on its ID calibration images (default 0.01)")
+    m.add_argument("--fpr", type=_rates, default=(0.01, 0.05), metavar="F[,F...]",
+                   help="the calibrated-threshold figures use the model's thresholds at these pixel false-positive "
+                        "rates on its ID calibration images (default 0.01,0.05)")
     m.add_argument("--min-pred-size", type=int, default=None,
                    help="F1* (SMIYC rules): discard predicted components below this many pixels (default: SMIYC's "
                         "500 px at 2048x1024 scaled to the image area, at least 4)")
@@ -101,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
         split=args.split, include_water=args.include_water, model=args.model, device=str(resolve_device(args.device)),
         edit=edit,
         seed=args.seed, bins=args.bins, min_pred_size=args.min_pred_size, min_gt_size=args.min_gt_size,
-        metric_variant=args.metric_variant, calibrated_fpr=args.fpr, bootstrap=args.bootstrap,
+        metric_variant=args.metric_variant, calibrated_fprs=args.fpr, bootstrap=args.bootstrap,
         bootstrap_seed=args.bootstrap_seed,
         attribution=not args.no_attribution, samples=args.samples, anytime=args.anytime,
         weight_frames=args.weight_frames or None, fit_images=args.fit_images, fit_samples=args.fit_samples,

@@ -29,8 +29,8 @@ class EvalConfig:
 
     Report-only settings (not part of :meth:`fingerprint`; change them on resume freely):
     ``methods``, ``n``, ``bins``, the size rules, ``metric_variant`` (``ours``: our definitions,
-    ``authors``: also the authors' own, :mod:`anomsynth.eval.authors`), ``calibrated_fpr`` (the
-    operating point's rate the calibrated-threshold figures use), ``bootstrap`` resamples
+    ``authors``: also the authors' own, :mod:`anomsynth.eval.authors`), ``calibrated_fprs`` (the
+    operating point's ID pixel false-positive rates the calibrated-threshold figures use), ``bootstrap`` resamples
     and ``bootstrap_seed``, ``attribution`` (failure attribution of ``ours``), ``plots``, and the
     instruments ``samples`` (add ``ours[samples=N]``) and ``anytime`` (add ``ours[anytime=k/K]``).
     """
@@ -52,7 +52,7 @@ class EvalConfig:
     min_pred_size: int | None = None  # None: SMIYC's rule scaled to the image area (floor 4 px)
     min_gt_size: int | None = None
     metric_variant: str = "ours"
-    calibrated_fpr: float = 0.01  # the operating point's ID pixel false-positive rate the figures are taken at
+    calibrated_fprs: tuple[float, ...] = (0.01, 0.05)  # the operating point's ID pixel FPRs the figures use
     bootstrap: int = 1000
     bootstrap_seed: int = 0
     attribution: bool = True

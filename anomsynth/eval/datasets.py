@@ -33,8 +33,9 @@ class Item:
 
 @dataclass
 class Source:
-    """``kind`` in DATASETS; ``subset``: ``ood`` (images with anomalies) or ``all`` (with the ID
-    test images); ``split``: which scenes / list the evaluation images come from."""
+    """``kind`` in DATASETS; ``subset``: ``ood`` (images with anomalies), ``all`` (with the ID
+    test images) or ``id`` (world: the ID test images alone); ``split``: which scenes / list the
+    evaluation images come from."""
 
     kind: str
     root: str
@@ -46,8 +47,11 @@ class Source:
     def __post_init__(self):
         if self.kind not in DATASETS:
             raise AnomsynthError(f"unknown dataset {self.kind!r}; choose one of {', '.join(DATASETS)}")
-        if self.subset not in ("ood", "all"):
-            raise AnomsynthError(f"unknown subset {self.subset!r}; choose ood or all")
+        if self.subset not in ("ood", "all", "id"):
+            raise AnomsynthError(f"unknown subset {self.subset!r}; choose ood, all or id")
+        if self.subset == "id" and self.kind != "world":
+            raise AnomsynthError("subset id (the ID test images alone) is for world datasets; use all for "
+                                 f"{self.kind}")
         if not Path(self.root).is_dir():
             raise AnomsynthError(f"dataset root {self.root} is not a folder")
 

@@ -6,10 +6,11 @@ results.json, per method (``methods[i]``): ``weighted`` / ``unweighted`` hold th
 ``ap``, ``auc_trapz``, ``auroc``, ``fpr95``, ``best_pixel_f1`` (and its threshold), the component
 figures (SMIYC rules) ``f1_star``, ``f1_25``, ``f1_50``, ``f1_75``, ``siou_gt``, ``ppv``,
 ``f1_star_paper`` (paper rules), ``ci95: {figure: [lo, hi]}``, and ``calibrated`` (precision,
-recall, F1, F1* and the measured ID false-positive rate ``id_fpr`` at the model's operating point,
-with their ``ci95``; None for maps on another scale); ``size_rules``; with ``--metric-variant
+recall, F1, F1*, sIoU, PPV and the measured ID false-positive rate ``id_fpr`` at the model's
+operating point, one block per rate, ``{"0.01": {...}, "0.05": {...}}``, with their ``ci95``; None
+for maps on another scale); ``size_rules``; with ``--metric-variant
 authors`` also ``authors`` (their AUC-PR, its normalised form, their segment F1, with ``ci95``).
-Top level: ``operating_point`` (the calibrated threshold and its rate), ``comparisons`` (``ours``
+Top level: ``operating_point`` (the calibrated thresholds per rate, or why there are none), ``comparisons`` (``ours``
 minus each other method, paired bootstrap), ``failure_attribution`` and ``instruments`` (``eval
 --samples`` / ``--anytime``: :mod:`anomsynth.eval.sample_curves`; anytime.png).
 """
@@ -130,32 +131,35 @@ def _full_table(rows: list[dict]) -> list[str]:
 
 
 def _calibrated_table(results: dict) -> list[str]:
-    """The figures at the model's operating point beside those at the best (test-label) threshold."""
+    """The figures at the model's operating point (one row per method and rate) beside those at
+    the best (test-label) threshold."""
     point = results.get("operating_point") or {}
-    if point.get("threshold") is None:
-        return ["", f"Calibrated threshold: n/a ({point.get('missing', 'no operating point')})."]
-    lines = ["", f"At the calibrated threshold {point['threshold']:.4g}: the map score above which "
-                 f"{100 * point['fpr']:g}% of the pixels of the model's ID calibration images lie "
-                 f"({point['id_images']} images; chosen without test labels), pixels above it predicted anomalous; "
-                 "beside it the best-threshold figures (threshold chosen on the test labels). Precision, recall, "
-                 "F1 and F1* class-frequency weighted; 'ID FPR' = the measured share of this split's ID pixels "
-                 "above the threshold (unweighted; the calibration promises "
-                 f"{100 * point['fpr']:g}%). n/a: maps on another scale than the detector's (other analyses, "
-                 "baselines) have no calibrated threshold.", "",
-             "| Method | precision | recall | pixel F1 | F1* | ID FPR (measured) | best pixel F1 "
-             "| F1* (best threshold) |",
-             "|---|---|---|---|---|---|---|---|"]
+    if not point.get("thresholds"):
+        return ["", f"Calibrated thresholds: n/a ({point.get('missing', 'no operating point')})."]
+    rates = ", ".join(f"{100 * float(r):g}% -> {t:.4g}" for r, t in point["thresholds"].items())
+    lines = ["", f"At the calibrated thresholds (the map score above which a given share of the pixels of the "
+                 f"model's {point['id_images']} ID calibration images lie: {rates}; chosen without test labels), "
+                 "pixels above the threshold predicted anomalous; beside them the best-threshold figures "
+                 "(threshold chosen on the test labels). Precision, recall, pixel F1 and F1* (SMIYC rules) "
+                 "class-frequency weighted; 'ID FPR' = the measured share of this split's ID pixels above the "
+                 "threshold (unweighted, the calibration's own measure; the target beside it). n/a: baselines and "
+                 "other analyses make maps on another scale than the detector's, so no calibrated threshold "
+                 "applies to them.", "",
+             "| Method | target ID FPR | threshold | precision | recall | pixel F1 | F1* | ID FPR (measured) "
+             "| best pixel F1 | F1* (best threshold) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results["methods"]:
         w = r["weighted"]
         best = f"{_fmt(w['best_pixel_f1'])} | {_fmt(w['f1_star'])}"
-        cal, uncal = w.get("calibrated"), r["unweighted"].get("calibrated")
-        if cal is None:
-            lines.append(f"| `{r['method']}` | n/a | n/a | n/a | n/a | n/a | {best} |")
+        if not w.get("calibrated"):
+            lines.append(f"| `{r['method']}` | n/a | n/a | n/a | n/a | n/a | n/a | n/a | {best} |")
             continue
-        c, uc = cal.get("ci95") or {}, uncal.get("ci95") or {}
-        cells = [_with_ci(cal[key], c.get(key)) for key in ("precision", "recall", "f1", "f1_star")]
-        lines.append(f"| `{r['method']}` | " + " | ".join(cells) +
-                     f" | {_with_ci(uncal['id_fpr'], uc.get('id_fpr'), 4)} | {best} |")
+        for rate, cal in w["calibrated"].items():
+            uncal = r["unweighted"]["calibrated"][rate]
+            c, uc = cal.get("ci95") or {}, uncal.get("ci95") or {}
+            cells = [_with_ci(cal[key], c.get(key)) for key in ("precision", "recall", "f1", "f1_star")]
+            lines.append(f"| `{r['method']}` | {100 * float(rate):g}% | {cal['threshold']:.4g} | " + " | ".join(cells) +
+                         f" | {_with_ci(uncal['id_fpr'], uc.get('id_fpr'), 4)} | {best} |")
     return lines
 
 
@@ -325,18 +329,28 @@ def _attribution_target(methods: list[Method]) -> Method | None:
     return next((m for m in detectors if m.name == "ours"), detectors[0] if detectors else None)
 
 
-def operating_point(model: str, fpr: float) -> dict:
-    """The model's calibrated threshold at ID pixel false-positive rate ``fpr``: ``{"threshold",
-    "fpr", "id_images", "pixels"}`` from the operating point in the calibration beside the model
-    (the one ``Detector.operating_point`` reads), or ``{"threshold": None, "missing": why}``."""
-    from anomsynth.analysis.fusion import Calibration, calibration_path
+def operating_point(model: str, fprs=(0.01, 0.05), analysis=None) -> dict:
+    """The model's calibrated thresholds at ID pixel false-positive rates ``fprs``, as
+    ``Detector.operating_point`` reads them for the run's analysis (``analysis``; None: eval's
+    default): ``{"fprs", "thresholds": {"0.01": t, ...}, "id_images", "pixels"}``, or
+    ``{"fprs", "thresholds": None, "missing": why}``."""
+    from anomsynth.analysis.fusion import calibration_path
+    from anomsynth.eval.config import eval_analysis_base
+    from anomsynth.pipeline import Detector, DetectorConfig
 
-    path = calibration_path(model)
-    point = None if path is None else Calibration.load(path).operating_point
+    fprs = [float(f) for f in fprs]
+    config = DetectorConfig(model=str(model), analysis=analysis or eval_analysis_base(), device="cpu")
+    point = Detector(config).operating_point
     if point is None:
-        why = "the model has no calibration" if path is None else "the model's calibration has no operating point"
-        return {"threshold": None, "fpr": fpr, "missing": why}
-    return {"threshold": point.threshold_at(fpr), "fpr": fpr, "id_images": point.id_images, "pixels": point.pixels}
+        if config.analysis.features != "fused":
+            why = "the run's analysis is not the fused one the calibration describes"
+        elif calibration_path(model) is None:
+            why = "the model has no calibration"
+        else:
+            why = "the model's calibration has no operating point"
+        return {"fprs": fprs, "thresholds": None, "missing": why}
+    return {"fprs": fprs, "thresholds": {f"{f:g}": point.threshold_at(f) for f in fprs},
+            "id_images": point.id_images, "pixels": point.pixels}
 
 
 def on_detector_scale(method: Method) -> bool:
@@ -368,8 +382,8 @@ def write_report(config, methods: list[Method], items, frequencies: dict, cache,
         np.zeros((0, len(names)), np.int64)
     target = _attribution_target(methods) if getattr(config, "attribution", True) else None
     collector = _Attribution(target, items, cache, source) if target else None
-    point = operating_point(config.model, config.calibrated_fpr)
-    calibrated = None if point["threshold"] is None else (point["threshold"], point["fpr"])
+    point = operating_point(config.model, config.calibrated_fprs, config.analysis)
+    calibrated = point["thresholds"]
     rows = [evaluate_method(m, names, cache, source, table, config.bins, _rules(config), draws, soft,
                             collector if m is target else None, calibrated if on_detector_scale(m) else None)
             for m in methods]

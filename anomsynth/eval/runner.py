@@ -83,8 +83,9 @@ def _check(config: EvalConfig) -> None:
         raise AnomsynthError(f"workers must be >= 1, got {config.workers}")
     if config.metric_variant not in METRIC_VARIANTS:
         raise AnomsynthError(f"unknown metric variant {config.metric_variant!r}; choose {' or '.join(METRIC_VARIANTS)}")
-    if not 0.0 < config.calibrated_fpr < 1.0:
-        raise AnomsynthError(f"the calibrated false-positive rate is between 0 and 1, got {config.calibrated_fpr:g}")
+    for fpr in config.calibrated_fprs:
+        if not 0.0 < fpr < 1.0:
+            raise AnomsynthError(f"a calibrated false-positive rate is between 0 and 1, got {fpr:g}")
     if config.bootstrap < 0:
         raise AnomsynthError(f"bootstrap resamples must be >= 0, got {config.bootstrap}")
 

@@ -251,8 +251,8 @@ def _best_f1_predictor(pixels: PixelFigures, kind: str):
     return lambda anomaly, h=pixels.fine[kind], k=summary["best_f1_bin"]: h.bin_index(anomaly) >= k
 
 
-def _kind_row(kind: str, pixels: PixelFigures, components: ComponentFigures, calibrated: CalibratedFigures | None,
-              counts: np.ndarray, samples: dict) -> dict:
+def _kind_row(kind: str, pixels: PixelFigures, components: ComponentFigures,
+              calibrated: dict[str, CalibratedFigures] | None, counts: np.ndarray, samples: dict) -> dict:
     """results.json's ``weighted`` / ``unweighted`` block of one method; fills ``samples``."""
     for key, values in components.samples(counts, kind, "smiyc").items():
         samples[f"{kind}.{key}"] = values
@@ -264,21 +264,24 @@ def _kind_row(kind: str, pixels: PixelFigures, components: ComponentFigures, cal
     summary["ci95"] = {key: B.interval(samples[f"{kind}.{key}"]) for key in keys} if len(counts) else None
     summary["curve"] = thin_curve(pixels.fine[kind])
     summary["calibrated"] = None
-    if calibrated is not None:
-        summary["calibrated"], calibrated_samples = calibrated.summary(kind, counts)
-        samples.update({f"{kind}.calibrated.{k}": v for k, v in calibrated_samples.items()})
+    if calibrated:
+        summary["calibrated"] = {}
+        for rate, figures in calibrated.items():
+            summary["calibrated"][rate], calibrated_samples = figures.summary(kind, counts)
+            samples.update({f"{kind}.calibrated.{rate}.{k}": v for k, v in calibrated_samples.items()})
     return summary
 
 
 def evaluate_method(method: Method, names: list[str], cache, source, weight_table: np.ndarray, bins: int,
                     rules: SizeRules | None, counts: np.ndarray, soft_table: np.ndarray | None = None,
-                    attribution=None, calibrated: tuple[float, float] | None = None) -> dict:
+                    attribution=None, calibrated: dict[str, float] | None = None) -> dict:
     """All figures of ``method`` over the images ``names``. ``counts`` ``(B, n)`` bootstrap draws
     (shared by all methods of a run; B may be 0); ``soft_table`` the authors' soft labels per
     class (None: no authors' figures); ``attribution`` a callable ``(name, anomaly, label,
     threshold, rules, weight) -> None`` run on every image in pass 2, or None; ``calibrated``
-    ``(threshold, its ID false-positive rate)`` of the model's operating point, or None (a map on
-    another scale). Returns the row of results.json; ``row["_samples"]`` the per-resample values."""
+    the model's operating point, ``{rate: threshold}`` (rates as ``"0.01"``: ID pixel
+    false-positive rates), or None (a map on another scale). Returns the row of results.json;
+    ``row["_samples"]`` the per-resample values."""
     metas = [cache.load_meta(method, name) for name in names]
     lo, hi = min(m["min"] for m in metas), max(m["max"] for m in metas)
     n = len(names)
@@ -294,12 +297,13 @@ def evaluate_method(method: Method, names: list[str], cache, source, weight_tabl
         authors.start_segments(shape)
     rule_sets = {"smiyc": rules or SizeRules.scaled(*shape), "paper": SizeRules.paper(*shape)}
     components = ComponentFigures(n, rule_sets, weight_table, {k: _best_f1_predictor(pixels, k) for k in KINDS})
-    at_threshold = None if calibrated is None else CalibratedFigures(*calibrated, n, rule_sets["smiyc"], weight_table)
+    at_threshold = {rate: CalibratedFigures(threshold, float(rate), n, rule_sets["smiyc"], weight_table)
+                    for rate, threshold in (calibrated or {}).items()}
     best = pixels.summary("weighted")["best_f1_threshold"]
     for f in frames(method, names, cache, source):
         components.add(f)
-        if at_threshold is not None:
-            at_threshold.add(f)
+        for figures in at_threshold.values():
+            figures.add(f)
         if authors is not None:
             authors.add_segments(f)
         if attribution is not None and math.isfinite(best):
