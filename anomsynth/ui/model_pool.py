@@ -16,8 +16,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
-
+from anomsynth.devices import AUTO, resolve_device
 from anomsynth.diffusion.ddpm_checkpoints import DDPMPytorchSettings
 from anomsynth.diffusion.denoiser import Denoiser
 from anomsynth.diffusion.loaders import load_model
@@ -40,7 +39,8 @@ def model_defaults() -> dict:
 
 
 def auto_device() -> str:
-    return "cuda" if torch.cuda.is_available() else "cpu"
+    """The device ``auto`` names here (:func:`anomsynth.devices.resolve_device`)."""
+    return str(resolve_device(AUTO))
 
 
 def env_flag(name: str, default: bool) -> bool:
