@@ -66,6 +66,29 @@ def _contours(ax, grid, colour, **kw) -> None:
         ax.contour(gx, gy, dens, levels=top * np.array([0.05, 0.25, 0.6]), colors=colour, **kw)
 
 
+def _mode_axes(fig, modes, columns: int, extra: float, top: float) -> dict:
+    """One square panel per mode on a 2 x ``columns`` grid (shared axes, tick labels on the outer
+    ones only), and a last column of width ``extra`` (0: none) at ``fig._teaching_grid[:, -1]``.
+    Fixed margins: no layout engine, which would cost more than the drawing."""
+    from matplotlib.ticker import MaxNLocator
+
+    ratios = [1] * columns + ([extra] if extra else [])
+    grid = fig.add_gridspec(2, len(ratios), width_ratios=ratios, left=0.035, right=0.99, bottom=0.05, top=top,
+                            wspace=0.18 if extra else 0.1, hspace=0.2)
+    fig._teaching_grid = grid
+    axes, first = {}, None
+    for n, mode in enumerate(modes):
+        row, column = divmod(n, columns)
+        ax = fig.add_subplot(grid[row, column], sharex=first, sharey=first)
+        first = first or ax
+        ax.set_aspect("equal", adjustable="box")
+        ax.tick_params(labelsize=7, labelleft=column == 0, labelbottom=row == 1)
+        ax.xaxis.set_major_locator(MaxNLocator(4))
+        ax.yaxis.set_major_locator(MaxNLocator(4))
+        axes[mode] = ax
+    return axes
+
+
 def _label(mode: str, stats: dict, run) -> str:
     if stats["diverged"]:
         return f"{mode}: diverged at step {stats['diverged']['step']} (t = {stats['diverged']['t']})"
@@ -78,11 +101,10 @@ def samples_figure(result, box, target_grid, prior_grid):
     from matplotlib.figure import Figure
 
     modes = list(result.runs)
-    fig = Figure(figsize=(12.5, 6.2), dpi=72, layout="constrained")
+    fig = Figure(figsize=(12.5, 6.2), dpi=72)
     columns = math.ceil(len(modes) / 2)
-    mosaic = [[*modes[r * columns:(r + 1) * columns], *(["."] * (columns - len(modes[r * columns:(r + 1) * columns]))),
-               "mass"] for r in range(2)]
-    axes = fig.subplot_mosaic(mosaic, width_ratios=[1] * columns + [1.25])
+    axes = _mode_axes(fig, modes, columns, extra=1.25, top=0.9)
+    axes["mass"] = fig.add_subplot(fig._teaching_grid[:, -1])
     y = result.experiment.input
     for mode in modes:
         ax, run, stats = axes[mode], result.runs[mode], result.stats[mode]
@@ -99,8 +121,6 @@ def samples_figure(result, box, target_grid, prior_grid):
         ax.plot([y[0]], [y[1]], marker="*", ms=11, color="#2ca02c", mec="k", mew=0.6)
         ax.set_xlim(box[0], box[1])
         ax.set_ylim(box[2], box[3])
-        ax.set_aspect("equal")
-        ax.tick_params(labelsize=7)
         ax.set_title(_label(mode, stats, run), fontsize=9, color="#b00" if stats["diverged"] else "black")
     _mass_axis(axes["mass"], result)
     fig.suptitle(f"λ = {float(result.experiment.lam):g}, {result.experiment.sampler.upper()} "
@@ -188,8 +208,9 @@ def trajectory_figure(state: dict, step: int):
     result, box = state["result"], state["box"]
     modes = list(result.runs)
     columns = math.ceil(len(modes) / 2)
-    fig = Figure(figsize=(12.5, 5.6), dpi=72, layout="constrained")
-    axes = fig.subplots(2, columns, squeeze=False).ravel()
+    fig = Figure(figsize=(8.6, 5.8), dpi=72)
+    panels = _mode_axes(fig, modes, columns, extra=0.0, top=0.9)
+    axes = [panels[m] for m in modes]
     schedule = NoiseSchedule.named(result.experiment.schedule, result.experiment.timesteps)
     total = _steps(result)
     step = int(min(max(step, 0), total))
@@ -215,13 +236,9 @@ def trajectory_figure(state: dict, step: int):
         ax.plot([y[0]], [y[1]], marker="*", ms=10, color="#2ca02c", mec="k", mew=0.6)
         ax.set_xlim(box[0], box[1])
         ax.set_ylim(box[2], box[3])
-        ax.set_aspect("equal")
-        ax.tick_params(labelsize=7)
         where = "the result x_0" if s >= len(run.t) else f"step {s + 1}/{len(run.t)}, t = {t}"
         note = f" — diverged at step {run.diverged[0]}" if run.diverged else ""
         ax.set_title(f"{mode}: {where}{note}", fontsize=9, color="#b00" if run.diverged else "black")
-    for ax in axes[len(modes):]:
-        ax.set_visible(False)
     axes[0].legend(fontsize=7, loc="upper left", frameon=False)
     fig.suptitle(f"paths of {run.x_t.shape[1] if run.x_t is not None else 0} samples per mode: x_t grey, "
                  "mu0(x_t) in the mode's colour; blue: the noisy prior at t, red: the exact target", fontsize=9)
