@@ -1,4 +1,5 @@
-"""The training images: which files of a folder are in-distribution, loaded small at the model's size."""
+"""The training images: which files of a folder are in-distribution, loaded small at the model's
+size (the diffusion model's training loop, :mod:`anomsynth.diffusion.train`, reads them from here)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
+from anomsynth.data.rugd import training_frames
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import load_image, resize
 
@@ -24,8 +26,6 @@ def find_images(root: str | Path) -> list[Path]:
     if not root.is_dir():
         raise AnomsynthError(f"no such data folder: {root}")
     if (root / "RUGD_frames-with-annotations").is_dir():
-        from anomsynth.data.rugd import training_frames
-
         files = training_frames(root)
     else:
         files = sorted(p for p in root.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())

@@ -18,10 +18,10 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
+from anomsynth.data.training_images import find_images, load_training_images
 from anomsynth.diffusion.denoiser import Denoiser
 from anomsynth.diffusion.loaders import build_network, load_model, save_model
 from anomsynth.diffusion.noise_schedule import NoiseSchedule, alpha_bar_at, q_sample, v_from_eps_x0
-from anomsynth.diffusion.training_data import find_images, load_training_images
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import to_model_range
 
