@@ -217,6 +217,8 @@ def test_guidance_pulls_toward_the_input(tiny_model_dir):
 
 
 def test_same_seed_same_bits_and_batch_independence(tiny_model_dir):
+    """The same seeds give the same bits; a row of a batch of the same shape keeps its bits when
+    another row's seed changes; a row alone (another batch shape, other kernels) agrees to 1e-4."""
     denoiser = load_model(tiny_model_dir)
     x_in = torch.rand(3, 3, 16, 20) * 2 - 1
     config = SamplerConfig(guidance="reverse", lam=2.0, steps=4, sampler="ddpm", t_start=300)
@@ -224,7 +226,7 @@ def test_same_seed_same_bits_and_batch_independence(tiny_model_dir):
     b = run_sampler(denoiser, x_in, config, [5, 6, 7]).images
     assert torch.equal(a, b)
     c = run_sampler(denoiser, x_in, config, [5, 9, 7]).images
-    assert torch.equal(a[0], c[0]) or torch.allclose(a[0], c[0], atol=1e-5)
+    assert torch.equal(a[0], c[0])
     assert not torch.allclose(a[1], c[1], atol=1e-3)
     alone = run_sampler(denoiser, x_in[2:], config, [7]).images
     torch.testing.assert_close(alone[0], a[2], atol=1e-4, rtol=0)
