@@ -20,7 +20,8 @@ Conventions (every function here):
   (``sum_n (R_n - R_{n-1}) P_n`` over the thresholds, no interpolation); ``auc_trapz`` is the
   trapezoid area under the same (recall, precision) points plus (0, 1) — the convention of
   SegmentMeIfYouCan's code and anomalib. Tables lead with ``ap``.
-- **AUROC** and **FPR95** (SegmentMeIfYouCan's pixel figures, ``road_anomaly_benchmark/metrics/
+- **AUROC** and **FPR95** (SegmentMeIfYouCan's pixel figures, ``SegmentMeIfYouCan/
+  road-anomaly-benchmark`` at commit 1c7804e, ``road_anomaly_benchmark/metrics/
   pixel_classification_curves.py`` ``curves_from_cmats``): from the highest threshold down, one
   point per distinct score (tied scores enter together), TPR = TP / P and FPR = FP / N; AUROC is
   the trapezoid area through (0, 0) and those points (``np.trapz(tpr, fpr)``; equal to
@@ -43,7 +44,8 @@ Conventions (every function here):
   ``F1(tau) = 2 TP / (2 TP + FN + FP)``; F1* is the mean over tau; ``f1_25``, ``f1_50``,
   ``f1_75`` are F1 at tau = 0.25, 0.5, 0.75. ``siou_gt`` is the mean sIoU over all GT components
   of all frames and ``ppv`` the mean PPV over all predicted components (SMIYC's ``sIoU_gt`` and
-  ``prec_pred``, ``road_anomaly_benchmark/metrics/instance_segmentation.py``). Weighted F1* replaces every
+  ``prec_pred``, ``road_anomaly_benchmark/metrics/instance_segmentation.py`` at commit 50575a9,
+  ``segment_metrics`` and ``MetricSegment.aggregate``). Weighted F1* replaces every
   pixel count ``|.|`` by the sum of the pixels' weights (GT pixels weigh 1, so only predicted
   pixels on ID classes are re-weighted); with unit weights it is exactly SMIYC's number.
 - **Size rules at the evaluated resolution** (:class:`SizeRules`): ``smiyc`` = SMIYC's 500 / 100 px

@@ -272,6 +272,16 @@ def _kind_row(kind: str, pixels: PixelFigures, components: ComponentFigures,
     return summary
 
 
+def _identity(method: Method, n: int, score_range: list[float], bins: int, rule_sets: dict) -> dict:
+    """The descriptive head of a results.json row: the method, its paper figures, the run's sizes."""
+    paper = dict(zip(("rugd_auc_pr", "rugd_f1_star", "rellis_auc_pr", "rellis_f1_star"), method.paper)) \
+        if method.paper else None
+    return {"method": method.name, "label": method.label, "group": method.group, "paper_row": method.paper_row,
+            "paper": paper, "n_images": n, "score_range": score_range, "bins": bins,
+            "size_rules": {r: {"min_pred_size": s.min_pred_size, "min_gt_size": s.min_gt_size}
+                           for r, s in rule_sets.items()}}
+
+
 def evaluate_method(method: Method, names: list[str], cache, source, weight_table: np.ndarray, bins: int,
                     rules: SizeRules | None, counts: np.ndarray, soft_table: np.ndarray | None = None,
                     attribution=None, calibrated: dict[str, float] | None = None) -> dict:
@@ -309,23 +319,9 @@ def evaluate_method(method: Method, names: list[str], cache, source, weight_tabl
         if attribution is not None and math.isfinite(best):
             attribution(f.name, f.anomaly, f.label, best, rule_sets["smiyc"], f.weights(weight_table))
     samples = pixels.samples(counts)
-    row = {
-        "method": method.name,
-        "label": method.label,
-        "group": method.group,
-        "paper_row": method.paper_row,
-        "paper": dict(zip(("rugd_auc_pr", "rugd_f1_star", "rellis_auc_pr", "rellis_f1_star"), method.paper))
-        if method.paper
-        else None,
-        "n_images": n,
-        "score_range": [lo, hi],
-        "bins": bins,
-        "size_rules": {
-            r: {"min_pred_size": s.min_pred_size, "min_gt_size": s.min_gt_size} for r, s in rule_sets.items()
-        },
-        **{kind: _kind_row(kind, pixels, components, at_threshold, counts, samples) for kind in KINDS},
-        "seconds_per_image": _seconds(metas),
-    }
+    row = {**_identity(method, n, [lo, hi], bins, rule_sets),
+           **{kind: _kind_row(kind, pixels, components, at_threshold, counts, samples) for kind in KINDS},
+           "seconds_per_image": _seconds(metas)}
     if authors is not None:
         row["authors"] = authors.summary(counts, samples)
     row["_samples"] = samples
