@@ -282,3 +282,13 @@ def test_calibrated_threshold_only_for_the_detectors_maps(tmp_path):
     assert found["id_images"] == 1 and found["pixels"] == 100
     lab = dataclasses.replace(eval_analysis_base(), features="lab")
     assert "not the fused one" in operating_point(str(tmp_path), [0.01], lab)["missing"]
+
+
+def test_eval_fpr_option_reads_a_list_of_rates():
+    import argparse
+
+    from anomsynth.cli.eval import _rates
+
+    assert _rates("0.01,0.05") == (0.01, 0.05) and _rates("0.1") == (0.1,)
+    with pytest.raises(argparse.ArgumentTypeError, match="--fpr takes rates like 0.01,0.05"):
+        _rates("one percent")
