@@ -163,8 +163,10 @@ def toy_comparison(lam: float = 2.0, prior_mean: float = 0.5, prior_std: float =
     hi = max(prior_mean, y, target_m) + spread
     grid = np.linspace(lo, hi, 400)
 
-    fig = Figure(figsize=(14, 4.2), dpi=100, layout="constrained")
-    left, right, steps_ax = fig.subplots(1, 3, width_ratios=[1.5, 1, 1])
+    fig = Figure(figsize=(14, 4.2), dpi=100)  # fixed margins: a layout engine costs more than the drawing
+    left, right, steps_ax = fig.subplots(1, 3, width_ratios=[1.5, 1, 1],
+                                         gridspec_kw={"left": 0.045, "right": 0.99, "bottom": 0.12, "top": 0.93,
+                                                      "wspace": 0.2})
     left.fill_between(grid, _normal_pdf(grid, target_m, target_v), color="#d62728", alpha=0.18)
     left.plot(grid, _normal_pdf(grid, target_m, target_v), color="#d62728", lw=2.5, label="exact target")
     left.plot(grid, _normal_pdf(grid, float(prior_mean), prior_v), color="0.4", ls="--", lw=1.2, label="prior q(x)")

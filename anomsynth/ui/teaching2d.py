@@ -203,6 +203,7 @@ def trajectory_figure(state: dict, step: int):
     """Step ``step`` (0: x_T; the last: the result) of every mode's kept paths: x_t (grey), mu0(x_t)
     (the mode's colour) and faint lines of x from x_T, over the target (red) and the noisy prior
     marginal at that t (blue)."""
+    from matplotlib.collections import LineCollection
     from matplotlib.figure import Figure
 
     result, box = state["result"], state["box"]
@@ -226,8 +227,9 @@ def trajectory_figure(state: dict, step: int):
             _contours(ax, noisy_grids[t], "#1f77b4", linewidths=0.7, alpha=0.7)
         _contours(ax, state["target_grid"], "#d62728", linewidths=1.1)
         if run.x_t is not None:
-            lines = np.nan_to_num(run.x_t[:s + 1, :TRACES], nan=0.0, posinf=1e6, neginf=-1e6)
-            ax.plot(lines[:, :, 0], lines[:, :, 1], color="0.6", lw=0.5, alpha=0.6)
+            lines = np.nan_to_num(run.x_t[:s + 1, :TRACES], nan=0.0, posinf=1e6, neginf=-1e6)  # (s + 1, P, 2)
+            ax.add_collection(LineCollection(lines.transpose(1, 0, 2), colors="0.6", linewidths=0.5, alpha=0.6),
+                              autolim=False)
             ax.scatter(run.x_t[s, :, 0], run.x_t[s, :, 1], s=6, color="0.35", alpha=0.6, linewidths=0,
                        label="x_t")
             if s < len(run.t):
