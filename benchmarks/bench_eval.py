@@ -9,7 +9,8 @@ model (50 DDIM steps, reverse guidance, default analysis). Target: < 5 %.
 (2) Memory: 1,000 synthetic maps streamed through the metrics; peak traced memory (tracemalloc)
 after 100 and after all maps, and the process's peak RSS. Flat = the two peaks agree.
 (3) Bootstrap: 1,000 resamples of ``--maps`` images' per-image statistics (1,024-bin weighted
-histograms and F1* tallies) -> AP, trapezoid AUC-PR and F1* per resample; seconds per method.
+histograms, component tallies and sIoU / PPV sums) -> AP, trapezoid AUC-PR, AUROC, FPR95, F1*,
+F1 at sIoU 0.25 / 0.5 / 0.75, mean sIoU and PPV per resample; seconds per method and kind.
 """
 
 from __future__ import annotations
@@ -104,18 +105,27 @@ def memory(n_maps: int, h: int, w: int) -> dict:
 
 
 def bootstrap_seconds(n_images: int, resamples: int = 1000) -> float:
-    """Seconds for the bootstrap figures of one method (AP, trapezoid, F1*) over ``n_images``."""
+    """Seconds for the bootstrap figures of one method and kind over ``n_images``: AP, trapezoid,
+    AUROC, FPR95 (pixel histograms), F1 per sIoU threshold -> F1*, F1 @0.25 / 0.5 / 0.75, mean
+    sIoU and PPV (component tallies and sums)."""
     from anomsynth.eval import bootstrap as B
 
     rng = np.random.default_rng(2)
     per_image = rng.random((n_images, 2, B.COARSE_BINS))
     tallies = rng.integers(0, 5, size=(n_images, 3, 11))
+    sums = rng.random((n_images, 4)) * 3
     started = time.perf_counter()
     counts = B.resample_counts(n_images, resamples, seed=0)
     pooled = B.pooled(counts, per_image)
-    B.interval(B.average_precision_binned(pooled[:, 0], pooled[:, 1]))
-    B.interval(B.auc_trapezoid_binned(pooled[:, 0], pooled[:, 1]))
-    B.interval(B.f1_star_from_tallies(B.pooled(counts, tallies)))
+    pos, neg = pooled[:, 0], pooled[:, 1]
+    for figure in (B.average_precision_binned, B.auc_trapezoid_binned, B.auroc_binned, B.fpr_at_tpr_binned):
+        B.interval(figure(pos, neg))
+    f1 = B.f1_per_threshold_from_tallies(B.pooled(counts, tallies))
+    for values in (f1.mean(-1), f1[:, 0], f1[:, 5], f1[:, -1]):
+        B.interval(values)
+    pooled_sums = B.pooled(counts, sums)
+    B.interval(B.ratio_of_sums(pooled_sums[:, 0], pooled_sums[:, 1]))
+    B.interval(B.ratio_of_sums(pooled_sums[:, 2], pooled_sums[:, 3]))
     return time.perf_counter() - started
 
 
@@ -140,7 +150,8 @@ def main() -> None:
     )
     for n in (200, args.maps):
         print(
-            f"bootstrap (1,000 resamples, AP + trapezoid + F1*) over {n} images: "
+            f"bootstrap (1,000 resamples, AP, trapezoid, AUROC, FPR95, F1*, F1 @0.25/0.5/0.75, sIoU, PPV) over {n} "
+            "images: "
             f"{bootstrap_seconds(n):.2f} s per method"
         )
 
