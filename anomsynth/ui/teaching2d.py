@@ -21,7 +21,7 @@ from anomsynth.diffusion.toy2d import MODES, Toy2DExperiment, parse_components, 
 from anomsynth.errors import AnomsynthError
 from anomsynth.ui.teaching import COLOURS
 
-PATHS = 150  # samples per mode whose steps the scrubber shows
+PATHS = 100  # samples per mode whose steps the scrubber shows
 TRACES = 25  # of those, drawn as faint lines from x_T
 GRID = 90  # contour grid per side
 
@@ -171,7 +171,7 @@ def table(result) -> str:
     for mode, stats in result.stats.items():
         if stats["diverged"]:
             d = stats["diverged"]
-            rows.append(f"| {mode} | **diverged** at step {d['step']} (t = {d['t']}): mean \\|g\\| past 1e+06 "
+            rows.append(f"| {mode} | **diverged** at step {d['step']} (t = {d['t']}): mean ‖g‖ past 1e+06 "
                         "or not finite | | |")
             continue
         mean, ci = stats["mean"], stats["mean_ci95"]
@@ -182,7 +182,7 @@ def table(result) -> str:
 
 
 def mixture_comparison(components_json: str, y1: float, y2: float, lam: float = 2.0, sampler: str = "ddim",
-                       steps: int = 50, samples: int = 1000, seed: int = 0, paths: int = PATHS):
+                       steps: int = 50, samples: int = 500, seed: int = 0, paths: int = PATHS):
     """Every mode with the same noise -> ``(Figure, markdown table, state)``; ``state`` holds the
     result and what :func:`trajectory_figure` needs."""
     _check(lam, (y1, y2), sampler, steps, samples)

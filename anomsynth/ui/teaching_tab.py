@@ -124,7 +124,7 @@ def teaching2d_tab(demo: gr.Blocks) -> None:
                             elem_id="toy2d-lam")
             sampler = gr.Dropdown(list(SAMPLERS), value="ddim", label="sampler", elem_id="toy2d-sampler")
             steps = gr.Slider(10, 1000, value=50, step=10, label="steps", elem_id="toy2d-steps")
-            samples = gr.Slider(200, 5000, value=1000, step=100, label="samples per mode", elem_id="toy2d-samples")
+            samples = gr.Slider(200, 5000, value=500, step=100, label="samples per mode", elem_id="toy2d-samples")
             record = gr.Checkbox(False, label="Rerun recording of the paths' 2-D points per step",
                                  elem_id="toy2d-record")
             rrd = gr.File(label="Rerun recording (.rrd)", visible=False, elem_id="toy2d-rrd")
