@@ -84,7 +84,7 @@ def test_the_command_reproduces_an_upload_wider_than_512_pixels(tiny_model_dir, 
     assert words[:5] == ["python", "-m", "anomsynth", "detect", "wide scene.png"]
     assert words[words.index("--max-side") + 1] == str(MAX_SIDE) == str(saved["max_side"]) == "512"
     # the server's built-in model is the tiny one: the command names it (an absolute path by its last part)
-    assert words[words.index("--model") + 1] == tiny_model_dir.name
+    assert words[words.index("--model") + 1] == tiny_model_dir.name == saved["model"]
     words[4], words[words.index("-o") + 1] = str(wide), str(tmp_path / "cli")
     words[words.index("--model") + 1] = str(tiny_model_dir)
     assert main(words[3:]) == 0

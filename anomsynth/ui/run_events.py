@@ -94,6 +94,11 @@ def _modes(values: dict) -> list[str]:
     return modes
 
 
+def _model_arg(model_args: list[str]) -> str:
+    """The ``--model`` value of a run's command (``default`` without one), for settings.json."""
+    return model_args[model_args.index("--model") + 1] if "--model" in model_args else "default"
+
+
 def id_rate_caveat(detector: Detector) -> str:
     """The edit settings of this run that its operating point was not measured with, in words ("":
     none, or no operating point): its ID false-positive rates are then a guide only."""
@@ -201,7 +206,8 @@ def _run(server, values, s: Session, stop, progress) -> Iterator[dict]:
                                        max_side=MAX_SIDE)
                 result = result_from_detection(outcome.detection, _label(config),
                                                dict(settings, guidance=config.edit.guidance), command, truth,
-                                               {**library_settings(config), "max_side": MAX_SIDE},
+                                               {**library_settings(config), "max_side": MAX_SIDE,
+                                                "model": _model_arg(model_args)},
                                                detector.operating_point)
                 result.id_rate_caveat = id_rate_caveat(detector)
                 results.append(result)
