@@ -56,8 +56,14 @@ def test_toy2d_prints_json_for_a_preset_and_records_the_paths(tmp_path, capsys):
     (["--lam", "-1"], "lam must be"),
     (["--modes", "sideways"], "unknown guidance modes"),
 ])
-def test_toy2d_bad_input_is_one_line(argv, message):
-    run = subprocess.run([sys.executable, "-m", "anomsynth", "toy2d", "--samples", "50", "--steps", "5", *argv],
-                         capture_output=True, text=True, timeout=120)
-    assert run.returncode == 2
-    assert run.stderr.strip().startswith("error: ") and message in run.stderr and run.stderr.count("\n") == 1
+def test_toy2d_bad_input_is_one_line(argv, message, capsys):
+    assert main(["toy2d", "--samples", "50", "--steps", "5", *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and message in err and err.count("\n") == 1
+
+
+def test_toy2d_as_a_module_exits_2_with_one_line():
+    run = subprocess.run([sys.executable, "-m", "anomsynth", "toy2d", "--mixture", "[]"], capture_output=True,
+                         text=True, timeout=120)
+    assert run.returncode == 2 and run.stdout == ""
+    assert run.stderr.startswith("error: the mixture must be a non-empty list") and run.stderr.count("\n") == 1
