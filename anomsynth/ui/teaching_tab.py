@@ -138,12 +138,17 @@ def teaching2d_tab(demo: gr.Blocks) -> None:
             paths = gr.Plot(elem_id="toy2d-paths", show_label=False)
     state = gr.State(None)
 
-    preset.input(preset_values, [preset], [mixture, y1, y2, lam, preset_note], api_visibility="private")
     controls = [mixture, y1, y2, lam, sampler, steps, samples, record]
     outputs = [plot, table, state, step, paths, rrd]
-    # one listener for every control: a burst of changes (a preset sets four) runs only the last one
-    gr.on([c.change for c in controls], toy2d_outputs, [*controls, step, state], outputs, trigger_mode="always_last",
+
+    # one listener for the controls (a burst of changes runs only the last one); the mixture's text
+    # redraws when it is left or submitted, not at every keystroke; a preset sets it and redraws
+    triggers = [mixture.blur, mixture.submit, *[c.change for c in controls[1:]]]
+    gr.on(triggers, toy2d_outputs, [*controls, step, state], outputs, trigger_mode="always_last",
           api_visibility="private", concurrency_id="toy2d").then(
+        toy2d_paths, [state, step], [paths], api_visibility="private")
+    preset.input(preset_values, [preset], [mixture, y1, y2, lam, preset_note], api_visibility="private").then(
+        toy2d_outputs, [*controls, step, state], outputs, api_visibility="private", concurrency_id="toy2d").then(
         toy2d_paths, [state, step], [paths], api_visibility="private")
     step.input(toy2d_paths, [state, step], [paths], trigger_mode="always_last", api_visibility="private",
                concurrency_id="toy2d-paths")
