@@ -260,7 +260,8 @@ LESSON = """**A lesson in five experiments** (docs/teaching.md has it with figur
    the gap at few steps is the sampler's own error, not the guidance's.
 5. **The image model.** An edit is this problem in 64×80×3 dimensions: the components are the
    kinds of content a region can have, y the test image; the mode an edit picks is what it
-   restores, and a mode dragged off the data is an edit that invents content."""
+   restores, and samples dragged off the data towards y are an edit that keeps part of the
+   anomaly (and a weaker anomaly map)."""
 
 
 def write_paths_recording(result, folder) -> str:
