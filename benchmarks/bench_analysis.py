@@ -1,6 +1,7 @@
 """Time each analysis stage for a small (64x80) and a RELLIS/RUGD-sized (550x688) input; CPU.
 
-    python benchmarks/bench_analysis.py [--sam-vit-b] [--repeat N]
+    python benchmarks/bench_analysis.py [--sam-vit-b] [--repeat N] [--sizes 64x80,550x688]
+    python benchmarks/bench_analysis.py --tiny   # a smoke run: one 32x40 input
 
 Weights are random (MaskCLIP: open_clip ViT-B-16; SAM: a tiny encoder, and with --sam-vit-b the
 real vit_b architecture): speed does not depend on the values. Prints a markdown table.
@@ -54,7 +55,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sam-vit-b", action="store_true", help="also time SAM vit_b (slow on CPU)")
     parser.add_argument("--repeat", type=int, default=1)
+    parser.add_argument("--sizes", default=",".join(f"{h}x{w}" for h, w in SIZES), help="HxW inputs, comma-separated")
+    parser.add_argument("--tiny", action="store_true", help="a smoke run: one 32x40 input")
     args = parser.parse_args()
+    sizes = [(32, 40)] if args.tiny else [tuple(int(v) for v in size.split("x")) for size in args.sizes.split(",")]
     torch.set_grad_enabled(False)
     import open_clip
 
@@ -70,11 +74,11 @@ def main() -> None:
     rows = [("load maskclip weights (600 MB file)", f"{load_s:.2f}", "")]
     content = Calibration.load(DEFAULT_MODEL_DIR / CALIBRATION_FILE).content  # the built-in model's
     t = time.perf_counter()
-    content.expected(scene(*SIZES[0]))
+    content.expected(scene(*sizes[0]))
     rows.append((f"content null: load + first query ({len(content.descriptors)} null pixels, k = {content.neighbours})",
                  f"{time.perf_counter() - t:.2f}", ""))
     results = {}
-    for h, w in SIZES:
+    for h, w in sizes:
         image, edited = scene(h, w), scene(h, w).flip(-1)
         pair = torch.stack([image, edited])
         r = results.setdefault((h, w), {})
@@ -94,7 +98,7 @@ def main() -> None:
             lambda: content.expected(image), args.repeat
         )
         r["segments superpixel (SLIC, size-aware default) + disjoint"] = timed(
-            lambda: Analyzer(AnalyzerConfig(segments="superpixel")).segments(image), args.repeat)
+            lambda: Analyzer(AnalyzerConfig(segments="superpixel")).segment_levels(image), args.repeat)
         tiny_settings = SamSettings(points_per_side=8, pred_iou_thresh=0, stability_score_thresh=0)
         r["segments SAM-tiny (8x8 points)"] = timed(lambda: sam_masks(image, tiny, tiny_settings), args.repeat)
         if vit_b is not None:
@@ -105,17 +109,17 @@ def main() -> None:
             lambda: joint_embedding(feats[0], feats[1], "tsne"), args.repeat)
         r["embedding t-SNE (rgb, 300 sampled + NN)"] = timed(
             lambda: joint_embedding(pair[0], pair[1], "tsne"), args.repeat)
-    stages = list(results[SIZES[0]])
+    stages = list(results[sizes[0]])
     print(
         f"| stage (seconds, CPU, {torch.get_num_threads()} threads) | "
-        + " | ".join(f"{h}x{w}" for h, w in SIZES)
+        + " | ".join(f"{h}x{w}" for h, w in sizes)
         + " |"
     )
-    print("|---|" + "---:|" * len(SIZES))
+    print("|---|" + "---:|" * len(sizes))
     for name, a, _ in rows:
-        print(f"| {name} | {a} |" + " |" * (len(SIZES) - 1))
+        print(f"| {name} | {a} |" + " |" * (len(sizes) - 1))
     for s in stages:
-        print(f"| {s} | " + " | ".join(f"{results[size][s]:.3f}" for size in SIZES) + " |")
+        print(f"| {s} | " + " | ".join(f"{results[size][s]:.3f}" for size in sizes) + " |")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """Speed of guided vs. unguided reverse steps, per guidance mode and evaluation point.
 
 Run:  python benchmarks/bench_guidance.py [--threads N] [--sizes 64x64,128x128] [--repeats 5]
+      python benchmarks/bench_guidance.py --tiny   # a smoke run: 32x32, one repeat, a 3-step edit
 
 Uses the default model's architecture with random weights (speed does not depend on the
 weights). Prints a markdown table of ms per step and the ratio to an unguided step measured in
@@ -51,7 +52,11 @@ def main() -> None:
     parser.add_argument("--sizes", default="64x64,128x128")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--steps", type=int, default=5)
+    parser.add_argument("--edit-steps", type=int, default=50, help="DDIM steps of the whole edit timed last")
+    parser.add_argument("--tiny", action="store_true", help="a smoke run: 32x32, 1 repeat of 1 step, a 3-step edit")
     args = parser.parse_args()
+    if args.tiny:
+        args.sizes, args.repeats, args.steps, args.edit_steps = "32x32", 1, 1, 3
     if args.threads:
         torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU\n")
@@ -84,9 +89,10 @@ def main() -> None:
             print(f"| batch of 4 vs 1 ({mode}) | x_t | {four * 1e3:.1f} | {four / one:.2f}x of batch 1 | <= 2.5x |")
         image = torch.rand(3, *size)
         start = time.perf_counter()
-        edit_images(denoiser, [image], EditConfig(guidance="reverse", sampler="ddim", steps=50, evaluate_at="x_t"))
+        edit_images(denoiser, [image], EditConfig(guidance="reverse", sampler="ddim", steps=args.edit_steps,
+                                                  evaluate_at="x_t"))
         whole_xt = time.perf_counter() - start
-        print(f"\nwhole 50-step DDIM edit with reverse guidance at x_t: {whole_xt:.2f} s\n")
+        print(f"\nwhole {args.edit_steps}-step DDIM edit with reverse guidance at x_t: {whole_xt:.2f} s\n")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """CPU time of the paper's configuration: the authors' Unet at 176x216 and MaskCLIP (ViT-B/16).
 
 Run:  python benchmarks/bench_paper_config.py [--threads 2] [--steps 1,2,4] [--repeats 2]
+      python benchmarks/bench_paper_config.py --tiny   # a smoke run: one thread, one timed step, 1-step maps
 
 Both networks are built at their real architectures with random weights (speed does not depend
 on the weights): the authors' RUGD Unet (denoising-diffusion-pytorch 1.11.0's, dim 64, mults
@@ -117,7 +118,10 @@ def main() -> None:
     parser.add_argument("--steps", default="1,4", help="DDIM steps of the end-to-end maps")
     parser.add_argument("--repeats", type=int, default=2, help="timed steps per guidance mode")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--tiny", action="store_true", help="a smoke run: one thread, one timed step, 1-step maps")
     args = parser.parse_args()
+    if args.tiny:
+        args.threads, args.steps, args.repeats = 1, "1", 1
     torch.set_num_threads(args.threads)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {args.device}, "
