@@ -1,6 +1,6 @@
 """The app's bundled examples with the shipped defaults: where is the hottest segment?
 
-Issue 11 asks that the hottest segment of the default map lie on the anomaly in at least 5 of the
+The goal is that the hottest segment of the default map lie on the anomaly in at least 5 of the
 6 examples; the shipped defaults reach 3 (docs/experiments/examples-history.md). This test pins that level and the
 examples' mean AP, so a change that makes the examples worse fails it. The examples were never
 used to choose a default (validation scenes were): the built-in model v2 was chosen over v1 on

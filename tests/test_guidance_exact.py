@@ -1,8 +1,8 @@
 """Guidance against closed forms on the analytic Gaussian model.
 
 1. Ideal guidance lands on the exact target mean (3 standard errors) for every sampler x
-   evaluation point, or the combination is refused (the two biases of issue 10: DDIM with g at
-   the mean gave 0.189, respaced DDPM 0.300, against 0.235).
+   evaluation point, or the combination is refused (the two biased ones: DDIM with g at the
+   mean gives 0.189, respaced DDPM 0.300, against 0.235).
 2. Each mode's g equals its hand-computed closed form (sign and scale), at the right point and
    noise level, and the sampler applies it with the right weight.
 """

@@ -67,7 +67,7 @@ def flag_threshold(anomaly: np.ndarray) -> float:
 
 def hottest_segment_share(anomaly: np.ndarray, segment_ids: np.ndarray, mask: np.ndarray) -> float:
     """Share of anomalous pixels (``mask (H, W)`` bool) in the segment where ``anomaly (H, W)``
-    peaks (``segment_ids (H, W)`` int, -1 = no segment): issue 11's "is the hottest segment on the
+    peaks (``segment_ids (H, W)`` int, -1 = no segment): "is the hottest segment on the
     anomaly" (a hit when above 0.5). Without any segment: whether the hottest pixel is anomalous."""
     if not (segment_ids >= 0).any():
         return float(mask.flat[int(np.argmax(anomaly))])
