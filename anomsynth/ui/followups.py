@@ -60,7 +60,8 @@ class PerfectEdits:
     """The analysis of each bundled example given its clean twin, computed once per process and
     shared by every session: by (example, model, analysis settings); the edit's settings do not
     enter (the twin is the edit). One background worker computes them (the defaults' at start,
-    others right after a run of an example), so the button only draws: the content null's
+    others right after a run of an example), each job starting only while no visitor's run holds
+    a model (:meth:`ModelPool.wait_until_idle`), so the button only draws: the content null's
     expectation at the twin's full resolution is the slow part (seconds to a minute on a busy CPU).
     What is asked for last is computed first. At most ``max_entries`` results are kept (each two
     ``(H, W)`` maps)."""
@@ -113,6 +114,10 @@ class PerfectEdits:
             with self._lock:
                 while not self._pending:
                     self._lock.wait()
+            self.pool.wait_until_idle()  # a job starts between visitors' runs, not in their way
+            with self._lock:
+                if not self._pending:
+                    continue
                 _, (future, *job) = self._pending.popitem(last=True)
             if not future.set_running_or_notify_cancel():
                 continue
@@ -126,7 +131,7 @@ class PerfectEdits:
         if segment_levels is not None:
             segment_levels = np.asarray(segment_levels, dtype=np.int64)
         image, twin = load_image(example.image_path), load_image(example.twin_path)
-        with self.pool.lease(choice) as denoiser:
+        with self.pool.lease(choice, background=True) as denoiser:
             analyzer = Detector(config, denoiser=denoiser).analyzer
             prepared = analyzer.prepare(image, tuple(twin.shape[-2:]), segment_levels)
             ideal = analyzer.analyze_edits(prepared, [twin], embedding="none")

@@ -98,6 +98,8 @@ class ModelPool:
         self._lock = threading.Lock()  # guards _models
         self._load_lock = threading.Lock()  # models load one at a time
         self._models: dict[tuple, dict] = {}  # key -> {"template": Denoiser, "free": [replicas]}; insertion = LRU order
+        self._foreground = 0  # leases out for a visitor's request (not background work)
+        self._idle = threading.Condition()  # notified when the last of them comes back
         self.loads = 0  # how many times a model was read from disk (tests check the cache)
 
     def _load(self, choice: ModelChoice) -> Denoiser:
@@ -144,17 +146,31 @@ class ModelPool:
         return self._entry(choice or ModelChoice())[1]["template"]
 
     @contextmanager
-    def lease(self, choice: ModelChoice) -> Iterator[Denoiser]:
-        """An exclusive denoiser for ``choice`` (a free replica or a new copy); returned afterwards."""
+    def lease(self, choice: ModelChoice, background: bool = False) -> Iterator[Denoiser]:
+        """An exclusive denoiser for ``choice`` (a free replica or a new copy); returned afterwards.
+        ``background=True``: work nobody waits for, which :meth:`wait_until_idle` does not count."""
         key, entry = self._entry(choice)
         with self._lock:
             denoiser = entry["free"].pop() if entry["free"] else None
         if denoiser is None:
             denoiser = copy.deepcopy(entry["template"])  # the template itself is never lent
+        if not background:
+            with self._idle:
+                self._foreground += 1
         try:
             yield denoiser
         finally:
             with self._lock:
                 if self._models.get(key) is entry:
                     entry["free"].append(denoiser)
+            if not background:
+                with self._idle:
+                    self._foreground -= 1
+                    self._idle.notify_all()
+
+    def wait_until_idle(self, timeout: float | None = None) -> bool:
+        """Block while a visitor's lease is out (background work starts between runs, not in
+        their way); False if ``timeout`` seconds passed first."""
+        with self._idle:
+            return self._idle.wait_for(lambda: self._foreground == 0, timeout)
 
