@@ -249,7 +249,7 @@ def calibrate(detector: Detector, images: Sequence[torch.Tensor | str | Path], s
     for k, image in enumerate(images):
         detection = detector.detect(image, seed=k if seeds is None else seeds[k])
         edits.append((detection.sample_edits, detection.analysis.segment_levels))
-        compared = detector.analyzer.compared_pair(image, detection.edited_model)[0]  # the input as the spaces see it
+        compared = detection.prepared.guide  # the input as the spaces compare it (Analyzer.prepare)
         compared_images.append(compared)
         for space, raw in detection.analysis.space_scores.items():
             maps.setdefault(space, []).append(raw)

@@ -177,12 +177,6 @@ class Analyzer:
             scores = upsample(scores[None].float(), image[None].float(), method)[0]
         return scores.numpy().astype(np.float32)
 
-    def compared_pair(self, image: torch.Tensor, edited: torch.Tensor) -> torch.Tensor:
-        """The two images the spaces compare, ``(2, 3, h, w)``: at the edit's size or the input's."""
-        if self.config.compare_at == "edit":
-            return torch.stack([resize(image, tuple(edited.shape[-2:])), edited])
-        return torch.stack([image, resize(edited, tuple(image.shape[-2:]))])
-
     def prepare(self, image: torch.Tensor, edit_size: tuple[int, int] | None = None,
                 segment_levels: np.ndarray | None = None) -> PreparedInput:
         """What depends on the input alone, computed once for all its edits: ``image (3, H, W)`` in
