@@ -441,7 +441,7 @@ def test_analyze_edits_is_each_edit_analysed_then_combined_exactly(rule):
     assert {"segments", "content null", "align"} <= set(combined.timings)
 
 
-def test_prepare_holds_what_depends_on_the_input_and_computes_it_once():
+def test_prepare_holds_what_depends_on_the_input_and_computes_it_once(monkeypatch):
     analyzer = _calibrated_analyzer()
     image, edits = _scene_and_edits()
     content = analyzer._calibration.content
@@ -452,7 +452,7 @@ def test_prepare_holds_what_depends_on_the_input_and_computes_it_once():
         calls.append(1)
         return original(*args, **kwargs)
 
-    content.expected_and_spread = counted
+    monkeypatch.setattr(content, "expected_and_spread", counted)  # undone after the test: the null is shared
     prepared = analyzer.prepare(image, (20, 24))
     assert len(calls) == 1
     assert prepared.edit_size == (20, 24) and tuple(prepared.guide.shape) == (3, 20, 24)
@@ -499,7 +499,8 @@ def test_the_package_has_no_import_cycle():
                 elif isinstance(child, ast.ImportFrom):
                     base = child.module or ""
                     if child.level:
-                        base = ".".join(package.split(".")[: len(package.split(".")) - child.level + 1] + [base]).strip(".")
+                        parts = package.split(".")
+                        base = ".".join(parts[: len(parts) - child.level + 1] + [base]).strip(".")
                     # a submodule where the name is one, else a name the module (or package) defines
                     found |= {f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base for a in child.names}
         graph[name] = sorted(m for m in found if m in modules and m != name)
