@@ -24,7 +24,7 @@ FAST = {
 SLOW = {  # ten CPU seconds or more: real architectures (random weights), full detections, the app in its own process
     "bench_analysis.py": (["--tiny"], "| segments superpixel (SLIC, size-aware default) + disjoint |"),
     "bench_app.py": (["--runs", "1"], "overhead"),
-    "bench_app_soak.py": (["--runs", "2", "--clients", "1", "--samples", "1", "--steps", "1"], ""),
+    "bench_app_soak.py": (["--runs", "2", "--clients", "1", "--samples", "1", "--steps", "1"], "growth"),
     "bench_explore.py": (["--tiny"], "preview scoring vs exact on the final edit: correlation 1.000"),
     "bench_feature_stack.py": (["--parts", "maskclip", "--repeats", "1", "--threads", "1"], "maskclip"),
     "bench_guidance.py": (["--tiny"], "whole 3-step DDIM edit with reverse guidance at x_t"),
