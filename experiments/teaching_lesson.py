@@ -40,6 +40,12 @@ def masses(stats: dict) -> str:
     return " / ".join(f"{m:.2f}" for m in stats["component_mass"])
 
 
+def outside(stats: dict) -> str:
+    if stats["diverged"]:
+        return ""
+    return f"{100 * stats['outside_target']:.1f} %"
+
+
 def distance(stats: dict) -> str:
     if stats["diverged"]:
         return f"diverged (step {stats['diverged']['step']})"
@@ -52,12 +58,14 @@ def between(out: Path, samples: int) -> None:
     fig.savefig(out / "teaching-between.png")
     result = state["result"]
     print("\n## 1. y between two modes (lam = 2, DDIM 50)\n")
-    print("| | mass on components 1 / 2 | sliced W1 to the target |\n|---|---|---:|")
+    print("| | mass on components 1 / 2 | outside the target's 99.9 % ellipses | sliced W1 to the target |\n"
+          "|---|---|---:|---:|")
     print(f"| exact target | {' / '.join(f'{w:.2f}' for w in result.target.weights.tolist())} | "
+          f"{100 * result.floor['outside_target']:.1f} % (an exact sample) | "
           f"{result.floor['distance']:.3f} ± {result.floor['distance_ci95']:.3f} (an exact sample) |")
-    print(f"| prior | {' / '.join(f'{w:.2f}' for w in result.prior.weights.tolist())} | |")
+    print(f"| prior | {' / '.join(f'{w:.2f}' for w in result.prior.weights.tolist())} | | |")
     for mode, stats in result.stats.items():
-        print(f"| {mode} | {masses(stats)} | {distance(stats)} |")
+        print(f"| {mode} | {masses(stats)} | {outside(stats)} | {distance(stats)} |")
 
 
 def raising_lambda(out: Path, samples: int) -> None:
@@ -95,17 +103,20 @@ def jacobian(out: Path, samples: int) -> None:
     result = state["result"]
     trajectory_figure(state, 25).savefig(out / "teaching-jacobian.png")
     print("\n## 3. reverse against reverse-approx (y off the data, lam = 2, DDIM 50)\n")
-    print("| | mean (x, y) | mass on 1 / 2 | sliced W1 |\n|---|---|---|---:|")
+    print("| | mean (x, y) | mass on 1 / 2 | outside the target's 99.9 % ellipses | sliced W1 |\n"
+          "|---|---|---|---:|---:|")
     t = result.target.mean().tolist()
     print(f"| exact target | ({t[0]:.3f}, {t[1]:.3f}) | "
           f"{' / '.join(f'{w:.2f}' for w in result.target.weights.tolist())} | "
+          f"{100 * result.floor['outside_target']:.1f} % (an exact sample) | "
           f"{result.floor['distance']:.3f} (an exact sample) |")
     for mode, stats in result.stats.items():
         if stats["diverged"]:
-            print(f"| {mode} | {distance(stats)} | | |")
+            print(f"| {mode} | {distance(stats)} | | | |")
             continue
         m, c = stats["mean"], stats["mean_ci95"]
-        print(f"| {mode} | ({m[0]:.3f} ± {c[0]:.3f}, {m[1]:.3f} ± {c[1]:.3f}) | {masses(stats)} | {distance(stats)} |")
+        print(f"| {mode} | ({m[0]:.3f} ± {c[0]:.3f}, {m[1]:.3f} ± {c[1]:.3f}) | {masses(stats)} | {outside(stats)} | "
+              f"{distance(stats)} |")
     fig.savefig(out / "teaching-offdata.png")
 
 

@@ -35,6 +35,7 @@ def test_toy2d_writes_the_target_and_each_modes_summary(tmp_path):
         assert len(stats["mean"]) == 2 and len(stats["cov"]) == 2 and len(stats["component_mass"]) == 2
         assert sum(stats["component_mass"]) == pytest.approx(1.0)
         assert stats["distance"] > 0 and stats["distance_ci95"] > 0
+        assert 0 <= stats["outside_target"] <= 1 and stats["outside_target_ci95"] >= 0
     # unguided samples keep the prior's weights (3:1), not the target's
     assert report["modes"]["none"]["component_mass"][0] > 0.6
     assert report["modes"]["ideal"]["distance"] < report["modes"]["none"]["distance"]

@@ -19,6 +19,7 @@ from anomsynth.diffusion.toy2d import (
     PRESETS,
     Toy2DExperiment,
     directions,
+    outside_share,
     report,
     run_toy2d,
     sliced_distance,
@@ -160,6 +161,10 @@ def test_projected_quantiles_and_the_sliced_distance_floor():
     assert shifted > d + 0.1  # a shift of 0.3 along x: |cos| averages 2/pi over the directions
     stats = summarise(exact_sample.numpy(), target)
     assert np.allclose(stats["component_mass"], target.weights.numpy(), atol=0.06)
+    big = target.sample(100_000, torch.Generator().manual_seed(6))
+    assert float(outside_share(big, target).mean()) < 0.001  # at most 0.1 % by construction
+    far = torch.tensor([[0.0, 5.0], [3.0, 3.0]], dtype=torch.float64)
+    assert outside_share(far, target).tolist() == [1.0, 1.0]
     assert all(c > 0 for c in stats["component_mass_ci95"])
 
 
@@ -177,6 +182,16 @@ def test_the_guidance_modes_differ_on_two_modes_and_ideal_lands_on_the_target():
     assert reverse["component_mass"][1] > 0.95 > target_weights[1] + 0.2
     assert abs(none["component_mass"][0] - 0.6) < 0.08
     assert reverse["distance"] > ideal["distance"] + 5 * (reverse["distance_ci95"] + ideal["distance_ci95"])
+
+
+def test_off_the_data_reverse_approx_leaves_the_target_and_ideal_does_not():
+    components, y, lam, _ = PRESETS["y off the data"]
+    result = run_toy2d(Toy2DExperiment(components, y, lam, modes=("ideal", "reverse", "reverse-approx"), samples=500,
+                                       steps=50))
+    outside = {m: s["outside_target"] for m, s in result.stats.items()}
+    assert outside["reverse-approx"] > 0.99 and outside["ideal"] < 0.02 and result.floor["outside_target"] < 0.01
+    assert outside["reverse"] > outside["ideal"] + 0.1  # the streak between the modes
+    assert abs(result.stats["reverse"]["component_mass"][0] - 0.5) < 0.1  # which the masses alone do not show
 
 
 def test_forward_matching_diverges_at_large_lam_and_is_labelled():

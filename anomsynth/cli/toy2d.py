@@ -3,8 +3,9 @@
 The mixture is JSON, ``[{"weight": w, "mean": [m1, m2], "cov": [[a, b], [b, c]]}, ...]`` (or
 ``@file.json``, or a preset's name). The JSON written holds the settings, the exact guided
 target (``target.components``: weight, mean, cov of each; its mean and cov) and per mode the
-samples' ``mean``, ``cov``, ``component_mass`` and ``distance`` (sliced W1 to the target), each
-with a 95 % half-width (``*_ci95``), or ``diverged`` with the step.
+samples' ``mean``, ``cov``, ``component_mass``, ``outside_target`` (the share outside every
+target component's 99.9 % ellipse) and ``distance`` (sliced W1 to the target), each with a 95 %
+half-width (``*_ci95``), or ``diverged`` with the step.
 """
 
 from __future__ import annotations

@@ -7,6 +7,9 @@ runs), and each mode's samples are compared with the exact target p(x0) exp(-lam
 * ``mean`` and ``cov`` with normal-theory 95 % half-widths (from the samples' own spread);
 * ``component_mass``: the mean posterior p(k | x) under the target mixture; for exact target
   samples its expectation is the target's weight of component k, so the two read side by side;
+* ``outside_target``: the share of samples outside every target component's 99.9 % ellipse
+  (at most 0.1 % for exact target samples): samples dragged off the data, which the masses,
+  assigning every point to its nearest component, do not show;
 * ``distance``: the sliced Wasserstein-1 distance to the exact target (the mean over
   :data:`DIRECTIONS` directions of the 1-D W1 between the projected samples and the target's
   exact projected quantiles), with a bootstrap 95 % half-width; ``floor`` is the same statistic
@@ -24,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.special import gammaincinv
 
 from anomsynth.diffusion.edit_config import SamplerConfig
 from anomsynth.diffusion.guidance import GUIDANCE_MODES
@@ -197,8 +201,23 @@ def sliced_distance(samples: torch.Tensor, target: GaussianMixture, seed: int = 
     return distance, Z95 * spread
 
 
+OUTSIDE_LEVEL = 0.999  # the target's ellipses that "outside" is measured against
+
+
+def outside_share(samples: torch.Tensor, target: GaussianMixture) -> torch.Tensor:
+    """Per sample (N,): 1.0 where it lies outside every target component's 99.9 % ellipse
+    (squared Mahalanobis distance past the chi-square quantile), else 0.0. An exact target
+    sample is outside with probability at most 0.1 %: it lies inside its own component's."""
+    x = torch.as_tensor(samples, dtype=torch.float64)
+    diff = x[:, None, :] - target.means  # (N, K, D)
+    solved = torch.linalg.solve(target.covs.expand(x.shape[0], *target.covs.shape), diff)
+    radius = 2.0 * float(gammaincinv(target.dims / 2.0, OUTSIDE_LEVEL))  # the chi-square quantile, D dof
+    return ((diff * solved).sum(-1).min(dim=1).values > radius).double()
+
+
 def summarise(samples: np.ndarray, target: GaussianMixture, seed: int = 0, quantiles=None) -> dict:
-    """Mean, covariance, component masses and the distance to the target, each with a 95 % half-width."""
+    """Mean, covariance, component masses, the share outside the target's 99.9 % ellipses and the
+    distance to the target, each with a 95 % half-width."""
     x = torch.as_tensor(samples, dtype=torch.float64)
     n = x.shape[0]
     mean = x.mean(0)
@@ -206,10 +225,12 @@ def summarise(samples: np.ndarray, target: GaussianMixture, seed: int = 0, quant
     products = centred[:, :, None] * centred[:, None, :]  # (N, D, D)
     cov = products.sum(0) / (n - 1)
     resp = target.responsibilities(x)
+    outside = outside_share(x, target)
     distance, distance_ci = sliced_distance(x, target, seed, quantiles)
     return {"mean": mean.tolist(), "mean_ci95": (Z95 * x.std(0) / math.sqrt(n)).tolist(),
             "cov": cov.tolist(), "cov_ci95": (Z95 * products.std(0) / math.sqrt(n)).tolist(),
             "component_mass": resp.mean(0).tolist(), "component_mass_ci95": (Z95 * resp.std(0) / math.sqrt(n)).tolist(),
+            "outside_target": float(outside.mean()), "outside_target_ci95": float(Z95 * outside.std() / math.sqrt(n)),
             "distance": distance, "distance_ci95": distance_ci}
 
 
@@ -233,12 +254,15 @@ def run_toy2d(experiment: Toy2DExperiment, on_mode=None) -> Toy2DResult:
                            else {"diverged": None, **summarise(run.samples, target, experiment.seed, quantiles)})
     exact = target.sample(int(experiment.samples), torch.Generator().manual_seed(int(experiment.seed) + 1))
     floor, floor_ci = sliced_distance(exact, target, experiment.seed, quantiles)
-    return Toy2DResult(experiment, prior, target, runs, stats, {"distance": floor, "distance_ci95": floor_ci})
+    floor_outside = float(outside_share(exact, target).mean())
+    return Toy2DResult(experiment, prior, target, runs, stats,
+                       {"distance": floor, "distance_ci95": floor_ci, "outside_target": floor_outside})
 
 
 def report(result: Toy2DResult) -> dict:
     """The JSON of a run: the settings, the exact ``target`` (components, mean, cov) and per mode
-    the samples' ``mean``, ``cov``, ``component_mass`` and ``distance`` (with 95 % half-widths)."""
+    the samples' ``mean``, ``cov``, ``component_mass``, ``outside_target`` and ``distance`` (with 95 %
+    half-widths)."""
     e = result.experiment
     steps = next((len(r.t) for r in result.runs.values() if r.diverged is None), None)
     return {

@@ -163,20 +163,23 @@ def table(result) -> str:
                           zip(values, ci if ci is not None else values))
 
     target_mean = result.target.mean().tolist()
-    rows = [f"| | mean (95 % CI) | mass on components 1…{k} | sliced W1 to the target |", "|---|---|---|---:|",
+    rows = [f"| | mean (95 % CI) | mass on components 1…{k} | outside the target's 99.9 % ellipses "
+            "| sliced W1 to the target |", "|---|---|---|---:|---:|",
             f"| **exact target** | **({target_mean[0]:.3f}, {target_mean[1]:.3f})** | "
-            f"**{masses(result.target.weights.tolist())}** | 0 |",
-            f"| an exact sample of this size | | | {result.floor['distance']:.3f} ± "
+            f"**{masses(result.target.weights.tolist())}** | ≤ 0.1 % | 0 |",
+            f"| an exact sample of this size | | | {100 * result.floor['outside_target']:.1f} % | "
+            f"{result.floor['distance']:.3f} ± "
             f"{result.floor['distance_ci95']:.3f} |"]
     for mode, stats in result.stats.items():
         if stats["diverged"]:
             d = stats["diverged"]
             rows.append(f"| {mode} | **diverged** at step {d['step']} (t = {d['t']}): mean ‖g‖ past 1e+06 "
-                        "or not finite | | |")
+                        "or not finite | | | |")
             continue
         mean, ci = stats["mean"], stats["mean_ci95"]
         rows.append(f"| {mode} | ({mean[0]:.3f} ± {ci[0]:.3f}, {mean[1]:.3f} ± {ci[1]:.3f}) | "
                     f"{masses(stats['component_mass'], stats['component_mass_ci95'])} | "
+                    f"{100 * stats['outside_target']:.1f} ± {100 * stats['outside_target_ci95']:.1f} % | "
                     f"{stats['distance']:.3f} ± {stats['distance_ci95']:.3f} |")
     return "\n".join(rows)
 

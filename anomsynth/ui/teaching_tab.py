@@ -65,9 +65,10 @@ p(x0)·exp(−λ‖x0 − y‖²) (a mixture again, reweighted) and the ideal gu
 every mode runs through the same sampler code as the image model. Pick a preset or edit the
 mixture (JSON: weight, mean, cov per component) and move the input y. Each panel: a mode's
 samples over the exact target's contours; the bars: the mass each mode puts on each component
-against the target's; *d*: the sliced Wasserstein-1 distance to the target with its 95 % interval
-(an exact sample of the same size scores the floor in the title). `ideal` at these steps is the
-sampler's own baseline."""
+against the target's; the table adds the share of samples outside the target's 99.9 % ellipses
+(dragged off the data); *d*: the sliced Wasserstein-1 distance to the target with its 95 %
+interval (an exact sample of the same size scores the floor in the title). `ideal` at these
+steps is the sampler's own baseline."""
 
 
 def preset_values(name):
