@@ -257,8 +257,10 @@ LESSON = """**A lesson in five experiments** (docs/teaching.md has it with figur
    every sample at once. `ideal` weighs each mode by how well its samples can meet y.
 2. **Raise λ** (5, 10, 15, 20). When do `forward` and `mismatched` diverge (the titles say at
    which step), and what does `reverse` do to the mass?
-3. **reverse against reverse-approx.** The Jacobian of mu0(x_t) (below 1 at every noisy step)
-   is what keeps `reverse`'s steps in scale; without it the samples leave the data.
+3. **reverse against reverse-approx** (preset *y off the data*). The Jacobian of mu0(x_t)
+   (below 1 at every noisy step) is what keeps `reverse`'s steps in scale; without it the
+   samples leave the data. And `reverse` itself: right mean, right masses, yet most of its
+   samples sit between the modes (the table's *outside* column).
 4. **Steps** (10, 50, 200; DDIM and DDPM). `ideal`'s distance falls to the exact sample's floor:
    the gap at few steps is the sampler's own error, not the guidance's.
 5. **The image model.** An edit is this problem in 64×80×3 dimensions: the components are the
