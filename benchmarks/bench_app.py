@@ -10,7 +10,10 @@ fetches each streamed frame while the sampler runs, not in the way of the map). 
 draws the t-SNE feature view after the map, so the library run skips it too). Runs alternate
 between the two so that the load of a shared machine hits both alike; medians are reported. The
 first run of each (warm-up: caches, imports) is not counted. The last line is
-``click-to-map A s, library B s, overhead C %``.
+``click-to-map A s, library B s, overhead C %``, then (Linux) the same in CPU seconds: the app
+server's process from the request to the map (every thread: the run, the streamed frames, the
+encoding, any background work) against the library's ``Detector.detect`` in this process. On a
+shared machine the wall-clock ratio follows the others' load; the CPU ratio does not.
 """
 
 from __future__ import annotations
@@ -32,8 +35,18 @@ sys.path.insert(0, str(ROOT))
 
 
 
-def app_run(client, image) -> tuple[float, float, float]:
-    """``(first frame s, click-to-map s, all outputs s)`` of one request with the app's defaults."""
+def process_cpu(pid: int) -> float | None:
+    """CPU seconds (user + system, every thread) the process ``pid`` has used; None off Linux."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def app_run(client, image, server_pid: int | None = None) -> tuple[float, float, float, float | None]:
+    """``(first frame s, click-to-map s, all outputs s, the server's CPU s to the map)`` of one
+    request with the app's defaults."""
     from gradio_client import handle_file
 
     import app
@@ -43,9 +56,10 @@ def app_run(client, image) -> tuple[float, float, float]:
     values = dict(default_values(), compare=[], record=False, image=handle_file(str(image)), **model_defaults())
     anomaly = app.API_OUTPUT_NAMES.index("anomaly")
     x_t = app.API_OUTPUT_NAMES.index("x_t")
+    cpu_start = process_cpu(server_pid) if server_pid else None
     started = time.perf_counter()
     job = client.submit(*[values[name] for name in app.INPUT_NAMES], api_name="/detect")
-    first = to_map = None
+    first = to_map = cpu_to_map = None
     while not job.done():
         for outputs in job.outputs():
             if first is None and outputs[x_t] not in (None, {}):
@@ -53,12 +67,14 @@ def app_run(client, image) -> tuple[float, float, float]:
             if to_map is None and _picture_url(outputs[anomaly]):
                 fetch(_picture_url(outputs[anomaly]))  # what a browser does on the update: fetch the one image
                 to_map = time.perf_counter() - started
+                if cpu_start is not None:
+                    cpu_to_map = process_cpu(server_pid) - cpu_start
         time.sleep(0.02)
     result = job.result()
     total = time.perf_counter() - started
     if not _picture_url(result[anomaly]):
         raise SystemExit(f"no anomaly map; status: {result[0]}")
-    return first or total, to_map or total, total
+    return first or total, to_map or total, total, cpu_to_map
 
 
 def _picture_url(value) -> str | None:
@@ -72,10 +88,11 @@ def fetch(url: str) -> bytes:
         return response.read()
 
 
-def library_run(detector, image) -> float:
-    started = time.perf_counter()
+def library_run(detector, image) -> tuple[float, float]:
+    """``(wall s, CPU s of this process)`` of one ``Detector.detect``."""
+    started, cpu = time.perf_counter(), time.process_time()
     detector.detect(image)
-    return time.perf_counter() - started
+    return time.perf_counter() - started, time.process_time() - cpu
 
 
 def main() -> int:
@@ -117,13 +134,16 @@ def main() -> int:
         client = Client(url, verbose=False, download_files=False)
         library_run(detector, image)  # warm-up
         app_run(client, args.image)
-        library, firsts, maps, totals = [], [], [], []
+        library, library_cpu, firsts, maps, totals, app_cpu = [], [], [], [], [], []
         for _ in range(args.runs):
-            library.append(library_run(detector, image))
-            first, to_map, total = app_run(client, args.image)
+            wall, cpu = library_run(detector, image)
+            library.append(wall)
+            library_cpu.append(cpu)
+            first, to_map, total, server_cpu = app_run(client, args.image, server.pid)
             firsts.append(first)
             maps.append(to_map)
             totals.append(total)
+            app_cpu.append(server_cpu)
     finally:
         server.terminate()
         server.wait(10)
@@ -131,11 +151,16 @@ def main() -> int:
     report = {"model": args.model, "image": Path(args.image).name, "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
               "cpus": os.cpu_count(), "load_average": os.getloadavg(), "app_start_s": round(start_s, 2),
               "first_frame_s": round(statistics.median(firsts), 2), "click_to_map_s": [round(t, 2) for t in maps],
-              "all_outputs_s": [round(t, 2) for t in totals], "library_s": [round(t, 2) for t in library]}
+              "all_outputs_s": [round(t, 2) for t in totals], "library_s": [round(t, 2) for t in library],
+              "app_cpu_to_map_s": [None if t is None else round(t, 2) for t in app_cpu],
+              "library_cpu_s": [round(t, 2) for t in library_cpu]}
     print(json.dumps(report, indent=2))
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
     print(f"click-to-map {a:.2f} s, library {b:.2f} s, overhead {100 * (a - b) / b:.1f} %")
+    if None not in app_cpu:
+        a, b = statistics.median(app_cpu), statistics.median(library_cpu)
+        print(f"CPU to the map: app server {a:.2f} s, library {b:.2f} s, overhead {100 * (a - b) / b:.1f} %")
     return 0
 
 
