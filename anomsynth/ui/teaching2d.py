@@ -66,16 +66,15 @@ def _contours(ax, grid, colour, **kw) -> None:
         ax.contour(gx, gy, dens, levels=top * np.array([0.05, 0.25, 0.6]), colors=colour, **kw)
 
 
-def _mode_axes(fig, modes, columns: int, extra: float, top: float) -> dict:
+def _mode_axes(fig, modes, columns: int, extra: float, top: float) -> tuple[dict, object]:
     """One square panel per mode on a 2 x ``columns`` grid (shared axes, tick labels on the outer
-    ones only), and a last column of width ``extra`` (0: none) at ``fig._teaching_grid[:, -1]``.
+    ones only), and a last column of width ``extra`` (0: none): ``(axes by mode, the grid spec)``.
     Fixed margins: no layout engine, which would cost more than the drawing."""
     from matplotlib.ticker import MaxNLocator
 
     ratios = [1] * columns + ([extra] if extra else [])
     grid = fig.add_gridspec(2, len(ratios), width_ratios=ratios, left=0.035, right=0.99, bottom=0.05, top=top,
                             wspace=0.18 if extra else 0.1, hspace=0.2)
-    fig._teaching_grid = grid
     axes, first = {}, None
     for n, mode in enumerate(modes):
         row, column = divmod(n, columns)
@@ -86,7 +85,7 @@ def _mode_axes(fig, modes, columns: int, extra: float, top: float) -> dict:
         ax.xaxis.set_major_locator(MaxNLocator(4))
         ax.yaxis.set_major_locator(MaxNLocator(4))
         axes[mode] = ax
-    return axes
+    return axes, grid
 
 
 def _label(mode: str, stats: dict, run) -> str:
@@ -103,8 +102,8 @@ def samples_figure(result, box, target_grid, prior_grid):
     modes = list(result.runs)
     fig = Figure(figsize=(12.5, 6.2), dpi=72)
     columns = math.ceil(len(modes) / 2)
-    axes = _mode_axes(fig, modes, columns, extra=1.25, top=0.9)
-    axes["mass"] = fig.add_subplot(fig._teaching_grid[:, -1])
+    axes, grid = _mode_axes(fig, modes, columns, extra=1.25, top=0.9)
+    axes["mass"] = fig.add_subplot(grid[:, -1])
     y = result.experiment.input
     for mode in modes:
         ax, run, stats = axes[mode], result.runs[mode], result.stats[mode]
@@ -213,7 +212,7 @@ def trajectory_figure(state: dict, step: int):
     modes = list(result.runs)
     columns = math.ceil(len(modes) / 2)
     fig = Figure(figsize=(8.6, 5.8), dpi=72)
-    panels = _mode_axes(fig, modes, columns, extra=0.0, top=0.9)
+    panels, _ = _mode_axes(fig, modes, columns, extra=0.0, top=0.9)
     axes = [panels[m] for m in modes]
     schedule = NoiseSchedule.named(result.experiment.schedule, result.experiment.timesteps)
     total = _steps(result)
