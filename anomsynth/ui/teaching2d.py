@@ -3,7 +3,8 @@
 :func:`mixture_comparison` runs :func:`anomsynth.diffusion.toy2d.run_toy2d` (the library's
 sampler with the mixture's exact denoiser) and draws each mode's samples over the exact target's
 density contours, the mass each mode puts on each component against the target's, and a table
-of means, component masses and distances with their 95 % intervals. :func:`trajectory_figure`
+of means, component masses, the share outside the target's 99.9 % ellipses and distances with
+their 95 % intervals. :func:`trajectory_figure`
 draws one step of the kept paths (x_t and mu0(x_t)) for the step scrubber, from the state the
 comparison returns, without sampling again.
 """
