@@ -1,20 +1,29 @@
-"""Is this input inside the world the built-in model knows? A cheap domain check.
+"""Is this input a scene of the world the model knows? The domain check.
 
 The built-in model is a small diffusion model of a 64x80 procedural off-road world. On anything
-else (a real photo) its anomaly map means nothing. :func:`check_domain` scores an input against
-that world and says so.
+else (a real photo) its anomaly map means nothing. :func:`check_domain` asks whether *most of the
+image* is that world: an anomaly covers a minority of a scene, while a real photo differs
+everywhere.
 
-The statistic (chosen on validation scenes against photos that scikit-image ships, see
-``experiments/domain_calibration.py``): the input is resized to the model's size and described by
+The statistic (chosen on a tuning split of world scenes and photos, reported on a held-out one:
+``experiments/domain_calibration.py``, docs/domain.md) is the model's own denoising error against
+a generic denoiser's, patch by patch, a likelihood ratio in spirit (a model's raw error mostly
+measures how complex an image is; the ratio asks whether the model knows *this* content):
 
-* the model's own denoising error: ``log`` of the mean squared error of its clean-image estimate
-  mu0(x_t) at a few noise levels t (fixed noise, so the score is deterministic), and
-* content descriptors: CIELAB mean and spread, chroma, gradient energy and the top/bottom
-  brightness of the frame.
+1. The input is resized to the model's size (its own resolution does not matter), blurred
+   slightly to a fixed sharpness (so a copy downscaled in steps scores as one downscaled at once),
+   noised with fixed noise at a few timesteps t, and denoised twice: by the model (its clean-image estimate
+   mu0(x_t)) and by a Gaussian blur of x_t / sqrt(alpha_bar_t) (the blur width that does best on
+   this image, of a few).
+2. Per ``patch x patch`` patch (8 x 8 pixels: an 8 x 10 grid at 64x80) and t:
+   ``log MSE(model) - log MSE(blur)``, standardised by the world's patches (mean and spread per t)
+   and averaged over t: the patch's score. The world's scenes centre on 0; content the model does
+   not know scores high.
+3. The image's score is the median of its patch scores (half the image must look unlike the world),
+   out of domain above the threshold (a high quantile of held-back world scenes' scores). A
+   grayscale image (most pixels without colour) is out as well: the world renders in colour.
 
-The score is the squared Mahalanobis distance of that vector to the world's validation scenes
-(mean and shrunk covariance stored in ``domain.json`` beside the model); above the stored
-threshold (a high quantile of the world's scores) the input is out of domain.
+The model's ``domain.json`` stores every choice; :class:`DomainReport` is the verdict.
 """
 
 from __future__ import annotations
@@ -25,46 +34,64 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
+from torchvision.transforms.functional import gaussian_blur
 
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import resize, to_model_range
 
 CALIBRATION_NAME = "domain.json"
 FORMAT = "anomsynth-domain"
-DEFAULT_TIMESTEPS = (50, 200, 400)  # code indices i = t - 1 of the denoising-error probes
+VERSION = 2
+DEFAULT_TIMESTEPS = (49, 99, 199, 399)  # code indices i = t - 1 of the denoising probes
+DEFAULT_SIGMAS = (0.5, 1.0, 1.5, 2.5, 4.0)  # the generic denoiser's blur widths (pixels at the model's size)
 DEFAULT_NOISE_SEED = 1234
-GUIDE = "docs/paper-configuration.md"
-CONTENT_NAMES = ("L_mean", "a_mean", "b_mean", "L_std", "a_std", "b_std", "chroma_mean", "grad_mean",
-                 "grad_std", "top_L", "bottom_L")
+DEFAULT_PATCH = 8
+GRAY_SPREAD = 2 / 255  # a pixel whose channels differ by at most this has no colour
+GUIDE = "docs/domain.md"  # what the verdict means and what to do (in the app: its "About the model's world" panel)
 
 
 @dataclass(frozen=True)
 class DomainReport:
-    """The verdict on one input: ``score`` above ``threshold`` means out of domain."""
+    """The verdict on one input: ``score`` above ``threshold`` (or a grayscale image) means out of
+    domain.
+
+    ``unlike`` is the share of the image's patches that score above the threshold (where it differs
+    from the world), ``gray`` the share of its pixels without colour, ``patch_scores`` the patches'
+    scores ``(rows, cols)``.
+    """
 
     in_domain: bool
     score: float
     threshold: float
     model: str
     message: str
+    unlike: float = 0.0
+    gray: float = 0.0
+    patch_scores: np.ndarray | None = field(default=None, compare=False, repr=False)
 
     def to_dict(self) -> dict:
         return {"in_domain": self.in_domain, "score": self.score, "threshold": self.threshold,
-                "model": self.model, "message": self.message}
+                "unlike": self.unlike, "gray": self.gray, "model": self.model, "message": self.message}
 
 
 @dataclass
 class DomainCalibration:
-    """What a model's ``domain.json`` holds: the statistic's settings, the world's mean and
-    inverse covariance of the descriptor vector ``(D,)``, and the threshold on the score."""
+    """What a model's ``domain.json`` holds: the statistic's settings, the world's patch ratio mean
+    and spread per timestep ``(T,)``, and the threshold on the image score (the ``quantile`` of its
+    patch scores)."""
 
     timesteps: tuple[int, ...]
-    mean: np.ndarray  # (D,)
-    precision: np.ndarray  # (D, D) inverse of the shrunk covariance
+    ratio_mean: np.ndarray  # (T,)
+    ratio_std: np.ndarray  # (T,)
     threshold: float
+    quantile: float = 0.5
+    sigmas: tuple[float, ...] = DEFAULT_SIGMAS
+    patch: int = DEFAULT_PATCH
+    gray_limit: float = 0.5  # out of domain where more than this share of the pixels has no colour
+    preblur: float = 0.0  # the model-size input is blurred by this many pixels first (a fixed sharpness)
     model: str = "default"
     noise_seed: int = DEFAULT_NOISE_SEED
-    features: tuple[str, ...] = ()
     image_size: tuple[int, int] | None = None  # (H, W) of the model it was made for
     info: dict = field(default_factory=dict)
 
@@ -74,24 +101,31 @@ class DomainCalibration:
         return self.image_size is None or size == tuple(self.image_size)
 
     def to_json(self) -> dict:
-        return {"format": FORMAT, "version": 1, "model": self.model, "statistic": "mahalanobis2",
-                "image_size": list(self.image_size) if self.image_size else None, "timesteps": list(self.timesteps),
-                "noise_seed": self.noise_seed, "features": list(self.features),
-                "threshold": self.threshold, "mean": self.mean.tolist(), "precision": self.precision.tolist(),
-                "info": self.info}
+        return {"format": FORMAT, "version": VERSION, "model": self.model, "statistic": "patch-denoising-ratio-median",
+                "image_size": list(self.image_size) if self.image_size else None, "patch": self.patch,
+                "timesteps": list(self.timesteps), "sigmas": list(self.sigmas), "noise_seed": self.noise_seed,
+                "ratio_mean": self.ratio_mean.tolist(), "ratio_std": self.ratio_std.tolist(),
+                "quantile": self.quantile, "threshold": self.threshold, "gray_limit": self.gray_limit,
+                "preblur": self.preblur, "info": self.info}
 
     @classmethod
     def from_json(cls, data: dict, source: str = "domain.json") -> DomainCalibration:
         if data.get("format") != FORMAT:
             raise AnomsynthError(f"{source} is not a domain calibration (format {data.get('format')!r})")
-        mean = np.asarray(data["mean"], np.float64)
-        precision = np.asarray(data["precision"], np.float64)
-        if precision.shape != (len(mean), len(mean)):
-            raise AnomsynthError(f"{source}: precision {precision.shape} does not match mean ({len(mean)},)")
-        return cls(tuple(int(t) for t in data["timesteps"]), mean, precision, float(data["threshold"]),
-                   str(data.get("model", "default")), int(data.get("noise_seed", DEFAULT_NOISE_SEED)),
-                   tuple(data.get("features", ())), tuple(data["image_size"]) if data.get("image_size") else None,
-                   dict(data.get("info", {})))
+        if data.get("version") != VERSION:
+            raise AnomsynthError(f"{source} is a version {data.get('version')} domain calibration; this anomsynth "
+                                 f"reads version {VERSION} (remake it with experiments/domain_calibration.py)")
+        timesteps = tuple(int(t) for t in data["timesteps"])
+        mean, std = np.asarray(data["ratio_mean"], np.float64), np.asarray(data["ratio_std"], np.float64)
+        if mean.shape != (len(timesteps),) or std.shape != mean.shape or not (std > 0).all():
+            raise AnomsynthError(f"{source}: ratio_mean / ratio_std need one value per timestep ({len(timesteps)}), "
+                                 f"the spreads above 0")
+        return cls(timesteps, mean, std, float(data["threshold"]), float(data.get("quantile", 0.5)),
+                   tuple(float(x) for x in data.get("sigmas", DEFAULT_SIGMAS)), int(data.get("patch", DEFAULT_PATCH)),
+                   float(data.get("gray_limit", 0.5)), float(data.get("preblur", 0.0)),
+                   str(data.get("model", "default")),
+                   int(data.get("noise_seed", DEFAULT_NOISE_SEED)),
+                   tuple(data["image_size"]) if data.get("image_size") else None, dict(data.get("info", {})))
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
@@ -128,7 +162,7 @@ def load_domain_calibration(model_dir: str | Path | None) -> DomainCalibration |
     return DomainCalibration.from_json(data, str(path))
 
 
-# --- the descriptor vector ---------------------------------------------------------------------
+# --- the patch ratios --------------------------------------------------------------------------
 
 
 def model_input(image: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -138,84 +172,120 @@ def model_input(image: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     return resize(image.float().clamp(0, 1), tuple(size))
 
 
-@torch.no_grad()
-def denoising_errors(image: torch.Tensor, denoiser, timesteps=DEFAULT_TIMESTEPS,
-                     seed: int = DEFAULT_NOISE_SEED) -> np.ndarray:
-    """``log`` MSE of mu0(x_t) to the input, one per timestep index: ``(len(timesteps),)``.
+def patch_mean(values: torch.Tensor, patch: int) -> torch.Tensor:
+    """(C, h, w) -> (C, h // patch, w // patch): the mean over each patch."""
+    return F.avg_pool2d(values[None], patch)[0]
 
-    ``image`` (3, h, w) in [0, 1] at the model's size; one batched network call with fixed noise.
+
+def blur_denoise(x_t: torch.Tensor, alpha_bar: torch.Tensor, sigma: float) -> torch.Tensor:
+    """The generic denoiser: ``x_t / sqrt(alpha_bar)`` ((T, 3, h, w), alpha_bar (T,)) blurred by a
+    Gaussian of ``sigma`` pixels, clipped to [-1, 1]."""
+    scaled = x_t / alpha_bar.sqrt().view(-1, 1, 1, 1)
+    radius = int(3 * sigma + 1)
+    return gaussian_blur(scaled, [2 * radius + 1] * 2, [sigma] * 2).clamp(-1, 1)
+
+
+@torch.no_grad()
+def denoising_ratios(image: torch.Tensor, denoiser, timesteps=DEFAULT_TIMESTEPS, sigmas=DEFAULT_SIGMAS,
+                     seed: int = DEFAULT_NOISE_SEED, patch: int = DEFAULT_PATCH) -> np.ndarray:
+    """``log MSE(model) - log MSE(blur)`` per patch and timestep index: ``(T, h // patch, w // patch)``.
+
+    ``image`` (3, h, w) in [0, 1] at the model's size; one batched network call with fixed noise; the
+    blur is, per timestep, the one of ``sigmas`` with the least error over the whole image.
     """
     from anomsynth.diffusion.noise_schedule import alpha_bar_at, q_sample
 
-    x0 = to_model_range(image)[None].to(denoiser.device).expand(len(timesteps), -1, -1, -1)
+    x0 = to_model_range(image)[None].expand(len(timesteps), -1, -1, -1)
     generator = torch.Generator().manual_seed(seed)
-    eps = torch.randn(x0.shape, generator=generator).to(x0)
+    eps = torch.randn(x0.shape, generator=generator)
     index = torch.as_tensor(timesteps, dtype=torch.long)
-    x_t = q_sample(x0, eps, alpha_bar_at(denoiser.schedule, index).to(x0))
-    mu0 = denoiser.predict(x_t, index.to(x0.device)).x0.clamp(-1, 1)
-    return torch.log((mu0 - x0).square().mean(dim=(1, 2, 3)) + 1e-6).double().cpu().numpy()
+    alpha_bar = alpha_bar_at(denoiser.schedule, index).float()
+    x_t = q_sample(x0, eps, alpha_bar)
+    mu0 = denoiser.predict(x_t.to(denoiser.device), index.to(denoiser.device)).x0.clamp(-1, 1).float().cpu()
+    model = (mu0 - x0).square().mean(dim=1)  # (T, h, w)
+    blurred = torch.stack([(blur_denoise(x_t, alpha_bar, s) - x0).square().mean(dim=1) for s in sigmas])
+    best = blurred.mean(dim=(2, 3)).argmin(dim=0)  # (T,) the best width per timestep
+    generic = blurred[best, torch.arange(len(timesteps))]  # (T, h, w)
+    ratio = torch.log(patch_mean(model, patch) + 1e-5) - torch.log(patch_mean(generic, patch) + 1e-5)
+    return ratio.double().numpy()
 
 
-def content_descriptors(image: torch.Tensor) -> np.ndarray:
-    """Colour and texture statistics of (3, h, w) in [0, 1]: ``(11,)`` (see ``CONTENT_NAMES``)."""
-    from skimage.color import rgb2lab
-
-    lab = rgb2lab(image.permute(1, 2, 0).double().cpu().numpy())  # (h, w, 3)
-    L = lab[..., 0] / 100.0
-    chroma = np.hypot(lab[..., 1], lab[..., 2]) / 100.0
-    gy, gx = np.gradient(L)
-    grad = np.log(np.hypot(gx, gy) + 1e-3)
-    third = max(1, L.shape[0] // 3)
-    return np.array([L.mean(), lab[..., 1].mean() / 100, lab[..., 2].mean() / 100, L.std(),
-                     lab[..., 1].std() / 100, lab[..., 2].std() / 100, chroma.mean(), grad.mean(), grad.std(),
-                     L[:third].mean(), L[-third:].mean()])
+def soften(image: torch.Tensor, sigma: float) -> torch.Tensor:
+    """(3, h, w) blurred by a Gaussian of ``sigma`` pixels (0: as it is)."""
+    if sigma <= 0:
+        return image
+    radius = int(3 * sigma + 1)
+    return gaussian_blur(image[None], [2 * radius + 1] * 2, [sigma] * 2)[0]
 
 
-def descriptor(image: torch.Tensor, denoiser, timesteps=DEFAULT_TIMESTEPS,
-               seed: int = DEFAULT_NOISE_SEED) -> np.ndarray:
-    """The vector the score is taken on: denoising errors then content descriptors ``(T + 11,)``."""
+def gray_share(image: torch.Tensor) -> float:
+    """The share of the pixels of (3, h, w) in [0, 1] whose channels differ by at most GRAY_SPREAD."""
+    spread = image.max(dim=0).values - image.min(dim=0).values
+    return float((spread <= GRAY_SPREAD + 1e-6).float().mean())
+
+
+def image_ratios(image: torch.Tensor, denoiser,
+                 calibration: DomainCalibration | None = None) -> tuple[np.ndarray, float]:
+    """``(ratios (T, R, C), gray share)`` of a (3, H, W) image at any size, with the calibration's
+    settings (or the defaults)."""
+    c = calibration
     small = model_input(image, denoiser.image_size or tuple(image.shape[-2:]))
-    return np.concatenate([denoising_errors(small, denoiser, timesteps, seed), content_descriptors(small)])
+    patch = c.patch if c else DEFAULT_PATCH
+    if small.shape[-2] < patch or small.shape[-1] < patch:
+        raise AnomsynthError(f"the domain check needs a model of at least {patch}x{patch} pixels")
+    ratios = denoising_ratios(soften(small, c.preblur if c else 0.0), denoiser, c.timesteps if c else DEFAULT_TIMESTEPS,
+                              c.sigmas if c else DEFAULT_SIGMAS, c.noise_seed if c else DEFAULT_NOISE_SEED, patch)
+    return ratios, gray_share(small)
 
 
-def feature_names(timesteps=DEFAULT_TIMESTEPS) -> tuple[str, ...]:
-    return tuple(f"log_mse_t{t + 1}" for t in timesteps) + CONTENT_NAMES
+# --- the statistic (pure functions of arrays) ----------------------------------------------------
 
 
-def mahalanobis2(vectors: np.ndarray, mean: np.ndarray, precision: np.ndarray) -> np.ndarray:
-    """Squared Mahalanobis distances of ``(N, D)`` vectors: ``(N,)``."""
-    d = np.atleast_2d(vectors) - mean
-    return np.einsum("nd,de,ne->n", d, precision, d)
+def ratio_moments(ratios: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The world's mean and spread per timestep ``(T,)`` of ``(N, T, R, C)`` patch ratios."""
+    flat = np.moveaxis(ratios, 1, 0).reshape(ratios.shape[1], -1)
+    return flat.mean(axis=1), flat.std(axis=1)
 
 
-def fit_gaussian(vectors: np.ndarray, shrinkage: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
-    """Mean ``(D,)`` and precision ``(D, D)`` of ``(N, D)`` vectors, the covariance shrunk
-    toward its diagonal by ``shrinkage``."""
-    mean = vectors.mean(axis=0)
-    cov = np.cov(vectors, rowvar=False)
-    cov = (1 - shrinkage) * cov + shrinkage * np.diag(np.diag(cov))
-    return mean, np.linalg.inv(cov)
+def patch_scores(ratios: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """Each patch's score, its ratios standardised per timestep and averaged over them:
+    ``(..., R, C)`` for ``(..., T, R, C)``."""
+    return ((ratios - mean[:, None, None]) / std[:, None, None]).mean(axis=-3)
+
+
+def image_scores(scores: np.ndarray, quantile: float) -> np.ndarray:
+    """The ``quantile`` of each image's patch scores: ``(...,)`` for ``(..., R, C)``."""
+    return np.quantile(scores.reshape(*scores.shape[:-2], -1), quantile, axis=-1)
 
 
 # --- the verdict -------------------------------------------------------------------------------
 
 
-def out_of_domain_message(model: str, size: tuple[int, int] | None) -> str:
+def out_of_domain_message(model: str, size: tuple[int, int] | None, unlike: float, gray: bool) -> str:
     side = f"{size[0]}x{size[1]} " if size else ""
-    return (f"This input is not a scene of the world the {model} model knows (a small model of a {side}procedural "
-            f"off-road world): its anomaly map means nothing here. For real photos use the paper's configuration "
-            f"with real weights ({GUIDE}).")
+    why = "a grayscale image; the world renders in colour" if gray else \
+        f"{100 * unlike:.0f} % of the image looks unlike it"
+    return (f"Not a scene of the world the {model} model knows ({why}): this demo's model knows only a synthetic "
+            f"{side}off-road world, so its anomaly map means nothing here. Try one of the examples, or use the "
+            f"paper's configuration with real weights ({GUIDE}).")
 
 
 def check_domain(image: torch.Tensor, denoiser, calibration: DomainCalibration) -> DomainReport:
     """Score one image ``(3, H, W)`` in [0, 1] (any size) against the model's world."""
-    vector = descriptor(image, denoiser, calibration.timesteps, calibration.noise_seed)
-    if len(vector) != len(calibration.mean):
-        raise AnomsynthError(f"domain calibration has {len(calibration.mean)} features, the check made {len(vector)}")
-    score = float(mahalanobis2(vector, calibration.mean, calibration.precision)[0])
-    inside = bool(score <= calibration.threshold)
+    ratios, gray = image_ratios(image, denoiser, calibration)
+    if ratios.shape[0] != len(calibration.ratio_mean):
+        raise AnomsynthError(f"domain calibration has {len(calibration.ratio_mean)} timesteps, the check made "
+                             f"{ratios.shape[0]}")
+    scores = patch_scores(ratios, calibration.ratio_mean, calibration.ratio_std)
+    score = float(image_scores(scores, calibration.quantile))
+    unlike = float((scores > calibration.threshold).mean())
+    grayscale = gray > calibration.gray_limit
+    inside = bool(score <= calibration.threshold and not grayscale)
     size = tuple(denoiser.image_size) if denoiser.image_size else None
-    message = (f"In the {calibration.model} model's domain (its {size[0]}x{size[1]} procedural off-road world)."
-               if inside and size else
-               "In the model's domain." if inside else out_of_domain_message(calibration.model, size))
-    return DomainReport(inside, round(score, 4), round(float(calibration.threshold), 4), calibration.model, message)
+    if inside:
+        world = f" (its {size[0]}x{size[1]} procedural off-road world)" if size else ""
+        message = f"In the {calibration.model} model's domain{world}."
+    else:
+        message = out_of_domain_message(calibration.model, size, unlike, grayscale and score <= calibration.threshold)
+    return DomainReport(inside, round(score, 4), round(float(calibration.threshold), 4), calibration.model, message,
+                        round(unlike, 4), round(gray, 4), scores.astype(np.float32))

@@ -103,3 +103,26 @@ def save_png(array: np.ndarray, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(to_uint8(array)).save(path)
     return path
+
+
+OUT_OF_DOMAIN_MARK = ("OUT OF DOMAIN: this map means nothing", "OUT OF DOMAIN", "OOD")
+
+
+def mark(picture: np.ndarray, texts=OUT_OF_DOMAIN_MARK, color=(214, 39, 40)) -> np.ndarray:
+    """``picture`` (H, W, 3) uint8, same size, with a band burned in across its top (white text on
+    ``color``) so a copy that leaves the tool keeps the warning: the first of ``texts`` that fits
+    the width at a legible size (fonts from a tenth of the height down to 7 pixels)."""
+    from PIL import ImageDraw, ImageFont
+
+    image = Image.fromarray(to_uint8(picture))
+    draw = ImageDraw.Draw(image)
+    largest = max(7, min(image.height // 10, 28))
+    for text in texts:
+        fits = [s for s in range(largest, 6, -1)
+                if draw.textlength(text, font=ImageFont.load_default(size=s)) <= image.width - 4]
+        if fits:
+            break
+    size = fits[0] if fits else 7
+    draw.rectangle((0, 0, image.width, size + 4), fill=color)
+    draw.text((2, 1), text, fill=(255, 255, 255), font=ImageFont.load_default(size=size))
+    return np.asarray(image)

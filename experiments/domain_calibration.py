@@ -1,27 +1,37 @@
-"""Calibrate the built-in model's domain check (anomsynth/domain.py) and measure its rates.
+"""Calibrate the built-in model's domain check (anomsynth/domain.py) and measure it on held-out data.
 
-World scenes come from ``python -m anomsynth world`` folders (RUGD layout); real photos from the
-images scikit-image ships (``skimage.data``, nothing downloaded) and scikit-learn's two sample
-photos. Each photo gives its full frame plus ``--crops`` random crops (H:W = 0.8, like RUGD's
-frames); photos are split by name into a calibration half and a held-out half, so no crop of a
-held-out photo is ever seen.
+Two parts, nothing shared between them:
 
-Fit: mean and shrunk covariance of the descriptor vector on the first half of the world's
-validation scenes; threshold: the ``--quantile`` of the scores of the other half. Reported:
-false-alarm rate on in-distribution world scenes (calibration: the validation scenes; held-out:
-ID test frames of the given roots) and on OOD world scenes (anomalies inside the world: should
-mostly pass), hit rate on the calibration and held-out photos.
+* **tune**: world scenes of ``--tune`` roots (``python -m anomsynth world``, RUGD layout; several
+  render sizes) and half of the photos. The world's patch ratio mean and spread per timestep are
+  measured on a share of the tune roots' ``world-val`` scenes; the threshold is the
+  ``--threshold-quantile`` of the image scores of the other tune scenes without anomalies
+  (validation, ID test, clean twins).
+* **test**: world scenes of ``--test`` roots (fresh seeds, sizes 64x80 to 512x640), novel-anomaly
+  scenes of ``--novel`` roots (``python -m anomsynth novel``), the bundled examples, and the other
+  half of the photos. Reported: photos out, world scenes flagged (by kind and size; scenes whose
+  anomalies cover more than 10 % of the pixels apart), examples flagged, each with its Wilson 95 %
+  interval.
 
-    python -m anomsynth world data/domain-w0 --n-train 1 --n-val 400 --n-test 200 --seed 0
-    python -m anomsynth world data/domain-w1 --n-train 1 --n-val 20 --n-test 300 --seed 1
-    python experiments/domain_calibration.py --val data/domain-w0 --test data/domain-w0,data/domain-w1 \\
-        --out assets/default-model/domain.json
+Photos are found offline: those scikit-image, scikit-learn and matplotlib ship, and the wallpaper
+photos of Debian's packages (``apt-get install --no-install-recommends plasma-workspace-wallpapers
+lomiri-wallpapers-16.04 lomiri-wallpapers-20.04 mate-backgrounds``; ``--backgrounds`` and
+``--wallpapers`` point elsewhere). They are split by a hash of their name, so no variant of a test
+photo is ever seen in tuning, and each is used as it is and in ``--variants - 1`` random variants
+(crop, rescale to a long side of 80 to 1024 pixels, blur, brightness and contrast, noise, JPEG
+quality 30 to 95).
+
+    python experiments/domain_calibration.py --tune DIR... --test DIR... --novel DIR... \\
+        --out assets/default-model/domain.json --report docs/experiments/domain-check.json
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import io
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -30,128 +40,280 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from PIL import Image, ImageFilter  # noqa: E402
 
 from anomsynth import domain  # noqa: E402
 from anomsynth.diffusion.loaders import load_model  # noqa: E402
 from anomsynth.imageio import load_image  # noqa: E402
 
-SKIMAGE_PHOTOS = ("astronaut", "brick", "camera", "cell", "chelsea", "clock", "coffee", "coins", "grass", "gravel",
-                  "hubble_deep_field", "immunohistochemistry", "microaneurysms", "moon", "motorcycle_left",
-                  "motorcycle_right", "page", "retina", "rocket", "text")
-SKLEARN_PHOTOS = ("china", "flower")
+EXAMPLES = Path(__file__).resolve().parents[1] / "assets" / "examples"
+SKIMAGE = ("astronaut", "brick", "camera", "cell", "chelsea", "clock", "coffee", "coins", "grass", "gravel",
+           "hubble_deep_field", "immunohistochemistry", "microaneurysms", "moon", "page", "retina", "rocket", "text")
+BACKGROUNDS = ("Bridge_by_Sander_Klootwijk", "Dragonfly_by_Bolly", "Infinite-Sea_by_Aury88", "Kleiber_by_Lukas_Baubkus",
+               "Picture_0B_by_freespace", "Picture_1A_by_freespace", "Wine_by_Jakkub_Mede",
+               "aitzgorri_by_Aitzol_Berasategi", "analogpattern_by_Peter_Nerlich", "free_by_Peter_Nerlich",
+               "friends_by_Aitzol_Berasategi", "life_by_Aitzol_Berasategi", "picosdeeuropa_by_Aitzol_Berasategi",
+               "seeding_by_Clements_Engelhardt", "sunset_by_Aitzol_Berasategi")  # photos (not the drawings)
+MATE = ("Aqua", "Blinds", "Dune", "FreshFlower", "Garden", "GreenMeadow", "LadyBird", "RainDrops", "Storm", "TwoWings",
+        "Wood", "YellowFlower")
+PLASMA = ("BytheWater", "ColdRipple", "EveningGlow", "FallenLeaf", "Kite", "MilkyWay", "OneStandsOut", "Path",
+          "Canopee")
+LARGE = 0.10  # an anomaly covering more than this share of the pixels is "large"
 
 
-def as_tensor(array: np.ndarray) -> torch.Tensor:
-    """(H, W) or (H, W, 3|4) array of any dtype -> (3, H, W) float in [0, 1]."""
-    from skimage import img_as_float
-
-    x = img_as_float(array)
-    if x.ndim == 2:
-        x = np.repeat(x[..., None], 3, axis=2)
-    return torch.from_numpy(np.ascontiguousarray(x[..., :3], dtype=np.float32)).permute(2, 0, 1).clamp(0, 1)
+# --- the photos --------------------------------------------------------------------------------
 
 
-def photos() -> dict[str, torch.Tensor]:
-    """The shipped photos by name, each (3, H, W) in [0, 1]."""
-    import skimage.data as data
-    from sklearn.datasets import load_sample_images
+def rgb_picture(array) -> Image.Image:
+    """Any image array (grey, RGBA, float) as an 8-bit RGB picture."""
+    a = np.asarray(array)
+    if a.dtype != np.uint8:
+        a = (255 * (a - a.min()) / max(1e-9, float(a.max() - a.min()))).astype(np.uint8)
+    if a.ndim == 2:
+        a = np.stack([a] * 3, axis=-1)
+    return Image.fromarray(np.ascontiguousarray(a[..., :3]))
 
-    found = {}
-    for name in SKIMAGE_PHOTOS:
-        if name.startswith("motorcycle"):
-            left, right, _ = data.stereo_motorcycle()
-            found[name] = as_tensor(left if name.endswith("left") else right)
-        else:
-            found[name] = as_tensor(getattr(data, name)())
-    for name, image in zip(SKLEARN_PHOTOS, load_sample_images().images):
-        found[name] = as_tensor(image)
+
+def photo_sources(backgrounds: Path, wallpapers: Path) -> dict:
+    """``{name: () -> PIL RGB image}`` of every photo found offline."""
+    import matplotlib.cbook
+    import skimage.data
+    from sklearn.datasets import load_sample_image
+
+    found = {f"skimage-{n}": (lambda n=n: rgb_picture(getattr(skimage.data, n)())) for n in SKIMAGE}
+    found["skimage-stereo_motorcycle"] = lambda: rgb_picture(skimage.data.stereo_motorcycle()[0])
+    for name in ("china.jpg", "flower.jpg"):
+        found[f"sklearn-{name}"] = lambda name=name: rgb_picture(load_sample_image(name))
+    found["matplotlib-grace_hopper"] = lambda: Image.open(matplotlib.cbook.get_sample_data("grace_hopper.jpg"))
+    files = [(f"bg-{n}", backgrounds / f"{n}.jpg") for n in BACKGROUNDS]
+    files += [(f"mate-{n}", backgrounds / "mate" / "nature" / f"{n}.jpg") for n in MATE]
+    for n in PLASMA:  # each wallpaper's smallest rendition
+        folder = wallpapers / n / "contents" / "images"
+        sizes = sorted(folder.glob("*"), key=lambda f: f.stat().st_size) if folder.is_dir() else []
+        files += [(f"plasma-{n}", sizes[0])] if sizes else []
+    for name, path in files:
+        if path.is_file():
+            found[name] = lambda path=path: smaller(Image.open(path).convert("RGB"))
     return found
 
 
-def crops(image: torch.Tensor, n: int, rng: np.random.Generator, aspect: float = 0.8) -> list[torch.Tensor]:
-    """The full frame and ``n`` random crops of H:W = ``aspect`` covering 40-90 % of the short side."""
-    out = [image]
-    _, h, w = image.shape
-    for _ in range(n):
-        ch = int(min(h, w * aspect) * rng.uniform(0.4, 0.9))
-        cw = int(ch / aspect)
-        y, x = rng.integers(0, h - ch + 1), rng.integers(0, w - cw + 1)
-        out.append(image[:, y:y + ch, x:x + cw])
+def smaller(picture: Image.Image, side: int = 1600) -> Image.Image:
+    """A wallpaper (up to 4K) with its long side cut to ``side`` first: the variants are at most 1024."""
+    picture.thumbnail((side, side), Image.LANCZOS)
+    return picture
+
+
+def part_of(name: str) -> str:
+    return "tune" if int(hashlib.sha1(name.encode()).hexdigest(), 16) % 2 == 0 else "test"
+
+
+def variants(picture: Image.Image, rng: np.random.Generator, n: int) -> list[Image.Image]:
+    """The picture and ``n - 1`` random variants (crop, rescale, blur, levels, noise, JPEG)."""
+    out = [picture]
+    width, height = picture.size
+    for _ in range(n - 1):
+        share = rng.uniform(0.4, 1.0)
+        cw, ch = int(width * share), int(min(height, width * share * rng.uniform(0.6, 1.0)))
+        x, y = int(rng.integers(0, width - cw + 1)), int(rng.integers(0, height - ch + 1))
+        v = picture.crop((x, y, x + cw, y + ch))
+        scale = int(rng.choice([80, 120, 200, 320, 512, 720, 1024])) / max(v.size)
+        v = v.resize((max(8, int(v.width * scale)), max(8, int(v.height * scale))), Image.BICUBIC)
+        if rng.random() < 0.3:
+            v = v.filter(ImageFilter.GaussianBlur(rng.uniform(0.5, 2.0)))
+        a = np.asarray(v).astype(np.float32)
+        if rng.random() < 0.5:
+            a = (a - 128) * rng.uniform(0.7, 1.3) + 128 + rng.uniform(-25, 25)
+        if rng.random() < 0.4:
+            a = a + rng.normal(0, rng.uniform(2, 10), a.shape)
+        v = Image.fromarray(np.clip(a, 0, 255).astype(np.uint8))
+        if rng.random() < 0.6:
+            buffer = io.BytesIO()
+            v.save(buffer, "JPEG", quality=int(rng.integers(30, 96)))
+            v = Image.open(io.BytesIO(buffer.getvalue())).convert("RGB")
+        out.append(v)
     return out
 
 
-def world_frames(root: str, split: str) -> list[Path]:
-    return sorted((Path(root) / "RUGD_frames-with-annotations" / split).glob("*.png"))
+def as_tensor(picture: Image.Image) -> torch.Tensor:
+    return torch.from_numpy(np.asarray(picture.convert("RGB")).copy()).permute(2, 0, 1).float() / 255
 
 
-def vectors(images, denoiser) -> np.ndarray:
-    return np.stack([domain.descriptor(image if isinstance(image, torch.Tensor) else load_image(image), denoiser)
-                     for image in images])
+# --- the world scenes --------------------------------------------------------------------------
 
 
-def rate(scores: np.ndarray, threshold: float) -> dict:
-    flagged = int((scores > threshold).sum())
-    return {"flagged": flagged, "n": len(scores), "rate": round(flagged / max(1, len(scores)), 4)}
+def world_items(root: Path, source: str):
+    """``(tensor loader, record)`` per non-training scene of a world or novel root (and each OOD
+    scene's clean twin), with its kind, size and the share of its pixels that are anomalous."""
+    manifest = next(root / n for n in ("world.json", "novel.json") if (root / n).is_file())
+    data = json.loads(manifest.read_text())
+    h, w = data["size"]
+    for record in data["images"]:
+        scene = record["scene"]
+        if scene.endswith("train"):
+            continue
+        share = sum(o.get("pixels", 0) for o in record.get("objects", [])) / (h * w)
+        kind = "novel" if source == "novel" and share > 0 else "anomalous" if share > 0 else "clean"
+        path = root / "RUGD_frames-with-annotations" / scene / record["file"]
+        yield path, {"source": source, "kind": kind, "scene": scene, "size": f"{h}x{w}", "share": share,
+                     "path": str(path)}
+        twin = root / "RUGD_clean-twins" / scene / record["file"]
+        if twin.is_file():
+            yield twin, {"source": source, "kind": "twin", "scene": scene, "size": f"{h}x{w}", "share": 0.0,
+                         "path": str(twin)}
+
+
+def ratios_of(items, denoiser, settings) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    """``(ratios (N, T, R, C), gray shares (N,), records)`` of ``(loader, record)`` items, with the
+    statistic's ``settings`` (a DomainCalibration whose moments and threshold are not used)."""
+    ratios, grays, records = [], [], []
+    for load, record in items:
+        image = load_image(load) if isinstance(load, Path) else load
+        r, gray = domain.image_ratios(image, denoiser, settings)
+        ratios.append(r)
+        grays.append(gray)
+        records.append(record)
+    return np.stack(ratios), np.array(grays), records
+
+
+def photo_items(sources: dict, part: str, n: int, seed: int):
+    rng = np.random.default_rng(seed)
+    for name in sorted(sources):
+        if part_of(name) != part:
+            continue
+        for k, v in enumerate(variants(sources[name](), rng, n)):
+            yield as_tensor(v), {"source": "photo", "kind": "photo", "scene": name, "size": f"{v.height}x{v.width}",
+                                 "share": 1.0, "path": f"{name}#{k}"}
+
+
+# --- the figures -------------------------------------------------------------------------------
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> list[float]:
+    """The Wilson score 95 % interval of the rate k / n."""
+    if n == 0:
+        return [0.0, 1.0]
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return [round(max(0.0, centre - half), 4), round(min(1.0, centre + half), 4)]
+
+
+def rate(flags: np.ndarray) -> dict:
+    k, n = int(np.sum(flags)), int(len(flags))
+    return {"k": k, "n": n, "rate": round(k / max(1, n), 4), "interval95": wilson(k, n)}
+
+
+def report(scores: np.ndarray, grays: np.ndarray, records: list[dict], threshold: float, gray_limit: float) -> dict:
+    """Rates of out-of-domain verdicts on every group of ``records``."""
+    out = (np.asarray(scores) > threshold) | (np.asarray(grays) > gray_limit)
+    kind = np.array([r["kind"] for r in records])
+    source = np.array([r["source"] for r in records])
+    size = np.array([r["size"] for r in records])
+    share = np.array([r["share"] for r in records])
+    world = np.isin(source, ("world", "novel"))
+    groups = {"photos out": source == "photo", "world scenes flagged (all)": world,
+              "clean scenes flagged": world & (kind == "clean"), "clean twins flagged": world & (kind == "twin"),
+              "anomalous scenes flagged (anomaly <= 10 %)": world & (kind == "anomalous") & (share <= LARGE),
+              "large-anomaly scenes flagged (> 10 %)": world & (kind == "anomalous") & (share > LARGE),
+              "novel-anomaly scenes flagged": world & (kind == "novel"), "examples flagged": source == "example"}
+    figures = {name: rate(out[m]) for name, m in groups.items() if m.any()}
+    figures["world flagged by size"] = {s: rate(out[world & (size == s)])
+                                        for s in sorted(set(size[world]), key=lambda s: int(s.split("x")[0]))}
+    figures["photos missed"] = sorted({r["path"] for r, o in zip(records, out) if r["source"] == "photo" and not o})
+    figures["world scenes flagged"] = [{"path": r["path"], "kind": r["kind"], "share": round(r["share"], 3),
+                                        "score": round(float(s), 3)}
+                                       for r, s, o in zip(records, scores, out) if r["source"] != "photo" and o]
+    return figures
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default="default")
-    parser.add_argument("--val", required=True, help="world root whose world-val scenes calibrate")
-    parser.add_argument("--test", default="", help="held-out world roots, comma-separated")
-    parser.add_argument("--crops", type=int, default=4, help="random crops per photo besides the full frame")
-    parser.add_argument("--quantile", type=float, default=0.98, help="threshold: this quantile of held-back val scores")
-    parser.add_argument("--shrinkage", type=float, default=0.2, help="covariance shrunk toward its diagonal")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default=None, help="write the calibration here (domain.json)")
+    parser.add_argument("--tune", nargs="+", required=True, help="world roots of the tuning part")
+    parser.add_argument("--test", nargs="*", default=[], help="world roots of the test part")
+    parser.add_argument("--novel", nargs="*", default=[], help="novel-anomaly roots of the test part")
+    parser.add_argument("--backgrounds", type=Path, default=Path("/usr/share/backgrounds"))
+    parser.add_argument("--wallpapers", type=Path, default=Path("/usr/share/wallpapers"))
+    parser.add_argument("--variants", type=int, default=6, help="uses of each photo (itself and random variants)")
+    parser.add_argument("--fit-share", type=float, default=0.6, help="share of the tune world-val scenes fitted")
+    parser.add_argument("--quantile", type=float, default=0.5, help="image score: this quantile of its patch scores")
+    parser.add_argument("--threshold-quantile", type=float, default=0.995,
+                        help="threshold: this quantile of the other tune scenes' image scores (without anomalies)")
+    parser.add_argument("--gray-limit", type=float, default=0.5,
+                        help="out of domain where more than this share of the pixels has no colour")
+    parser.add_argument("--preblur", type=float, default=0.6,
+                        help="blur of the model-size input first, pixels (a fixed sharpness; 0: none)")
+    parser.add_argument("--limit", type=int, default=None, help="at most this many scenes of each world root")
+    parser.add_argument("--out", type=Path, help="write the calibration here (domain.json)")
+    parser.add_argument("--report", type=Path, help="write the figures here (JSON)")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     started = time.perf_counter()
     denoiser = load_model(args.model)
-    val = world_frames(args.val, "world-val")
-    fit_files, thr_files = val[: len(val) // 2], val[len(val) // 2:]
-    timed = time.perf_counter()
-    v_fit, v_thr = vectors(fit_files, denoiser), vectors(thr_files, denoiser)
-    per_check = (time.perf_counter() - timed) / len(val)
-    mean, precision = domain.fit_gaussian(v_fit, args.shrinkage)
-    s_fit, s_thr = domain.mahalanobis2(v_fit, mean, precision), domain.mahalanobis2(v_thr, mean, precision)
-    threshold = float(np.quantile(s_thr, args.quantile))
+    sources = photo_sources(args.backgrounds, args.wallpapers)
 
-    rng = np.random.default_rng(args.seed)
-    named = photos()
-    names = sorted(named)
-    calib_names, held_names = names[0::2], names[1::2]
-    photo_scores = {n: domain.mahalanobis2(vectors(crops(named[n], args.crops, rng), denoiser), mean, precision)
-                    for n in names}
-    results = {"threshold": threshold, "world_val_fit": rate(s_fit, threshold),
-               "world_val_threshold_half": rate(s_thr, threshold)}
-    for group, members in (("photos_calibration", calib_names), ("photos_held_out", held_names)):
-        scores = np.concatenate([photo_scores[n] for n in members])
-        results[group] = {**rate(scores, threshold), "photos": members,
-                          "missed": {n: int((photo_scores[n] <= threshold).sum()) for n in members
-                                     if (photo_scores[n] <= threshold).any()}}
-    for root in [r for r in args.test.split(",") if r]:
-        for split in ("world-test", "world-ood"):
-            scores = domain.mahalanobis2(vectors(world_frames(root, split), denoiser), mean, precision)
-            results[f"{Path(root).name}/{split}"] = {**rate(scores, threshold),
-                                                     "median_score": round(float(np.median(scores)), 2)}
-    results["photo_median_score"] = round(float(np.median(np.concatenate(list(photo_scores.values())))), 2)
-    results["world_val_median_score"] = round(float(np.median(s_thr)), 2)
-    results["seconds"] = round(time.perf_counter() - started, 1)
-    results["seconds_per_check_incl_png_read"] = round(per_check, 3)
-    results["threads"] = args.threads
-    print(json.dumps(results, indent=1))
+    tune_items = [item for root in args.tune for item in limited(world_items(Path(root), "world"), args.limit)]
+    n_t = len(domain.DEFAULT_TIMESTEPS)
+    settings = domain.DomainCalibration(domain.DEFAULT_TIMESTEPS, np.zeros(n_t), np.ones(n_t), 0.0,
+                                        preblur=args.preblur)
+    tune_ratios, tune_grays, tune_records = ratios_of(tune_items, denoiser, settings)
+    rng = np.random.default_rng(0)
+    val = np.array([r["scene"] == "world-val" for r in tune_records])
+    fitted = val & (rng.random(len(val)) < args.fit_share)
+    mean, std = domain.ratio_moments(tune_ratios[fitted])
+    scores = domain.image_scores(domain.patch_scores(tune_ratios, mean, std), args.quantile)
+    clean = np.array([r["kind"] in ("clean", "twin") for r in tune_records]) & ~fitted
+    threshold = float(np.quantile(scores[clean], args.threshold_quantile))
+    photo_ratios, photo_grays, photo_records = ratios_of(photo_items(sources, "tune", args.variants, 0), denoiser,
+                                                            settings)
+    photo_scores = domain.image_scores(domain.patch_scores(photo_ratios, mean, std), args.quantile)
+    held = [r for r, f in zip(tune_records, fitted) if not f] + photo_records
+    figures = {"threshold": threshold,
+               "tune": report(np.concatenate([scores[~fitted], photo_scores]),
+                              np.concatenate([tune_grays[~fitted], photo_grays]), held, threshold, args.gray_limit)}
+
+    test_items = [item for root in args.test for item in limited(world_items(Path(root), "world"), args.limit)]
+    test_items += [item for root in args.novel for item in limited(world_items(Path(root), "novel"), args.limit)]
+    test_items += [(p, {"source": "example", "kind": "example", "scene": p.stem, "size": "", "share": 0.0,
+                        "path": p.name})
+                   for p in sorted(EXAMPLES.glob("world-*.png")) if not p.stem.endswith(("_mask", "_twin"))]
+    test_items += list(photo_items(sources, "test", args.variants, 1))
+    test_ratios, test_grays, test_records = ratios_of(test_items, denoiser, settings)
+    test_scores = domain.image_scores(domain.patch_scores(test_ratios, mean, std), args.quantile)
+    figures["test"] = report(test_scores, test_grays, test_records, threshold, args.gray_limit)
+    figures["photos"] = {"tune": sorted(n for n in sources if part_of(n) == "tune"),
+                         "test": sorted(n for n in sources if part_of(n) == "test")}
+    figures["seconds"] = round(time.perf_counter() - started, 1)
+    checks = len(tune_items) + len(photo_records) + len(test_items)
+    figures["seconds_per_check"] = round(figures["seconds"] / checks, 3)  # including reading the file
+    command = "python experiments/domain_calibration.py " + " ".join(sys.argv[1:])
+    summary = {k: v for k, v in figures["test"].items() if isinstance(v, dict) and "rate" in v}
+    print(json.dumps({"threshold": threshold, "test": summary}, indent=1))
+    if args.report:
+        args.report.write_text(json.dumps({"made_by": command, **figures}, indent=1) + "\n")
     if args.out:
-        info = {"made_by": "python experiments/domain_calibration.py " + " ".join(
-            f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v not in (None, "") and k != "out"),
-            "fit": f"{len(fit_files)} world-val scenes ({Path(args.val).name}, first half)",
-            "threshold": f"{args.quantile} quantile of {len(thr_files)} other world-val scenes",
-            "shrinkage": args.shrinkage, "rates": results}
-        calibration = domain.DomainCalibration(tuple(domain.DEFAULT_TIMESTEPS), mean, precision, threshold,
-                                               model=args.model, features=domain.feature_names(),
+        info = {"made_by": command, "fit": f"{int(fitted.sum())} world-val scenes of the tune roots",
+                "threshold": f"{args.threshold_quantile} quantile of {int(clean.sum())} other tune scenes",
+                "test": summary}
+        calibration = domain.DomainCalibration(domain.DEFAULT_TIMESTEPS, mean, std, threshold, quantile=args.quantile,
+                                               gray_limit=args.gray_limit, preblur=args.preblur, model=args.model,
                                                image_size=denoiser.image_size, info=info)
         print("wrote", calibration.save(args.out))
+
+
+def limited(items, limit: int | None):
+    """At most ``limit`` scenes (each with its clean twin) of a root, evenly spaced."""
+    items = list(items)
+    if limit is None:
+        return items
+    scenes = [i for i, (_, r) in enumerate(items) if r["kind"] != "twin"]
+    keep = set(scenes[k] for k in np.linspace(0, len(scenes) - 1, min(limit, len(scenes))).round().astype(int))
+    kept = []
+    for i, item in enumerate(items):
+        if i in keep or (item[1]["kind"] == "twin" and i - 1 in keep):
+            kept.append(item)
+    return kept
 
 
 if __name__ == "__main__":

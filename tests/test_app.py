@@ -355,18 +355,17 @@ def test_teaching_endpoint(server):
 @pytest.mark.slow
 def test_out_of_domain_input_gets_a_notice_above_the_maps(tiny_model_dir, scene_png, tmp_path):
     """With a domain.json beside the model that no input passes (threshold 0), the page puts the
-    check's message above the maps and the zip holds domain.json."""
+    banner above the maps, and the zip holds domain.json and map PNGs with the mark burned in."""
+    import io
     import json
     import shutil
 
     import app
-    from anomsynth.domain import DomainCalibration, feature_names
+    from anomsynth.domain import DomainCalibration
 
-    pytest.importorskip("anomsynth.domain")
     model = shutil.copytree(tiny_model_dir, tmp_path / "model")
-    timesteps = (50, 200, 400)
-    d = len(feature_names(timesteps))
-    DomainCalibration(timesteps, np.zeros(d), np.eye(d), threshold=0.0, model="tiny",
+    timesteps = (49, 99, 199, 399)  # every patch ratio counts as far above the world's: nothing passes
+    DomainCalibration(timesteps, np.full(4, -50.0), np.ones(4), threshold=0.0, patch=4, model="tiny",
                       image_size=(16, 20)).save(model / "domain.json")
     demo = app.build_app(model=model, device="cpu", stream_every=0.0, examples_dir=None)
     with serving(demo) as url:
@@ -374,6 +373,12 @@ def test_out_of_domain_input_gets_a_notice_above_the_maps(tiny_model_dir, scene_
     notice = out["domain_notice"]
     text = notice["value"] if isinstance(notice, dict) else notice
     assert "Outside the model's world" in text and "its anomaly map means nothing here" in text
+    assert "Try one of the examples" in text and "(#domain-help)" in text
     with zipfile.ZipFile(out["download"]) as archive:
         report = json.loads(archive.read("domain.json"))
+        pictures = {name: np.asarray(Image.open(io.BytesIO(archive.read(f"{name}.png"))).convert("RGB"))
+                    for name in ("anomaly_map", "anomaly_overlay", "rgb_difference", "input")}
     assert report["in_domain"] is False and report["threshold"] == 0.0 and report["score"] > 0
+    for name in ("anomaly_map", "anomaly_overlay", "rgb_difference"):
+        assert (pictures[name][1] == [214, 39, 40]).all(-1).mean() > 0.5, name  # marked
+    assert (pictures["input"][1] == [214, 39, 40]).all(-1).mean() < 0.5  # the input itself is not

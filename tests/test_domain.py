@@ -1,5 +1,5 @@
-"""The built-in model's domain check: real photos out, the world's scenes in, and the files the
-detect command writes."""
+"""The built-in model's domain check: real photos out, the world's scenes in (large anomalies too),
+the statistic's pure functions, the ``domain`` command and the files ``detect`` writes."""
 
 from __future__ import annotations
 
@@ -16,20 +16,24 @@ from anomsynth.diffusion.loaders import DEFAULT_MODEL_DIR, load_model
 from anomsynth.domain import (
     DomainCalibration,
     DomainReport,
+    blur_denoise,
     check_domain,
+    gray_share,
+    image_ratios,
+    image_scores,
     load_domain_calibration,
     model_directory,
+    patch_scores,
+    ratio_moments,
 )
 from anomsynth.errors import AnomsynthError
-from anomsynth.imageio import load_image
+from anomsynth.imageio import load_image, resize
 from anomsynth.pipeline import Detector, DetectorConfig
+from anomsynth.viz import mark
 
 EXAMPLES = sorted(p for p in (Path(__file__).parents[1] / "assets" / "examples").glob("world-*.png")
                   if not p.stem.endswith(("_mask", "_twin")))
-KEYS = {"in_domain", "score", "threshold", "model", "message"}
-# A known false alarm (docs/paper-configuration.md, Domain check): a big blue car in a blue-sky meadow, a
-# scene in the world's tail (even its clean twin scores just over the threshold).
-FLAGGED = {"world-037-meadow"}
+KEYS = {"in_domain", "score", "threshold", "unlike", "gray", "model", "message"}
 
 
 @pytest.fixture(scope="module")
@@ -47,37 +51,93 @@ def photo(name: str) -> torch.Tensor:
     return torch.from_numpy(array[..., :3].astype(np.float32) / 255).permute(2, 0, 1)
 
 
+def save_png(image: torch.Tensor, path: Path) -> Path:
+    Image.fromarray((image.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)).save(path)
+    return path
+
+
 def test_the_builtin_model_ships_a_calibration(builtin):
     denoiser, calibration = builtin
     assert isinstance(calibration, DomainCalibration) and calibration.applies_to(denoiser)
-    assert calibration.image_size == (64, 80) and calibration.threshold > 0
-    assert "made_by" in calibration.info and "experiments/domain_calibration.py" in calibration.info["made_by"]
+    assert calibration.image_size == (64, 80) and calibration.patch == 8 and calibration.threshold > 0
+    assert calibration.ratio_mean.shape == calibration.ratio_std.shape == (len(calibration.timesteps),)
+    assert 0 < calibration.quantile <= 0.5  # a minority of the image never decides the verdict
+    assert "experiments/domain_calibration.py" in calibration.info["made_by"]
 
 
-@pytest.mark.parametrize("name", ["chelsea", "astronaut", "grass", "camera"])
+@pytest.mark.parametrize("name", ["chelsea", "astronaut", "grass", "coffee", "rocket"])
 def test_real_photos_are_out_of_domain(builtin, name):
     report = check_domain(photo(name), *builtin)
     assert isinstance(report, DomainReport)
-    assert report.in_domain is False and report.score > report.threshold
-    assert "64x80 procedural off-road world" in report.message and "docs/paper-configuration.md" in report.message
+    assert report.in_domain is False and report.score > report.threshold and report.unlike >= 0.5
+    assert "synthetic 64x80 off-road world" in report.message and "Try one of the examples" in report.message
     assert set(report.to_dict()) == KEYS and report.to_dict()["model"] == "default"
+    assert report.patch_scores.shape == (8, 10)
 
 
 @pytest.mark.parametrize("path", EXAMPLES, ids=[p.stem for p in EXAMPLES])
-def test_bundled_world_examples_are_in_domain(builtin, path):
-    report = check_domain(load_image(path), *builtin)  # 256x320 upscaled world scenes with anomalies
-    if path.stem in FLAGGED:
-        assert report.in_domain is False and report.score < 2 * report.threshold, report
-    else:
-        assert report.in_domain is True and report.score <= report.threshold, report
+def test_every_bundled_example_is_in_domain(builtin, path):
+    report = check_domain(load_image(path), *builtin)  # 256x320 world scenes with anomalies
+    assert report.in_domain is True and report.score <= report.threshold, report
+    assert report.message.startswith("In the default model's domain")
 
 
-def test_the_score_is_deterministic_and_size_free(builtin):
+def test_the_score_is_deterministic_and_does_not_depend_on_the_input_size(builtin):
     image = load_image(EXAMPLES[0])
     first, again = check_domain(image, *builtin), check_domain(image, *builtin)
     assert first == again
-    small = torch.nn.functional.interpolate(image[None], size=(64, 80), mode="bilinear", antialias=True)[0]
-    assert abs(check_domain(small, *builtin).score - first.score) < 0.1 * first.threshold
+    for size in ((64, 80), (128, 160), (512, 640)):
+        other = check_domain(resize(image, size), *builtin)
+        assert abs(other.score - first.score) < 0.15 * first.threshold, (size, other.score, first.score)
+
+
+def test_a_minority_of_foreign_content_passes_a_majority_does_not(builtin):
+    """A photo pasted over a world scene: a large anomaly (a third of the image) stays in the world,
+    the same photo over four fifths of it is out."""
+    scene = resize(load_image(EXAMPLES[1]), (256, 320))
+    cat = resize(photo("chelsea"), (256, 320))
+    third, most = scene.clone(), scene.clone()
+    third[:, 128:, 80:240] = cat[:, 128:, 80:240]  # half the height, half the width: 25 % of the pixels
+    most[:, 40:, :] = cat[:, 40:, :]
+    assert check_domain(third, *builtin).in_domain is True
+    assert check_domain(most, *builtin).in_domain is False
+
+
+def test_patch_statistics_by_hand():
+    rng = np.random.default_rng(0)
+    ratios = rng.normal(size=(500, 2, 4, 5)) * np.array([1.0, 2.0])[:, None, None] + np.array([0.0, 3.0])[:, None, None]
+    mean, std = ratio_moments(ratios)  # per timestep over every image and patch
+    np.testing.assert_allclose(mean, [0.0, 3.0], atol=0.05)
+    np.testing.assert_allclose(std, [1.0, 2.0], rtol=0.03)
+    one = np.zeros((2, 4, 5))
+    one[0, 1, 2], one[1, 1, 2] = 2.0, 3.0 + 4.0  # 2 spreads above on both timesteps
+    scores = patch_scores(one, np.array([0.0, 3.0]), np.array([1.0, 2.0]))
+    assert scores.shape == (4, 5) and scores[1, 2] == pytest.approx(2.0) and scores[0, 0] == pytest.approx(-0.75)
+    assert image_scores(np.arange(10.0).reshape(2, 5), 0.5) == pytest.approx(4.5)
+    assert image_scores(np.arange(20.0).reshape(2, 2, 5), 0.0).tolist() == [0.0, 10.0]
+
+
+def test_the_generic_denoiser_and_the_gray_share():
+    x = torch.rand(2, 3, 16, 20) * 2 - 1
+    same = blur_denoise(x, torch.ones(2), 0.01)  # no noise, no blur: the image itself
+    torch.testing.assert_close(same, x.clamp(-1, 1))
+    flat = blur_denoise(torch.full((1, 3, 16, 20), 0.25), torch.tensor([0.25]), 2.0)
+    torch.testing.assert_close(flat, torch.full((1, 3, 16, 20), 0.5))  # x_t / sqrt(alpha_bar), blurred
+    gray = torch.rand(1, 16, 20).repeat(3, 1, 1)
+    assert gray_share(gray) == 1.0 and gray_share(torch.rand(3, 16, 20)) < 0.05
+
+
+def test_image_ratios_shape(builtin):
+    denoiser, calibration = builtin
+    ratios, gray = image_ratios(photo("coffee"), denoiser, calibration)
+    assert ratios.shape == (len(calibration.timesteps), 8, 10) and np.isfinite(ratios).all() and gray < 0.1
+    with pytest.raises(AnomsynthError, match=r"one \(3, H, W\) image"):
+        image_ratios(torch.rand(1, 3, 64, 80), denoiser)
+
+
+def test_a_grayscale_image_is_out_and_says_why(builtin):
+    report = check_domain(photo("camera"), *builtin)
+    assert report.in_domain is False and report.gray == 1.0
 
 
 def test_a_model_without_calibration_gets_no_report(tiny_model_dir):
@@ -86,17 +146,58 @@ def test_a_model_without_calibration_gets_no_report(tiny_model_dir):
     assert Detector(DetectorConfig(model=str(tiny_model_dir))).check_domain(torch.rand(3, 40, 50)) is None
 
 
-def test_a_broken_calibration_is_one_clear_error(tmp_path):
+def test_a_broken_or_old_calibration_is_one_clear_error(tmp_path):
     (tmp_path / "domain.json").write_text(json.dumps({"format": "something-else"}))
     with pytest.raises(AnomsynthError, match="not a domain calibration"):
+        load_domain_calibration(tmp_path)
+    (tmp_path / "domain.json").write_text(json.dumps({"format": "anomsynth-domain", "version": 1}))
+    with pytest.raises(AnomsynthError, match="version 1 domain calibration; this anomsynth reads version 2"):
         load_domain_calibration(tmp_path)
 
 
 def test_calibration_round_trip(builtin, tmp_path):
     calibration = builtin[1]
     again = load_domain_calibration(calibration.save(tmp_path / "domain.json"))
-    assert again.threshold == calibration.threshold and np.allclose(again.precision, calibration.precision)
+    assert again.threshold == calibration.threshold and np.allclose(again.ratio_std, calibration.ratio_std)
     assert again.timesteps == calibration.timesteps and again.image_size == calibration.image_size
+    assert again.quantile == calibration.quantile and again.sigmas == calibration.sigmas
+
+
+def test_the_mark_is_burned_into_a_picture_of_any_size():
+    for h, w in ((64, 80), (256, 320), (40, 30)):
+        picture = np.full((h, w, 3), 90, np.uint8)
+        marked = mark(picture)
+        assert marked.shape == (h, w, 3) and marked.dtype == np.uint8
+        band = marked[: max(7, min(h // 10, 28)) + 4]
+        assert (band == [214, 39, 40]).all(-1).mean() > 0.5 and (band > 200).all(-1).any()  # red, light text
+        assert (marked[h // 2:] == 90).all()  # the picture below the band is untouched
+    assert (picture == 90).all()  # the input is not changed
+
+
+def test_domain_command_many_files_json_and_a_bad_file(tmp_path, capsys):
+    cat = save_png(photo("chelsea"), tmp_path / "chelsea.png")
+    bad = tmp_path / "notes.png"
+    bad.write_text("not an image\n")
+    files = [str(cat), str(bad), str(EXAMPLES[0])]
+    assert main(["domain", *files, "--json"]) == 0
+    captured = capsys.readouterr()
+    verdicts = json.loads(captured.out)
+    assert [v["path"] for v in verdicts] == files
+    assert set(verdicts[0]) == KEYS | {"path"} and verdicts[0]["in_domain"] is False
+    assert verdicts[1] == {"path": str(bad), "error": verdicts[1]["error"]} and "notes.png" in verdicts[1]["error"]
+    assert verdicts[2]["in_domain"] is True and verdicts[2]["score"] <= verdicts[2]["threshold"]
+    assert captured.err.count("\n") == 1 and captured.err.startswith("error: ") and "notes.png" in captured.err
+    assert main(["domain", str(cat), str(EXAMPLES[0])]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("OUT") and lines[0].endswith("chelsea.png") and "% unlike" in lines[0]
+    assert lines[1].startswith("in ") and lines[1].endswith(EXAMPLES[0].name)
+    assert "OUT: not a scene of the default model's world" in lines[2]
+
+
+def test_domain_command_with_a_model_without_calibration(tiny_model_dir, tmp_path, capsys):
+    source = save_png(torch.rand(3, 16, 20), tmp_path / "x.png")
+    assert main(["domain", str(source), "--model", str(tiny_model_dir)]) == 2
+    assert "has no domain calibration" in capsys.readouterr().err
 
 
 def detect(source: Path, out: Path, *extra: str) -> int:
@@ -105,17 +206,21 @@ def detect(source: Path, out: Path, *extra: str) -> int:
 
 
 @pytest.mark.slow
-def test_detect_writes_domain_json_for_a_photo_and_a_world_scene(tmp_path, capsys):
-    source = tmp_path / "chelsea.png"
-    Image.fromarray((photo("chelsea").permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)).save(source)
+def test_detect_writes_domain_json_and_marks_the_maps_of_a_photo(tmp_path, capsys):
+    source = save_png(photo("chelsea"), tmp_path / "chelsea.png")
     assert detect(source, tmp_path / "photo") == 0
     printed = capsys.readouterr().out
     report = json.loads((tmp_path / "photo" / "domain.json").read_text())
     assert set(report) == KEYS and report["in_domain"] is False and report["score"] > report["threshold"]
-    assert "*** OUT OF DOMAIN" in printed and "64x80 procedural off-road world" in printed
-    assert EXAMPLES[0].stem not in FLAGGED and detect(EXAMPLES[0], tmp_path / "world") == 0
+    assert "*** OUT OF DOMAIN" in printed and "synthetic 64x80 off-road world" in printed
+    for name in ("anomaly.png", "overlay.png", "rgbdiff.png"):
+        top = np.asarray(Image.open(tmp_path / "photo" / name).convert("RGB"))[1]
+        assert (top == [214, 39, 40]).all(-1).mean() > 0.5, name  # the band burned in
+    assert detect(EXAMPLES[0], tmp_path / "world") == 0
     assert "OUT OF DOMAIN" not in capsys.readouterr().out
     assert json.loads((tmp_path / "world" / "domain.json").read_text())["in_domain"] is True
+    top = np.asarray(Image.open(tmp_path / "world" / "overlay.png").convert("RGB"))[1]
+    assert (top == [214, 39, 40]).all(-1).mean() < 0.5
 
 
 def test_detect_with_a_users_model_writes_no_domain_json(tiny_model_dir, tmp_path):
@@ -124,3 +229,31 @@ def test_detect_with_a_users_model_writes_no_domain_json(tiny_model_dir, tmp_pat
     assert detect(source, tmp_path / "out", "--model", str(tiny_model_dir), "--features", "unet",
                   "--weights", str(tiny_model_dir)) == 0
     assert (tmp_path / "out" / "anomaly.npy").is_file() and not (tmp_path / "out" / "domain.json").exists()
+
+
+def test_the_page_banner_at_upload(builtin, tmp_path):
+    """What the page shows before Run: the banner for a photo (with the paper switch where the
+    server has the weights), none for an example, and a bad file's message without a banner."""
+    from anomsynth.ui.feedback import domain_banner, upload_outputs
+    from anomsynth.ui.paper_mode import PaperMode
+
+    denoiser, calibration = builtin
+
+    def banner(image):
+        return domain_banner(check_domain(image, denoiser, calibration))
+
+    cat = save_png(photo("chelsea"), tmp_path / "chelsea.png")
+    shown = upload_outputs(str(cat), banner)
+    assert shown["status"].startswith("Ready: press **Run**") and shown["domain_notice"]["visible"] is True
+    text = shown["domain_notice"]["value"]
+    assert "synthetic 64×80 off-road world" in text and "**Try one of the examples.**" in text
+    assert "[What this means](#domain-help)" in text and "Configuration" not in text
+    report = check_domain(photo("chelsea"), denoiser, calibration)
+    with_paper = domain_banner(report.to_dict(), PaperMode(True, model_spec="authors-rugd:x"))["value"]
+    assert "set **Configuration** to the paper's" in with_paper
+    assert upload_outputs(str(EXAMPLES[0]), banner)["domain_notice"]["visible"] is False
+    bad = tmp_path / "bad.png"
+    bad.write_text("no image\n")
+    refused = upload_outputs({"path": str(bad), "orig_name": "bad.png"}, banner)
+    assert refused["status"].startswith("⚠") and "bad.png" in refused["status"]
+    assert refused["domain_notice"]["visible"] is False

@@ -29,6 +29,7 @@ COMMANDS = (
     "eval",
     "prepare",
     "weights",
+    "domain",
 )
 
 

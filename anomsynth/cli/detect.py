@@ -138,7 +138,8 @@ def run(args: argparse.Namespace) -> int:
             detection = detector.detect(image, callback=on_step)
     elapsed = time.perf_counter() - started
     out = Path(args.out)
-    write_outputs(out, image, detection.analysis)
+    outside = detection.domain is not None and not detection.domain.in_domain
+    write_outputs(out, image, detection.analysis, out_of_domain=outside)  # out of domain: the map PNGs marked
     if anytime is not None:
         write_anytime(out, anytime)
     save_image(detection.edited, out / "edited.png")
@@ -178,7 +179,8 @@ def run(args: argparse.Namespace) -> int:
             rate += f"; measured with other settings, a guide only: {', '.join(differ)}"
         print(f"mask.png: {100 * flagged:.1f} % of the pixels flagged (score > {threshold:.4g}{rate})")
     if detection.domain is not None and not detection.domain.in_domain:
-        print(f"*** OUT OF DOMAIN (score {detection.domain.score:.1f} > threshold {detection.domain.threshold:.1f}): "
+        print(f"*** OUT OF DOMAIN (score {detection.domain.score:.3g} > threshold {detection.domain.threshold:.3g}; "
+              f"the map PNGs are marked): "
               f"{detection.domain.message}")
     return 0
 

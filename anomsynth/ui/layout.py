@@ -255,9 +255,30 @@ def detail_panels(c: dict, size_text: str) -> None:
     c["command"] = gr.Markdown(elem_id="command")
 
 
+DOMAIN_HELP = """The built-in model is a small diffusion model of a **synthetic 64×80 off-road world** (RUGD's
+classes: trails, grass, trees, sky, and the objects that do not belong there). It edits an image
+toward that world, and the anomalies are what it had to change. On anything else (a real photo, a
+screenshot, a painting) it changes everything, so its map says nothing about anomalies.
+
+The domain check asks, before Run, whether **most of the image** looks like that world to the model:
+the image is noised and denoised by the model and by a plain blur, and in each of its 80 patches
+the model's error is compared with the blur's (content the model knows, it denoises better than a
+blur does). The image is out when half of its patches look unlike the world, or when it has no
+colour. An anomaly covers a minority of a scene, so a scene with a large object in it still passes.
+
+What it is not: a detector of real off-road scenes, or a promise that a map of a passing image is
+good. What to do with a real photo: pick one of the examples to see the method at work, or run the
+paper's configuration (real CLIP, SAM and the authors' RUGD checkpoint; on this page under
+**Configuration** where the server has the weights, and on the command line with
+`python -m anomsynth weights --fetch paper --dir DIR`). The check alone, for many files:
+`python -m anomsynth domain FILE... --json`."""
+
+
 def results_column(c: dict, size_text: str) -> None:
     c["status"] = gr.Markdown("Pick an example or upload an image, then press **Run**.", elem_id="status")
     c["domain_notice"] = gr.Markdown("", elem_id="domain-notice", visible=False)
+    with gr.Accordion("About the model's world: what the domain check says", open=False, elem_id="domain-help"):
+        gr.Markdown(DOMAIN_HELP)
     live_panels(c)
     with gr.Column(visible=False) as c["results"]:
         map_panels(c)

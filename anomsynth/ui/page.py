@@ -15,7 +15,9 @@ from pathlib import Path
 
 import gradio as gr
 
+from anomsynth.domain import DomainCalibration, check_domain, load_domain_calibration, model_directory
 from anomsynth.errors import AnomsynthError
+from anomsynth.imageio import load_image
 from anomsynth.ui import feedback, followups, memory, run_events, views
 from anomsynth.ui.controls import (
     OFFLINE_FEATURES,
@@ -35,7 +37,7 @@ from anomsynth.ui.layout import (
     model_controls,
     results_column,
 )
-from anomsynth.ui.model_pool import ModelPool, auto_device, env_flag
+from anomsynth.ui.model_pool import ModelChoice, ModelPool, auto_device, env_flag
 from anomsynth.ui.paper_mode import PAPER_EDIT, PaperMode, PaperNetworks, paper_mode
 from anomsynth.ui.pictures import PictureFiles, as_files
 from anomsynth.ui.session import Session
@@ -80,6 +82,17 @@ class Server:
     pictures: PictureFiles = field(default_factory=PictureFiles)  # the pictures the page is sent, as files
     paper: PaperMode = field(default_factory=lambda: PaperMode(False, missing=("its weights",)))  # paper_mode.py
     paper_networks: PaperNetworks = field(default_factory=PaperNetworks)  # its analysis networks, loaded once
+    domain: DomainCalibration | None = None  # the served model's domain.json (the built-in one has one)
+
+    def domain_banner(self, image, configuration: str | None = None):
+        """The banner for ``image`` (3, H, W) before Run: the served model's domain check; hidden
+        where the model has no calibration or the paper's configuration is chosen."""
+        if self.domain is None or (self.paper.ready and configuration == self.paper.label):
+            return feedback.domain_banner(None)
+        with self.pool.lease(ModelChoice()) as denoiser:
+            if not self.domain.applies_to(denoiser):
+                return feedback.domain_banner(None)
+            return feedback.domain_banner(check_domain(image, denoiser, self.domain), self.paper)
 
 
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1", "")
@@ -116,6 +129,10 @@ def make_server(model, device, concurrency, examples_dir, allow_model_paths, str
     except Exception as error:  # a broken weights folder must not stop the app from starting
         log.warning("the paper's configuration is off: %s", error)
     log.info("%s", server.paper.note)
+    try:
+        server.domain = load_domain_calibration(model_directory(model))
+    except AnomsynthError as error:  # a broken domain.json: no banner, the app still starts
+        log.warning("no domain check: %s", error)
     if preload:
         try:
             server.model_size = server.pool.preload().image_size
@@ -223,8 +240,12 @@ def wire_events(c: dict, server: Server) -> None:
     c["run_button"].click(run, inputs, outputs, api_name="detect", preprocess=False, concurrency_id="detect",
                           concurrency_limit=limit, show_progress_on=[c["status"]])
     c["stop"].click(feedback.stop_run, [c["state"]], None, api_name="stop", queue=False)
-    c["image"].upload(lambda v: named(feedback.check_upload(v)), [c["image"]], [c["status"]], preprocess=False,
-                      api_visibility="private")
+    # the domain check's banner at upload, before Run (and hidden again when the image is cleared)
+    c["image"].upload(lambda v, configuration: named(feedback.upload_outputs(
+        v, lambda image: server.domain_banner(image, configuration))), [c["image"], c["configuration"]],
+        [c["status"], c["domain_notice"]], preprocess=False, api_visibility="private")
+    c["image"].clear(lambda: named({"domain_notice": feedback.domain_banner(None)}), None, [c["domain_notice"]],
+                     api_visibility="private")
     c["threshold"].change(lambda t, s: named(views.threshold_outputs(t, s)), [c["threshold"], c["state"]],
                           [c["mask"], c["scores"], c["comparison"]], trigger_mode="always_last", api_name="threshold")
     c["scrub"].change(lambda k, s: named(views.scrub_outputs(k, s)), [c["scrub"], c["state"]],
@@ -256,9 +277,11 @@ def wire_events(c: dict, server: Server) -> None:
     if c.get("gallery") is not None:
         paths = [str(e.image_path) for e in server.examples]
 
-        def pick(evt: gr.SelectData):
-            return paths[evt.index]
+        def pick(configuration, evt: gr.SelectData):  # the example, and its verdict (the examples pass)
+            path = paths[evt.index]
+            return path, server.domain_banner(load_image(path), configuration)
 
-        c["gallery"].select(pick, None, [c["image"]], api_visibility="private").then(
+        c["gallery"].select(pick, [c["configuration"]], [c["image"], c["domain_notice"]],
+                            api_visibility="private").then(
             run, inputs, outputs, preprocess=False, concurrency_id="detect", concurrency_limit=limit,
             api_visibility="private", show_progress_on=[c["status"]])

@@ -19,7 +19,7 @@ from PIL import Image
 
 from anomsynth.analysis.operating_point import OperatingPoint, format_fpr
 from anomsynth.pipeline import Detection
-from anomsynth.viz import heatmap, overlay, resize_nearest, segment_boundaries, side_by_side, to_uint8
+from anomsynth.viz import heatmap, mark, overlay, resize_nearest, segment_boundaries, side_by_side, to_uint8
 
 CMAP = "inferno"
 UNCERTAINTY_CMAP = "viridis"  # not the map's colours: a spread, not a score
@@ -81,6 +81,17 @@ def result_from_detection(detection: Detection, label: str, settings: dict, comm
                   library_settings=dict(library_settings or {}),
                   domain=domain.to_dict() if domain is not None and hasattr(domain, "to_dict") else None,
                   operating_point=operating_point)
+
+
+def out_of_domain(result: Result) -> bool:
+    """Whether the domain check called ``result``'s input outside the model's world."""
+    return result.domain is not None and not result.domain.get("in_domain", True)
+
+
+def marked(picture: np.ndarray | None, result: Result) -> np.ndarray | None:
+    """``picture`` (a map of ``result``) with the out-of-domain mark burned in where the check
+    called the input outside the model's world (:func:`anomsynth.viz.mark`); else as it is."""
+    return mark(picture) if picture is not None and out_of_domain(result) else picture
 
 
 def uncertainty_picture(values: np.ndarray) -> tuple[np.ndarray, tuple[float, float]]:
@@ -223,7 +234,8 @@ def result_zip(result: Result, path: Path, frames=None) -> Path:
     analysis compares; ``edited_composite`` = what the page shows), the maps (.npy float32: the
     anomaly map, the RGB difference, the samples' standard deviation ``uncertainty``),
     settings.json (the library's values, as in command.txt), domain.json (the domain check, where
-    there is one) and command.txt."""
+    there is one) and command.txt. Out of domain, every map PNG carries the mark burned in
+    (:func:`marked`)."""
     def png(array: np.ndarray) -> bytes:
         buffer = io.BytesIO()
         Image.fromarray(array).save(buffer, format="PNG", compress_level=1)
@@ -239,12 +251,13 @@ def result_zip(result: Result, path: Path, frames=None) -> Path:
         for name, picture in (("input", result.input), ("edited", result.edited),
                               ("edited_composite", result.composite),
                               ("edited_model_resolution", result.edited_model),
-                              ("anomaly_map", map_picture(result.anomaly, scale)),
-                              ("anomaly_overlay", overlay(result.input, map_picture(result.anomaly, scale), 0.55)),
-                              ("rgb_difference", heatmap(result.rgb_difference, vmin=0.0, cmap=CMAP)),
-                              ("segments", result.segments), ("feature_view", result.tsne),
+                              ("anomaly_map", marked(map_picture(result.anomaly, scale), result)),
+                              ("anomaly_overlay", marked(overlay(result.input, map_picture(result.anomaly, scale),
+                                                                 0.55), result)),
+                              ("rgb_difference", marked(heatmap(result.rgb_difference, vmin=0.0, cmap=CMAP), result)),
+                              ("segments", result.segments), ("feature_view", marked(result.tsne, result)),
                               ("uncertainty", None if result.uncertainty is None
-                               else uncertainty_picture(result.uncertainty)[0])):
+                               else marked(uncertainty_picture(result.uncertainty)[0], result))):
             if picture is not None:
                 archive.writestr(f"{name}.png", png(picture), compress_type=zipfile.ZIP_STORED)
         archive.writestr("anomaly.npy", npy(result.anomaly.astype(np.float32)))

@@ -26,7 +26,7 @@ from anomsynth.analysis.operating_point import measured_edit, settings_differ
 from anomsynth.errors import AnomsynthError
 from anomsynth.explore.compare import mode_label
 from anomsynth.pipeline import Detector
-from anomsynth.ui import memory
+from anomsynth.ui import feedback, memory
 from anomsynth.ui.controls import (
     ANALYSIS_FIELDS,
     EDIT_FIELDS,
@@ -40,7 +40,7 @@ from anomsynth.ui.controls import (
 )
 from anomsynth.ui.examples import image_key
 from anomsynth.ui.model_pool import SOURCES, ModelChoice, ModelPool, parse_ddpm_settings
-from anomsynth.ui.panels import colourbar, result_from_detection, result_zip, uncertainty_picture
+from anomsynth.ui.panels import colourbar, marked, result_from_detection, result_zip, uncertainty_picture
 from anomsynth.ui.paper_mode import paper_cli_args, paper_config
 from anomsynth.ui.session import Session, session
 from anomsynth.ui.streaming import Live, Outcome, stream_detection
@@ -227,7 +227,7 @@ def _run(server, values, s: Session, stop, progress) -> Iterator[dict]:
     if server.perfect is not None and paper is None:  # an example: its perfect edit is ready before the click
         server.perfect.get(key, choice, results[0].settings, results[0].segment_levels)
     out = map_outputs(s, results[0])
-    out.update(_final_outputs(s, results[0], outcomes, run_dir, recorder, notes, device, clicked))
+    out.update(_final_outputs(s, results[0], outcomes, run_dir, recorder, notes, device, clicked, server.paper))
     yield out
 
 
@@ -255,11 +255,11 @@ def _finish_recording(recorder, outcomes) -> None:
 
 
 def _final_outputs(s: Session, result, outcomes: list[Outcome], run_dir: Path, recorder, notes, device,
-                   clicked: float) -> dict:
+                   clicked: float, paper=None) -> dict:
     frames = outcomes[0].frames
     n = len(frames)
-    out = {"tsne": result.tsne, "segment_view": result.segments,
-           "rgb": heatmap(result.rgb_difference, vmin=0.0, vmax=1.0, cmap="inferno"),
+    out = {"tsne": marked(result.tsne, result), "segment_view": result.segments,
+           "rgb": marked(heatmap(result.rgb_difference, vmin=0.0, vmax=1.0, cmap="inferno"), result),
            "rgb_bar": colourbar((0.0, 1.0), "RGB difference (mean absolute, 0..1)"),
            "scrub": gr.update(minimum=1, maximum=max(n, 2), value=n, visible=n > 0, interactive=n > 1),  # min < max
            **scrub_outputs(n, s),
@@ -269,7 +269,7 @@ def _final_outputs(s: Session, result, outcomes: list[Outcome], run_dir: Path, r
            "inpainted": None, "inpaint_status": "",  # an earlier run's inpainting is not this one's
            "perfect": None, "perfect_status": "",  # nor its perfect-edit comparison
            "status": _summary(s, outcomes, device, notes, time.perf_counter() - clicked),
-           **uncertainty_outputs(result), "domain_notice": domain_notice(result.domain)}
+           **uncertainty_outputs(result), "domain_notice": feedback.domain_banner(result.domain, paper)}
     if recorder is not None:
         out["rrd"] = str(recorder.path) if hasattr(recorder, "path") else str(run_dir / "steps.rrd")
         out["viewer"] = gr.update(value=out["rrd"], visible=True)
@@ -281,20 +281,11 @@ def uncertainty_outputs(result) -> dict:
     if result.uncertainty is None:
         return {"uncertainty_box": gr.update(visible=False), "uncertainty": None, "uncertainty_bar": None}
     picture, scale = uncertainty_picture(result.uncertainty)
+    picture = marked(picture, result)
     n = result.library_settings.get("samples", "the")
     return {"uncertainty_box": gr.update(visible=True), "uncertainty": picture,
             "uncertainty_bar": colourbar(scale, f"std of the {n} samples' anomaly maps (its own scale)",
                                          cmap="viridis")}
-
-
-def domain_notice(report: dict | None):
-    """A notice above the maps when the domain check says the input is outside the model's world."""
-    if not report or report.get("in_domain", True):
-        return gr.update(value="", visible=False)
-    score, threshold = report.get("score"), report.get("threshold")
-    numbers = f" (score {score:.3g}, threshold {threshold:.3g})" if isinstance(score, float) and isinstance(
-        threshold, float) else ""
-    return gr.update(value=f"### ⚠ Outside the model's world{numbers}\n{report.get('message', '')}", visible=True)
 
 
 def _summary(s: Session, outcomes: list[Outcome], device: str, notes, elapsed: float) -> str:

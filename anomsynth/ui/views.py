@@ -14,6 +14,7 @@ from anomsynth.ui.panels import (
     colourbar,
     comparison_figure,
     map_picture,
+    marked,
     mask_picture,
     scores_text,
     shared_scale,
@@ -52,7 +53,7 @@ def bar_label(shown: list[Result]) -> str:
 def first_map(s: Session, result: Result) -> dict:
     """Only the map and its colourbar (little to encode: the click-to-map time); the rest follows."""
     scale = shared_scale([r.anomaly for r in s.shown()])
-    return {"results": gr.update(visible=True), "anomaly": map_picture(result.anomaly, scale),
+    return {"results": gr.update(visible=True), "anomaly": marked(map_picture(result.anomaly, scale), result),
             "anomaly_bar": colourbar(scale, bar_label(s.shown())),
             "status": "anomaly map ready; drawing the other panels …"}
 
@@ -65,7 +66,7 @@ def map_outputs(s: Session, result: Result) -> dict:
     s.threshold = default_threshold([result.anomaly], point)  # 1 % ID pixel FPR; else half the map's maximum
     low, high = min(scale[0], s.threshold), max(scale[1], s.threshold)  # the start lies on the slider
     return {"results": gr.update(visible=True), "input": result.input, "edited": result.shown_edit,
-            "anomaly": map_picture(result.anomaly, scale),
+            "anomaly": marked(map_picture(result.anomaly, scale), result),
             "anomaly_bar": colourbar(scale, bar_label(shown)),
             "threshold": gr.update(minimum=math.floor(low * 1e4) / 1e4, maximum=math.ceil(high * 1e4) / 1e4,
                                    value=s.threshold, step=max(1e-4, round((scale[1] - scale[0]) / 200, 4)),
@@ -102,11 +103,11 @@ def threshold_outputs(threshold, state) -> dict:
     threshold = float(threshold)
     s.threshold = threshold
     main = s.results[0]
-    out = {"mask": mask_picture(main.input, main.anomaly >= threshold, main.ground_truth),
+    out = {"mask": marked(mask_picture(main.input, main.anomaly >= threshold, main.ground_truth), main),
            "scores": scores_text(main, threshold) + caveat_text(main.id_rate_caveat)}
     shown = s.shown()
     if len(shown) > 1:
-        out["comparison"] = gr.update(value=comparison_figure(shown, threshold), visible=True)
+        out["comparison"] = gr.update(value=marked(comparison_figure(shown, threshold), main), visible=True)
     else:
         out["comparison"] = gr.update(value=None, visible=False)
     return out
