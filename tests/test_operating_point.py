@@ -196,6 +196,11 @@ def test_the_shipped_calibration_carries_its_operating_point():
     assert payload["spaces"]["lab"] == {"median": 0.06298577040433884, "q99": 0.19047249332070354}
     assert payload["spaces"]["rgbdiff"] == {"median": 0.07278713583946228, "q99": 0.3287147784233102}
     assert Detector().operating_point == point
+    # measured with today's default edit: a default run's ID rate needs no caveat
+    assert settings_differ(measured_edit(point, path), dataclasses.asdict(EditConfig())) == []
+    # the model card states the thresholds the file holds
+    card = (path.parent / "README.md").read_text()
+    assert f"**{point.thresholds['0.01']:.3f}**" in card and f"**{point.thresholds['0.05']:.3f}**" in card
 
 
 def test_the_settings_a_point_was_measured_with(tmp_path):
