@@ -61,16 +61,18 @@ class PerfectEdits:
     shared by every session: by (example, model, analysis settings); the edit's settings do not
     enter (the twin is the edit). One background worker computes them (the defaults' at start,
     others right after a run of an example), each job starting only while no visitor's run holds
-    a model (:meth:`ModelPool.wait_until_idle`), so the button only draws: the content null's
+    a model (:meth:`ModelPool.wait_until_idle`) -- the defaults' only once none has for
+    ``quiet_s`` seconds -- so the button only draws: the content null's
     expectation at the twin's full resolution is the slow part (seconds to a minute on a busy CPU).
     What is asked for last is computed first. At most ``max_entries`` results are kept (each two
     ``(H, W)`` maps)."""
 
-    def __init__(self, pool: ModelPool, device: str, examples, max_entries: int = 24):
-        self.pool, self.device, self.max_entries = pool, device, max_entries
+    def __init__(self, pool: ModelPool, device: str, examples, max_entries: int = 24, quiet_s: float = 30.0):
+        self.pool, self.device, self.max_entries, self.quiet_s = pool, device, max_entries, quiet_s
         self.examples = {e.key: e for e in examples if e.twin_path is not None}
         self._futures: OrderedDict[tuple, Future] = OrderedDict()
         self._pending: OrderedDict[tuple, tuple] = OrderedDict()  # key -> the job's arguments; last = next
+        self._warming: set[tuple] = set()  # pending keys only warm() asked for: they wait for a quiet server
         self._lock = threading.Condition()
         self._worker: threading.Thread | None = None
 
@@ -78,8 +80,10 @@ class PerfectEdits:
         analysis = tuple((name, str(settings.get(name))) for name in ANALYSIS_FIELDS if name != "embedding")
         return image_key, choice.key(self.pool.builtin), analysis
 
-    def get(self, image_key: str, choice: ModelChoice, settings: dict, segment_levels=None) -> Future | None:
-        """The future ``(twin (3, H, W), maps)`` for an example (None: not an example)."""
+    def get(self, image_key: str, choice: ModelChoice, settings: dict, segment_levels=None,
+            warming: bool = False) -> Future | None:
+        """The future ``(twin (3, H, W), maps)`` for an example (None: not an example);
+        ``warming``: nobody asked yet (:meth:`warm`)."""
         example = self.examples.get(image_key)
         if example is None:
             return None
@@ -89,7 +93,11 @@ class PerfectEdits:
             if future is None or (future.done() and future.exception() is not None):  # a failure is retried
                 future = Future()
                 self._pending[key] = (future, example, choice, dict(settings), segment_levels)
-            elif key in self._pending:
+                if warming:
+                    self._warming.add(key)
+            if not warming:
+                self._warming.discard(key)
+            if key in self._pending:
                 self._pending.move_to_end(key)  # asked for again: next in line
             self._futures[key] = future  # most recently used last
             while len(self._futures) > self.max_entries:
@@ -103,7 +111,7 @@ class PerfectEdits:
     def warm(self, settings: dict, choice: ModelChoice | None = None) -> None:
         """Start computing every example's perfect edit with ``settings`` (in the background)."""
         for key in reversed(list(self.examples)):  # the first example first
-            self.get(key, choice or ModelChoice(), settings)
+            self.get(key, choice or ModelChoice(), settings, warming=True)
 
     def _work(self) -> None:
         try:  # below the runs: on a busy CPU a visitor's run goes first (Linux: a thread is a task)
@@ -114,11 +122,14 @@ class PerfectEdits:
             with self._lock:
                 while not self._pending:
                     self._lock.wait()
-            self.pool.wait_until_idle()  # a job starts between visitors' runs, not in their way
+                quiet_s = self.quiet_s if next(reversed(self._pending)) in self._warming else 0.0
+            if not self.pool.wait_until_idle(timeout=1.0, quiet_s=quiet_s):
+                continue  # a job starts between visitors' runs, not in their way; look again for a newer one
             with self._lock:
                 if not self._pending:
                     continue
-                _, (future, *job) = self._pending.popitem(last=True)
+                key, (future, *job) = self._pending.popitem(last=True)
+                self._warming.discard(key)
             if not future.set_running_or_notify_cancel():
                 continue
             try:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import os
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -99,7 +100,8 @@ class ModelPool:
         self._load_lock = threading.Lock()  # models load one at a time
         self._models: dict[tuple, dict] = {}  # key -> {"template": Denoiser, "free": [replicas]}; insertion = LRU order
         self._foreground = 0  # leases out for a visitor's request (not background work)
-        self._idle = threading.Condition()  # notified when the last of them comes back
+        self._released = time.monotonic()  # when the last of them came back (start: the pool's creation)
+        self._idle = threading.Condition()  # notified when one comes back
         self.loads = 0  # how many times a model was read from disk (tests check the cache)
 
     def _load(self, choice: ModelChoice) -> Denoiser:
@@ -166,11 +168,23 @@ class ModelPool:
             if not background:
                 with self._idle:
                     self._foreground -= 1
+                    self._released = time.monotonic()
                     self._idle.notify_all()
 
-    def wait_until_idle(self, timeout: float | None = None) -> bool:
-        """Block while a visitor's lease is out (background work starts between runs, not in
-        their way); False if ``timeout`` seconds passed first."""
+    def wait_until_idle(self, timeout: float | None = None, quiet_s: float = 0.0) -> bool:
+        """Block while a visitor's lease is out, and until none has been for ``quiet_s`` seconds
+        (background work starts between runs, not in their way); False if ``timeout`` seconds
+        passed first."""
+        deadline = None if timeout is None else time.monotonic() + timeout
         with self._idle:
-            return self._idle.wait_for(lambda: self._foreground == 0, timeout)
+            while True:
+                now = time.monotonic()
+                left = None if self._foreground else quiet_s - (now - self._released)
+                if left is not None and left <= 0:
+                    return True
+                if deadline is not None:
+                    if now >= deadline:
+                        return False
+                    left = deadline - now if left is None else min(left, deadline - now)
+                self._idle.wait(left)
 
