@@ -2,10 +2,13 @@
 
 Computes each method's anomaly map for N evaluation images (cached per image: run it again to
 resume), then the class-frequency-weighted pixel AUC-PR (average precision and trapezoid), best
-pixel F1 and SegmentMeIfYouCan's F1* (under SMIYC's and the paper's size rules), each with a 95%
-bootstrap interval over images; `ours` minus every other method (paired bootstrap); which stage
-failed on each component `ours` misses. Writes OUTDIR/table.md, results.json, pr_curves.png and
-failures/. Without --methods: the paper's method and every baseline / ablation that runs offline.
+pixel F1 and SegmentMeIfYouCan's full set (AUROC, FPR95; per component sIoU, PPV, F1 at sIoU
+0.25 / 0.5 / 0.75 and F1*, under SMIYC's and the paper's size rules), weighted and unweighted, each
+with a 95% bootstrap interval over images; the figures at the model's calibrated thresholds (1 % and
+5 % ID pixel false-positive rate) with the measured ID rate; `ours` minus every other method
+(paired bootstrap); which stage failed on each component `ours` misses. Writes OUTDIR/table.md,
+results.json, pr_curves.png and failures/. Without --methods: the paper's method and every
+baseline / ablation that runs offline.
 """
 
 from __future__ import annotations
