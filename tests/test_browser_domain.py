@@ -82,6 +82,8 @@ def test_a_run_on_a_photo_marks_its_map(page, tmp_path):
     page.wait_for_function(BANNER_SHOWN)
     page.click("#run-button")
     page.wait_for_function("() => document.querySelector('#status').innerText.includes('done')", timeout=180_000)
+    page.wait_for_function("() => { const img = document.querySelector('#panel-anomaly img'); "
+                           "return img && img.complete && img.naturalWidth > 0; }")
     assert page.locator("#domain-notice").is_visible()  # still there after the run
     src = page.evaluate("() => document.querySelector('#panel-anomaly img').src")
     picture = np.asarray(Image.open(io.BytesIO(page.request.get(src).body())).convert("RGB"))
