@@ -14,8 +14,6 @@ import argparse
 import json
 import sys
 
-import torch
-
 from anomsynth.cli.common import resolve_device
 from anomsynth.domain import GUIDE, check_domain, load_domain_calibration, model_directory
 from anomsynth.errors import AnomsynthError
@@ -59,7 +57,6 @@ def run(args: argparse.Namespace) -> int:
     if calibration is None:
         raise AnomsynthError(f"the model {args.model!r} has no domain calibration (domain.json beside it); "
                              f"the built-in model has one ({GUIDE})")
-    torch.set_grad_enabled(False)
     denoiser = load_model(args.model, resolve_device(args.device))
     if not calibration.applies_to(denoiser):
         raise AnomsynthError(f"the domain calibration beside {args.model!r} is for {calibration.image_size}, "
