@@ -59,7 +59,7 @@ def calibrated_model(tiny_model_dir, tmp_path_factory):
     folder = tmp_path_factory.mktemp("calibrated") / "model"
     shutil.copytree(tiny_model_dir, folder)
     spaces = {space: NullStats(0.02, 0.2) for space in ("lab", "texture", "rgbdiff")}
-    point = OperatingPoint.from_maps([np.linspace(0.0, 2.0, 100001)])
+    point = OperatingPoint.from_maps([np.linspace(0.0, 2.0, 100 * 1001).reshape(100, 1001)])  # "images" of 1001x100
     Calibration(spaces, {"images": 1, "edit": dataclasses.asdict(EditConfig())}, None, point).save(
         folder / "calibration.json")  # measured with the default edit
     return folder
@@ -136,7 +136,8 @@ def test_the_slider_starts_at_the_calibrated_threshold_and_shows_its_id_rate(cal
     assert "calibrated distance: 0 = the change expected of in-distribution content" in slider["info"]
     assert "1.0 % of ID pixels above" in out["scores"]
     # measured with the default edit (6 samples of 8 steps); this run's 1 sample of 2 steps is said
-    caveat = "(measured with other settings, a guide only: steps 2 (measured: None), samples 1 (measured: 6))"
+    caveat = ("(measured with other settings, a guide only: steps 2 (measured: None), samples 1 (measured: 6), "
+              "size 50x40 (measured: 1001x100))")
     assert slider["info"].endswith(caveat) and out["scores"].endswith(caveat)
     # live: any other threshold gets its own rate (75 % of the scores over [0, 2] lie above 0.5)
     moved = views.threshold_outputs(0.5, s)

@@ -9,7 +9,13 @@ import pytest
 import torch
 
 from anomsynth.analysis.fusion import Calibration, NullStats, save_operating_point
-from anomsynth.analysis.operating_point import OperatingPoint, format_fpr, measured_edit, settings_differ
+from anomsynth.analysis.operating_point import (
+    OperatingPoint,
+    format_fpr,
+    measured_edit,
+    settings_differ,
+    size_differs,
+)
 from anomsynth.diffusion.edit_config import EditConfig
 from anomsynth.errors import AnomsynthError
 from anomsynth.pipeline import Detector, DetectorConfig, calibrate
@@ -45,7 +51,7 @@ def test_json_round_trip_and_bad_input():
     point = OperatingPoint.from_maps([np.random.default_rng(0).normal(size=(30, 40))])
     again = OperatingPoint.from_json(json.loads(json.dumps(point.to_json())))
     assert again == point
-    assert set(point.to_json()) == {"id_images", "pixels", "thresholds", "score_quantiles"}
+    assert set(point.to_json()) == {"id_images", "pixels", "thresholds", "score_quantiles", "source"}
     with pytest.raises(AnomsynthError, match="malformed"):
         OperatingPoint.from_json({"id_images": 1})
     with pytest.raises(AnomsynthError, match="increasing"):
@@ -196,8 +202,9 @@ def test_the_shipped_calibration_carries_its_operating_point():
     assert payload["spaces"]["lab"] == {"median": 0.06298577040433884, "q99": 0.19047249332070354}
     assert payload["spaces"]["rgbdiff"] == {"median": 0.07278713583946228, "q99": 0.3287147784233102}
     assert Detector().operating_point == point
-    # measured with today's default edit: a default run's ID rate needs no caveat
+    # measured with today's default edit at 64x80: a default run's ID rate needs no caveat there
     assert settings_differ(measured_edit(point, path), dataclasses.asdict(EditConfig())) == []
+    assert point.source["image_size"] == [64, 80] and size_differs(point, (64, 80)) == []
     # the model card states the thresholds the file holds
     card = (path.parent / "README.md").read_text()
     assert f"**{point.thresholds['0.01']:.3f}**" in card and f"**{point.thresholds['0.05']:.3f}**" in card
@@ -217,6 +224,15 @@ def test_the_settings_a_point_was_measured_with(tmp_path):
     assert measured_edit(recorded, path)["samples"] == 12 and recorded == point  # the record is not compared
     assert OperatingPoint.from_json(recorded.to_json()).source["edit"]["samples"] == 12
     assert measured_edit(point, tmp_path / "missing.json") == {} and measured_edit(point, None) == {}
+
+
+def test_the_size_a_point_was_measured_at():
+    point = OperatingPoint.from_maps([np.zeros((64, 80)), np.ones((64, 80))])
+    assert point.source == {"image_size": [64, 80]}
+    assert size_differs(point, (64, 80)) == [] and size_differs(point, (256, 320)) == ["size 320x256 (measured: 80x64)"]
+    mixed = OperatingPoint.from_maps([np.zeros((64, 80)), np.ones((32, 40))])
+    assert mixed.source == {} and size_differs(mixed, (256, 320)) == []  # mixed sizes: nothing to say
+    assert OperatingPoint.from_json(point.to_json()).source == {"image_size": [64, 80]}
 
 
 def test_calibrate_adds_an_operating_point_and_keeps_the_null(calibrated_model, tmp_path, capsys):
@@ -240,6 +256,7 @@ def test_calibrate_adds_an_operating_point_and_keeps_the_null(calibrated_model, 
     point = Calibration.load(out).operating_point
     assert (point.id_images, point.pixels) == (2, 2 * 24 * 30)
     assert point.source["data"] == str(folder) and point.source["edit"]["samples"] == 1  # what it was measured with
+    assert point.source["image_size"] == [24, 30]
     assert point.thresholds["0.01"] >= point.thresholds["0.05"]
     assert main(["calibrate", str(folder), "-o", str(tmp_path / "none.json"), "--operating-point-only",
                  *options]) == 2

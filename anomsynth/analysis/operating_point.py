@@ -44,15 +44,18 @@ class OperatingPoint:
     @classmethod
     def from_maps(cls, maps: list[np.ndarray]) -> OperatingPoint:
         """Final anomaly maps ``[(H, W), ...]`` of ID images (any sizes) -> their operating point.
-        The threshold at rate f is the ``1 - f`` quantile of all their pixels (linear interpolation)."""
+        The threshold at rate f is the ``1 - f`` quantile of all their pixels (linear interpolation);
+        ``source["image_size"]`` ``[H, W]`` where all maps have one size."""
         if not maps:
             raise AnomsynthError("an operating point needs the maps of at least one in-distribution image")
         values = np.concatenate([np.asarray(m, dtype=np.float64).ravel() for m in maps])
         if values.size == 0 or not np.isfinite(values).all():
             raise AnomsynthError("an operating point needs finite scores of at least one pixel")
         levels = np.linspace(0.0, 1.0, N_QUANTILES)
+        shapes = {np.shape(m) for m in maps}
+        size = {"image_size": list(shapes.pop())} if len(shapes) == 1 and len(next(iter(shapes))) == 2 else {}
         return cls(len(maps), int(values.size), {_key(f): float(np.quantile(values, 1.0 - f)) for f in FPRS},
-                   tuple(float(q) for q in np.quantile(values, levels)))
+                   tuple(float(q) for q in np.quantile(values, levels)), size)
 
     def threshold_at(self, fpr: float) -> float:
         """The map score above which a fraction ``fpr`` (in [0, 1]) of the ID pixels lie: the
@@ -124,6 +127,16 @@ def settings_differ(measured: dict, used: dict) -> list[str]:
         return []
     return [f"{key} {used.get(key)} (measured: {measured.get(key)})" for key in EDIT_KEYS
             if key in measured and measured.get(key) != used.get(key)]
+
+
+def size_differs(point: OperatingPoint, size: tuple[int, int]) -> list[str]:
+    """``["size 320x256 (measured: 80x64)"]`` where an input of ``size`` (H, W) is not the size of
+    the images the point was measured on (larger inputs' ID scores spread wider); [] where it is,
+    or the point does not say."""
+    measured = point.source.get("image_size")
+    if not measured or list(size) == list(measured):
+        return []
+    return [f"size {size[1]}x{size[0]} (measured: {measured[1]}x{measured[0]})"]
 
 
 def format_fpr(fpr: float) -> str:

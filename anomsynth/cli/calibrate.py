@@ -71,7 +71,8 @@ def run(args: argparse.Namespace) -> int:
                             content_pixels=args.content_pixels, neighbours=args.neighbours)
     bar.close()
     calibration.operating_point = dataclasses.replace(
-        calibration.operating_point, source={"data": str(args.data), "edit": dataclasses.asdict(detector.config.edit)})
+        calibration.operating_point, source={**calibration.operating_point.source, "data": str(args.data),
+                                             "edit": dataclasses.asdict(detector.config.edit)})
     path = calibration.save(args.out)
     print(
         ", ".join(f"{k}: median {v.median:.4g}, q99 {v.q99:.4g}" for k, v in calibration.spaces.items()) + f" -> {path}"
@@ -100,7 +101,7 @@ def add_operating_point(args: argparse.Namespace) -> int:
     bar = tqdm(total=len(files), desc="operating point")
     point = operating_point(detector, files, callback=lambda done, total: bar.update(1))
     bar.close()
-    point = dataclasses.replace(point, source={"data": str(args.data),
+    point = dataclasses.replace(point, source={**point.source, "data": str(args.data),
                                                "edit": dataclasses.asdict(detector.config.edit)})
     save_operating_point(out, point)
     print(describe(point) + f" -> {out}")

@@ -35,6 +35,7 @@ from anomsynth.analysis.operating_point import (
     format_fpr,
     measured_edit,
     settings_differ,
+    size_differs,
 )
 from anomsynth.cli.analyze import write_outputs
 from anomsynth.cli.common import (
@@ -126,6 +127,7 @@ def run(args: argparse.Namespace) -> int:
     point = detector.operating_point
     differ = [] if point is None else settings_differ(measured_edit(point, detector.analysis_config().calibration),
                                                       dataclasses.asdict(config.edit))
+    differ += [] if point is None else size_differs(point, tuple(image.shape[-2:]))
     started = time.perf_counter()
     anytime = None
     with step_observer(config.edit, args.rerun, "anomsynth-detect") as (on_step, recorder):
@@ -165,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
         "mean_std": float(detection.uncertainty.mean()),
         "timings": detection.timings, "seconds": elapsed, "max_side": args.max_side,
         "mask": {"threshold": threshold, "id_fpr": id_fpr, "chosen_by": chosen, "flagged": flagged,
-                 "settings_differ": differ},  # the edit settings the ID rate was not measured with
+                 "settings_differ": differ},  # the settings (edit, size) the ID rate was not measured with
         **({"anytime": {"steps_done": anytime.steps_done, "t": anytime.timesteps, "exact": anytime.exact,
                         "correlation_with_final": anytime.agreement(),
                         "mean": [float(m.mean()) for m in anytime.maps]}}

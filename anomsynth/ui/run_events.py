@@ -22,7 +22,7 @@ import gradio as gr
 import numpy as np
 import torch
 
-from anomsynth.analysis.operating_point import measured_edit, settings_differ
+from anomsynth.analysis.operating_point import measured_edit, settings_differ, size_differs
 from anomsynth.errors import AnomsynthError
 from anomsynth.explore.compare import mode_label
 from anomsynth.pipeline import Detector
@@ -99,14 +99,16 @@ def _model_arg(model_args: list[str]) -> str:
     return model_args[model_args.index("--model") + 1] if "--model" in model_args else "default"
 
 
-def id_rate_caveat(detector: Detector) -> str:
-    """The edit settings of this run that its operating point was not measured with, in words ("":
-    none, or no operating point): its ID false-positive rates are then a guide only."""
+def id_rate_caveat(detector: Detector, size: tuple[int, int]) -> str:
+    """The edit settings and input size (H, W) of this run that its operating point was not
+    measured with, in words ("": none, or no operating point): its ID false-positive rates are
+    then a guide only."""
     point = detector.operating_point
     if point is None:
         return ""
     measured = measured_edit(point, detector.analysis_config().calibration)
-    return ", ".join(settings_differ(measured, dataclasses.asdict(detector.config.edit)))
+    return ", ".join(settings_differ(measured, dataclasses.asdict(detector.config.edit))
+                     + size_differs(point, size))
 
 
 def _label(config) -> str:
@@ -209,7 +211,7 @@ def _run(server, values, s: Session, stop, progress) -> Iterator[dict]:
                                                {**library_settings(config), "max_side": MAX_SIDE,
                                                 "model": _model_arg(model_args)},
                                                detector.operating_point)
-                result.id_rate_caveat = id_rate_caveat(detector)
+                result.id_rate_caveat = id_rate_caveat(detector, tuple(tensor.shape[-2:]))
                 results.append(result)
                 outcomes.append(outcome)
                 if k == 0:
