@@ -10,9 +10,9 @@ The statistic (chosen on a tuning split of world scenes and photos, reported on 
 a generic denoiser's, patch by patch, a likelihood ratio in spirit (a model's raw error mostly
 measures how complex an image is; the ratio asks whether the model knows *this* content):
 
-1. The input is resized to the model's size (its own resolution does not matter), blurred
-   slightly to a fixed sharpness (so a copy downscaled in steps scores as one downscaled at once),
-   noised with fixed noise at a few timesteps t, and denoised twice: by the model (its clean-image estimate
+1. The input is resized to the model's size (its own resolution does not matter; ``preblur``, off
+   in the shipped calibration, would blur it to a fixed sharpness first), noised with fixed noise
+   at a few timesteps t, and denoised twice: by the model (its clean-image estimate
    mu0(x_t)) and by a Gaussian blur of x_t / sqrt(alpha_bar_t) (the blur width that does best on
    this image, of a few).
 2. Per ``patch x patch`` patch (8 x 8 pixels: an 8 x 10 grid at 64x80) and t:

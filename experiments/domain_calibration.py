@@ -241,8 +241,8 @@ def main() -> None:
                         help="threshold: this quantile of the other tune scenes' image scores (without anomalies)")
     parser.add_argument("--gray-limit", type=float, default=0.5,
                         help="out of domain where more than this share of the pixels has no colour")
-    parser.add_argument("--preblur", type=float, default=0.6,
-                        help="blur of the model-size input first, pixels (a fixed sharpness; 0: none)")
+    parser.add_argument("--preblur", type=float, default=0.0,
+                        help="blur of the model-size input first, pixels (a fixed sharpness; 0: none, as shipped)")
     parser.add_argument("--limit", type=int, default=None, help="at most this many scenes of each world root")
     parser.add_argument("--out", type=Path, help="write the calibration here (domain.json)")
     parser.add_argument("--report", type=Path, help="write the figures here (JSON)")

@@ -86,9 +86,9 @@ def test_the_score_is_deterministic_and_does_not_depend_on_the_input_size(builti
     image = load_image(EXAMPLES[0])
     first, again = check_domain(image, *builtin), check_domain(image, *builtin)
     assert first == again
-    for size in ((64, 80), (128, 160), (512, 640)):
+    for size in ((64, 80), (384, 480), (512, 640)):  # the model's size, and two upscaled copies
         other = check_domain(resize(image, size), *builtin)
-        assert abs(other.score - first.score) < 0.15 * first.threshold, (size, other.score, first.score)
+        assert abs(other.score - first.score) < 0.05 * first.threshold, (size, other.score, first.score)
 
 
 def test_a_minority_of_foreign_content_passes_a_majority_does_not(builtin):
