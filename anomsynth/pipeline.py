@@ -122,12 +122,16 @@ class Detection:
 
 
 class Detector:
+    """Edits and analyses images with one :class:`DetectorConfig`; the model and the analysis
+    networks load on first use. ``domain_check=False``: no domain verdict (``Detection.domain``
+    None; the maps do not change), for callers that do not report one, e.g. ``eval``."""
+
     def __init__(self, config: DetectorConfig | None = None, denoiser: Denoiser | None = None,
-                 analyzer: Analyzer | None = None):
+                 analyzer: Analyzer | None = None, domain_check: bool = True):
         self.config = config or DetectorConfig()
         self._denoiser = denoiser
         self._analyzer = analyzer
-        self._domain = ...  # the model's DomainCalibration or None, read once
+        self._domain = ... if domain_check else None  # the model's DomainCalibration or None, read once
         self._operating_point = ...  # the calibration's OperatingPoint or None, read once
 
     @property
@@ -138,7 +142,8 @@ class Detector:
 
     @property
     def domain_calibration(self):
-        """The model's ``domain.json`` (:mod:`anomsynth.domain`), or None where it has none."""
+        """The model's ``domain.json`` (:mod:`anomsynth.domain`), or None where it has none (or
+        the detector was made with ``domain_check=False``)."""
         if self._domain is ...:
             found = load_domain_calibration(model_directory(self.config.model))
             self._domain = found if found is not None and found.applies_to(self.denoiser) else None

@@ -6,26 +6,38 @@ The app runs in its own process (as in real use) and is driven through its API (
 localhost); "click-to-map" is the time from the request to the update that carries the anomaly
 map, plus fetching that map's image as a browser does (the client downloads no other file: a page
 fetches each streamed frame while the sampler runs, not in the way of the map). "library" is
-``Detector.detect`` with the same settings in this process, the map only (the app
-draws the t-SNE feature view after the map, so the library run skips it too). Runs alternate
-between the two so that the load of a shared machine hits both alike; medians are reported. The
-first run of each (warm-up: caches, imports) is not counted. The last line is
-``click-to-map A s, library B s, overhead C %``, then (Linux) the same in CPU seconds: the app
-server's process from the request to the map (every thread: the run, the streamed frames, the
-encoding, any background work) against the library's ``Detector.detect`` in this process. On a
-shared machine the wall-clock ratio follows the others' load; the CPU ratio does not.
+``Detector.detect`` with the same settings in this process, the map only (the app draws the
+t-SNE feature view after the map, so the library run skips it too). Runs alternate between the
+two; the first of each (warm-up: caches, imports) is not counted. Each pair starts once the
+server is quiet (its CPU time still for a second): what the app computes between runs in the
+background (the bundled examples' perfect edits, after start-up and after a run of an example)
+is not a run's cost; its CPU seconds are reported on their own (``server_background_cpu_s``).
+
+Three figures, in three lines:
+
+- ``click-to-map A s, library B s, overhead C %``: C is the median of the paired ratios (each app
+  run against the library run just before it, so that both meet the same load), with its
+  distribution-free 95 % interval from 6 runs on; the ratio of the medians beside it.
+- ``within each app run``: click-to-map against the ``Detector.detect`` inside that same run (its
+  own timings, read from the run's zip): the page's own share, from one run, which a machine
+  whose speed drifts between runs does not move.
+- (Linux) ``CPU to the map``: the app server's process (every thread: the run, the streamed
+  frames, the encoding) against the library's ``Detector.detect`` in this process.
 """
 
 from __future__ import annotations
 
 import argparse
+import io
 import json
+import math
 import os
 import statistics
 import subprocess
 import sys
 import time
 import urllib.request
+import zipfile
 from pathlib import Path
 
 os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")
@@ -44,9 +56,43 @@ def process_cpu(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def app_run(client, image, server_pid: int | None = None) -> tuple[float, float, float, float | None]:
-    """``(first frame s, click-to-map s, all outputs s, the server's CPU s to the map)`` of one
-    request with the app's defaults."""
+def median_interval(values: list[float], confidence: float = 0.95) -> tuple[float, float] | None:
+    """A distribution-free interval for the median: the order statistics (k-th smallest, k-th
+    largest) with the largest k whose binomial coverage is still >= ``confidence``; None when
+    even the smallest and the largest cover less (fewer than 6 values at 95 %)."""
+    n, ordered = len(values), sorted(values)
+    best = None
+    for k in range(1, n // 2 + 1):
+        coverage = 1 - 2 * sum(math.comb(n, i) for i in range(k)) / 2 ** n
+        if coverage < confidence:
+            break
+        best = (ordered[k - 1], ordered[n - k])
+    return best
+
+
+def wait_until_quiet(pid: int | None, still_s: float = 1.0, timeout_s: float = 300.0) -> float:
+    """Wait until the process ``pid`` has used under 0.05 CPU s in ``still_s`` seconds (its
+    background work done); the CPU seconds it used meanwhile (0 off Linux)."""
+    if pid is None or process_cpu(pid) is None:
+        return 0.0
+    start = last = process_cpu(pid)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        time.sleep(still_s)
+        now = process_cpu(pid)
+        if now - last < 0.05:
+            break
+        last = now
+    return process_cpu(pid) - start
+
+
+LIBRARY_TIMINGS = ("load_model", "edit", "analysis", "domain")  # Detector.detect's own work, as it records it
+
+
+def app_run(client, image, server_pid: int | None = None) -> dict:
+    """One request with the app's defaults: ``first_frame`` (s), ``to_map`` (click-to-map s),
+    ``total`` (all outputs s), ``cpu_to_map`` (the server's CPU s to the map, None off Linux) and
+    ``detect`` (s of ``Detector.detect`` inside the run, from the timings in the run's zip)."""
     from gradio_client import handle_file
 
     import app
@@ -74,7 +120,10 @@ def app_run(client, image, server_pid: int | None = None) -> tuple[float, float,
     total = time.perf_counter() - started
     if not _picture_url(result[anomaly]):
         raise SystemExit(f"no anomaly map; status: {result[0]}")
-    return first or total, to_map or total, total, cpu_to_map
+    with zipfile.ZipFile(io.BytesIO(fetch(_picture_url(result[app.API_OUTPUT_NAMES.index("download")])))) as archive:
+        timings = json.loads(archive.read("settings.json"))["timings_s"]
+    return {"first_frame": first or total, "to_map": to_map or total, "total": total, "cpu_to_map": cpu_to_map,
+            "detect": sum(float(timings.get(name, 0.0)) for name in LIBRARY_TIMINGS)}
 
 
 def _picture_url(value) -> str | None:
@@ -134,33 +183,50 @@ def main() -> int:
         client = Client(url, verbose=False, download_files=False)
         library_run(detector, image)  # warm-up
         app_run(client, args.image)
-        library, library_cpu, firsts, maps, totals, app_cpu = [], [], [], [], [], []
+        library, library_cpu, firsts, maps, totals, app_cpu, background, inside = [], [], [], [], [], [], [], []
         for _ in range(args.runs):
+            background.append(wait_until_quiet(server.pid))
             wall, cpu = library_run(detector, image)
             library.append(wall)
             library_cpu.append(cpu)
-            first, to_map, total, server_cpu = app_run(client, args.image, server.pid)
-            firsts.append(first)
-            maps.append(to_map)
-            totals.append(total)
-            app_cpu.append(server_cpu)
+            run = app_run(client, args.image, server.pid)
+            firsts.append(run["first_frame"])
+            maps.append(run["to_map"])
+            totals.append(run["total"])
+            app_cpu.append(run["cpu_to_map"])
+            inside.append(run["detect"])
     finally:
         server.terminate()
         server.wait(10)
     a, b = statistics.median(maps), statistics.median(library)
+    ratios = [app / lib for app, lib in zip(maps, library)]
+    paired, interval = statistics.median(ratios), median_interval(ratios)
     report = {"model": args.model, "image": Path(args.image).name, "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
               "cpus": os.cpu_count(), "load_average": os.getloadavg(), "app_start_s": round(start_s, 2),
               "first_frame_s": round(statistics.median(firsts), 2), "click_to_map_s": [round(t, 2) for t in maps],
               "all_outputs_s": [round(t, 2) for t in totals], "library_s": [round(t, 2) for t in library],
               "app_cpu_to_map_s": [None if t is None else round(t, 2) for t in app_cpu],
-              "library_cpu_s": [round(t, 2) for t in library_cpu]}
+              "library_cpu_s": [round(t, 2) for t in library_cpu],
+              "server_background_cpu_s": [round(t, 2) for t in background],
+              "detect_in_app_s": [round(t, 2) for t in inside],
+              "app_own_pct": [round(100 * (m / d - 1), 1) for m, d in zip(maps, inside)],
+              "paired_overhead_pct": [round(100 * (app / lib - 1), 1) for app, lib in zip(maps, library)]}
     print(json.dumps(report, indent=2))
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
-    print(f"click-to-map {a:.2f} s, library {b:.2f} s, overhead {100 * (a - b) / b:.1f} %")
+    spread = ("95 % interval of the median {:.1f} to {:.1f} %".format(*(100 * (r - 1) for r in interval))
+              if interval else "too few runs for a 95 % interval: --runs 6 or more")
+    print(f"click-to-map {a:.2f} s, library {b:.2f} s, overhead {100 * (paired - 1):.1f} % "
+          f"(median of the paired runs, {spread}; ratio of the medians {100 * (a - b) / b:.1f} %)")
+    own = statistics.median(m / d for m, d in zip(maps, inside))
+    print(f"within each app run: click-to-map {a:.2f} s, its Detector.detect "
+          f"{statistics.median(inside):.2f} s, the page's own time {100 * (own - 1):.1f} % of it (median)")
     if None not in app_cpu:
         a, b = statistics.median(app_cpu), statistics.median(library_cpu)
-        print(f"CPU to the map: app server {a:.2f} s, library {b:.2f} s, overhead {100 * (a - b) / b:.1f} %")
+        paired = statistics.median(app / lib for app, lib in zip(app_cpu, library_cpu))
+        print(f"CPU to the map: app server {a:.2f} s, library {b:.2f} s, overhead {100 * (paired - 1):.1f} % "
+              f"(ratio of the medians {100 * (a - b) / b:.1f} %); the server's background work between "
+              f"runs {sum(background):.2f} CPU s")
     return 0
 
 

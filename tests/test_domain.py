@@ -146,6 +146,13 @@ def test_a_model_without_calibration_gets_no_report(tiny_model_dir):
     assert Detector(DetectorConfig(model=str(tiny_model_dir))).check_domain(torch.rand(3, 40, 50)) is None
 
 
+def test_a_detector_made_without_the_check_gives_no_verdict(builtin):
+    denoiser, _ = builtin
+    image = photo("astronaut")
+    assert Detector(denoiser=denoiser).check_domain(image).in_domain is False
+    assert Detector(denoiser=denoiser, domain_check=False).check_domain(image) is None
+
+
 def test_a_broken_or_old_calibration_is_one_clear_error(tmp_path):
     (tmp_path / "domain.json").write_text(json.dumps({"format": "something-else"}))
     with pytest.raises(AnomsynthError, match="not a domain calibration"):

@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from anomsynth.data.training_images import find_images, load_training_images
+from anomsynth.devices import AUTO, resolve_device
 from anomsynth.diffusion.denoiser import Denoiser
 from anomsynth.diffusion.loaders import build_network, load_model, save_model
 from anomsynth.diffusion.noise_schedule import NoiseSchedule, alpha_bar_at, q_sample, v_from_eps_x0
@@ -130,14 +131,14 @@ def loss_weights(config: TrainConfig, alpha_bar: torch.Tensor) -> torch.Tensor:
 class Trainer:
     """Owns the model, its EMA, the optimiser and the RNG; ``run`` trains to ``config.steps``."""
 
-    def __init__(self, config: TrainConfig, images: torch.Tensor, run_dir: str | Path, device: str = "cpu",
+    def __init__(self, config: TrainConfig, images: torch.Tensor, run_dir: str | Path, device: str = AUTO,
                  channels_last: bool = False, compile: bool = False):
         """``channels_last`` and ``compile`` (torch.compile of the training forward) change speed only,
         not the run's result beyond float rounding, so they are not part of ``config``."""
         self.config = config
         self.images = images
         self.run_dir = Path(run_dir)
-        self.device = torch.device(device)
+        self.device = resolve_device(device)  # auto: the first CUDA GPU, else the CPU
         self.memory_format = torch.channels_last if channels_last else torch.contiguous_format
         self.model = new_denoiser(config).to(self.device, memory_format=self.memory_format).train()
         self.forward = torch.compile(self.model) if compile else self.model
@@ -282,7 +283,7 @@ class Trainer:
         return save_model(self.ema, directory, extra)
 
 
-def train(data_dir, run_dir, config: TrainConfig, device: str = "cpu", save_every: int = 1000,
+def train(data_dir, run_dir, config: TrainConfig, device: str = AUTO, save_every: int = 1000,
           sample_every: int = 0, max_minutes: float | None = None, progress: bool = True,
           channels_last: bool = False, compile: bool = False) -> dict:
     """Train (or resume) a run on the images under ``data_dir``; exports ``run_dir/model``.

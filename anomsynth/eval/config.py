@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from anomsynth.analysis.analyzer_config import AnalyzerConfig
+from anomsynth.devices import AUTO
 from anomsynth.diffusion.edit_config import EditConfig
 from anomsynth.eval.datasets import Source
 from anomsynth.eval.metrics import DEFAULT_BINS
@@ -44,7 +45,7 @@ class EvalConfig:
     split: str | None = None
     include_water: bool = False
     model: str = "default"
-    device: str = "cpu"
+    device: str = AUTO  # auto: the first CUDA GPU, else the CPU (resolved by the engine)
     edit: EditConfig = field(default_factory=EditConfig)
     analysis: AnalyzerConfig = field(default_factory=eval_analysis_base)
     seed: int = 0

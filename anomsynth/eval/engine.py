@@ -20,6 +20,7 @@ import torch
 
 from anomsynth.analysis.analyze import Analyzer
 from anomsynth.analysis.analyzer_config import AnalyzerConfig
+from anomsynth.devices import resolve_device
 from anomsynth.diffusion.edit_config import EditConfig
 from anomsynth.errors import AnomsynthError
 from anomsynth.eval.datasets import Item, Source
@@ -43,7 +44,7 @@ class Engine:
         self.methods = list(resolve_all(spec["methods"]))
         self.edit_base = EditConfig(**spec["edit"])
         self.analysis_base = AnalyzerConfig(**spec["analysis"])
-        self.device = spec["device"]
+        self.device = str(resolve_device(spec["device"]))  # auto: the first CUDA GPU, else the CPU
         self._denoiser = None
         self._detectors: dict[str, object] = {}
         self._analyzers: dict[str, Analyzer] = {}
@@ -91,8 +92,8 @@ class Engine:
         key = config_key(edit) + config_key(analysis)
         if key not in self._detectors:
             config = DetectorConfig(model=self.spec["model"], edit=edit, analysis=analysis, device=self.device)
-            detector = Detector(config, denoiser=self.denoiser, analyzer=self.analyzer(analysis))
-            detector._domain = None  # eval reports no domain verdict: skip the check (it changes no map)
+            detector = Detector(config, denoiser=self.denoiser, analyzer=self.analyzer(analysis),
+                                domain_check=False)  # eval reports no domain verdict
             self._detectors[key] = detector
         return self._detectors[key]
 

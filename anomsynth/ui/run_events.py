@@ -188,19 +188,23 @@ def _run(server, values, s: Session, stop, progress) -> Iterator[dict]:
                 detector = Detector(config, denoiser=denoiser, analyzer=analyzer)
                 _ = detector.analyzer.extractor  # loads the feature network now: missing weights fail before the edit
                 prefix = f"{config.edit.guidance} ({k + 1}/{len(configs)}): " if len(configs) > 1 else ""
-                outcome = None
+                outcome, analysing = None, f"{prefix}sampling done; **analysis**: features, upsampling, segments …"
                 for item in stream_detection(detector, tensor, config.edit.seed, stop,
                                              recorder if k == 0 else None, every_s=stream_every):
                     if isinstance(item, Outcome):
                         outcome = item
                     elif item == "analysis":
                         progress(1.0, desc=f"{prefix}analysis: features, upsampling, segments")
-                        yield {"status": f"{prefix}sampling done; **analysis**: features, upsampling, segments …"}
+                        if analysing:  # not said with the last step's frame (stopped early)
+                            yield {"status": analysing}
                     elif isinstance(item, Live):
                         progress((item.step, item.total), desc=f"{prefix}step {item.step}/{item.total} (t = {item.t})")
+                        final = item.step == item.total  # its frame and the analysis' status in one update
                         yield {"x_t": item.x_t, "mu0": item.mu0,
-                               "status": f"{prefix}sampling: step {item.step}/{item.total}, t = {item.t}, "
-                                         f"|g| = {item.grad_norm:.3g}, {item.elapsed:.1f} s"}
+                               "status": analysing if final else f"{prefix}sampling: step {item.step}/{item.total}, "
+                                                                 f"t = {item.t}, |g| = {item.grad_norm:.3g}, "
+                                                                 f"{item.elapsed:.1f} s"}
+                        analysing = None if final else analysing
                 if stop.is_set() and outcome.detection.stopped:
                     gr.Warning(f"stopped after {outcome.steps_done} steps; the result uses the last mu0 estimate")
                 config.analysis.embedding = embedding
