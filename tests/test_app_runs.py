@@ -161,3 +161,32 @@ def test_the_cli_compare_labels_a_run_without_guidance_without_a_strength(tiny_m
     assert "(reverse 3e3, none) ->" in capsys.readouterr().out
     record = json.loads((tmp_path / "compare.json").read_text())
     assert record["labels"] == {"reverse": "reverse 3e3", "none": "none"}
+
+
+def test_the_run_takes_the_upload_banners_verdict_instead_of_checking_again(tiny_model_dir, scene, tmp_path):
+    """The banner's check at upload is kept by the image's pixels; the run of that image reports
+    it (here a report altered after the banner, so a second check would show) and an image the
+    banner never saw is checked in the run."""
+    from anomsynth.domain import DomainCalibration
+    from anomsynth.ui.controls import prepare_input
+    from anomsynth.ui.examples import image_key
+    from anomsynth.viz import to_uint8
+
+    model = shutil.copytree(tiny_model_dir, tmp_path / "model")
+    DomainCalibration((49, 99, 199, 399), np.zeros(4), np.ones(4), threshold=1e6, patch=4, model="tiny",
+                      image_size=(16, 20)).save(model / "domain.json")
+    server = app_server(model)
+    image, _ = prepare_input(str(scene))
+    key = image_key(to_uint8(image))
+    assert server.domain_banner(image)["visible"] is False  # in the world: no banner
+    banner_report = server.known_domain(key)
+    assert banner_report is not None and banner_report.in_domain
+    server.domain_reports[key] = dataclasses.replace(banner_report, score=123.0)
+    s, _ = run_app(server, scene)
+    assert s.results[0].domain["score"] == 123.0  # the banner's verdict, not a new one
+
+    other = tmp_path / "other.png"
+    Image.fromarray(render_scene(12, (40, 50)).image).save(other)
+    s, _ = run_app(server, other)
+    assert s.results[0].domain["in_domain"] is True and s.results[0].domain["score"] != 123.0
+    assert server.known_domain(image_key(to_uint8(prepare_input(str(other))[0]))) is None

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import os
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,7 +27,7 @@ from anomsynth.ui.controls import (
     feature_availability,
     preset_values,
 )
-from anomsynth.ui.examples import ground_truth_table, load_examples, twin_table
+from anomsynth.ui.examples import ground_truth_table, image_key, load_examples, twin_table
 from anomsynth.ui.followups import PerfectEdits
 from anomsynth.ui.layout import (
     CSS,
@@ -42,10 +43,12 @@ from anomsynth.ui.paper_mode import PAPER_EDIT, PaperMode, PaperNetworks, paper_
 from anomsynth.ui.pictures import PictureFiles, as_files
 from anomsynth.ui.session import Session
 from anomsynth.ui.teaching_tab import teaching2d_tab, teaching_tab
+from anomsynth.viz import to_uint8
 
 log = logging.getLogger("anomsynth.app")
 SESSIONS = 64  # browser sessions whose last results the server keeps
 SESSION_TTL_S = 3600  # and for how long after their last run
+MAX_DOMAIN_REPORTS = 256  # the banners' verdicts kept for the runs that follow them
 # The page talks to its own server only: the embedded Rerun viewer (gradio_rerun 0.39) asks
 # api.github.com for Rerun's latest release and has no switch for it; this policy blocks that
 # request (and any other to a foreign host) in the visitor's browser before it is sent.
@@ -83,16 +86,27 @@ class Server:
     paper: PaperMode = field(default_factory=lambda: PaperMode(False, missing=("its weights",)))  # paper_mode.py
     paper_networks: PaperNetworks = field(default_factory=PaperNetworks)  # its analysis networks, loaded once
     domain: DomainCalibration | None = None  # the served model's domain.json (the built-in one has one)
+    domain_reports: OrderedDict = field(default_factory=OrderedDict)  # image key -> the banner's DomainReport
 
     def domain_banner(self, image, configuration: str | None = None):
         """The banner for ``image`` (3, H, W) before Run: the served model's domain check; hidden
-        where the model has no calibration or the paper's configuration is chosen."""
+        where the model has no calibration or the paper's configuration is chosen. The verdict is
+        kept for the run of the same image (:meth:`known_domain`): it is not computed twice."""
         if self.domain is None or (self.paper.ready and configuration == self.paper.label):
             return feedback.domain_banner(None)
         with self.pool.lease(ModelChoice()) as denoiser:
             if not self.domain.applies_to(denoiser):
                 return feedback.domain_banner(None)
-            return feedback.domain_banner(check_domain(image, denoiser, self.domain), self.paper)
+            report = check_domain(image, denoiser, self.domain)
+        self.domain_reports[image_key(to_uint8(image))] = report
+        while len(self.domain_reports) > MAX_DOMAIN_REPORTS:
+            self.domain_reports.popitem(last=False)
+        return feedback.domain_banner(report, self.paper)
+
+    def known_domain(self, key: str):
+        """The built-in model's verdict on the image with this key (:func:`image_key`) if the
+        banner computed it, else None."""
+        return self.domain_reports.get(key)
 
 
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1", "")

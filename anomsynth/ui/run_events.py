@@ -181,11 +181,13 @@ def _run(server, values, s: Session, stop, progress) -> Iterator[dict]:
 
         recorder = AppRecorder(run_dir / "steps.rrd", application="anomsynth-app")
     results, frames, outcomes = [], None, []
+    # the upload's banner checked this very image with the built-in model: its verdict, not a second check
+    known = server.known_domain(key) if choice.source == "default" and not paper else None
     try:
         with pool.lease(choice) as denoiser:
             for k, config in enumerate(configs):
                 analyzer = server.paper_networks.analyzer(config) if paper else None
-                detector = Detector(config, denoiser=denoiser, analyzer=analyzer)
+                detector = Detector(config, denoiser=denoiser, analyzer=analyzer, domain_check=known is None)
                 _ = detector.analyzer.extractor  # loads the feature network now: missing weights fail before the edit
                 prefix = f"{config.edit.guidance} ({k + 1}/{len(configs)}): " if len(configs) > 1 else ""
                 outcome, analysing = None, f"{prefix}sampling done; **analysis**: features, upsampling, segments …"
@@ -205,6 +207,8 @@ def _run(server, values, s: Session, stop, progress) -> Iterator[dict]:
                                                                  f"t = {item.t}, |g| = {item.grad_norm:.3g}, "
                                                                  f"{item.elapsed:.1f} s"}
                         analysing = None if final else analysing
+                if known is not None:
+                    outcome.detection.domain = known
                 if stop.is_set() and outcome.detection.stopped:
                     gr.Warning(f"stopped after {outcome.steps_done} steps; the result uses the last mu0 estimate")
                 config.analysis.embedding = embedding
