@@ -200,7 +200,7 @@ def test_bad_inputs_get_page_messages_and_the_app_keeps_serving(server, scene_pn
     tiny = tmp_path / "one.png"
     Image.new("RGB", (1, 1), (10, 200, 30)).save(tiny)
     _expect_message(client, tiny, "1x1; each side must be at least 8 px")
-    _expect_message(client, scene_png, "steps must be at least 0", steps=-1)
+    _expect_message(client, scene_png, "steps must be at least 1 (or None), got -1", steps=-1)
     _expect_message(client, scene_png, "t_start must be between 1 and T = 1000", t_start=5000)
     _expect_message(client, scene_png, "no such model folder", source="diffusers folder",
                     model_path=str(tmp_path / "x"))
