@@ -1,6 +1,7 @@
 """A real browser (headless Chromium via Playwright, as tests/test_browser.py) drives the 2-D
 teaching tab on the app's page: the first draw, λ raised until forward matching diverges, a
-preset, the step scrubber, the Rerun recording and a bad mixture answered in one line.
+preset, the step scrubber, the Rerun recording, y placed by a click and a bad mixture answered in
+one line.
 Screenshots land in ``test-artifacts/``."""
 
 import os
@@ -100,6 +101,42 @@ def test_the_rerun_recording_is_offered_for_download(page):
     page.locator("#toy2d-record input[type=checkbox]").check()
     page.wait_for_selector("#toy2d-rrd a", timeout=90_000)
     assert ".rrd" in page.inner_text("#toy2d-rrd")
+
+
+def _number(page, elem_id: str) -> float:
+    return float(page.locator(f"#{elem_id} input[type=number]").input_value())
+
+
+def test_a_click_on_a_panel_places_y_there(page):
+    """Where a click lands in the picture's pixels is where the panels are (their layout is fixed:
+    equal-aspect squares in fixed margins); the click moves y into that panel's box."""
+    import json
+
+    from anomsynth.diffusion.toy2d import PRESETS
+    from anomsynth.ui.teaching2d import clickable_picture, data_point, mixture_comparison
+
+    components, y, lam, _ = PRESETS["two modes, y between"]
+    picture, panels = clickable_picture(mixture_comparison(json.dumps(components), *y, lam, steps=10,
+                                                           samples=200, paths=10)[0])
+    left, top, right, bottom = panels[0]["pixels"]
+    natural = (left + 0.8 * (right - left), top + 0.2 * (bottom - top))  # the first panel's upper right
+    before = (_number(page, "toy2d-y1"), _number(page, "toy2d-y2"))
+    image = page.locator("#toy2d-plot img")
+    shown = image.bounding_box()
+    scale = shown["width"] / picture.shape[1]
+    assert abs(shown["height"] - picture.shape[0] * scale) < 2  # shown whole, not cropped
+    image.click(position={"x": natural[0] * scale, "y": natural[1] * scale})
+    page.wait_for_function("b => { const v = document.querySelector('#toy2d-y1 input[type=number]').value;"
+                           " return v !== '' && Number(v) !== b; }", arg=before[0], timeout=30_000)
+    placed = (_number(page, "toy2d-y1"), _number(page, "toy2d-y2"))
+    mixture = page.locator("#toy2d-mixture textarea").input_value()
+    shown_panels = clickable_picture(mixture_comparison(mixture, *before, _number(page, "toy2d-lam"), steps=10,
+                                                        samples=200, paths=10)[0])[1]  # the figure clicked on
+    expected = data_point(shown_panels, *natural)
+    x0, x1, _, _ = shown_panels[0]["limits"]
+    pixel = (x1 - x0) / (right - left)  # one picture pixel in data units
+    assert abs(placed[0] - expected[0]) < 3 * pixel + 0.01 and abs(placed[1] - expected[1]) < 3 * pixel + 0.01
+    _wait_for(page, "exact target")
 
 
 def test_a_bad_mixture_gets_one_line_in_place_of_the_figure(page):

@@ -131,6 +131,39 @@ def samples_figure(result, box, target_grid, prior_grid):
     return fig
 
 
+def clickable_picture(fig) -> tuple[np.ndarray, list[dict]]:
+    """The figure drawn as an ``(H, W, 3)`` uint8 picture, and where its mode panels are in it:
+    one dict per panel that shares the first panel's axes, ``{"pixels": (left, top, right,
+    bottom)}`` (picture pixels, origin top left) and ``"limits": (x0, x1, y0, y1)`` (data)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()  # applies the panels' equal aspect: their boxes are final only now
+    picture = np.asarray(canvas.buffer_rgba())[..., :3].copy()
+    height = picture.shape[0]
+    first = fig.axes[0]
+    panels = []
+    for ax in fig.axes:
+        if not first.get_shared_x_axes().joined(first, ax):
+            continue  # the mass chart
+        box = ax.get_window_extent()
+        panels.append({"pixels": (float(box.x0), height - float(box.y1), float(box.x1), height - float(box.y0)),
+                       "limits": (*ax.get_xlim(), *ax.get_ylim())})
+    return picture, panels
+
+
+def data_point(panels: list[dict], x: float, y: float) -> tuple[float, float] | None:
+    """The data coordinates of picture pixel ``(x, y)`` (origin top left) in the panel it falls
+    in (:func:`clickable_picture`), or None outside every panel."""
+    for panel in panels:
+        left, top, right, bottom = panel["pixels"]
+        if left <= x <= right and top <= y <= bottom:
+            x0, x1, y0, y1 = panel["limits"]
+            return (x0 + (x - left) / (right - left) * (x1 - x0),
+                    y0 + (bottom - y) / (bottom - top) * (y1 - y0))
+    return None
+
+
 def _steps(result) -> int:
     return max(len(run.t) for run in result.runs.values())
 

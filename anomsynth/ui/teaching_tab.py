@@ -13,7 +13,14 @@ from anomsynth.diffusion.edit_config import SAMPLERS
 from anomsynth.diffusion.toy2d import DEFAULT_PRESET, PRESETS
 from anomsynth.errors import AnomsynthError
 from anomsynth.ui.teaching import EXPLANATION, toy_comparison
-from anomsynth.ui.teaching2d import LESSON, mixture_comparison, trajectory_figure, write_paths_recording
+from anomsynth.ui.teaching2d import (
+    LESSON,
+    clickable_picture,
+    data_point,
+    mixture_comparison,
+    trajectory_figure,
+    write_paths_recording,
+)
 
 TEACHING_INTRO = """### Guidance on a 1-D Gaussian, against the exact answer
 The prior is q(x) = N(m, s²) and the denoiser is its closed form, so no network error enters.
@@ -90,6 +97,7 @@ def toy2d_outputs(components, y1, y2, lam, sampler, steps, samples, record, step
             raise AnomsynthError("every control needs a value")
         y1, y2, lam, steps, samples = numbers
         fig, text, state = mixture_comparison(str(components), y1, y2, lam, str(sampler), int(steps), int(samples))
+        picture, state["panels"] = clickable_picture(fig)  # a click on a panel places y (place_input)
         recording = None
         if record:
             state["folder"] = tempfile.mkdtemp(prefix="anomsynth-toy2d-")
@@ -99,8 +107,16 @@ def toy2d_outputs(components, y1, y2, lam, sampler, steps, samples, record, step
                 gr.update(value=None, visible=False))
     total = int(steps)
     scrub = gr.update(maximum=total, value=min(int(step or 0), total))
-    return (gr.update(value=fig, visible=True), text, state, scrub, gr.update(visible=True),
+    return (gr.update(value=picture, visible=True), text, state, scrub, gr.update(visible=True),
             gr.update(value=recording, visible=recording is not None))
+
+
+def place_input(state, evt: gr.SelectData):
+    """A click on a panel of the samples figure: y₁, y₂ there (two decimals); elsewhere nothing."""
+    point = data_point(state.get("panels", []), *evt.index) if state and evt.index else None
+    if point is None:
+        return gr.update(), gr.update()
+    return round(point[0], 2), round(point[1], 2)
 
 
 def toy2d_paths(state, step):
@@ -132,7 +148,9 @@ def teaching2d_tab(demo: gr.Blocks) -> None:
             with gr.Accordion("Lesson", open=True):
                 gr.Markdown(LESSON, elem_id="toy2d-lesson")
         with gr.Column(scale=3):
-            plot = gr.Plot(elem_id="toy2d-plot", show_label=False)
+            plot = gr.Image(elem_id="toy2d-plot", show_label=False, interactive=False, type="numpy",
+                            format="png", buttons=["download", "fullscreen"])
+            gr.Markdown("*Click a panel to place the input y there.*", elem_id="toy2d-click-note")
             table = gr.Markdown(elem_id="toy2d-table")
             step = gr.Slider(0, 50, value=25, step=1, label="step (0: x_T; the last: the result)",
                              elem_id="toy2d-step")
@@ -151,6 +169,7 @@ def teaching2d_tab(demo: gr.Blocks) -> None:
     preset.input(preset_values, [preset], [mixture, y1, y2, lam, preset_note], api_visibility="private").then(
         toy2d_outputs, [*controls, step, state], outputs, api_visibility="private", concurrency_id="toy2d").then(
         toy2d_paths, [state, step], [paths], api_visibility="private")
+    plot.select(place_input, [state], [y1, y2], api_visibility="private")  # y's change redraws
     step.input(toy2d_paths, [state, step], [paths], trigger_mode="always_last", api_visibility="private",
                concurrency_id="toy2d-paths")
     demo.load(toy2d_outputs, [*controls, step, state], outputs, api_name="toy2d").then(
