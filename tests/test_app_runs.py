@@ -190,3 +190,33 @@ def test_the_run_takes_the_upload_banners_verdict_instead_of_checking_again(tiny
     s, _ = run_app(server, other)
     assert s.results[0].domain["in_domain"] is True and s.results[0].domain["score"] != 123.0
     assert server.known_domain(image_key(to_uint8(prepare_input(str(other))[0]))) is None
+
+
+@pytest.mark.slow
+def test_freed_memory_goes_back_once_the_server_is_quiet_not_between_runs(tiny_model_dir):
+    """The idle trimmer hands memory back after a stretch of work once no run has held a model
+    for its quiet time, once per stretch; a run in between puts it off."""
+    from anomsynth.ui.memory import IdleTrimmer
+    from anomsynth.ui.model_pool import ModelChoice, ModelPool
+
+    pool = ModelPool(tiny_model_dir, "cpu")
+    trimmer = IdleTrimmer(pool, quiet_s=3.0)
+    try:
+        time.sleep(2.5)
+        assert trimmer.trims == 0  # nothing ran yet
+        with pool.lease(ModelChoice()):
+            pass
+        time.sleep(0.5)
+        assert trimmer.trims == 0  # still within the quiet time
+        with pool.lease(ModelChoice()):  # another run: the quiet time starts again
+            pass
+        time.sleep(1.0)
+        assert trimmer.trims == 0
+        deadline = time.monotonic() + 15
+        while trimmer.trims == 0 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert trimmer.trims == 1
+        time.sleep(4.0)
+        assert trimmer.trims == 1  # once per stretch of work
+    finally:
+        trimmer.stop()

@@ -18,7 +18,6 @@ from anomsynth.analysis.score import hottest_segment_share
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import array_to_tensor, load_image
 from anomsynth.pipeline import Detector
-from anomsynth.ui import memory
 from anomsynth.ui.controls import ANALYSIS_FIELDS, detector_config
 from anomsynth.ui.examples import image_key
 from anomsynth.ui.feedback import guarded, warned
@@ -146,7 +145,6 @@ class PerfectEdits:
             analyzer = Detector(config, denoiser=denoiser).analyzer
             prepared = analyzer.prepare(image, tuple(twin.shape[-2:]), segment_levels)
             ideal = analyzer.analyze_edits(prepared, [twin], embedding="none")
-        memory.release()
         return twin, SimpleNamespace(anomaly=ideal.anomaly, segment_ids=ideal.segment_ids)  # the two maps drawn
 
 

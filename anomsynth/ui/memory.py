@@ -5,7 +5,10 @@ gives every thread that allocates its own arena (up to 8 per core) and returns f
 the system only from the top of a heap, so the resident size creeps up run after run although
 nothing is kept. :func:`limit_arenas` caps the arenas (``M_ARENA_MAX``, as the
 ``MALLOC_ARENA_MAX`` environment variable does before start-up); :func:`release` hands free
-pages back after a run (``malloc_trim``). ``benchmarks/bench_app_soak.py`` measures the effect.
+pages back (``malloc_trim``). Handing them back costs the next run the time to fetch them again
+(the default detect ran up to about 10 % slower after it), so :class:`IdleTrimmer` does it only
+once the server has been quiet for a while, not between a visitor's runs.
+``benchmarks/bench_app_soak.py`` measures the resident size over many runs.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import ctypes
 import ctypes.util
 import logging
 import os
+import threading
 
 log = logging.getLogger("anomsynth.app")
 M_ARENA_MAX = -8  # glibc's mallopt parameter number
@@ -54,3 +58,29 @@ def resident_mb() -> float:
             return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
     except (OSError, ValueError, IndexError):
         return 0.0
+
+
+class IdleTrimmer:
+    """Calls :func:`release` once after each stretch of work, when no visitor's run has held a
+    model for ``quiet_s`` seconds (``pool``: the app's
+    :class:`~anomsynth.ui.model_pool.ModelPool`; its ``returned`` count says work was done)."""
+
+    def __init__(self, pool, quiet_s: float = 30.0):
+        self.pool, self.quiet_s, self.trims = pool, quiet_s, 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._work, name="anomsynth-trim", daemon=True)
+        self._thread.start()
+
+    def _work(self) -> None:
+        done = self.pool.returned
+        while not self._stop.is_set():
+            if self.pool.returned == done:  # nothing ran since the last trim
+                self._stop.wait(1.0)
+                continue
+            if self.pool.wait_until_idle(timeout=1.0, quiet_s=self.quiet_s):
+                done = self.pool.returned
+                release()
+                self.trims += 1
+
+    def stop(self) -> None:
+        self._stop.set()

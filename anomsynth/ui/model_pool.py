@@ -102,6 +102,7 @@ class ModelPool:
         self._foreground = 0  # leases out for a visitor's request (not background work)
         self._released = time.monotonic()  # when the last of them came back (start: the pool's creation)
         self._idle = threading.Condition()  # notified when one comes back
+        self.returned = 0  # leases returned so far, visitors' and background ones (the idle trimmer reads it)
         self.loads = 0  # how many times a model was read from disk (tests check the cache)
 
     def _load(self, choice: ModelChoice) -> Denoiser:
@@ -165,6 +166,7 @@ class ModelPool:
             with self._lock:
                 if self._models.get(key) is entry:
                     entry["free"].append(denoiser)
+                self.returned += 1
             if not background:
                 with self._idle:
                     self._foreground -= 1

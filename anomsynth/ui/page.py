@@ -87,6 +87,7 @@ class Server:
     paper_networks: PaperNetworks = field(default_factory=PaperNetworks)  # its analysis networks, loaded once
     domain: DomainCalibration | None = None  # the served model's domain.json (the built-in one has one)
     domain_reports: OrderedDict = field(default_factory=OrderedDict)  # image key -> the banner's DomainReport
+    trimmer: memory.IdleTrimmer | None = None  # hands freed memory back once no run has held a model for 30 s
 
     def domain_banner(self, image, configuration: str | None = None):
         """The banner for ``image`` (3, H, W) before Run: the served model's domain check; hidden
@@ -138,6 +139,7 @@ def make_server(model, device, concurrency, examples_dir, allow_model_paths, str
     memory.limit_arenas()
     server = Server(ModelPool(model, device, allow_paths=allow_model_paths), device, concurrency,
                     _stream_every(stream_every), allow_model_paths)
+    server.trimmer = memory.IdleTrimmer(server.pool)  # freed memory back to the system between visitors
     try:  # looks at $ANOMSYNTH_WEIGHTS and the caches (reads tensor shapes only)
         server.paper = paper_mode()
     except Exception as error:  # a broken weights folder must not stop the app from starting

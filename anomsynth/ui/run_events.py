@@ -26,7 +26,7 @@ from anomsynth.analysis.operating_point import measured_edit, settings_differ, s
 from anomsynth.errors import AnomsynthError
 from anomsynth.explore.compare import mode_label
 from anomsynth.pipeline import Detector
-from anomsynth.ui import feedback, memory
+from anomsynth.ui import feedback
 from anomsynth.ui.controls import (
     ANALYSIS_FIELDS,
     EDIT_FIELDS,
@@ -136,8 +136,7 @@ def run(server, values: dict, state, progress) -> Iterator[dict]:
         yield {"status": f"⚠ internal error ({type(error).__name__}: {first}); see the server log",
                "stop": gr.update(interactive=False), "state": s}
     finally:
-        stop.set()
-        memory.release()  # the run's freed buffers back to the system: the resident size stays flat
+        stop.set()  # the run's freed buffers go back to the system once the server is quiet (memory.IdleTrimmer)
 
 
 def paper_requested(server, values: dict):
