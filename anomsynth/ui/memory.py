@@ -45,7 +45,7 @@ def limit_arenas(arenas: int | None = None) -> bool:
 
 
 def release() -> None:
-    """Return the allocator's free pages to the system (after a run; cheap: a few ms)."""
+    """Return the allocator's free pages to the system (a few ms; the next allocations fetch them again)."""
     libc = _glibc()
     if libc is not None:
         libc.malloc_trim(0)
