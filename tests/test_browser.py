@@ -12,31 +12,25 @@ colour scale, a conversion note, an error that keeps the previous result, the te
 import io
 import json
 import os
-import shutil
 import time
 import zipfile
-from pathlib import Path
 from urllib.parse import urlparse
 
 import numpy as np
 import pytest
 from PIL import Image
 
-sync_api = pytest.importorskip("playwright.sync_api")
+pytest.importorskip("playwright.sync_api")
 pytest.importorskip("gradio")
 
+from browser_support import ARTIFACTS, BROWSER_MARKS, open_page  # noqa: E402
+
 from anomsynth.data.classes import ood_mask  # noqa: E402
-from anomsynth.ui.server import serving  # noqa: E402
 from anomsynth.world import render_scene  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-ARTIFACTS = ROOT / "test-artifacts"
-CHROMIUM = os.environ.get("CHROMIUM", shutil.which("chromium") or "/usr/bin/chromium")
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 PANELS = ["panel-input", "panel-edited", "panel-tsne", "panel-anomaly", "panel-mask"]
 
-pytestmark = [pytest.mark.slow, pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no Chromium at {CHROMIUM}")]
+pytestmark = BROWSER_MARKS
 REQUESTS: list[str] = []  # every URL the page asked for
 
 
@@ -54,16 +48,8 @@ def page(tiny_model_dir, tmp_path_factory):
         meta[f"world-{seed}"] = {"ap": 0.5, "caption": f"scene {seed}"}
     (examples / "examples.json").write_text(json.dumps(meta))
     demo = app.build_app(model=tiny_model_dir, device="cpu", concurrency=2, examples_dir=examples, stream_every=0.5)
-    ARTIFACTS.mkdir(exist_ok=True)
-    with serving(demo) as url, sync_api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
-        page = browser.new_page(viewport={"width": 1440, "height": 1000})
-        page.on("request", lambda request: REQUESTS.append(request.url))
-        page.set_default_timeout(30_000)
-        page.goto(url)
-        page.wait_for_selector("#run-button")
+    with open_page(demo, on_request=REQUESTS.append) as page:
         yield page
-        browser.close()
 
 
 def _src(page, elem_id: str) -> str | None:

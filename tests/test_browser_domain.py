@@ -3,7 +3,6 @@ built-in model: a photo gets the banner at upload, before Run; an example does n
 picked; Run on the photo marks its maps. Skipped when Playwright or Chromium is missing."""
 
 import io
-import os
 import shutil
 from pathlib import Path
 
@@ -11,22 +10,17 @@ import numpy as np
 import pytest
 from PIL import Image
 
-sync_api = pytest.importorskip("playwright.sync_api")
+pytest.importorskip("playwright.sync_api")
 pytest.importorskip("gradio")
 
-from anomsynth.ui.server import serving  # noqa: E402
+from browser_support import ARTIFACTS, BROWSER_MARKS, ROOT, open_page  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-ARTIFACTS = ROOT / "test-artifacts"
 EXAMPLES = ROOT / "assets" / "examples"
-CHROMIUM = os.environ.get("CHROMIUM", shutil.which("chromium") or "/usr/bin/chromium")
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 BANNER_SHOWN = "() => { const n = document.querySelector('#domain-notice'); return n && n.offsetParent !== null && " \
                "n.innerText.includes('Outside the model'); }"
 BANNER_HIDDEN = "() => { const n = document.querySelector('#domain-notice'); return !n || n.offsetParent === null; }"
 
-pytestmark = [pytest.mark.slow, pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no Chromium at {CHROMIUM}")]
+pytestmark = BROWSER_MARKS
 
 
 @pytest.fixture(scope="module")
@@ -38,15 +32,8 @@ def page(tmp_path_factory):
         for suffix in ("", "_mask", "_twin"):
             shutil.copy(EXAMPLES / f"{name}{suffix}.png", examples)
     demo = app.build_app(model="default", device="cpu", concurrency=1, examples_dir=examples, stream_every=0.0)
-    ARTIFACTS.mkdir(exist_ok=True)
-    with serving(demo) as url, sync_api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
-        page = browser.new_page(viewport={"width": 1440, "height": 1000})
-        page.set_default_timeout(60_000)
-        page.goto(url)
-        page.wait_for_selector("#run-button")
+    with open_page(demo, timeout_ms=60_000) as page:
         yield page
-        browser.close()
 
 
 def upload(page, path: Path) -> None:
@@ -71,6 +58,8 @@ def test_a_photo_gets_the_banner_before_run(page, tmp_path):
 def test_an_uploaded_example_gets_no_banner(page):
     upload(page, EXAMPLES / "world-037-meadow.png")  # the car in the meadow, a large anomaly
     page.wait_for_function(BANNER_HIDDEN)
+    assert not page.locator("#domain-notice").is_visible()
+    assert "press Run" in page.inner_text("#status") and "Outside" not in page.inner_text("#status")
 
 
 def test_a_run_on_a_photo_marks_its_map(page, tmp_path):
@@ -91,5 +80,7 @@ def test_a_run_on_a_photo_marks_its_map(page, tmp_path):
 
 
 def test_picking_an_example_hides_the_banner(page):
+    assert page.locator("#domain-notice").is_visible()  # the photo's banner, from the test before
     page.locator("#examples button.thumbnail-item").first.click()
     page.wait_for_function(BANNER_HIDDEN)
+    assert not page.locator("#domain-notice").is_visible()

@@ -12,18 +12,18 @@ import numpy as np
 import pytest
 from PIL import Image
 
-sync_api = pytest.importorskip("playwright.sync_api")
+pytest.importorskip("playwright.sync_api")
 pytest.importorskip("gradio")
 
+from browser_support import ARTIFACTS, BROWSER_MARKS, open_page  # noqa: E402
 from paper_weights import write_paper_weights  # noqa: E402
-from test_browser import ARGS, ARTIFACTS, CHROMIUM, _set_number, _src  # noqa: E402
+from test_browser import _set_number, _src  # noqa: E402
 
 from anomsynth.ui.paper_mode import BUILTIN  # noqa: E402
-from anomsynth.ui.server import serving  # noqa: E402
 from anomsynth.weights import ENV  # noqa: E402
 from anomsynth.world import render_scene  # noqa: E402
 
-pytestmark = [pytest.mark.slow, pytest.mark.skipif(not os.path.exists(CHROMIUM), reason=f"no Chromium at {CHROMIUM}")]
+pytestmark = BROWSER_MARKS
 TIMINGS: dict[str, float] = {}
 SERVER: list = []  # the page's Server (anomsynth.ui.page.Server)
 
@@ -51,15 +51,8 @@ def page(tiny_model_dir, paper_weights_dir):
         else:
             os.environ[ENV] = old
     SERVER.append(demo.server_state)
-    ARTIFACTS.mkdir(exist_ok=True)
-    with serving(demo) as url, sync_api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
-        page = browser.new_page(viewport={"width": 1440, "height": 1000})
-        page.set_default_timeout(30_000)
-        page.goto(url)
-        page.wait_for_selector("#run-button")
+    with open_page(demo) as page:
         yield page
-        browser.close()
 
 
 def test_the_page_offers_the_papers_configuration(page):

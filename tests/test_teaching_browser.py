@@ -4,24 +4,18 @@ preset, the step scrubber, the Rerun recording, y placed by a click and a bad mi
 one line.
 Screenshots land in ``test-artifacts/``."""
 
-import os
-import shutil
-from pathlib import Path
+import json
 
 import pytest
 
-sync_api = pytest.importorskip("playwright.sync_api")
+pytest.importorskip("playwright.sync_api")
 pytest.importorskip("gradio")
 
-from anomsynth.ui.server import serving  # noqa: E402
+from browser_support import ARTIFACTS, BROWSER_MARKS, open_page  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-ARTIFACTS = ROOT / "test-artifacts"
-CHROMIUM = os.environ.get("CHROMIUM", shutil.which("chromium") or "/usr/bin/chromium")
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+from anomsynth.diffusion.toy2d import PRESETS  # noqa: E402
 
-pytestmark = [pytest.mark.slow, pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no Chromium at {CHROMIUM}")]
+pytestmark = BROWSER_MARKS
 
 
 @pytest.fixture(scope="module")
@@ -29,15 +23,9 @@ def page(tiny_model_dir):
     import app
 
     demo = app.build_app(model=tiny_model_dir, device="cpu", concurrency=2, examples_dir=None, preload=False)
-    ARTIFACTS.mkdir(exist_ok=True)
-    with serving(demo) as url, sync_api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
-        page = browser.new_page(viewport={"width": 1440, "height": 1000})
-        page.set_default_timeout(60_000)
-        page.goto(url)
+    with open_page(demo, timeout_ms=60_000, ready=None) as page:
         page.get_by_role("tab", name="Teaching: 2-D mixture").click()
         yield page
-        browser.close()
 
 
 def _set_number(page, elem_id: str, value) -> None:
@@ -79,6 +67,7 @@ def test_the_step_scrubber_redraws_the_paths(page):
     _set_number(page, "toy2d-step", 3)
     page.wait_for_function("s => { const img = document.querySelector('#toy2d-paths img');"
                            " return img && img.naturalWidth > 0 && img.src !== s; }", arg=before, timeout=60_000)
+    assert before is not None and _image_src(page, "toy2d-paths") not in (None, before)
 
 
 def test_raising_lam_labels_forward_matching_diverged(page):
@@ -95,6 +84,8 @@ def test_a_preset_sets_the_mixture_and_the_target(page):
     page.get_by_role("option", name="three modes, elongated").click()
     page.wait_for_function("() => document.querySelector('#toy2d-mixture textarea').value.includes('0.35')")
     _wait_for(page, "mass on components 1…3")
+    assert json.loads(page.locator("#toy2d-mixture textarea").input_value()) == PRESETS["three modes, elongated"][0]
+    assert "mass on components 1…3" in _table(page)
 
 
 def test_the_rerun_recording_is_offered_for_download(page):
@@ -110,9 +101,6 @@ def _number(page, elem_id: str) -> float:
 def test_a_click_on_a_panel_places_y_there(page):
     """Where a click lands in the picture's pixels is where the panels are (their layout is fixed:
     equal-aspect squares in fixed margins); the click moves y into that panel's box."""
-    import json
-
-    from anomsynth.diffusion.toy2d import PRESETS
     from anomsynth.ui.teaching2d import clickable_picture, data_point, mixture_comparison
 
     components, y, lam, _ = PRESETS["two modes, y between"]
