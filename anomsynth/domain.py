@@ -1,14 +1,12 @@
 """Is this input a scene of the world the model knows? The domain check.
 
 The built-in model is a small diffusion model of a 64x80 procedural off-road world. On anything
-else (a real photo) its anomaly map means nothing. :func:`check_domain` asks whether *most of the
-image* is that world: an anomaly covers a minority of a scene, while a real photo differs
-everywhere.
+else (a real photo) its anomaly map means nothing. :func:`check_domain` asks whether the image as
+a whole is that world: an anomaly covers a minority of a scene, while a real photo differs
+everywhere, in how the model denoises it and in its colours.
 
-The statistic (chosen on a tuning split of world scenes and photos, reported on a held-out one:
-``experiments/domain_calibration.py``, docs/domain.md) is the model's own denoising error against
-a generic denoiser's, patch by patch, a likelihood ratio in spirit (a model's raw error mostly
-measures how complex an image is; the ratio asks whether the model knows *this* content):
+The statistic (chosen on a tuning set of world scenes and photos, reported on a held-out one:
+``experiments/domain_calibration.py``, docs/domain.md):
 
 1. The input is resized to the model's size (its own resolution does not matter; ``preblur``, off
    in the shipped calibration, would blur it to a fixed sharpness first), noised with fixed noise
@@ -16,12 +14,19 @@ measures how complex an image is; the ratio asks whether the model knows *this* 
    mu0(x_t)) and by a Gaussian blur of x_t / sqrt(alpha_bar_t) (the blur width that does best on
    this image, of a few).
 2. Per ``patch x patch`` patch (8 x 8 pixels: an 8 x 10 grid at 64x80) and t:
-   ``log MSE(model) - log MSE(blur)``, standardised by the world's patches (mean and spread per t)
-   and averaged over t: the patch's score. The world's scenes centre on 0; content the model does
-   not know scores high.
-3. The image's score is the median of its patch scores (half the image must look unlike the world),
-   out of domain above the threshold (a high quantile of held-back world scenes' scores). A
-   grayscale image (most pixels without colour) is out as well: the world renders in colour.
+   ``log MSE(model) - log MSE(blur)``, standardised by the world's patches (mean and spread per
+   t): a likelihood ratio in spirit (the model's raw error mostly measures how complex an image
+   is; the ratio asks whether the model knows *this* content). The world's patches centre on 0,
+   content the model does not know scores high. A patch's score is the mean over t.
+3. Per patch, its mean CIELAB colour and the log of its spread (:func:`patch_colours`).
+4. The image's summary (:func:`image_features`): the lower and middle quantiles of its patch
+   ratios (per t and averaged; the top quarter, where an anomaly sits, is left out), its colours'
+   mean, spread and extremes over the patches, and its share of colourless pixels.
+5. The verdict: a logistic model of that summary (photo against world scene, fitted on the
+   tuning set) gives the log-odds that the image is not the world (:func:`foreign_logit`), out
+   of domain above the threshold (a high quantile of tuning world scenes' cross-validated
+   log-odds). A grayscale image (most pixels without colour) is out as well: the world renders in
+   colour.
 
 The model's ``domain.json`` stores every choice; :class:`DomainReport` is the verdict.
 """
@@ -42,23 +47,25 @@ from anomsynth.imageio import resize, to_model_range
 
 CALIBRATION_NAME = "domain.json"
 FORMAT = "anomsynth-domain"
-VERSION = 2
+VERSION = 3
 DEFAULT_TIMESTEPS = (49, 99, 199, 399)  # code indices i = t - 1 of the denoising probes
 DEFAULT_SIGMAS = (0.5, 1.0, 1.5, 2.5, 4.0)  # the generic denoiser's blur widths (pixels at the model's size)
 DEFAULT_NOISE_SEED = 1234
 DEFAULT_PATCH = 8
+FEATURE_QUANTILES = (0.1, 0.25, 0.5, 0.75)  # of the patch ratios: the top quarter (an anomaly) is left out
+COLOUR_QUANTILES = (0.05, 0.95)  # of the patches' mean L, a and b
 GRAY_SPREAD = 2 / 255  # a pixel whose channels differ by at most this has no colour
 GUIDE = "docs/domain.md"  # what the verdict means and what to do (in the app: its "About the model's world" panel)
 
 
 @dataclass(frozen=True)
 class DomainReport:
-    """The verdict on one input: ``score`` above ``threshold`` (or a grayscale image) means out of
-    domain.
+    """The verdict on one input: ``score`` (the log-odds that it is not the model's world) above
+    ``threshold``, or a grayscale image, means out of domain.
 
-    ``unlike`` is the share of the image's patches that score above the threshold (where it differs
-    from the world), ``gray`` the share of its pixels without colour, ``patch_scores`` the patches'
-    scores ``(rows, cols)``.
+    ``unlike`` is the share of the image's patches whose denoising ratio lies above the world's
+    usual range (where it differs from the world), ``gray`` the share of its pixels without
+    colour, ``patch_scores`` the patches' ratio scores ``(rows, cols)``.
     """
 
     in_domain: bool
@@ -75,17 +82,34 @@ class DomainReport:
                 "unlike": self.unlike, "gray": self.gray, "model": self.model, "message": self.message}
 
 
+def feature_count(timesteps: int, quantiles: int = len(FEATURE_QUANTILES)) -> int:
+    """The length of :func:`image_features`' summary: ratio quantiles per timestep and averaged,
+    six colour means and six spreads, the L, a, b extremes, the gray share."""
+    return timesteps * quantiles + quantiles + 12 + 3 * len(COLOUR_QUANTILES) + 1
+
+
+def vector(values, n: int, default: float) -> np.ndarray:
+    """``values`` as a float array, or ``n`` times ``default`` for None."""
+    return np.full(n, default) if values is None else np.asarray(values, np.float64)
+
+
 @dataclass
 class DomainCalibration:
     """What a model's ``domain.json`` holds: the statistic's settings, the world's patch ratio mean
-    and spread per timestep ``(T,)``, and the threshold on the image score (the ``quantile`` of its
-    patch scores)."""
+    and spread per timestep ``(T,)``, the logistic model of the image summary (its standardisation
+    ``feature_centre`` / ``feature_scale`` and ``weights`` ``(F,)``, ``bias``; None: all zero) and
+    the threshold on its log-odds. ``patch_limit`` is the patch score above which a patch counts
+    as unlike the world (the report's ``unlike``)."""
 
     timesteps: tuple[int, ...]
     ratio_mean: np.ndarray  # (T,)
     ratio_std: np.ndarray  # (T,)
     threshold: float
-    quantile: float = 0.5
+    weights: np.ndarray | None = None  # (F,)
+    bias: float = 0.0
+    feature_centre: np.ndarray | None = None  # (F,)
+    feature_scale: np.ndarray | None = None  # (F,)
+    patch_limit: float = 1.0
     sigmas: tuple[float, ...] = DEFAULT_SIGMAS
     patch: int = DEFAULT_PATCH
     gray_limit: float = 0.5  # out of domain where more than this share of the pixels has no colour
@@ -95,18 +119,35 @@ class DomainCalibration:
     image_size: tuple[int, int] | None = None  # (H, W) of the model it was made for
     info: dict = field(default_factory=dict)
 
+    def __post_init__(self):
+        n = feature_count(len(self.timesteps))
+        self.weights, self.feature_centre = vector(self.weights, n, 0.0), vector(self.feature_centre, n, 0.0)
+        self.feature_scale = vector(self.feature_scale, n, 1.0)
+        shapes = {self.weights.shape, self.feature_centre.shape, self.feature_scale.shape}
+        if shapes != {(n,)} or not (self.feature_scale > 0).all():
+            raise AnomsynthError(f"a domain calibration with {len(self.timesteps)} timesteps needs {n} weights, "
+                                 f"feature centres and feature scales (the scales above 0)")
+
     def applies_to(self, denoiser) -> bool:
         """False for a denoiser of another size than the calibration's model."""
         size = tuple(denoiser.image_size) if denoiser.image_size else None
         return self.image_size is None or size == tuple(self.image_size)
 
+    def logit(self, features: np.ndarray) -> np.ndarray:
+        """The log-odds that an image is not the world, of its summary ``(..., F)``."""
+        return foreign_logit(features, self.feature_centre, self.feature_scale, self.weights, self.bias)
+
     def to_json(self) -> dict:
-        return {"format": FORMAT, "version": VERSION, "model": self.model, "statistic": "patch-denoising-ratio-median",
+        return {"format": FORMAT, "version": VERSION, "model": self.model,
+                "statistic": "patch-denoising-ratio-and-colour-logistic",
                 "image_size": list(self.image_size) if self.image_size else None, "patch": self.patch,
                 "timesteps": list(self.timesteps), "sigmas": list(self.sigmas), "noise_seed": self.noise_seed,
                 "ratio_mean": self.ratio_mean.tolist(), "ratio_std": self.ratio_std.tolist(),
-                "quantile": self.quantile, "threshold": self.threshold, "gray_limit": self.gray_limit,
-                "preblur": self.preblur, "info": self.info}
+                "feature_quantiles": list(FEATURE_QUANTILES), "colour_quantiles": list(COLOUR_QUANTILES),
+                "feature_centre": self.feature_centre.tolist(), "feature_scale": self.feature_scale.tolist(),
+                "weights": self.weights.tolist(), "bias": self.bias, "threshold": self.threshold,
+                "patch_limit": self.patch_limit, "gray_limit": self.gray_limit, "preblur": self.preblur,
+                "info": self.info}
 
     @classmethod
     def from_json(cls, data: dict, source: str = "domain.json") -> DomainCalibration:
@@ -115,12 +156,17 @@ class DomainCalibration:
         if data.get("version") != VERSION:
             raise AnomsynthError(f"{source} is a version {data.get('version')} domain calibration; this anomsynth "
                                  f"reads version {VERSION} (remake it with experiments/domain_calibration.py)")
+        if (tuple(data.get("feature_quantiles", FEATURE_QUANTILES)) != FEATURE_QUANTILES
+                or tuple(data.get("colour_quantiles", COLOUR_QUANTILES)) != COLOUR_QUANTILES):
+            raise AnomsynthError(f"{source} summarises images by other quantiles than this anomsynth "
+                                 f"({FEATURE_QUANTILES}, {COLOUR_QUANTILES}); remake it")
         timesteps = tuple(int(t) for t in data["timesteps"])
         mean, std = np.asarray(data["ratio_mean"], np.float64), np.asarray(data["ratio_std"], np.float64)
         if mean.shape != (len(timesteps),) or std.shape != mean.shape or not (std > 0).all():
             raise AnomsynthError(f"{source}: ratio_mean / ratio_std need one value per timestep ({len(timesteps)}), "
                                  f"the spreads above 0")
-        return cls(timesteps, mean, std, float(data["threshold"]), float(data.get("quantile", 0.5)),
+        return cls(timesteps, mean, std, float(data["threshold"]), data.get("weights"), float(data.get("bias", 0.0)),
+                   data.get("feature_centre"), data.get("feature_scale"), float(data.get("patch_limit", 1.0)),
                    tuple(float(x) for x in data.get("sigmas", DEFAULT_SIGMAS)), int(data.get("patch", DEFAULT_PATCH)),
                    float(data.get("gray_limit", 0.5)), float(data.get("preblur", 0.0)),
                    str(data.get("model", "default")),
@@ -224,10 +270,21 @@ def gray_share(image: torch.Tensor) -> float:
     return float((spread <= GRAY_SPREAD + 1e-6).float().mean())
 
 
-def image_ratios(image: torch.Tensor, denoiser,
-                 calibration: DomainCalibration | None = None) -> tuple[np.ndarray, float]:
-    """``(ratios (T, R, C), gray share)`` of a (3, H, W) image at any size, with the calibration's
-    settings (or the defaults)."""
+def patch_colours(image: torch.Tensor, patch: int = DEFAULT_PATCH) -> np.ndarray:
+    """(3, h, w) in [0, 1] -> (6, h // patch, w // patch): each patch's mean CIELAB colour (L, a, b)
+    and the log of its spread per channel, ``log(sd + 0.5)``."""
+    from skimage.color import rgb2lab
+
+    lab = torch.from_numpy(rgb2lab(image.permute(1, 2, 0).double().clamp(0, 1).numpy())).permute(2, 0, 1)
+    mean = patch_mean(lab, patch)
+    spread = (patch_mean(lab.square(), patch) - mean.square()).clamp(min=0).sqrt()
+    return torch.cat([mean, torch.log(spread + 0.5)]).numpy()
+
+
+def image_measures(image: torch.Tensor, denoiser,
+                   calibration: DomainCalibration | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(ratios (T, R, C), colours (6, R, C), gray share)`` of a (3, H, W) image at any size, with
+    the calibration's settings (or the defaults)."""
     c = calibration
     small = model_input(image, denoiser.image_size or tuple(image.shape[-2:]))
     patch = c.patch if c else DEFAULT_PATCH
@@ -235,7 +292,7 @@ def image_ratios(image: torch.Tensor, denoiser,
         raise AnomsynthError(f"the domain check needs a model of at least {patch}x{patch} pixels")
     ratios = denoising_ratios(soften(small, c.preblur if c else 0.0), denoiser, c.timesteps if c else DEFAULT_TIMESTEPS,
                               c.sigmas if c else DEFAULT_SIGMAS, c.noise_seed if c else DEFAULT_NOISE_SEED, patch)
-    return ratios, gray_share(small)
+    return ratios, patch_colours(small, patch), gray_share(small)
 
 
 # --- the statistic (pure functions of arrays) ----------------------------------------------------
@@ -253,18 +310,35 @@ def patch_scores(ratios: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.nd
     return ((ratios - mean[:, None, None]) / std[:, None, None]).mean(axis=-3)
 
 
-def image_scores(scores: np.ndarray, quantile: float) -> np.ndarray:
-    """The ``quantile`` of each image's patch scores: ``(...,)`` for ``(..., R, C)``."""
-    return np.quantile(scores.reshape(*scores.shape[:-2], -1), quantile, axis=-1)
+def image_features(ratios: np.ndarray, colours: np.ndarray, gray: float, mean: np.ndarray,
+                   std: np.ndarray) -> np.ndarray:
+    """One image's summary ``(F,)`` (:func:`feature_count`) of its ratios ``(T, R, C)`` and patch
+    colours ``(6, R, C)``: the FEATURE_QUANTILES of the standardised ratios per timestep
+    (timestep-major), the same of the patch scores, the colours' mean and spread over the patches
+    (six each), the COLOUR_QUANTILES of L, a and b over the patches (quantile-major), the gray
+    share."""
+    standard = (ratios - mean[:, None, None]) / std[:, None, None]
+    flat = standard.reshape(len(ratios), -1)
+    per_t = np.quantile(flat, FEATURE_QUANTILES, axis=1).T.ravel()
+    overall = np.quantile(flat.mean(axis=0), FEATURE_QUANTILES)
+    c = colours.reshape(len(colours), -1)
+    extremes = np.quantile(c[:3], COLOUR_QUANTILES, axis=1).ravel()
+    return np.concatenate([per_t, overall, c.mean(axis=1), c.std(axis=1), extremes, [gray]])
+
+
+def foreign_logit(features: np.ndarray, centre: np.ndarray, scale: np.ndarray, weights: np.ndarray,
+                  bias: float) -> np.ndarray:
+    """A logistic model's log-odds ``(...,)`` of summaries ``(..., F)``: ``((x - centre) / scale) . w + b``."""
+    return ((np.asarray(features) - centre) / scale) @ weights + bias
 
 
 # --- the verdict -------------------------------------------------------------------------------
 
 
-def out_of_domain_message(model: str, size: tuple[int, int] | None, unlike: float, gray: bool) -> str:
+def out_of_domain_message(model: str, size: tuple[int, int] | None, gray: bool) -> str:
     side = f"{size[0]}x{size[1]} " if size else ""
     why = "a grayscale image; the world renders in colour" if gray else \
-        f"{100 * unlike:.0f} % of the image looks unlike it"
+        "its texture and colours look unlike that world's"
     return (f"Not a scene of the world the {model} model knows ({why}): this demo's model knows only a synthetic "
             f"{side}off-road world, so its anomaly map means nothing here. Try one of the examples, or use the "
             f"paper's configuration with real weights ({GUIDE}).")
@@ -272,13 +346,14 @@ def out_of_domain_message(model: str, size: tuple[int, int] | None, unlike: floa
 
 def check_domain(image: torch.Tensor, denoiser, calibration: DomainCalibration) -> DomainReport:
     """Score one image ``(3, H, W)`` in [0, 1] (any size) against the model's world."""
-    ratios, gray = image_ratios(image, denoiser, calibration)
+    ratios, colours, gray = image_measures(image, denoiser, calibration)
     if ratios.shape[0] != len(calibration.ratio_mean):
         raise AnomsynthError(f"domain calibration has {len(calibration.ratio_mean)} timesteps, the check made "
                              f"{ratios.shape[0]}")
     scores = patch_scores(ratios, calibration.ratio_mean, calibration.ratio_std)
-    score = float(image_scores(scores, calibration.quantile))
-    unlike = float((scores > calibration.threshold).mean())
+    features = image_features(ratios, colours, gray, calibration.ratio_mean, calibration.ratio_std)
+    score = float(calibration.logit(features))
+    unlike = float((scores > calibration.patch_limit).mean())
     grayscale = gray > calibration.gray_limit
     inside = bool(score <= calibration.threshold and not grayscale)
     size = tuple(denoiser.image_size) if denoiser.image_size else None
@@ -286,6 +361,6 @@ def check_domain(image: torch.Tensor, denoiser, calibration: DomainCalibration) 
         world = f" (its {size[0]}x{size[1]} procedural off-road world)" if size else ""
         message = f"In the {calibration.model} model's domain{world}."
     else:
-        message = out_of_domain_message(calibration.model, size, unlike, grayscale and score <= calibration.threshold)
+        message = out_of_domain_message(calibration.model, size, grayscale and score <= calibration.threshold)
     return DomainReport(inside, round(score, 4), round(float(calibration.threshold), 4), calibration.model, message,
                         round(unlike, 4), round(gray, 4), scores.astype(np.float32))

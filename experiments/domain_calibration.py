@@ -3,32 +3,31 @@
 Two parts, nothing shared between them:
 
 * **tune**: world scenes of ``--tune`` roots (``python -m anomsynth world``, RUGD layout; several
-  render sizes) and half of the photos. The world's patch ratio mean and spread per timestep are
-  measured on a share of the tune roots' ``world-val`` scenes; the threshold is the
-  ``--threshold-quantile`` of the image scores of the other tune scenes without anomalies
-  (validation, ID test, clean twins).
+  render sizes) and novel-anomaly scenes of ``--tune-novel`` roots, and the photos found offline
+  (below). The world's patch ratio mean and spread per timestep are measured on a share of the
+  tune roots' ``world-val`` scenes; a logistic model of the image summaries (photo against world
+  scene) is fitted on everything; the threshold is the ``--threshold-quantile`` of the
+  cross-validated log-odds (grouped by photo and by scene) of the tune scenes without anomalies.
 * **test**: world scenes of ``--test`` roots (fresh seeds, sizes 64x80 to 512x640), novel-anomaly
-  scenes of ``--novel`` roots (``python -m anomsynth novel``), the bundled examples, and the other
-  half of the photos. Reported: photos out, world scenes flagged (by kind and size; scenes whose
-  anomalies cover more than 10 % of the pixels apart), examples flagged, each with its Wilson 95 %
-  interval.
+  scenes of ``--novel`` roots (``python -m anomsynth novel``), the bundled examples, and the
+  photos in ``--test-photos`` (a folder of photos no choice was made on). Reported: photos out,
+  world scenes flagged (by kind and size; scenes whose anomalies cover more than 10 % of the
+  pixels apart), examples flagged, each with its Wilson 95 % interval.
 
-Photos are found offline: those scikit-image, scikit-learn and matplotlib ship, and the wallpaper
-photos of Debian's packages (``apt-get install --no-install-recommends plasma-workspace-wallpapers
+The tune photos: those scikit-image, scikit-learn and matplotlib ship, and the wallpaper photos of
+Debian's packages (``apt-get install --no-install-recommends plasma-workspace-wallpapers
 lomiri-wallpapers-16.04 lomiri-wallpapers-20.04 mate-backgrounds``; ``--backgrounds`` and
-``--wallpapers`` point elsewhere). They are split by a hash of their name, so no variant of a test
-photo is ever seen in tuning, and each is used as it is and in ``--variants - 1`` random variants
-(crop, rescale to a long side of 80 to 1024 pixels, blur, brightness and contrast, noise, JPEG
-quality 30 to 95).
+``--wallpapers`` point elsewhere). Each photo, tune or test, is used as it is and in
+``--variants - 1`` random variants (crop, rescale to a long side of 80 to 1024 pixels, blur,
+brightness and contrast, noise, JPEG quality 30 to 95).
 
     python experiments/domain_calibration.py --tune DIR... --test DIR... --novel DIR... \\
-        --out assets/default-model/domain.json --report docs/experiments/domain-check.json
+        --test-photos DIR --out assets/default-model/domain.json --report docs/experiments/domain-check.json
 """
 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import io
 import json
 import math
@@ -103,10 +102,6 @@ def smaller(picture: Image.Image, side: int = 1600) -> Image.Image:
     return picture
 
 
-def part_of(name: str) -> str:
-    return "tune" if int(hashlib.sha1(name.encode()).hexdigest(), 16) % 2 == 0 else "test"
-
-
 def variants(picture: Image.Image, rng: np.random.Generator, n: int) -> list[Image.Image]:
     """The picture and ``n - 1`` random variants (crop, rescale, blur, levels, noise, JPEG)."""
     out = [picture]
@@ -162,27 +157,85 @@ def world_items(root: Path, source: str):
                          "path": str(twin)}
 
 
-def ratios_of(items, denoiser, settings) -> tuple[np.ndarray, np.ndarray, list[dict]]:
-    """``(ratios (N, T, R, C), gray shares (N,), records)`` of ``(loader, record)`` items, with the
-    statistic's ``settings`` (a DomainCalibration whose moments and threshold are not used)."""
-    ratios, grays, records = [], [], []
-    for load, record in items:
-        image = load_image(load) if isinstance(load, Path) else load
-        r, gray = domain.image_ratios(image, denoiser, settings)
-        ratios.append(r)
-        grays.append(gray)
-        records.append(record)
-    return np.stack(ratios), np.array(grays), records
+_DENOISER = None
 
 
-def photo_items(sources: dict, part: str, n: int, seed: int):
+def _load(model: str, threads: int) -> None:
+    global _DENOISER
+    torch.set_num_threads(threads)
+    _DENOISER = load_model(model)
+
+
+def _measure(item) -> tuple:
+    load, record = item
+    image = load_image(load) if isinstance(load, Path) else load
+    return (*domain.image_measures(image, _DENOISER, SETTINGS), record)
+
+
+SETTINGS = domain.DomainCalibration(domain.DEFAULT_TIMESTEPS, np.zeros(len(domain.DEFAULT_TIMESTEPS)),
+                                    np.ones(len(domain.DEFAULT_TIMESTEPS)), 0.0)  # the statistic's settings
+
+
+def measure(items, model: str, workers: int, threads: int) -> dict:
+    """Each ``(loader, record)`` item's ``ratios`` (N, T, R, C), ``colours`` (N, 6, R, C), ``gray``
+    (N,) and ``records``, measured by ``workers`` processes."""
+    items = list(items)
+    if workers > 1:
+        import multiprocessing
+
+        with multiprocessing.get_context("spawn").Pool(workers, _load, (model, threads)) as pool:
+            rows = pool.map(_measure, items, chunksize=4)
+    else:
+        _load(model, threads)
+        rows = [_measure(item) for item in items]
+    ratios, colours, gray, records = zip(*rows)
+    return {"ratios": np.stack(ratios), "colours": np.stack(colours), "gray": np.array(gray), "records": list(records)}
+
+
+def photo_items(sources: dict, n: int, seed: int):
+    """Each photo of ``{name: () -> PIL image}`` and its ``n - 1`` variants, as ``(tensor, record)``."""
     rng = np.random.default_rng(seed)
     for name in sorted(sources):
-        if part_of(name) != part:
-            continue
         for k, v in enumerate(variants(sources[name](), rng, n)):
             yield as_tensor(v), {"source": "photo", "kind": "photo", "scene": name, "size": f"{v.height}x{v.width}",
                                  "share": 1.0, "path": f"{name}#{k}"}
+
+
+def folder_photos(folder: Path | None) -> dict:
+    """``{name: () -> PIL RGB image}`` of the image files in ``folder``."""
+    files = sorted(f for f in folder.iterdir() if f.suffix.lower() in (".jpg", ".jpeg", ".png")) if folder else []
+    return {f.stem: (lambda f=f: smaller(Image.open(f).convert("RGB"))) for f in files}
+
+
+def features_of(measured: dict, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """The image summaries ``(N, F)`` of measured items."""
+    return np.stack([domain.image_features(r, c, g, mean, std)
+                     for r, c, g in zip(measured["ratios"], measured["colours"], measured["gray"])])
+
+
+def group_of(record: dict) -> str:
+    """Items that must stay in one fold: a photo's variants; a scene and its clean twin."""
+    return record["scene"] if record["source"] == "photo" else record["path"].replace("RUGD_clean-twins",
+                                                                                      "RUGD_frames-with-annotations")
+
+
+def logistic(C: float):
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    return make_pipeline(StandardScaler(), LogisticRegression(C=C, max_iter=5000))
+
+
+def cross_validated_logits(features: np.ndarray, foreign: np.ndarray, groups: list[str], C: float,
+                           folds: int) -> np.ndarray:
+    """Each item's log-odds from a model fitted on the folds without it (grouped)."""
+    from sklearn.model_selection import GroupKFold
+
+    out = np.zeros(len(features))
+    for train, held in GroupKFold(folds).split(features, foreign, groups):
+        out[held] = logistic(C).fit(features[train], foreign[train]).decision_function(features[held])
+    return out
 
 
 # --- the figures -------------------------------------------------------------------------------
@@ -203,9 +256,9 @@ def rate(flags: np.ndarray) -> dict:
     return {"k": k, "n": n, "rate": round(k / max(1, n), 4), "interval95": wilson(k, n)}
 
 
-def report(scores: np.ndarray, grays: np.ndarray, records: list[dict], threshold: float, gray_limit: float) -> dict:
-    """Rates of out-of-domain verdicts on every group of ``records``."""
-    out = (np.asarray(scores) > threshold) | (np.asarray(grays) > gray_limit)
+def report(out: np.ndarray, scores: np.ndarray, records: list[dict]) -> dict:
+    """Rates of out-of-domain verdicts ``out`` (N,) on every group of ``records``."""
+    out = np.asarray(out)
     kind = np.array([r["kind"] for r in records])
     source = np.array([r["source"] for r in records])
     size = np.array([r["size"] for r in records])
@@ -219,7 +272,11 @@ def report(scores: np.ndarray, grays: np.ndarray, records: list[dict], threshold
     figures = {name: rate(out[m]) for name, m in groups.items() if m.any()}
     figures["world flagged by size"] = {s: rate(out[world & (size == s)])
                                         for s in sorted(set(size[world]), key=lambda s: int(s.split("x")[0]))}
-    figures["photos missed"] = sorted({r["path"] for r, o in zip(records, out) if r["source"] == "photo" and not o})
+    photos = sorted({r["scene"] for r in records if r["source"] == "photo"})
+    figures["photos with a use missed"] = {p: int(sum(1 for r, o in zip(records, out) if r["scene"] == p and not o))
+                                           for p in photos
+                                           if any(r["scene"] == p and not o for r, o in zip(records, out))}
+    figures["photos missed"] = sorted(r["path"] for r, o in zip(records, out) if r["source"] == "photo" and not o)
     figures["world scenes flagged"] = [{"path": r["path"], "kind": r["kind"], "share": round(r["share"], 3),
                                         "score": round(float(s), 3)}
                                        for r, s, o in zip(records, scores, out) if r["source"] != "photo" and o]
@@ -230,75 +287,87 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default="default")
     parser.add_argument("--tune", nargs="+", required=True, help="world roots of the tuning part")
+    parser.add_argument("--tune-novel", nargs="*", default=[], help="novel-anomaly roots of the tuning part")
     parser.add_argument("--test", nargs="*", default=[], help="world roots of the test part")
     parser.add_argument("--novel", nargs="*", default=[], help="novel-anomaly roots of the test part")
+    parser.add_argument("--test-photos", type=Path, help="a folder of photos for the test part")
     parser.add_argument("--backgrounds", type=Path, default=Path("/usr/share/backgrounds"))
     parser.add_argument("--wallpapers", type=Path, default=Path("/usr/share/wallpapers"))
     parser.add_argument("--variants", type=int, default=6, help="uses of each photo (itself and random variants)")
-    parser.add_argument("--fit-share", type=float, default=0.6, help="share of the tune world-val scenes fitted")
-    parser.add_argument("--quantile", type=float, default=0.5, help="image score: this quantile of its patch scores")
-    parser.add_argument("--threshold-quantile", type=float, default=0.995,
-                        help="threshold: this quantile of the other tune scenes' image scores (without anomalies)")
+    parser.add_argument("--fit-share", type=float, default=0.6, help="share of the tune world-val scenes "
+                                                                     "whose patches give the ratios' moments")
+    parser.add_argument("--C", type=float, default=0.1, help="the logistic model's inverse regularisation")
+    parser.add_argument("--folds", type=int, default=5, help="folds of the cross-validated log-odds")
+    parser.add_argument("--threshold-quantile", type=float, default=0.998,
+                        help="threshold: this quantile of the cross-validated log-odds of the tune scenes "
+                             "without anomalies")
+    parser.add_argument("--patch-quantile", type=float, default=0.99,
+                        help="a patch is unlike the world above this quantile of the tune clean scenes' patches")
     parser.add_argument("--gray-limit", type=float, default=0.5,
                         help="out of domain where more than this share of the pixels has no colour")
-    parser.add_argument("--preblur", type=float, default=0.0,
-                        help="blur of the model-size input first, pixels (a fixed sharpness; 0: none, as shipped)")
     parser.add_argument("--limit", type=int, default=None, help="at most this many scenes of each world root")
     parser.add_argument("--out", type=Path, help="write the calibration here (domain.json)")
     parser.add_argument("--report", type=Path, help="write the figures here (JSON)")
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--workers", type=int, default=1, help="processes measuring the images")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
     started = time.perf_counter()
-    denoiser = load_model(args.model)
-    sources = photo_sources(args.backgrounds, args.wallpapers)
 
     tune_items = [item for root in args.tune for item in limited(world_items(Path(root), "world"), args.limit)]
-    n_t = len(domain.DEFAULT_TIMESTEPS)
-    settings = domain.DomainCalibration(domain.DEFAULT_TIMESTEPS, np.zeros(n_t), np.ones(n_t), 0.0,
-                                        preblur=args.preblur)
-    tune_ratios, tune_grays, tune_records = ratios_of(tune_items, denoiser, settings)
+    tune_items += [item for root in args.tune_novel for item in limited(world_items(Path(root), "novel"), args.limit)]
+    tune_items += list(photo_items(photo_sources(args.backgrounds, args.wallpapers), args.variants, 0))
+    tune = measure(tune_items, args.model, args.workers, args.threads)
+    records = tune["records"]
+    source = np.array([r["source"] for r in records])
     rng = np.random.default_rng(0)
-    val = np.array([r["scene"] == "world-val" for r in tune_records])
-    fitted = val & (rng.random(len(val)) < args.fit_share)
-    mean, std = domain.ratio_moments(tune_ratios[fitted])
-    scores = domain.image_scores(domain.patch_scores(tune_ratios, mean, std), args.quantile)
-    clean = np.array([r["kind"] in ("clean", "twin") for r in tune_records]) & ~fitted
-    threshold = float(np.quantile(scores[clean], args.threshold_quantile))
-    photo_ratios, photo_grays, photo_records = ratios_of(photo_items(sources, "tune", args.variants, 0), denoiser,
-                                                            settings)
-    photo_scores = domain.image_scores(domain.patch_scores(photo_ratios, mean, std), args.quantile)
-    held = [r for r, f in zip(tune_records, fitted) if not f] + photo_records
-    figures = {"threshold": threshold,
-               "tune": report(np.concatenate([scores[~fitted], photo_scores]),
-                              np.concatenate([tune_grays[~fitted], photo_grays]), held, threshold, args.gray_limit)}
+    fitted = np.array([r["scene"] == "world-val" and r["source"] == "world" for r in records]) \
+        & (rng.random(len(records)) < args.fit_share)
+    mean, std = domain.ratio_moments(tune["ratios"][fitted])
+    features = features_of(tune, mean, std)
+    foreign = (source == "photo").astype(int)
+    logits = cross_validated_logits(features, foreign, [group_of(r) for r in records], args.C, args.folds)
+    clean = np.array([r["kind"] in ("clean", "twin") for r in records])
+    threshold = float(np.quantile(logits[clean], args.threshold_quantile))
+    patches = domain.patch_scores(tune["ratios"][clean & ~fitted], mean, std)
+    patch_limit = float(np.quantile(patches, args.patch_quantile))
+    model = logistic(args.C).fit(features, foreign)
+    scaler, fit = model[0], model[-1]
+    command = "python experiments/domain_calibration.py " + " ".join(sys.argv[1:])
+    calibration = domain.DomainCalibration(domain.DEFAULT_TIMESTEPS, mean, std, threshold, fit.coef_[0],
+                                           float(fit.intercept_[0]), scaler.mean_, scaler.scale_, patch_limit,
+                                           gray_limit=args.gray_limit, model=args.model,
+                                           image_size=load_model(args.model).image_size)
+    tune_out = (logits > threshold) | (tune["gray"] > args.gray_limit)
+    figures = {"threshold": threshold, "patch_limit": patch_limit,
+               "tune (cross-validated)": report(tune_out, logits, records)}
 
     test_items = [item for root in args.test for item in limited(world_items(Path(root), "world"), args.limit)]
     test_items += [item for root in args.novel for item in limited(world_items(Path(root), "novel"), args.limit)]
     test_items += [(p, {"source": "example", "kind": "example", "scene": p.stem, "size": "", "share": 0.0,
                         "path": p.name})
                    for p in sorted(EXAMPLES.glob("world-*.png")) if not p.stem.endswith(("_mask", "_twin"))]
-    test_items += list(photo_items(sources, "test", args.variants, 1))
-    test_ratios, test_grays, test_records = ratios_of(test_items, denoiser, settings)
-    test_scores = domain.image_scores(domain.patch_scores(test_ratios, mean, std), args.quantile)
-    figures["test"] = report(test_scores, test_grays, test_records, threshold, args.gray_limit)
-    figures["photos"] = {"tune": sorted(n for n in sources if part_of(n) == "tune"),
-                         "test": sorted(n for n in sources if part_of(n) == "test")}
+    test_photos = folder_photos(args.test_photos)
+    test_items += list(photo_items(test_photos, args.variants, 1))
+    test = measure(test_items, args.model, args.workers, args.threads)
+    test_logits = calibration.logit(features_of(test, mean, std))
+    test_out = (test_logits > threshold) | (test["gray"] > args.gray_limit)
+    figures["test"] = report(test_out, test_logits, test["records"])
+    figures["photos"] = {"tune": sorted({r["scene"] for r in records if r["source"] == "photo"}),
+                         "test": sorted(test_photos)}
     figures["seconds"] = round(time.perf_counter() - started, 1)
-    checks = len(tune_items) + len(photo_records) + len(test_items)
-    figures["seconds_per_check"] = round(figures["seconds"] / checks, 3)  # including reading the file
-    command = "python experiments/domain_calibration.py " + " ".join(sys.argv[1:])
+    figures["seconds_per_check"] = round(figures["seconds"] * args.workers / (len(tune_items) + len(test_items)), 3)
     summary = {k: v for k, v in figures["test"].items() if isinstance(v, dict) and "rate" in v}
     print(json.dumps({"threshold": threshold, "test": summary}, indent=1))
     if args.report:
         args.report.write_text(json.dumps({"made_by": command, **figures}, indent=1) + "\n")
     if args.out:
-        info = {"made_by": command, "fit": f"{int(fitted.sum())} world-val scenes of the tune roots",
-                "threshold": f"{args.threshold_quantile} quantile of {int(clean.sum())} other tune scenes",
-                "test": summary}
-        calibration = domain.DomainCalibration(domain.DEFAULT_TIMESTEPS, mean, std, threshold, quantile=args.quantile,
-                                               gray_limit=args.gray_limit, preblur=args.preblur, model=args.model,
-                                               image_size=denoiser.image_size, info=info)
+        calibration.info = {"made_by": command,
+                            "fit": f"ratio moments: {int(fitted.sum())} world-val scenes of the tune roots; logistic "
+                                   f"model (C {args.C}): {int((source != 'photo').sum())} tune scenes against "
+                                   f"{int(foreign.sum())} photo uses",
+                            "threshold": f"{args.threshold_quantile} quantile of the {args.folds}-fold cross-validated "
+                                         f"log-odds of {int(clean.sum())} tune scenes without anomalies",
+                            "test": summary}
         print("wrote", calibration.save(args.out))
 
 

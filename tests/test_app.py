@@ -354,7 +354,7 @@ def test_teaching_endpoint(server):
 
 @pytest.mark.slow
 def test_out_of_domain_input_gets_a_notice_above_the_maps(tiny_model_dir, scene_png, tmp_path):
-    """With a domain.json beside the model that no input passes (threshold 0), the page puts the
+    """With a domain.json beside the model that no input passes (threshold -1), the page puts the
     banner above the maps, and the zip holds domain.json and map PNGs with the mark burned in."""
     import io
     import json
@@ -364,8 +364,8 @@ def test_out_of_domain_input_gets_a_notice_above_the_maps(tiny_model_dir, scene_
     from anomsynth.domain import DomainCalibration
 
     model = shutil.copytree(tiny_model_dir, tmp_path / "model")
-    timesteps = (49, 99, 199, 399)  # every patch ratio counts as far above the world's: nothing passes
-    DomainCalibration(timesteps, np.full(4, -50.0), np.ones(4), threshold=0.0, patch=4, model="tiny",
+    timesteps = (49, 99, 199, 399)  # log-odds 0 (no weights) above the threshold -1: nothing passes
+    DomainCalibration(timesteps, np.zeros(4), np.ones(4), threshold=-1.0, patch=4, model="tiny",
                       image_size=(16, 20)).save(model / "domain.json")
     demo = app.build_app(model=model, device="cpu", stream_every=0.0, examples_dir=None)
     with serving(demo) as url:

@@ -18,6 +18,7 @@ ENV = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1", GRADIO_ANALYTICS
 
 # script -> (its arguments at a toy size, what its output must contain). Fast: a few CPU seconds.
 FAST = {
+    "bench_domain.py": (["--repeats", "1"], "| photo 1200x1804 | OUT |"),
     "bench_eval.py": (["--size", "32x40", "--maps", "100"], "bootstrap (1,000 resamples"),
     "bench_train.py": (["--tiny"], "| 1 | channels_last |"),
 }

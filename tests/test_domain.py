@@ -18,11 +18,14 @@ from anomsynth.domain import (
     DomainReport,
     blur_denoise,
     check_domain,
+    feature_count,
+    foreign_logit,
     gray_share,
-    image_ratios,
-    image_scores,
+    image_features,
+    image_measures,
     load_domain_calibration,
     model_directory,
+    patch_colours,
     patch_scores,
     ratio_moments,
 )
@@ -59,9 +62,11 @@ def save_png(image: torch.Tensor, path: Path) -> Path:
 def test_the_builtin_model_ships_a_calibration(builtin):
     denoiser, calibration = builtin
     assert isinstance(calibration, DomainCalibration) and calibration.applies_to(denoiser)
-    assert calibration.image_size == (64, 80) and calibration.patch == 8 and calibration.threshold > 0
+    assert calibration.image_size == (64, 80) and calibration.patch == 8 and calibration.patch_limit > 0
     assert calibration.ratio_mean.shape == calibration.ratio_std.shape == (len(calibration.timesteps),)
-    assert 0 < calibration.quantile <= 0.5  # a minority of the image never decides the verdict
+    n = feature_count(len(calibration.timesteps))
+    assert calibration.weights.shape == calibration.feature_centre.shape == calibration.feature_scale.shape == (n,)
+    assert np.abs(calibration.weights).sum() > 0 and (calibration.feature_scale > 0).all()
     assert "experiments/domain_calibration.py" in calibration.info["made_by"]
 
 
@@ -69,7 +74,7 @@ def test_the_builtin_model_ships_a_calibration(builtin):
 def test_real_photos_are_out_of_domain(builtin, name):
     report = check_domain(photo(name), *builtin)
     assert isinstance(report, DomainReport)
-    assert report.in_domain is False and report.score > report.threshold and report.unlike >= 0.5
+    assert report.in_domain is False and report.score > report.threshold and 0 <= report.unlike <= 1
     assert "synthetic 64x80 off-road world" in report.message and "Try one of the examples" in report.message
     assert set(report.to_dict()) == KEYS and report.to_dict()["model"] == "default"
     assert report.patch_scores.shape == (8, 10)
@@ -88,7 +93,8 @@ def test_the_score_is_deterministic_and_does_not_depend_on_the_input_size(builti
     assert first == again
     for size in ((64, 80), (384, 480), (512, 640)):  # the model's size, and two upscaled copies
         other = check_domain(resize(image, size), *builtin)
-        assert abs(other.score - first.score) < 0.05 * first.threshold, (size, other.score, first.score)
+        margin = first.threshold - first.score  # how far inside the world the example is
+        assert abs(other.score - first.score) < 0.05 * margin, (size, other.score, first.score)
 
 
 def test_a_minority_of_foreign_content_passes_a_majority_does_not(builtin):
@@ -104,6 +110,8 @@ def test_a_minority_of_foreign_content_passes_a_majority_does_not(builtin):
 
 
 def test_patch_statistics_by_hand():
+    """The ratios' moments per timestep, a patch's score, an image's summary and the logistic
+    log-odds, on arrays worked by hand."""
     rng = np.random.default_rng(0)
     ratios = rng.normal(size=(500, 2, 4, 5)) * np.array([1.0, 2.0])[:, None, None] + np.array([0.0, 3.0])[:, None, None]
     mean, std = ratio_moments(ratios)  # per timestep over every image and patch
@@ -113,9 +121,32 @@ def test_patch_statistics_by_hand():
     one[0, 1, 2], one[1, 1, 2] = 2.0, 3.0 + 4.0  # 2 spreads above on both timesteps
     scores = patch_scores(one, np.array([0.0, 3.0]), np.array([1.0, 2.0]))
     assert scores.shape == (4, 5) and scores[1, 2] == pytest.approx(2.0) and scores[0, 0] == pytest.approx(-0.75)
-    assert image_scores(np.arange(10.0).reshape(2, 5), 0.5) == pytest.approx(4.5)
-    assert image_scores(np.arange(20.0).reshape(2, 2, 5), 0.0).tolist() == [0.0, 10.0]
+    ratios = np.stack([np.arange(20.0).reshape(4, 5), np.zeros((4, 5))])  # timestep 0: 0..19, timestep 1: 0
+    colours = np.zeros((6, 4, 5))
+    colours[0] = np.arange(20.0).reshape(4, 5)  # L 0..19, the rest 0
+    features = image_features(ratios, colours, 0.25, np.array([0.0, 0.0]), np.array([1.0, 2.0]))
+    assert features.shape == (feature_count(2),) == (2 * 4 + 4 + 12 + 6 + 1,)
+    np.testing.assert_allclose(features[:4], [1.9, 4.75, 9.5, 14.25])  # quantiles 0.1 .. 0.75 of 0..19
+    np.testing.assert_allclose(features[4:8], 0.0)  # timestep 1
+    np.testing.assert_allclose(features[8:12], [0.95, 2.375, 4.75, 7.125])  # of the patch scores (mean over t)
+    assert features[12] == pytest.approx(9.5) and features[18] == pytest.approx(np.arange(20.0).std())
+    np.testing.assert_allclose(features[24:30], [0.95, 0, 0, 18.05, 0, 0])  # L, a, b at 5 % then at 95 %
+    assert features[-1] == 0.25
+    centre, scale, weights = np.array([1.0, 2.0]), np.array([2.0, 4.0]), np.array([1.0, -1.0])
+    assert foreign_logit(np.array([5.0, 2.0]), centre, scale, weights, 0.5) == pytest.approx(2.5)
+    np.testing.assert_allclose(foreign_logit(np.array([[1.0, 6.0], [3.0, 2.0]]), centre, scale, weights, 0.0),
+                               [-1.0, 1.0])
 
+
+def test_patch_colours_of_flat_and_noisy_patches():
+    red = torch.zeros(3, 16, 24)
+    red[0] = 1.0
+    colours = patch_colours(red, 8)
+    assert colours.shape == (6, 2, 3)
+    np.testing.assert_allclose(colours[:3, 0, 0], [53.24, 80.09, 67.20], atol=0.01)  # CIELAB of sRGB red
+    np.testing.assert_allclose(colours[3:], np.log(0.5), atol=1e-4)  # no spread (up to rounding)
+    noisy = torch.rand(3, 16, 24)
+    assert (patch_colours(noisy, 8)[3] > np.log(5.0)).all()  # L spreads by far more than 5
 
 def test_the_generic_denoiser_and_the_gray_share():
     x = torch.rand(2, 3, 16, 20) * 2 - 1
@@ -127,12 +158,13 @@ def test_the_generic_denoiser_and_the_gray_share():
     assert gray_share(gray) == 1.0 and gray_share(torch.rand(3, 16, 20)) < 0.05
 
 
-def test_image_ratios_shape(builtin):
+def test_image_measures_shape(builtin):
     denoiser, calibration = builtin
-    ratios, gray = image_ratios(photo("coffee"), denoiser, calibration)
+    ratios, colours, gray = image_measures(photo("coffee"), denoiser, calibration)
     assert ratios.shape == (len(calibration.timesteps), 8, 10) and np.isfinite(ratios).all() and gray < 0.1
+    assert colours.shape == (6, 8, 10) and np.isfinite(colours).all()
     with pytest.raises(AnomsynthError, match=r"one \(3, H, W\) image"):
-        image_ratios(torch.rand(1, 3, 64, 80), denoiser)
+        image_measures(torch.rand(1, 3, 64, 80), denoiser)
 
 
 def test_a_grayscale_image_is_out_and_says_why(builtin):
@@ -157,9 +189,11 @@ def test_a_broken_or_old_calibration_is_one_clear_error(tmp_path):
     (tmp_path / "domain.json").write_text(json.dumps({"format": "something-else"}))
     with pytest.raises(AnomsynthError, match="not a domain calibration"):
         load_domain_calibration(tmp_path)
-    (tmp_path / "domain.json").write_text(json.dumps({"format": "anomsynth-domain", "version": 1}))
-    with pytest.raises(AnomsynthError, match="version 1 domain calibration; this anomsynth reads version 2"):
+    (tmp_path / "domain.json").write_text(json.dumps({"format": "anomsynth-domain", "version": 2}))
+    with pytest.raises(AnomsynthError, match="version 2 domain calibration; this anomsynth reads version 3"):
         load_domain_calibration(tmp_path)
+    with pytest.raises(AnomsynthError, match="needs 39 weights"):
+        DomainCalibration((49, 99, 199, 399), np.zeros(4), np.ones(4), 0.0, weights=np.zeros(5))
 
 
 def test_calibration_round_trip(builtin, tmp_path):
@@ -167,7 +201,10 @@ def test_calibration_round_trip(builtin, tmp_path):
     again = load_domain_calibration(calibration.save(tmp_path / "domain.json"))
     assert again.threshold == calibration.threshold and np.allclose(again.ratio_std, calibration.ratio_std)
     assert again.timesteps == calibration.timesteps and again.image_size == calibration.image_size
-    assert again.quantile == calibration.quantile and again.sigmas == calibration.sigmas
+    assert again.sigmas == calibration.sigmas and again.bias == calibration.bias
+    assert again.patch_limit == calibration.patch_limit and np.array_equal(again.weights, calibration.weights)
+    assert np.array_equal(again.feature_centre, calibration.feature_centre)
+    assert np.array_equal(again.feature_scale, calibration.feature_scale)
 
 
 def test_the_mark_is_burned_into_a_picture_of_any_size():

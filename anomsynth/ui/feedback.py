@@ -52,15 +52,19 @@ def domain_banner(report, paper=None):
         report = report.to_dict()
     if not report or report.get("in_domain", True):
         return gr.update(value="", visible=False)
-    score, threshold, unlike = report.get("score"), report.get("threshold"), report.get("unlike")
-    share = f"{100 * unlike:.0f} % of it looks unlike that world; " if isinstance(unlike, float) else ""
-    numbers = f"score {score:.3g} > threshold {threshold:.3g}" if isinstance(score, float) else ""
+    score, threshold, gray = report.get("score"), report.get("threshold"), report.get("gray")
+    if isinstance(gray, float) and isinstance(score, float) and score <= threshold:
+        why = f"a grayscale image: {100 * gray:.0f} % of its pixels have no colour"
+    elif isinstance(score, float):
+        why = f"its texture and colours are unlike the world's: score {score:.3g} > threshold {threshold:.3g}"
+    else:
+        why = "its texture and colours are unlike the world's"
     switch = (" Or set **Configuration** to the paper's (real CLIP, SAM and the authors' RUGD model, on this "
               "server)." if paper is not None and getattr(paper, "ready", False) else "")
     return gr.update(visible=True, value=(
         "### ⚠ Outside the model's world: its anomaly map means nothing here\n"
         "This demo's model knows only a synthetic 64×80 off-road world, and this image is not one of its scenes "
-        f"({share}{numbers}). **Try one of the examples.**{switch} Run still works; every map it draws is marked. "
+        f"({why}). **Try one of the examples.**{switch} Run still works; every map it draws is marked. "
         f"[What this means]({DOMAIN_HELP_ANCHOR})"))
 
 

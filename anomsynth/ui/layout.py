@@ -260,11 +260,13 @@ classes: trails, grass, trees, sky, and the objects that do not belong there). I
 toward that world, and the anomalies are what it had to change. On anything else (a real photo, a
 screenshot, a painting) it changes everything, so its map says nothing about anomalies.
 
-The domain check asks, before Run, whether **most of the image** looks like that world to the model:
-the image is noised and denoised by the model and by a plain blur, and in each of its 80 patches
-the model's error is compared with the blur's (content the model knows, it denoises better than a
-blur does). The image is out when half of its patches look unlike the world, or when it has no
-colour. An anomaly covers a minority of a scene, so a scene with a large object in it still passes.
+The domain check asks, before Run, whether the image **as a whole** looks like that world: the image
+is noised and denoised by the model and by a plain blur, and in each of its 80 patches the model's
+error is compared with the blur's (content the model knows, it denoises better than a blur does);
+each patch's colour is measured too. A small logistic model, fitted on world scenes against real
+photos, weighs the lower three quarters of the patches' errors and the colours' spread; the image
+is out when it says "not the world", or when the image has no colour. An anomaly covers a minority
+of a scene, so a scene with a large object in it passes (all but a few per cent of them).
 
 What it is not: a detector of real off-road scenes, or a promise that a map of a passing image is
 good. What to do with a real photo: pick one of the examples to see the method at work, or run the
