@@ -3,12 +3,14 @@
 Each run allocates and frees hundreds of MB of NumPy/PyTorch buffers from worker threads. glibc
 gives every thread that allocates its own arena (up to 8 per core) and returns freed pages to
 the system only from the top of a heap, so the resident size creeps up run after run although
-nothing is kept. :func:`limit_arenas` caps the arenas (``M_ARENA_MAX``, as the
-``MALLOC_ARENA_MAX`` environment variable does before start-up); :func:`release` hands free
+nothing is kept. :func:`limit_arenas` caps the arenas at 4 (``M_ARENA_MAX``, as the
+``MALLOC_ARENA_MAX`` environment variable does before start-up, which also overrides the 4):
+on a 2-core CPU, 50 runs from 10 clients grew the resident size by 34 % with glibc's own limit
+and by 1.6 % with 4, and a cap of 2 made every run's detect about 8 % slower than the library's
+(``benchmarks/bench_app.py``, ``benchmarks/bench_app_soak.py``). :func:`release` hands free
 pages back (``malloc_trim``). Handing them back costs the next run the time to fetch them again
 (the default detect ran up to about 10 % slower after it), so :class:`IdleTrimmer` does it only
 once the server has been quiet for a while, not between a visitor's runs.
-``benchmarks/bench_app_soak.py`` measures the resident size over many runs.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import threading
 
 log = logging.getLogger("anomsynth.app")
 M_ARENA_MAX = -8  # glibc's mallopt parameter number
+DEFAULT_ARENAS = 4  # fast as glibc's own limit, flat as a cap of 2 (the module's docstring)
 _libc = None
 
 
@@ -36,11 +39,11 @@ def _glibc():
 
 
 def limit_arenas(arenas: int | None = None) -> bool:
-    """Cap glibc's malloc arenas (default ``$MALLOC_ARENA_MAX`` or 2); True where it took effect."""
+    """Cap glibc's malloc arenas (default ``$MALLOC_ARENA_MAX`` or DEFAULT_ARENAS); True where it took effect."""
     libc = _glibc()
     if libc is None:
         return False
-    arenas = int(arenas or os.environ.get("MALLOC_ARENA_MAX", "2"))
+    arenas = int(arenas or os.environ.get("MALLOC_ARENA_MAX", DEFAULT_ARENAS))
     return bool(libc.mallopt(M_ARENA_MAX, arenas))
 
 
