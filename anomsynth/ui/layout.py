@@ -266,7 +266,8 @@ error is compared with the blur's (content the model knows, it denoises better t
 each patch's colour is measured too. A small logistic model, fitted on world scenes against real
 photos, weighs the lower three quarters of the patches' errors and the colours' spread; the image
 is out when it says "not the world", or when the image has no colour. An anomaly covers a minority
-of a scene, so a scene with a large object in it passes (all but a few per cent of them).
+of a scene, so most scenes with a large object in them pass (about nine in ten in the held-out
+test; fewer as the object covers more of the picture).
 
 What it is not: a detector of real off-road scenes, or a promise that a map of a passing image is
 good. What to do with a real photo: pick one of the examples to see the method at work, or run the
