@@ -378,7 +378,7 @@ def test_out_of_domain_input_gets_a_notice_above_the_maps(tiny_model_dir, scene_
         report = json.loads(archive.read("domain.json"))
         pictures = {name: np.asarray(Image.open(io.BytesIO(archive.read(f"{name}.png"))).convert("RGB"))
                     for name in ("anomaly_map", "anomaly_overlay", "rgb_difference", "input")}
-    assert report["in_domain"] is False and report["threshold"] == 0.0 and report["score"] > 0
+    assert report["in_domain"] is False and report["threshold"] == -1.0 and report["score"] == 0.0
     for name in ("anomaly_map", "anomaly_overlay", "rgb_difference"):
         assert (pictures[name][1] == [214, 39, 40]).all(-1).mean() > 0.5, name  # marked
     assert (pictures["input"][1] == [214, 39, 40]).all(-1).mean() < 0.5  # the input itself is not
