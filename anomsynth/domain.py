@@ -317,10 +317,9 @@ def image_features(ratios: np.ndarray, colours: np.ndarray, gray: float, mean: n
     (timestep-major), the same of the patch scores, the colours' mean and spread over the patches
     (six each), the COLOUR_QUANTILES of L, a and b over the patches (quantile-major), the gray
     share."""
-    standard = (ratios - mean[:, None, None]) / std[:, None, None]
-    flat = standard.reshape(len(ratios), -1)
-    per_t = np.quantile(flat, FEATURE_QUANTILES, axis=1).T.ravel()
-    overall = np.quantile(flat.mean(axis=0), FEATURE_QUANTILES)
+    standard = ((ratios - mean[:, None, None]) / std[:, None, None]).reshape(len(ratios), -1)
+    per_t = np.quantile(standard, FEATURE_QUANTILES, axis=1).T.ravel()
+    overall = np.quantile(patch_scores(ratios, mean, std), FEATURE_QUANTILES)
     c = colours.reshape(len(colours), -1)
     extremes = np.quantile(c[:3], COLOUR_QUANTILES, axis=1).ravel()
     return np.concatenate([per_t, overall, c.mean(axis=1), c.std(axis=1), extremes, [gray]])

@@ -33,6 +33,7 @@ import json
 import math
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -272,10 +273,8 @@ def report(out: np.ndarray, scores: np.ndarray, records: list[dict]) -> dict:
     figures = {name: rate(out[m]) for name, m in groups.items() if m.any()}
     figures["world flagged by size"] = {s: rate(out[world & (size == s)])
                                         for s in sorted(set(size[world]), key=lambda s: int(s.split("x")[0]))}
-    photos = sorted({r["scene"] for r in records if r["source"] == "photo"})
-    figures["photos with a use missed"] = {p: int(sum(1 for r, o in zip(records, out) if r["scene"] == p and not o))
-                                           for p in photos
-                                           if any(r["scene"] == p and not o for r, o in zip(records, out))}
+    missed = Counter(r["scene"] for r, o in zip(records, out) if r["source"] == "photo" and not o)
+    figures["photos with a use missed"] = dict(sorted(missed.items()))
     figures["photos missed"] = sorted(r["path"] for r, o in zip(records, out) if r["source"] == "photo" and not o)
     figures["world scenes flagged"] = [{"path": r["path"], "kind": r["kind"], "share": round(r["share"], 3),
                                         "score": round(float(s), 3)}
