@@ -22,11 +22,12 @@ The statistic (chosen on a tuning set of world scenes and photos, reported on a 
 4. The image's summary (:func:`image_features`): the lower and middle quantiles of its patch
    ratios (per t and averaged; the top quarter, where an anomaly sits, is left out), its colours'
    mean, spread and extremes over the patches, and its share of colourless pixels.
-5. The verdict: a logistic model of that summary (photo against world scene, fitted on the
-   tuning set) gives the log-odds that the image is not the world (:func:`foreign_logit`), out
-   of domain above the threshold (a high quantile of tuning world scenes' cross-validated
-   log-odds). A grayscale image (most pixels without colour) is out as well: the world renders in
-   colour.
+5. Two log-odds that the image is not the world: a logistic model of that summary
+   (:func:`foreign_logit`) and small convolutional nets that read the model-size image
+   (:mod:`anomsynth.domain_net`), both fitted on world scenes against photos. The score is their
+   weighted sum; out of domain above the threshold (a high quantile of the scores of world scenes
+   neither was fitted on). A grayscale image (most pixels without colour) is out as well: the
+   world renders in colour.
 
 The model's ``domain.json`` stores every choice; :class:`DomainReport` is the verdict.
 """
@@ -42,12 +43,13 @@ import torch
 import torch.nn.functional as F
 from torchvision.transforms.functional import gaussian_blur
 
+from anomsynth.domain_net import DomainNets, load_domain_net, net_logit, save_domain_net
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import resize, to_model_range
 
 CALIBRATION_NAME = "domain.json"
 FORMAT = "anomsynth-domain"
-VERSION = 3
+VERSION = 4
 DEFAULT_TIMESTEPS = (49, 99, 199, 399)  # code indices i = t - 1 of the denoising probes
 DEFAULT_SIGMAS = (0.5, 1.0, 1.5, 2.5, 4.0)  # the generic denoiser's blur widths (pixels at the model's size)
 DEFAULT_NOISE_SEED = 1234
@@ -60,12 +62,13 @@ GUIDE = "docs/domain.md"  # what the verdict means and what to do (in the app: i
 
 @dataclass(frozen=True)
 class DomainReport:
-    """The verdict on one input: ``score`` (the log-odds that it is not the model's world) above
-    ``threshold``, or a grayscale image, means out of domain.
+    """The verdict on one input: ``score`` (a weighted sum of two log-odds that it is not the
+    model's world) above ``threshold``, or a grayscale image, means out of domain.
 
     ``unlike`` is the share of the image's patches whose denoising ratio lies above the world's
     usual range (where it differs from the world), ``gray`` the share of its pixels without
-    colour, ``patch_scores`` the patches' ratio scores ``(rows, cols)``.
+    colour, ``patch_scores`` the patches' ratio scores ``(rows, cols)``; ``features_logit`` and
+    ``net_logit`` are the two log-odds the score sums (each times its weight).
     """
 
     in_domain: bool
@@ -76,10 +79,13 @@ class DomainReport:
     unlike: float = 0.0
     gray: float = 0.0
     patch_scores: np.ndarray | None = field(default=None, compare=False, repr=False)
+    features_logit: float = 0.0
+    net_logit: float = 0.0
 
     def to_dict(self) -> dict:
         return {"in_domain": self.in_domain, "score": self.score, "threshold": self.threshold,
-                "unlike": self.unlike, "gray": self.gray, "model": self.model, "message": self.message}
+                "unlike": self.unlike, "gray": self.gray, "features_logit": self.features_logit,
+                "net_logit": self.net_logit, "model": self.model, "message": self.message}
 
 
 def feature_count(timesteps: int, quantiles: int = len(FEATURE_QUANTILES)) -> int:
@@ -98,8 +104,10 @@ class DomainCalibration:
     """What a model's ``domain.json`` holds: the statistic's settings, the world's patch ratio mean
     and spread per timestep ``(T,)``, the logistic model of the image summary (its standardisation
     ``feature_centre`` / ``feature_scale`` and ``weights`` ``(F,)``, ``bias``; None: all zero) and
-    the threshold on its log-odds. ``patch_limit`` is the patch score above which a patch counts
-    as unlike the world (the report's ``unlike``)."""
+    the domain nets (``net_file`` beside ``domain.json``, loaded into ``net``; None: no nets) and the
+    threshold on the score ``feature_weight * logistic log-odds + net_weight * net log-odds``.
+    ``patch_limit`` is the patch score above which a patch counts as unlike the world (the
+    report's ``unlike``)."""
 
     timesteps: tuple[int, ...]
     ratio_mean: np.ndarray  # (T,)
@@ -118,6 +126,10 @@ class DomainCalibration:
     noise_seed: int = DEFAULT_NOISE_SEED
     image_size: tuple[int, int] | None = None  # (H, W) of the model it was made for
     info: dict = field(default_factory=dict)
+    feature_weight: float = 1.0
+    net_weight: float = 0.0
+    net_file: str | None = None  # the domain net's file name, beside domain.json
+    net: DomainNets | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self):
         n = feature_count(len(self.timesteps))
@@ -137,15 +149,25 @@ class DomainCalibration:
         """The log-odds that an image is not the world, of its summary ``(..., F)``."""
         return foreign_logit(features, self.feature_centre, self.feature_scale, self.weights, self.bias)
 
+    def net_logit(self, image: torch.Tensor) -> float:
+        """The domain nets' log-odds of a model-size image (3, h, w) in [0, 1]; 0 without nets."""
+        return net_logit(self.net, image) if self.net is not None else 0.0
+
+    def score(self, features_logit: float, net: float) -> float:
+        """The verdict's score from the two log-odds."""
+        return self.feature_weight * features_logit + self.net_weight * net
+
     def to_json(self) -> dict:
         return {"format": FORMAT, "version": VERSION, "model": self.model,
-                "statistic": "patch-denoising-ratio-and-colour-logistic",
+                "statistic": "patch-denoising-ratio-colour-logistic-and-net",
                 "image_size": list(self.image_size) if self.image_size else None, "patch": self.patch,
                 "timesteps": list(self.timesteps), "sigmas": list(self.sigmas), "noise_seed": self.noise_seed,
                 "ratio_mean": self.ratio_mean.tolist(), "ratio_std": self.ratio_std.tolist(),
                 "feature_quantiles": list(FEATURE_QUANTILES), "colour_quantiles": list(COLOUR_QUANTILES),
                 "feature_centre": self.feature_centre.tolist(), "feature_scale": self.feature_scale.tolist(),
-                "weights": self.weights.tolist(), "bias": self.bias, "threshold": self.threshold,
+                "weights": self.weights.tolist(), "bias": self.bias, "feature_weight": self.feature_weight,
+                "net": {"file": self.net_file, "weight": self.net_weight} if self.net_file else None,
+                "threshold": self.threshold,
                 "patch_limit": self.patch_limit, "gray_limit": self.gray_limit, "preblur": self.preblur,
                 "info": self.info}
 
@@ -165,17 +187,22 @@ class DomainCalibration:
         if mean.shape != (len(timesteps),) or std.shape != mean.shape or not (std > 0).all():
             raise AnomsynthError(f"{source}: ratio_mean / ratio_std need one value per timestep ({len(timesteps)}), "
                                  f"the spreads above 0")
+        net = data.get("net") or {}
         return cls(timesteps, mean, std, float(data["threshold"]), data.get("weights"), float(data.get("bias", 0.0)),
                    data.get("feature_centre"), data.get("feature_scale"), float(data.get("patch_limit", 1.0)),
                    tuple(float(x) for x in data.get("sigmas", DEFAULT_SIGMAS)), int(data.get("patch", DEFAULT_PATCH)),
                    float(data.get("gray_limit", 0.5)), float(data.get("preblur", 0.0)),
                    str(data.get("model", "default")),
                    int(data.get("noise_seed", DEFAULT_NOISE_SEED)),
-                   tuple(data["image_size"]) if data.get("image_size") else None, dict(data.get("info", {})))
+                   tuple(data["image_size"]) if data.get("image_size") else None, dict(data.get("info", {})),
+                   float(data.get("feature_weight", 1.0)), float(net.get("weight", 0.0)), net.get("file"))
 
     def save(self, path: str | Path) -> Path:
+        """Write ``domain.json`` to ``path`` and the net, if any, beside it."""
         path = Path(path)
         path.write_text(json.dumps(self.to_json(), indent=1) + "\n")
+        if self.net is not None and self.net_file:
+            save_domain_net(self.net, path.parent / self.net_file)
         return path
 
 
@@ -205,7 +232,10 @@ def load_domain_calibration(model_dir: str | Path | None) -> DomainCalibration |
         data = json.loads(path.read_text())
     except (OSError, ValueError) as error:
         raise AnomsynthError(f"cannot read domain calibration {path}: {error}") from None
-    return DomainCalibration.from_json(data, str(path))
+    calibration = DomainCalibration.from_json(data, str(path))
+    if calibration.net_file:
+        calibration.net = load_domain_net(path.parent / calibration.net_file)
+    return calibration
 
 
 # --- the patch ratios --------------------------------------------------------------------------
@@ -281,10 +311,10 @@ def patch_colours(image: torch.Tensor, patch: int = DEFAULT_PATCH) -> np.ndarray
     return torch.cat([mean, torch.log(spread + 0.5)]).numpy()
 
 
-def image_measures(image: torch.Tensor, denoiser,
-                   calibration: DomainCalibration | None = None) -> tuple[np.ndarray, np.ndarray, float]:
-    """``(ratios (T, R, C), colours (6, R, C), gray share)`` of a (3, H, W) image at any size, with
-    the calibration's settings (or the defaults)."""
+def image_measures(image: torch.Tensor, denoiser, calibration: DomainCalibration | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, float, torch.Tensor]:
+    """``(ratios (T, R, C), colours (6, R, C), gray share, the image at the model's size (3, h, w))``
+    of a (3, H, W) image at any size, with the calibration's settings (or the defaults)."""
     c = calibration
     small = model_input(image, denoiser.image_size or tuple(image.shape[-2:]))
     patch = c.patch if c else DEFAULT_PATCH
@@ -292,7 +322,7 @@ def image_measures(image: torch.Tensor, denoiser,
         raise AnomsynthError(f"the domain check needs a model of at least {patch}x{patch} pixels")
     ratios = denoising_ratios(soften(small, c.preblur if c else 0.0), denoiser, c.timesteps if c else DEFAULT_TIMESTEPS,
                               c.sigmas if c else DEFAULT_SIGMAS, c.noise_seed if c else DEFAULT_NOISE_SEED, patch)
-    return ratios, patch_colours(small, patch), gray_share(small)
+    return ratios, patch_colours(small, patch), gray_share(small), small
 
 
 # --- the statistic (pure functions of arrays) ----------------------------------------------------
@@ -345,13 +375,14 @@ def out_of_domain_message(model: str, size: tuple[int, int] | None, gray: bool) 
 
 def check_domain(image: torch.Tensor, denoiser, calibration: DomainCalibration) -> DomainReport:
     """Score one image ``(3, H, W)`` in [0, 1] (any size) against the model's world."""
-    ratios, colours, gray = image_measures(image, denoiser, calibration)
+    ratios, colours, gray, small = image_measures(image, denoiser, calibration)
     if ratios.shape[0] != len(calibration.ratio_mean):
         raise AnomsynthError(f"domain calibration has {len(calibration.ratio_mean)} timesteps, the check made "
                              f"{ratios.shape[0]}")
     scores = patch_scores(ratios, calibration.ratio_mean, calibration.ratio_std)
     features = image_features(ratios, colours, gray, calibration.ratio_mean, calibration.ratio_std)
-    score = float(calibration.logit(features))
+    features_logit, net = float(calibration.logit(features)), calibration.net_logit(small)
+    score = calibration.score(features_logit, net)
     unlike = float((scores > calibration.patch_limit).mean())
     grayscale = gray > calibration.gray_limit
     inside = bool(score <= calibration.threshold and not grayscale)
@@ -362,4 +393,5 @@ def check_domain(image: torch.Tensor, denoiser, calibration: DomainCalibration) 
     else:
         message = out_of_domain_message(calibration.model, size, grayscale and score <= calibration.threshold)
     return DomainReport(inside, round(score, 4), round(float(calibration.threshold), 4), calibration.model, message,
-                        round(unlike, 4), round(gray, 4), scores.astype(np.float32))
+                        round(unlike, 4), round(gray, 4), scores.astype(np.float32), round(features_logit, 4),
+                        round(net, 4))

@@ -1,28 +1,37 @@
 """Calibrate the built-in model's domain check (anomsynth/domain.py) and measure it on held-out data.
 
-Two parts, nothing shared between them:
+Three parts, nothing shared between them:
 
 * **tune**: world scenes of ``--tune`` roots (``python -m anomsynth world``, RUGD layout; several
-  render sizes) and novel-anomaly scenes of ``--tune-novel`` roots, and the photos found offline
-  (below). The world's patch ratio mean and spread per timestep are measured on a share of the
-  tune roots' ``world-val`` scenes; a logistic model of the image summaries (photo against world
-  scene) is fitted on everything; the threshold is the ``--threshold-quantile`` of the
-  cross-validated log-odds (grouped by photo and by scene) of the tune scenes without anomalies.
+  render sizes), novel-anomaly scenes of ``--tune-novel`` roots, and photos: those found offline
+  (below) and those in the ``--tune-photos`` folders. The world's patch ratio mean and spread per
+  timestep are measured on a share of the tune roots' ``world-val`` scenes; the logistic model of
+  the image summaries and the domain net (anomsynth/domain_net.py) are fitted here, photo against
+  world scene. The net sees each photo in ``--net-variants`` random variants and
+  ``--net-faded`` dark, faded or colourless ones.
+* **calibrate**: world scenes of ``--calibrate`` roots and novel-anomaly scenes of
+  ``--calibrate-novel`` roots, which neither model is fitted on. The weights of the two log-odds
+  in the score (``--net-share`` of it from the net, each divided by its spread on these scenes)
+  and the threshold (the ``--threshold-quantile`` of the scores of these scenes without
+  anomalies) are set here. Photos of ``--validation-photos`` (none fitted) are scored here too:
+  the figure a choice of settings is judged by.
 * **test**: world scenes of ``--test`` roots (fresh seeds, sizes 64x80 to 512x640), novel-anomaly
   scenes of ``--novel`` roots (``python -m anomsynth novel``), the bundled examples, and the
   photos in ``--test-photos`` (a folder of photos no choice was made on). Reported: photos out,
   world scenes flagged (by kind and size; scenes whose anomalies cover more than 10 % of the
   pixels apart), examples flagged, each with its Wilson 95 % interval.
 
-The tune photos: those scikit-image, scikit-learn and matplotlib ship, and the wallpaper photos of
-Debian's packages (``apt-get install --no-install-recommends plasma-workspace-wallpapers
+The photos found offline: those scikit-image, scikit-learn and matplotlib ship, and the wallpaper
+photos of Debian's packages (``apt-get install --no-install-recommends plasma-workspace-wallpapers
 lomiri-wallpapers-16.04 lomiri-wallpapers-20.04 mate-backgrounds``; ``--backgrounds`` and
-``--wallpapers`` point elsewhere). Each photo, tune or test, is used as it is and in
-``--variants - 1`` random variants (crop, rescale to a long side of 80 to 1024 pixels, blur,
-brightness and contrast, noise, JPEG quality 30 to 95).
+``--wallpapers`` point elsewhere); the package photo sets of ``experiments/domain_photos.py``.
+Each photo, tune, validation or test, is scored as it is and in ``--variants - 1`` random variants
+(crop, rescale to a long side of 80 to 1024 pixels, blur, brightness and contrast, noise, JPEG
+quality 30 to 95).
 
-    python experiments/domain_calibration.py --tune DIR... --test DIR... --novel DIR... \\
-        --test-photos DIR --out assets/default-model/domain.json --report docs/experiments/domain-check.json
+    python experiments/domain_calibration.py --tune DIR... --calibrate DIR... --test DIR... \\
+        --novel DIR... --test-photos DIR --out assets/default-model/domain.json \\
+        --report docs/experiments/domain-check.json
 """
 
 from __future__ import annotations
@@ -44,6 +53,7 @@ from PIL import Image, ImageFilter  # noqa: E402
 
 from anomsynth import domain  # noqa: E402
 from anomsynth.diffusion.loaders import load_model  # noqa: E402
+from anomsynth.domain_net import NET_NAME, DomainNet, DomainNets  # noqa: E402
 from anomsynth.imageio import load_image  # noqa: E402
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "assets" / "examples"
@@ -130,6 +140,24 @@ def variants(picture: Image.Image, rng: np.random.Generator, n: int) -> list[Ima
     return out
 
 
+def faded_variants(picture: Image.Image, rng: np.random.Generator, n: int) -> list[Image.Image]:
+    """``n`` variants that are, in turn, darkened (gamma 1.8 to 3.5), nearly colourless (saturation
+    0 to 0.35) and washed out (contrast 0.3 to 0.6): kinds of photo the package photos have few of."""
+    out = []
+    for k in range(n):
+        a = np.asarray(variants(picture, rng, 2)[1]).astype(np.float32) / 255
+        if k % 3 == 0:
+            a = a ** rng.uniform(1.8, 3.5)
+        elif k % 3 == 1:
+            gray = a.mean(axis=2, keepdims=True)
+            a = gray + rng.uniform(0.0, 0.35) * (a - gray)
+        else:
+            c = rng.uniform(0.3, 0.6)
+            a = 1 - c * (1 - a) if rng.random() < 0.5 else a * c + rng.uniform(0, 0.2)
+        out.append(Image.fromarray(np.clip(a * 255, 0, 255).astype(np.uint8)))
+    return out
+
+
 def as_tensor(picture: Image.Image) -> torch.Tensor:
     return torch.from_numpy(np.asarray(picture.convert("RGB")).copy()).permute(2, 0, 1).float() / 255
 
@@ -170,7 +198,13 @@ def _load(model: str, threads: int) -> None:
 def _measure(item) -> tuple:
     load, record = item
     image = load_image(load) if isinstance(load, Path) else load
-    return (*domain.image_measures(image, _DENOISER, SETTINGS), record)
+    ratios, colours, gray, small = domain.image_measures(image, _DENOISER, SETTINGS)
+    return ratios, colours, gray, as_bytes(small), record
+
+
+def as_bytes(image: torch.Tensor) -> np.ndarray:
+    """(3, h, w) in [0, 1] -> uint8 (3, h, w): the model-size image, kept for the net."""
+    return (image * 255).round().clamp(0, 255).to(torch.uint8).numpy()
 
 
 SETTINGS = domain.DomainCalibration(domain.DEFAULT_TIMESTEPS, np.zeros(len(domain.DEFAULT_TIMESTEPS)),
@@ -179,7 +213,8 @@ SETTINGS = domain.DomainCalibration(domain.DEFAULT_TIMESTEPS, np.zeros(len(domai
 
 def measure(items, model: str, workers: int, threads: int) -> dict:
     """Each ``(loader, record)`` item's ``ratios`` (N, T, R, C), ``colours`` (N, 6, R, C), ``gray``
-    (N,) and ``records``, measured by ``workers`` processes."""
+    (N,), ``small`` (N, 3, h, w) uint8 (the model-size image) and ``records``, measured by
+    ``workers`` processes."""
     items = list(items)
     if workers > 1:
         import multiprocessing
@@ -189,8 +224,9 @@ def measure(items, model: str, workers: int, threads: int) -> dict:
     else:
         _load(model, threads)
         rows = [_measure(item) for item in items]
-    ratios, colours, gray, records = zip(*rows)
-    return {"ratios": np.stack(ratios), "colours": np.stack(colours), "gray": np.array(gray), "records": list(records)}
+    ratios, colours, gray, small, records = zip(*rows)
+    return {"ratios": np.stack(ratios), "colours": np.stack(colours), "gray": np.array(gray), "small": np.stack(small),
+            "records": list(records)}
 
 
 def photo_items(sources: dict, n: int, seed: int):
@@ -202,10 +238,60 @@ def photo_items(sources: dict, n: int, seed: int):
                                  "share": 1.0, "path": f"{name}#{k}"}
 
 
-def folder_photos(folder: Path | None) -> dict:
-    """``{name: () -> PIL RGB image}`` of the image files in ``folder``."""
-    files = sorted(f for f in folder.iterdir() if f.suffix.lower() in (".jpg", ".jpeg", ".png")) if folder else []
+def folder_photos(*folders: Path | None) -> dict:
+    """``{name: () -> PIL RGB image}`` of the image files in ``folders``."""
+    files = sorted(f for folder in folders if folder for f in folder.iterdir()
+                   if f.suffix.lower() in (".jpg", ".jpeg", ".png"))
     return {f.stem: (lambda f=f: smaller(Image.open(f).convert("RGB"))) for f in files}
+
+
+def net_photos(sources: dict, size: tuple[int, int], n: int, faded: int, seed: int) -> np.ndarray:
+    """The net's photo samples: each photo in ``n`` random and ``faded`` faded variants at the
+    model's ``size``, uint8 ``(N, 3, h, w)``."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for name in sorted(sources):
+        picture = sources[name]()
+        for v in variants(picture, rng, n) + faded_variants(picture, rng, faded):
+            out.append(as_bytes(domain.model_input(as_tensor(v), size)))
+    return np.stack(out)
+
+
+def train_net(world: np.ndarray, photos: np.ndarray, epochs: int, seed: int, keep: float,
+              batch: int = 64, rate: float = 2e-3) -> DomainNet:
+    """A domain net fitted on uint8 model-size images ``(N, 3, h, w)``, world scenes against photos
+    (the classes weighted equal; each image mirrored at random)."""
+    torch.manual_seed(seed)
+    x = torch.from_numpy(np.concatenate([world, photos])).float() / 255
+    y = torch.cat([torch.zeros(len(world)), torch.ones(len(photos))])
+    net = DomainNet(keep=keep)
+    optimiser = torch.optim.AdamW(net.parameters(), rate, weight_decay=1e-3)
+    steps = epochs * math.ceil(len(x) / batch)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, rate, total_steps=steps)
+    loss_of = torch.nn.BCEWithLogitsLoss(pos_weight=torch.tensor(len(world) / len(photos)))
+    for epoch in range(epochs):
+        net.train()
+        order, total = torch.randperm(len(x)), 0.0
+        for start in range(0, len(x), batch):
+            chosen = order[start:start + batch]
+            images = x[chosen].clone()
+            mirrored = torch.rand(len(chosen)) < 0.5
+            images[mirrored] = images[mirrored].flip(-1)
+            loss = loss_of(net(images * 2 - 1), y[chosen])
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            schedule.step()
+            total += loss.item() * len(chosen)
+        print(f"domain net epoch {epoch + 1}/{epochs}: loss {total / len(x):.4f}", flush=True)
+    return net.eval()
+
+
+@torch.no_grad()
+def net_logits(net: torch.nn.Module, small: np.ndarray) -> np.ndarray:
+    """The net's log-odds ``(N,)`` of uint8 model-size images ``(N, 3, h, w)``."""
+    x = torch.from_numpy(small).float() / 255 * 2 - 1
+    return torch.cat([net(x[i:i + 256]) for i in range(0, len(x), 256)]).double().numpy()
 
 
 def features_of(measured: dict, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
@@ -214,29 +300,12 @@ def features_of(measured: dict, mean: np.ndarray, std: np.ndarray) -> np.ndarray
                      for r, c, g in zip(measured["ratios"], measured["colours"], measured["gray"])])
 
 
-def group_of(record: dict) -> str:
-    """Items that must stay in one fold: a photo's variants; a scene and its clean twin."""
-    return record["scene"] if record["source"] == "photo" else record["path"].replace("RUGD_clean-twins",
-                                                                                      "RUGD_frames-with-annotations")
-
-
 def logistic(C: float):
     from sklearn.linear_model import LogisticRegression
     from sklearn.pipeline import make_pipeline
     from sklearn.preprocessing import StandardScaler
 
     return make_pipeline(StandardScaler(), LogisticRegression(C=C, max_iter=5000))
-
-
-def cross_validated_logits(features: np.ndarray, foreign: np.ndarray, groups: list[str], C: float,
-                           folds: int) -> np.ndarray:
-    """Each item's log-odds from a model fitted on the folds without it (grouped)."""
-    from sklearn.model_selection import GroupKFold
-
-    out = np.zeros(len(features))
-    for train, held in GroupKFold(folds).split(features, foreign, groups):
-        out[held] = logistic(C).fit(features[train], foreign[train]).decision_function(features[held])
-    return out
 
 
 # --- the figures -------------------------------------------------------------------------------
@@ -285,8 +354,13 @@ def report(out: np.ndarray, scores: np.ndarray, records: list[dict]) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default="default")
-    parser.add_argument("--tune", nargs="+", required=True, help="world roots of the tuning part")
-    parser.add_argument("--tune-novel", nargs="*", default=[], help="novel-anomaly roots of the tuning part")
+    parser.add_argument("--tune", nargs="+", required=True, help="world roots the two models are fitted on")
+    parser.add_argument("--tune-novel", nargs="*", default=[], help="novel-anomaly roots of the tune part")
+    parser.add_argument("--tune-photos", nargs="*", type=Path, default=[], help="folders of more tune photos")
+    parser.add_argument("--calibrate", nargs="+", required=True,
+                        help="world roots that set the score's weights and the threshold")
+    parser.add_argument("--calibrate-novel", nargs="*", default=[], help="novel-anomaly roots of the calibrate part")
+    parser.add_argument("--validation-photos", type=Path, help="a folder of photos scored with the calibrate part")
     parser.add_argument("--test", nargs="*", default=[], help="world roots of the test part")
     parser.add_argument("--novel", nargs="*", default=[], help="novel-anomaly roots of the test part")
     parser.add_argument("--test-photos", type=Path, help="a folder of photos for the test part")
@@ -296,78 +370,119 @@ def main() -> None:
     parser.add_argument("--fit-share", type=float, default=0.6, help="share of the tune world-val scenes "
                                                                      "whose patches give the ratios' moments")
     parser.add_argument("--C", type=float, default=0.1, help="the logistic model's inverse regularisation")
-    parser.add_argument("--folds", type=int, default=5, help="folds of the cross-validated log-odds")
+    parser.add_argument("--net-variants", type=int, default=40, help="random variants of each tune photo for the net")
+    parser.add_argument("--net-faded", type=int, default=9, help="dark, faded or colourless variants for the net")
+    parser.add_argument("--net-epochs", type=int, default=16)
+    parser.add_argument("--net-keep", type=float, default=0.75,
+                        help="a net's score: the mean of this share of its lowest location log-odds")
+    parser.add_argument("--nets", type=int, default=3, help="nets averaged (fitted alike, seeds seed, seed + 1, ...)")
+    parser.add_argument("--net-share", type=float, default=0.7, help="the nets' share of the score")
+    parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threshold-quantile", type=float, default=0.998,
-                        help="threshold: this quantile of the cross-validated log-odds of the tune scenes "
-                             "without anomalies")
+                        help="threshold: this quantile of the scores of the calibrate scenes without anomalies")
     parser.add_argument("--patch-quantile", type=float, default=0.99,
                         help="a patch is unlike the world above this quantile of the tune clean scenes' patches")
     parser.add_argument("--gray-limit", type=float, default=0.5,
                         help="out of domain where more than this share of the pixels has no colour")
     parser.add_argument("--limit", type=int, default=None, help="at most this many scenes of each world root")
-    parser.add_argument("--out", type=Path, help="write the calibration here (domain.json)")
+    parser.add_argument("--out", type=Path, help="write the calibration here (domain.json; the net beside it)")
     parser.add_argument("--report", type=Path, help="write the figures here (JSON)")
     parser.add_argument("--workers", type=int, default=1, help="processes measuring the images")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
     args = parser.parse_args()
     started = time.perf_counter()
+    size = tuple(load_model(args.model).image_size)
 
-    tune_items = [item for root in args.tune for item in limited(world_items(Path(root), "world"), args.limit)]
-    tune_items += [item for root in args.tune_novel for item in limited(world_items(Path(root), "novel"), args.limit)]
-    tune_items += list(photo_items(photo_sources(args.backgrounds, args.wallpapers), args.variants, 0))
-    tune = measure(tune_items, args.model, args.workers, args.threads)
+    def world(roots, novel_roots) -> list:
+        items = [item for root in roots for item in limited(world_items(Path(root), "world"), args.limit)]
+        return items + [item for root in novel_roots for item in limited(world_items(Path(root), "novel"), args.limit)]
+
+    # tune: the ratio moments, the logistic model, the net
+    tune_photos = photo_sources(args.backgrounds, args.wallpapers) | folder_photos(*args.tune_photos)
+    tune = measure(world(args.tune, args.tune_novel) + list(photo_items(tune_photos, args.variants, args.seed)),
+                   args.model, args.workers, args.threads)
     records = tune["records"]
     source = np.array([r["source"] for r in records])
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(args.seed)
     fitted = np.array([r["scene"] == "world-val" and r["source"] == "world" for r in records]) \
         & (rng.random(len(records)) < args.fit_share)
     mean, std = domain.ratio_moments(tune["ratios"][fitted])
-    features = features_of(tune, mean, std)
     foreign = (source == "photo").astype(int)
-    logits = cross_validated_logits(features, foreign, [group_of(r) for r in records], args.C, args.folds)
-    clean = np.array([r["kind"] in ("clean", "twin") for r in records])
-    threshold = float(np.quantile(logits[clean], args.threshold_quantile))
-    patches = domain.patch_scores(tune["ratios"][clean & ~fitted], mean, std)
-    patch_limit = float(np.quantile(patches, args.patch_quantile))
-    model = logistic(args.C).fit(features, foreign)
+    model = logistic(args.C).fit(features_of(tune, mean, std), foreign)
     scaler, fit = model[0], model[-1]
-    command = "python experiments/domain_calibration.py " + " ".join(sys.argv[1:])
-    calibration = domain.DomainCalibration(domain.DEFAULT_TIMESTEPS, mean, std, threshold, fit.coef_[0],
+    clean = np.array([r["kind"] in ("clean", "twin") for r in records])
+    patch_limit = float(np.quantile(domain.patch_scores(tune["ratios"][clean & ~fitted], mean, std),
+                                    args.patch_quantile))
+    torch.set_num_threads(max(1, args.workers * args.threads))
+    photos = net_photos(tune_photos, size, args.net_variants, args.net_faded, args.seed)
+    net = DomainNets([train_net(tune["small"][source != "photo"], photos, args.net_epochs, args.seed + k, args.net_keep)
+                      for k in range(args.nets)])
+    calibration = domain.DomainCalibration(domain.DEFAULT_TIMESTEPS, mean, std, 0.0, fit.coef_[0],
                                            float(fit.intercept_[0]), scaler.mean_, scaler.scale_, patch_limit,
-                                           gray_limit=args.gray_limit, model=args.model,
-                                           image_size=load_model(args.model).image_size)
-    tune_out = (logits > threshold) | (tune["gray"] > args.gray_limit)
-    figures = {"threshold": threshold, "patch_limit": patch_limit,
-               "tune (cross-validated)": report(tune_out, logits, records)}
+                                           gray_limit=args.gray_limit, model=args.model, image_size=size,
+                                           net_file=NET_NAME, net=net)
 
-    test_items = [item for root in args.test for item in limited(world_items(Path(root), "world"), args.limit)]
-    test_items += [item for root in args.novel for item in limited(world_items(Path(root), "novel"), args.limit)]
+    def scored(measured: dict) -> tuple[np.ndarray, np.ndarray]:
+        """The two log-odds ``(N,)`` each of measured items."""
+        return calibration.logit(features_of(measured, mean, std)), net_logits(net, measured["small"])
+
+    # calibrate: the weights of the two log-odds and the threshold
+    validation = folder_photos(args.validation_photos)
+    held = measure(world(args.calibrate, args.calibrate_novel) + list(photo_items(validation, args.variants,
+                                                                                   args.seed + 1)),
+                   args.model, args.workers, args.threads)
+    features_logit, net_logit = scored(held)
+    held_clean = np.array([r["kind"] in ("clean", "twin") for r in held["records"]])
+    held_gray = held["gray"] > args.gray_limit
+
+    def weighed(share: float) -> tuple[float, float, float, np.ndarray]:
+        """The weights, threshold and scores of the calibrate part with the nets' ``share``."""
+        weights = ((1 - share) / features_logit[held_clean].std(), share / net_logit[held_clean].std())
+        scores = weights[0] * features_logit + weights[1] * net_logit
+        return (*weights, float(np.quantile(scores[held_clean], args.threshold_quantile)), scores)
+
+    calibration.feature_weight, calibration.net_weight, threshold, held_scores = weighed(args.net_share)
+    calibration.threshold = threshold
+    figures = {"threshold": threshold, "feature_weight": calibration.feature_weight,
+               "net_weight": calibration.net_weight, "patch_limit": patch_limit,
+               "calibrate": report((held_scores > threshold) | held_gray, held_scores, held["records"])}
+    figures["calibrate by the nets' share"] = {}
+    for share in (0.0, 0.3, 0.5, 0.7, 1.0):  # each with its own threshold: how the two cues combine
+        *_, limit, scores = weighed(share)
+        figures["calibrate by the nets' share"][str(share)] = {
+            k: v for k, v in report((scores > limit) | held_gray, scores, held["records"]).items()
+            if isinstance(v, dict) and "rate" in v}
+
+    # test
+    test_items = world(args.test, args.novel)
     test_items += [(p, {"source": "example", "kind": "example", "scene": p.stem, "size": "", "share": 0.0,
                         "path": p.name})
                    for p in sorted(EXAMPLES.glob("world-*.png")) if not p.stem.endswith(("_mask", "_twin"))]
     test_photos = folder_photos(args.test_photos)
-    test_items += list(photo_items(test_photos, args.variants, 1))
+    test_items += list(photo_items(test_photos, args.variants, args.seed + 2))
     test = measure(test_items, args.model, args.workers, args.threads)
-    test_logits = calibration.logit(features_of(test, mean, std))
-    test_out = (test_logits > threshold) | (test["gray"] > args.gray_limit)
-    figures["test"] = report(test_out, test_logits, test["records"])
-    figures["photos"] = {"tune": sorted({r["scene"] for r in records if r["source"] == "photo"}),
-                         "test": sorted(test_photos)}
+    test_scores = calibration.score(*scored(test))
+    figures["test"] = report((test_scores > threshold) | (test["gray"] > args.gray_limit), test_scores,
+                             test["records"])
+    figures["photos"] = {"tune": sorted(tune_photos), "validation": sorted(validation), "test": sorted(test_photos)}
     figures["seconds"] = round(time.perf_counter() - started, 1)
-    figures["seconds_per_check"] = round(figures["seconds"] * args.workers / (len(tune_items) + len(test_items)), 3)
-    summary = {k: v for k, v in figures["test"].items() if isinstance(v, dict) and "rate" in v}
-    print(json.dumps({"threshold": threshold, "test": summary}, indent=1))
+    summary = {part: {k: v for k, v in figures[part].items() if isinstance(v, dict) and "rate" in v}
+               for part in ("calibrate", "test")}
+    print(json.dumps({"threshold": threshold, **summary}, indent=1))
+    command = "python experiments/domain_calibration.py " + " ".join(sys.argv[1:])
     if args.report:
         args.report.write_text(json.dumps({"made_by": command, **figures}, indent=1) + "\n")
     if args.out:
         calibration.info = {"made_by": command,
                             "fit": f"ratio moments: {int(fitted.sum())} world-val scenes of the tune roots; logistic "
-                                   f"model (C {args.C}): {int((source != 'photo').sum())} tune scenes against "
-                                   f"{int(foreign.sum())} photo uses",
-                            "threshold": f"{args.threshold_quantile} quantile of the {args.folds}-fold cross-validated "
-                                         f"log-odds of {int(clean.sum())} tune scenes without anomalies",
-                            "test": summary}
-        print("wrote", calibration.save(args.out))
+                                   f"model (C {args.C}) and domain net: {int((source != 'photo').sum())} tune scenes "
+                                   f"against {len(tune_photos)} photos ({int(foreign.sum())} uses; the net "
+                                   f"{len(photos)} variants)",
+                            "threshold": f"{args.threshold_quantile} quantile of the scores of "
+                                         f"{int(held_clean.sum())} calibrate scenes without anomalies; the net's share "
+                                         f"of the score {args.net_share}",
+                            "test": summary["test"]}
+        print("wrote", calibration.save(args.out), "and", args.out.parent / NET_NAME)
 
 
 def limited(items, limit: int | None):

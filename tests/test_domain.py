@@ -29,6 +29,7 @@ from anomsynth.domain import (
     patch_scores,
     ratio_moments,
 )
+from anomsynth.domain_net import NET_NAME, DomainNet, DomainNets, load_domain_net, save_domain_net
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import load_image, resize
 from anomsynth.pipeline import Detector, DetectorConfig
@@ -36,7 +37,7 @@ from anomsynth.viz import mark
 
 EXAMPLES = sorted(p for p in (Path(__file__).parents[1] / "assets" / "examples").glob("world-*.png")
                   if not p.stem.endswith(("_mask", "_twin")))
-KEYS = {"in_domain", "score", "threshold", "unlike", "gray", "model", "message"}
+KEYS = {"in_domain", "score", "threshold", "unlike", "gray", "features_logit", "net_logit", "model", "message"}
 
 
 @pytest.fixture(scope="module")
@@ -67,6 +68,8 @@ def test_the_builtin_model_ships_a_calibration(builtin):
     n = feature_count(len(calibration.timesteps))
     assert calibration.weights.shape == calibration.feature_centre.shape == calibration.feature_scale.shape == (n,)
     assert np.abs(calibration.weights).sum() > 0 and (calibration.feature_scale > 0).all()
+    assert isinstance(calibration.net, DomainNets) and calibration.net_file == NET_NAME
+    assert calibration.net_weight > 0 and calibration.feature_weight > 0
     assert "experiments/domain_calibration.py" in calibration.info["made_by"]
 
 
@@ -160,8 +163,9 @@ def test_the_generic_denoiser_and_the_gray_share():
 
 def test_image_measures_shape(builtin):
     denoiser, calibration = builtin
-    ratios, colours, gray = image_measures(photo("coffee"), denoiser, calibration)
+    ratios, colours, gray, small = image_measures(photo("coffee"), denoiser, calibration)
     assert ratios.shape == (len(calibration.timesteps), 8, 10) and np.isfinite(ratios).all() and gray < 0.1
+    assert small.shape == (3, 64, 80) and 0 <= float(small.min()) and float(small.max()) <= 1
     assert colours.shape == (6, 8, 10) and np.isfinite(colours).all()
     with pytest.raises(AnomsynthError, match=r"one \(3, H, W\) image"):
         image_measures(torch.rand(1, 3, 64, 80), denoiser)
@@ -190,7 +194,7 @@ def test_a_broken_or_old_calibration_is_one_clear_error(tmp_path):
     with pytest.raises(AnomsynthError, match="not a domain calibration"):
         load_domain_calibration(tmp_path)
     (tmp_path / "domain.json").write_text(json.dumps({"format": "anomsynth-domain", "version": 2}))
-    with pytest.raises(AnomsynthError, match="version 2 domain calibration; this anomsynth reads version 3"):
+    with pytest.raises(AnomsynthError, match="version 2 domain calibration; this anomsynth reads version 4"):
         load_domain_calibration(tmp_path)
     with pytest.raises(AnomsynthError, match="needs 39 weights"):
         DomainCalibration((49, 99, 199, 399), np.zeros(4), np.ones(4), 0.0, weights=np.zeros(5))
@@ -205,6 +209,45 @@ def test_calibration_round_trip(builtin, tmp_path):
     assert again.patch_limit == calibration.patch_limit and np.array_equal(again.weights, calibration.weights)
     assert np.array_equal(again.feature_centre, calibration.feature_centre)
     assert np.array_equal(again.feature_scale, calibration.feature_scale)
+    assert (again.net_weight, again.feature_weight) == (calibration.net_weight, calibration.feature_weight)
+    assert (tmp_path / NET_NAME).is_file()
+    image = photo("coffee")[:, :64, :80]
+    assert again.net_logit(image) == calibration.net_logit(image) != 0
+    (tmp_path / NET_NAME).unlink()
+    with pytest.raises(AnomsynthError, match=f"names a net {NET_NAME} that is not in"):
+        load_domain_calibration(tmp_path)
+
+
+def test_a_net_keeps_its_lowest_location_log_odds_and_nets_average(tmp_path):
+    torch.manual_seed(0)
+    first, second = DomainNet(keep=0.25).eval(), DomainNet(keep=0.25).eval()
+    x = torch.rand(2, 3, 64, 80) * 2 - 1
+    with torch.no_grad():
+        locations = first.location_logits(x)  # (2, 8, 10)
+        assert locations.shape == (2, 8, 10)
+        lowest = locations.flatten(1).sort(dim=1).values[:, :20].mean(dim=1)
+        torch.testing.assert_close(first(x), lowest)
+        nets = DomainNets([first, second]).eval()
+        torch.testing.assert_close(nets(x), (first(x) + second(x)) / 2)
+    again = load_domain_net(save_domain_net(nets, tmp_path / "net.safetensors"))
+    assert again.keep == 0.25 and again.channels == first.channels and len(again.members) == 2
+    with torch.no_grad():
+        torch.testing.assert_close(again(x), nets(x))
+    with pytest.raises(AnomsynthError, match="keep share"):
+        DomainNet(keep=0.0)
+    with pytest.raises(AnomsynthError, match="one or more nets of one shape"):
+        DomainNets([first, DomainNet(keep=0.5)])
+
+
+def test_a_broken_net_file_is_one_clear_error(tmp_path):
+    (tmp_path / "bad.safetensors").write_bytes(b"not a safetensors file")
+    with pytest.raises(AnomsynthError, match="cannot read domain net"):
+        load_domain_net(tmp_path / "bad.safetensors")
+    from safetensors.torch import save_file
+
+    save_file({"w": torch.zeros(2)}, str(tmp_path / "other.safetensors"))
+    with pytest.raises(AnomsynthError, match="is not an anomsynth domain net"):
+        load_domain_net(tmp_path / "other.safetensors")
 
 
 def test_the_mark_is_burned_into_a_picture_of_any_size():

@@ -263,11 +263,12 @@ screenshot, a painting) it changes everything, so its map says nothing about ano
 The domain check asks, before Run, whether the image **as a whole** looks like that world: the image
 is noised and denoised by the model and by a plain blur, and in each of its 80 patches the model's
 error is compared with the blur's (content the model knows, it denoises better than a blur does);
-each patch's colour is measured too. A small logistic model, fitted on world scenes against real
-photos, weighs the lower three quarters of the patches' errors and the colours' spread; the image
-is out when it says "not the world", or when the image has no colour. An anomaly covers a minority
-of a scene, so most scenes with a large object in them pass (about nine in ten in the held-out
-test; fewer as the object covers more of the picture).
+each patch's colour is measured too. Two small models, both fitted on world scenes against real
+photos, judge from that: a logistic model of the lower three quarters of the patches' errors and
+the colours' spread, and a small convolutional net that reads the 64×80 image; the image is out
+when their summed verdict says "not the world", or when the image has no colour. An anomaly
+covers a minority of a scene, so most scenes with a large object in them pass (nine in ten in the
+held-out test; fewer as the object covers more of the picture).
 
 What it is not: a detector of real off-road scenes, or a promise that a map of a passing image is
 good. What to do with a real photo: pick one of the examples to see the method at work, or run the

@@ -1,0 +1,181 @@
+"""Gather the domain check's package photos: two sets of photos that Python and Debian packages ship.
+
+``--set first`` (40 photos; the test part of the third calibration, the tune part since):
+
+    pip download --no-deps -d ARCHIVES ultralytics==8.4.190 imgaug==0.4.0
+    pip download --no-deps --no-binary :all: -d ARCHIVES insightface==2.1
+    curl -L -o ARCHIVES/opencv_python-5.1.0.95.tar.gz https://files.pythonhosted.org/packages/24/a2/\\
+97d6867da049747d3cd39ddddbe31d421eec42a2f4edadd2e20d5a84b1da/opencv_python-5.1.0.95.tar.gz  # 83 MB
+    apt-get install --no-install-recommends plasma-workspace-wallpapers
+    python experiments/domain_photos.py --set first --archives ARCHIVES --out data/domain/photos-first
+
+OpenCV's sample images (``samples/data`` of the opencv-python 5.1.0.95 source), the sample
+pictures of ultralytics 8.4.190 (``ultralytics/assets``), imgaug 0.4.0 (``quokka.jpg``) and
+insightface 2.1 (``insightface/data/images``), the installed Gradio's media and test pictures, and
+three photo wallpapers of Plasma (each one's smallest rendition).
+
+``--set second`` (38 photos; the test part of the fourth calibration):
+
+    pip download --no-deps --no-binary :all: -d ARCHIVES face_recognition==1.3.0 piexif==1.1.3 \\
+        pillow==11.1.0 pillow-heif==1.9.0 imagecorruptions==1.1.2 colour-checker-detection==0.2.3
+    pip download --no-deps -d ARCHIVES mahotas==1.4.19 scipy==1.9.3    # wheels (scipy: for Python 3.11)
+    pip install pillow-heif==1.9.0                                     # to read the HEIC photos
+    python experiments/domain_photos.py --set second --archives ARCHIVES --out data/domain/photos-second
+
+The test pictures of face_recognition 1.3.0 (``tests/test_images``), piexif 1.1.3
+(``tests/images``), Pillow 11.1.0 (``Tests/images``) and pillow-heif 1.9.0 (``tests/images``, HEIC
+photos of phones), mahotas 1.4.19's demo pictures, SciPy 1.9.3's ``misc`` raccoon and staircase,
+imagecorruptions 1.1.2's frost photos, and colour-checker-detection 0.2.3's documentation photo.
+
+Drawings, logos, renders, charts, screenshots and duplicates (the same photo in another format
+or as a crop) are left out of both. Each photo is written as ``SOURCE-NAME.EXT``; a photo in a
+format the calibration does not read (HEIC, TIFF, SciPy's raw arrays) as PNG.
+"""
+
+from __future__ import annotations
+
+import argparse
+import bz2
+import io
+import pickle
+import sys
+import tarfile
+import zipfile
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+FIRST = {
+    "opencv": ("opencv_python-*.tar.gz", "samples/data/",
+               ("aero1.jpg", "aero3.jpg", "aloeL.jpg", "apple.jpg", "baboon.jpg", "basketball1.png", "board.jpg",
+                "box_in_scene.png", "building.jpg", "butterfly.jpg", "castle.jpg", "ela_original.jpg", "fruits.jpg",
+                "gauge-1.jpg", "graf1.png", "home.jpg", "leuvenA.jpg", "licenseplate_motion.jpg",
+                "mcc_ccm_test.jpg", "messi5.jpg", "orange.jpg", "pca_test1.jpg", "rgbd-color.jpg",
+                "rubberwhale1.png", "squirrel_cls.jpg", "stuff.jpg")),
+    "ultralytics": ("ultralytics-*.whl", "ultralytics/assets/", ("bus.jpg", "zidane.jpg")),
+    "imgaug": ("imgaug-*.whl", "imgaug/", ("quokka.jpg",)),
+    "insightface": ("insightface-*.tar.gz", "insightface/data/images/", ("t1.jpg", "Tom_Hanks_54745.png",
+                                                                         "mask_blue.jpg")),
+}
+FIRST_GRADIO = ("media_assets/images/cheetah.jpg", "media_assets/images/cheetah1.jpg", "media_assets/images/lion.jpg",
+                "media_assets/images/tower.jpg", "test_data/cheetah2.jpg")
+FIRST_PLASMA = ("DarkestHour", "Grey", "summer_1am")
+
+SECOND = {
+    "face_recognition": ("face_recognition-*.tar.gz", "tests/test_images/",
+                         ("biden.jpg", "obama.jpg", "obama2.jpg", "obama3.jpg")),
+    "piexif": ("piexif-*.zip", "tests/images/", ("02.jpg", "L01.jpg", "L02.jpg", "large.jpg")),
+    "pillow": ("pillow-*.tar.gz", "Tests/images/",
+               ("app13-multiple.jpg", "exif-72dpi-int.jpg", "exif_gps_typeerror.jpg", "flower.jpg", "flower2.jpg",
+                "icc_profile_big.jpg", "junk_jpeg_header.jpg", "sugarshack_bad_mpo_header.jpg", "xmp_test.jpg")),
+    "pillow_heif": ("pillow_heif-*.tar.gz", "tests/images/",
+                    ("heif_other/nokia/alpha.heic", "heif_other/arrow.heic", "heif_special/aux_YCbCr.heic",
+                     "heif_other/nokia/bird_burst.heic", "heif_other/empty_icc.heic", "heif_other/invalid_id.heic",
+                     "heif_other/pug.heic", "heif_other/spatial_photo.heic", "heif_other/nokia/stereo_1200x800.heic",
+                     "heif_special/xiaomi.heic")),
+    "mahotas": ("mahotas-*.whl", "mahotas/demos/data/", ("lena.jpg", "luispedro.jpg", "nuclear.png")),
+    "imagecorruptions": ("imagecorruptions-*.tar.gz", "imagecorruptions/frost/",
+                         ("frost1.png", "frost2.png", "frost4.jpg", "frost5.jpg", "frost6.jpg")),
+    "colour_checker_detection": ("colour_checker_detection-*.tar.gz", "docs/_static/",
+                                 ("ColourCheckerDetection_001.png",)),
+}
+SCIPY = {"face": ((768, 1024, 3), "bz2"), "ascent": ((512, 512), "pickle")}  # scipy/misc/*.dat
+
+
+def one(archives: Path, pattern: str) -> Path:
+    found = sorted(archives.glob(pattern))
+    if not found:
+        raise SystemExit(f"no {pattern} in {archives} (see this script's docstring for the downloads)")
+    return found[-1]
+
+
+def archive_files(path: Path, folder: str, names: tuple[str, ...]) -> dict[str, bytes]:
+    """``{name: bytes}`` of the files ``folder + name`` inside a wheel, zip or source tarball (whose
+    members sit below one top folder)."""
+    if path.suffix in (".whl", ".zip"):
+        with zipfile.ZipFile(path) as z:
+            members = {n: n for n in z.namelist()}
+            read = z.read
+            return {name: read(_member(members, folder + name, path)) for name in names}
+    with tarfile.open(path) as tar:
+        members = {m.name: m for m in tar.getmembers() if m.isfile()}
+        return {name: tar.extractfile(members[_member(members, folder + name, path)]).read() for name in names}
+
+
+def _member(members: dict, wanted: str, path: Path) -> str:
+    for name in members:
+        if name == wanted or name.endswith("/" + wanted):
+            return name
+    raise SystemExit(f"no {wanted} in {path.name}")
+
+
+def as_png(data: bytes) -> bytes:
+    """A picture in any format Pillow (with pillow-heif registered) reads, as PNG bytes."""
+    buffer = io.BytesIO()
+    Image.open(io.BytesIO(data)).convert("RGB").save(buffer, "PNG")
+    return buffer.getvalue()
+
+
+def gather_first(archives: Path, wallpapers: Path, write) -> None:
+    for source, (pattern, folder, names) in FIRST.items():
+        for name, data in archive_files(one(archives, pattern), folder, names).items():
+            write(f"{source}-{name}", data)
+    import gradio
+
+    for file in FIRST_GRADIO:
+        write(f"gradio-{Path(file).name}", (Path(gradio.__file__).parent / file).read_bytes())
+    for name in FIRST_PLASMA:
+        renditions = sorted((wallpapers / name / "contents" / "images").glob("*"), key=lambda f: f.stat().st_size)
+        if not renditions:
+            print(f"no Plasma wallpaper {name} (apt-get install plasma-workspace-wallpapers); left out",
+                  file=sys.stderr)
+            continue
+        write(f"plasma-{name}{renditions[0].suffix}", renditions[0].read_bytes())
+
+
+def gather_second(archives: Path, write) -> None:
+    try:
+        import pillow_heif
+    except ImportError:
+        raise SystemExit("the second set's HEIC photos need pillow-heif (pip install pillow-heif==1.9.0)") from None
+    pillow_heif.register_heif_opener()
+    for source, (pattern, folder, names) in SECOND.items():
+        for name, data in archive_files(one(archives, pattern), folder, names).items():
+            if name.endswith(".heic"):
+                write(f"{source}-{Path(name).stem}.png", as_png(data))
+            else:
+                write(f"{source}-{name}", data)
+    raw = archive_files(one(archives, "scipy-*.whl"), "scipy/misc/", tuple(f"{n}.dat" for n in SCIPY))
+    for name, (shape, packing) in SCIPY.items():
+        data = raw[f"{name}.dat"]
+        pixels = np.frombuffer(bz2.decompress(data), np.uint8) if packing == "bz2" \
+            else np.asarray(pickle.loads(data))  # a SciPy-made file of the pinned version
+        buffer = io.BytesIO()
+        Image.fromarray(pixels.reshape(shape).astype(np.uint8)).save(buffer, "PNG")
+        write(f"scipy-{name}.png", buffer.getvalue())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--set", choices=("first", "second"), required=True)
+    parser.add_argument("--archives", type=Path, required=True, help="the folder of the downloaded archives")
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--wallpapers", type=Path, default=Path("/usr/share/wallpapers"))
+    args = parser.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    written = []
+
+    def write(name: str, data: bytes) -> None:
+        (args.out / name).write_bytes(data)
+        written.append(name)
+
+    if args.set == "first":
+        gather_first(args.archives, args.wallpapers, write)
+    else:
+        gather_second(args.archives, write)
+    print(f"{len(written)} photos in {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,54 @@
+"""experiments/domain_calibration.py end to end on a toy scale: a tiny model, three small world
+roots, a few photos; the calibration it writes loads through the same code a user runs."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from anomsynth.cli import main
+from anomsynth.diffusion.loaders import load_model
+from anomsynth.domain import check_domain, load_domain_calibration
+from anomsynth.domain_net import NET_NAME, DomainNets
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+def test_a_toy_calibration_writes_a_check_that_loads(tiny_model_dir, tmp_path):
+    for name, seed in (("tune", 1), ("calibrate", 2), ("test", 3)):
+        main(["world", str(tmp_path / name), "--n-train", "1", "--n-val", "3", "--n-test", "3", "--seed", str(seed),
+              "--size", "32x40"])
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    rng = np.random.default_rng(0)
+    for k in range(2):  # stand-in "photos": coloured noise at two sizes
+        Image.fromarray(rng.integers(0, 256, (60 + 20 * k, 90, 3), dtype=np.uint8)).save(photos / f"noise{k}.png")
+    out = tmp_path / "calibration"
+    out.mkdir()
+    command = [sys.executable, str(ROOT / "experiments" / "domain_calibration.py"), "--model", str(tiny_model_dir),
+               "--tune", str(tmp_path / "tune"), "--calibrate", str(tmp_path / "calibrate"),
+               "--test", str(tmp_path / "test"), "--test-photos", str(photos), "--validation-photos", str(photos),
+               "--backgrounds", str(tmp_path / "none"), "--wallpapers", str(tmp_path / "none"),
+               "--variants", "2", "--net-variants", "2", "--net-faded", "1", "--net-epochs", "1", "--nets", "2",
+               "--out", str(out / "domain.json"), "--report", str(tmp_path / "report.json")]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    calibration = load_domain_calibration(out)
+    assert (out / NET_NAME).is_file() and isinstance(calibration.net, DomainNets) and len(calibration.net.members) == 2
+    assert calibration.image_size == (16, 20) and np.isfinite(calibration.threshold)
+    assert calibration.feature_weight > 0 and calibration.net_weight > 0
+    assert "experiments/domain_calibration.py" in calibration.info["made_by"]
+    figures = json.loads((tmp_path / "report.json").read_text())
+    assert figures["test"]["photos out"]["n"] == 4 and figures["calibrate"]["photos out"]["n"] == 4
+    assert figures["photos"]["test"] == ["noise0", "noise1"]
+    assert set(figures["calibrate by the nets' share"]) == {"0.0", "0.3", "0.5", "0.7", "1.0"}
+    report = check_domain(torch.rand(3, 48, 60), load_model(str(tiny_model_dir)), calibration)
+    assert report.score == pytest.approx(calibration.score(report.features_logit, report.net_logit), abs=1e-3)
