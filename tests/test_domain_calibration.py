@@ -51,4 +51,6 @@ def test_a_toy_calibration_writes_a_check_that_loads(tiny_model_dir, tmp_path):
     assert figures["photos"]["test"] == ["noise0", "noise1"]
     assert set(figures["calibrate by the nets' share"]) == {"0.0", "0.3", "0.5", "0.7", "1.0"}
     report = check_domain(torch.rand(3, 48, 60), load_model(str(tiny_model_dir)), calibration)
-    assert report.score == pytest.approx(calibration.score(report.features_logit, report.net_logit), abs=1e-3)
+    # the report's two log-odds are rounded to 4 places, the toy's weights are large
+    assert report.score == pytest.approx(calibration.score(report.features_logit, report.net_logit), rel=1e-2)
+    assert report.in_domain == (report.score <= calibration.threshold and report.gray <= calibration.gray_limit)
