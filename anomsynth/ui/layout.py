@@ -265,8 +265,8 @@ is noised and denoised by the model and by a plain blur, and in each of its 80 p
 error is compared with the blur's (content the model knows, it denoises better than a blur does);
 each patch's colour is measured too. Two small models, both fitted on world scenes against real
 photos, judge from that: a logistic model of the lower three quarters of the patches' errors and
-the colours' spread, and a small convolutional net that reads the 64×80 image; the image is out
-when their summed verdict says "not the world", or when the image has no colour. An anomaly
+the colours' spread, and small convolutional nets that read the 64×80 image; the image is out
+when their weighted verdict says "not the world", or when the image has no colour. An anomaly
 covers a minority of a scene, so most scenes with a large object in them pass (nine in ten in the
 held-out test; fewer as the object covers more of the picture).
 
