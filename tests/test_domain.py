@@ -81,6 +81,9 @@ def test_real_photos_are_out_of_domain(builtin, name):
     assert "synthetic 64x80 off-road world" in report.message and "Try one of the examples" in report.message
     assert set(report.to_dict()) == KEYS and report.to_dict()["model"] == "default"
     assert report.patch_scores.shape == (8, 10)
+    calibration = builtin[1]  # the score weighs the logistic model's and the nets' log-odds
+    assert report.score == pytest.approx(calibration.score(report.features_logit, report.net_logit), abs=1e-3)
+    assert report.net_logit > 0  # the nets alone say "not the world" too
 
 
 @pytest.mark.parametrize("path", EXAMPLES, ids=[p.stem for p in EXAMPLES])
