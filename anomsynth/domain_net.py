@@ -66,7 +66,14 @@ class DomainNets(nn.Module):
         if not members or len({(m.channels, m.keep) for m in members}) != 1:
             raise AnomsynthError("domain nets are averaged in groups of one or more nets of one shape")
         self.members = nn.ModuleList(members)
-        self.channels, self.keep = members[0].channels, members[0].keep
+
+    @property
+    def channels(self) -> tuple[int, ...]:
+        return self.members[0].channels
+
+    @property
+    def keep(self) -> float:
+        return self.members[0].keep
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.stack([m(x) for m in self.members]).mean(dim=0)

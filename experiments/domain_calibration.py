@@ -54,7 +54,7 @@ from PIL import Image, ImageFilter  # noqa: E402
 from anomsynth import domain  # noqa: E402
 from anomsynth.diffusion.loaders import load_model  # noqa: E402
 from anomsynth.domain_net import NET_NAME, DomainNet, DomainNets  # noqa: E402
-from anomsynth.imageio import load_image  # noqa: E402
+from anomsynth.imageio import load_image, to_model_range  # noqa: E402
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "assets" / "examples"
 SKIMAGE = ("astronaut", "brick", "camera", "cell", "chelsea", "clock", "coffee", "coins", "grass", "gravel",
@@ -277,7 +277,7 @@ def train_net(world: np.ndarray, photos: np.ndarray, epochs: int, seed: int, kee
             images = x[chosen].clone()
             mirrored = torch.rand(len(chosen)) < 0.5
             images[mirrored] = images[mirrored].flip(-1)
-            loss = loss_of(net(images * 2 - 1), y[chosen])
+            loss = loss_of(net(to_model_range(images)), y[chosen])
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
@@ -290,7 +290,7 @@ def train_net(world: np.ndarray, photos: np.ndarray, epochs: int, seed: int, kee
 @torch.no_grad()
 def net_logits(net: torch.nn.Module, small: np.ndarray) -> np.ndarray:
     """The net's log-odds ``(N,)`` of uint8 model-size images ``(N, 3, h, w)``."""
-    x = torch.from_numpy(small).float() / 255 * 2 - 1
+    x = to_model_range(torch.from_numpy(small).float() / 255)
     return torch.cat([net(x[i:i + 256]) for i in range(0, len(x), 256)]).double().numpy()
 
 
