@@ -198,8 +198,9 @@ class DomainCalibration:
                    float(data.get("feature_weight", 1.0)), float(net.get("weight", 0.0)), net.get("file"))
 
     def save(self, path: str | Path) -> Path:
-        """Write ``domain.json`` to ``path`` and the net, if any, beside it."""
+        """Write ``domain.json`` to ``path`` (its folder made if missing) and the net, if any, beside it."""
         path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(self.to_json(), indent=1) + "\n")
         if self.net is not None and self.net_file:
             save_domain_net(self.net, path.parent / self.net_file)

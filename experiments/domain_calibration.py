@@ -334,10 +334,12 @@ def report(out: np.ndarray, scores: np.ndarray, records: list[dict]) -> dict:
     size = np.array([r["size"] for r in records])
     share = np.array([r["share"] for r in records])
     world = np.isin(source, ("world", "novel"))
+    large = world & (kind == "anomalous") & (share > LARGE)
     groups = {"photos out": source == "photo", "world scenes flagged (all)": world,
+              "world scenes flagged (large anomalies aside)": world & ~large,
               "clean scenes flagged": world & (kind == "clean"), "clean twins flagged": world & (kind == "twin"),
               "anomalous scenes flagged (anomaly <= 10 %)": world & (kind == "anomalous") & (share <= LARGE),
-              "large-anomaly scenes flagged (> 10 %)": world & (kind == "anomalous") & (share > LARGE),
+              "large-anomaly scenes flagged (> 10 %)": large,
               "novel-anomaly scenes flagged": world & (kind == "novel"), "examples flagged": source == "example"}
     figures = {name: rate(out[m]) for name, m in groups.items() if m.any()}
     figures["world flagged by size"] = {s: rate(out[world & (size == s)])
@@ -393,14 +395,11 @@ def main() -> None:
     started = time.perf_counter()
     size = tuple(load_model(args.model).image_size)
 
-    def world(roots, novel_roots) -> list:
-        items = [item for root in roots for item in limited(world_items(Path(root), "world"), args.limit)]
-        return items + [item for root in novel_roots for item in limited(world_items(Path(root), "novel"), args.limit)]
-
     # tune: the ratio moments, the logistic model, the net
     tune_photos = photo_sources(args.backgrounds, args.wallpapers) | folder_photos(*args.tune_photos)
-    tune = measure(world(args.tune, args.tune_novel) + list(photo_items(tune_photos, args.variants, args.seed)),
-                   args.model, args.workers, args.threads)
+    tune_items = world_scenes(args.tune, args.tune_novel, args.limit)
+    tune = measure(tune_items + list(photo_items(tune_photos, args.variants, args.seed)), args.model, args.workers,
+                   args.threads)
     records = tune["records"]
     source = np.array([r["source"] for r in records])
     rng = np.random.default_rng(args.seed)
@@ -428,9 +427,9 @@ def main() -> None:
 
     # calibrate: the weights of the two log-odds and the threshold
     validation = folder_photos(args.validation_photos)
-    held = measure(world(args.calibrate, args.calibrate_novel) + list(photo_items(validation, args.variants,
-                                                                                   args.seed + 1)),
-                   args.model, args.workers, args.threads)
+    held_items = world_scenes(args.calibrate, args.calibrate_novel, args.limit)
+    held = measure(held_items + list(photo_items(validation, args.variants, args.seed + 1)), args.model, args.workers,
+                   args.threads)
     features_logit, net_logit = scored(held)
     held_clean = np.array([r["kind"] in ("clean", "twin") for r in held["records"]])
     held_gray = held["gray"] > args.gray_limit
@@ -454,13 +453,9 @@ def main() -> None:
             if isinstance(v, dict) and "rate" in v}
 
     # test
-    test_items = world(args.test, args.novel)
-    test_items += [(p, {"source": "example", "kind": "example", "scene": p.stem, "size": "", "share": 0.0,
-                        "path": p.name})
-                   for p in sorted(EXAMPLES.glob("world-*.png")) if not p.stem.endswith(("_mask", "_twin"))]
-    test_photos = folder_photos(args.test_photos)
-    test_items += list(photo_items(test_photos, args.variants, args.seed + 2))
-    test = measure(test_items, args.model, args.workers, args.threads)
+    items, test_photos = items_of_test_part(args.test, args.novel, args.test_photos, args.variants, args.seed,
+                                            args.limit)
+    test = measure(items, args.model, args.workers, args.threads)
     test_scores = calibration.score(*scored(test))
     figures["test"] = report((test_scores > threshold) | (test["gray"] > args.gray_limit), test_scores,
                              test["records"])
@@ -483,6 +478,24 @@ def main() -> None:
                                          f"of the score {args.net_share}",
                             "test": summary["test"]}
         print("wrote", calibration.save(args.out), "and", args.out.parent / NET_NAME)
+
+
+def world_scenes(roots, novel_roots, limit: int | None) -> list:
+    """The items of world ``roots`` and novel-anomaly ``novel_roots``, at most ``limit`` scenes each."""
+    items = [item for root in roots for item in limited(world_items(Path(root), "world"), limit)]
+    return items + [item for root in novel_roots for item in limited(world_items(Path(root), "novel"), limit)]
+
+
+def items_of_test_part(roots, novel_roots, photo_folder: Path | None, uses: int, seed: int,
+                       limit: int | None) -> tuple[list, dict]:
+    """The test part's items (world and novel scenes, the bundled examples, ``uses`` uses of each
+    photo in ``photo_folder``) and those photos."""
+    items = world_scenes(roots, novel_roots, limit)
+    items += [(p, {"source": "example", "kind": "example", "scene": p.stem, "size": "", "share": 0.0,
+                   "path": p.name})
+              for p in sorted(EXAMPLES.glob("world-*.png")) if not p.stem.endswith(("_mask", "_twin"))]
+    photos = folder_photos(photo_folder)
+    return items + list(photo_items(photos, uses, seed + 2)), photos
 
 
 def limited(items, limit: int | None):

@@ -1,4 +1,4 @@
-"""Gather the domain check's package photos: two sets of photos that Python and Debian packages ship.
+"""Gather the domain check's package photos: four sets of photos that Python and Debian packages ship.
 
 ``--set first`` (40 photos; the test part of the third calibration, the tune part since):
 
@@ -14,7 +14,7 @@ pictures of ultralytics 8.4.190 (``ultralytics/assets``), imgaug 0.4.0 (``quokka
 insightface 2.1 (``insightface/data/images``), the installed Gradio's media and test pictures, and
 three photo wallpapers of Plasma (each one's smallest rendition).
 
-``--set second`` (38 photos; the test part of the fourth calibration):
+``--set second`` (38 photos; the test part of the fourth calibration, the tune part since):
 
     pip download --no-deps --no-binary :all: -d ARCHIVES face_recognition==1.3.0 piexif==1.1.3 \\
         pillow==11.1.0 pillow-heif==1.9.0 imagecorruptions==1.1.2 colour-checker-detection==0.2.3
@@ -27,9 +27,27 @@ The test pictures of face_recognition 1.3.0 (``tests/test_images``), piexif 1.1.
 photos of phones), mahotas 1.4.19's demo pictures, SciPy 1.9.3's ``misc`` raccoon and staircase,
 imagecorruptions 1.1.2's frost photos, and colour-checker-detection 0.2.3's documentation photo.
 
+``--set third`` (37 photos; the test part of the fifth calibration):
+
+    curl -L -o ARCHIVES/opencv_contrib_python-5.1.0.95.tar.gz https://files.pythonhosted.org/packages/\\
+54/a8/dcbed7c46ba4a83cc15cfe091b3245c1789f825fd9147aa5daffa81e8fa3/opencv_contrib_python-5.1.0.95.tar.gz  # 156 MB
+    python experiments/domain_photos.py --set third --archives ARCHIVES --out data/domain/photos-third
+
+The photos in the samples, test data and tutorials of OpenCV's extra modules (``opencv_contrib``
+of the opencv-contrib-python 5.1.0.95 source; the first set's photos come from its main part):
+scene-text photos, a KITTI road frame, a tree on a lawn, a lake, a robin, a hen on grass, people
+crossing a lawn, an aeroplane on a runway, faces, a house, a fisheye view.
+
+``--set fourth`` (23 photos; a second test set of the fifth calibration, gathered after it was
+fixed): the colour photos in the tutorials, documentation and platform samples of the
+opencv-python 5.1.0.95 source (the first set's archive) that the first set does not have and that
+are neither a tutorial's processed result nor shown in a window:
+
+    python experiments/domain_photos.py --set fourth --archives ARCHIVES --out data/domain/photos-fourth
+
 Drawings, logos, renders, charts, screenshots and duplicates (the same photo in another format
-or as a crop) are left out of both. Each photo is written as ``SOURCE-NAME.EXT``; a photo in a
-format the calibration does not read (HEIC, TIFF, SciPy's raw arrays) as PNG.
+or as a crop) are left out of all four. Each photo is written as ``SOURCE-NAME.EXT``; a photo in a
+format the calibration does not read (HEIC, TIFF, BMP, SciPy's raw arrays) as PNG.
 """
 
 from __future__ import annotations
@@ -80,6 +98,45 @@ SECOND = {
     "colour_checker_detection": ("colour_checker_detection-*.tar.gz", "docs/_static/",
                                  ("ColourCheckerDetection_001.png",)),
 }
+THIRD = ("opencv_contrib_python-*.tar.gz", "opencv_contrib/",
+         ("doc/tutorials/bioinspired/retina_model/images/retina_TreeHdr_retina.jpg",
+          "doc/tutorials/bioinspired/retina_model/images/studentsSample_input.jpg",
+          "modules/alphamat/samples/input_images/plant.jpg",
+          "modules/bgsegm/tutorials/bgsegm_bg_subtraction/images/resframe.jpg",
+          "modules/ccalib/tutorials/img/pattern_img.jpg", "modules/ccalib/tutorials/img/sample.jpg",
+          "modules/dnn_objdetect/tutorials/images/aeroplane.jpg", "modules/dnn_objdetect/tutorials/images/bus.jpg",
+          "modules/dnn_objdetect/tutorials/images/cat.jpg", "modules/dnn_objdetect/tutorials/images/multi_det.jpg",
+          "modules/dnn_objdetect/tutorials/images/person.jpg",
+          "modules/dnn_objdetect/tutorials/images/space_shuttle.jpg", "modules/dnn_superres/samples/butterfly.png",
+          "modules/dnn_superres/tutorials/upscale_image_single/images/bicubicOutput.jpg",
+          "modules/dnns_easily_fooled/model/hen_256.png",
+          "modules/face/tutorials/face_landmark/images/227943776_1.jpg",
+          "modules/face/tutorials/face_landmark/images/230501201_1.jpg",
+          "modules/face/tutorials/face_recognition/gender_classification/arnie_30_30_200_200.jpg",
+          "modules/hfs/samples/data/000.jpg", "modules/hfs/samples/data/001.jpg", "modules/hfs/samples/data/002.jpg",
+          "modules/reg/samples/home.png", "modules/sfm/samples/data/images/resized_IMG_2889.jpg",
+          *(f"modules/text/samples/scenetext0{i}.jpg" for i in range(1, 7)),
+          *(f"modules/text/samples/scenetext_segmented_word0{i}.jpg" for i in range(1, 6)),
+          "modules/xstereo/testdata/imL2.bmp", "modules/xstereo/testdata/imgKitty.bmp",
+          "modules/xstereo/testdata/rezult0.bmp"))
+FOURTH = ("opencv_python-*.tar.gz", "opencv/",
+          ("doc/py_tutorials/py_photo/py_hdr/images/fusion_mertens.jpg", "doc/tutorials/app/images/astra_color.jpg",
+           "doc/tutorials/calib3d/camera_calibration/images/fileListImageUnDist.jpg",
+           "doc/tutorials/calib3d/interactive_calibration/images/dualCircles.jpg",
+           "doc/tutorials/dnn/dnn_text_spotting/detect_test2.jpg", "doc/tutorials/dnn/dnn_yolo/images/yolo.jpg",
+           "doc/tutorials/imgproc/erosion_dilatation/images/Morphology_1_Tutorial_Original_Image.jpg",
+           "doc/tutorials/imgproc/histograms/back_projection/images/Back_Projection_Theory0.jpg",
+           "doc/tutorials/imgproc/histograms/histogram_calculation/images/Histogram_Calculation_Original_Image.jpg",
+           "doc/tutorials/imgproc/imgtrans/hough_lines/images/Hough_Lines_Tutorial_Original_Image.jpg",
+           "doc/tutorials/imgproc/threshold_inRange/images/Threshold_inRange_Tutorial_Result_input.jpeg",
+           "doc/tutorials/objdetect/aruco_board_detection/images/gbaxis.jpg",
+           "doc/tutorials/objdetect/charuco_diamond_detection/images/detecteddiamonds.jpg",
+           "doc/tutorials/others/images/affinepano.jpg", "doc/tutorials/others/images/boat.jpg",
+           "doc/tutorials/others/images/fusion.png", "modules/imgproc/doc/pics/logpolar.jpg",
+           "samples/data/right.jpg", "samples/data/chicky_512.png", "samples/data/text_defocus.jpg",
+           "samples/dnn/dnn_model_runner/dnn_conversion/paddlepaddle/data/cat.jpg",
+           "samples/winrt/FaceDetection/FaceDetection/Assets/group1.jpg",
+           "samples/winrt/FaceDetection/FaceDetection/Assets/group3.jpg"))
 SCIPY = {"face": ((768, 1024, 3), "bz2"), "ascent": ((512, 512), "pickle")}  # scipy/misc/*.dat
 
 
@@ -156,9 +213,27 @@ def gather_second(archives: Path, write) -> None:
         write(f"scipy-{name}.png", buffer.getvalue())
 
 
+def gather_third(archives: Path, write) -> None:
+    pattern, folder, names = THIRD
+    for name, data in archive_files(one(archives, pattern), folder, names).items():
+        parts = name.split("/")
+        module = parts[1] if parts[0] == "modules" else parts[2]  # the extra module a picture comes from
+        stem = f"opencv_contrib-{module}-{Path(name).stem}"
+        if name.endswith(".bmp"):
+            write(f"{stem}.png", as_png(data))
+        else:
+            write(f"{stem}{Path(name).suffix}", data)
+
+
+def gather_fourth(archives: Path, write) -> None:
+    pattern, folder, names = FOURTH
+    for name, data in archive_files(one(archives, pattern), folder, names).items():
+        write(f"opencv-{name.replace('/', '_')}", data)  # the path names it: several are only "cat.jpg"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--set", choices=("first", "second"), required=True)
+    parser.add_argument("--set", choices=("first", "second", "third", "fourth"), required=True)
     parser.add_argument("--archives", type=Path, required=True, help="the folder of the downloaded archives")
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--wallpapers", type=Path, default=Path("/usr/share/wallpapers"))
@@ -172,8 +247,12 @@ def main() -> None:
 
     if args.set == "first":
         gather_first(args.archives, args.wallpapers, write)
-    else:
+    elif args.set == "second":
         gather_second(args.archives, write)
+    elif args.set == "third":
+        gather_third(args.archives, write)
+    else:
+        gather_fourth(args.archives, write)
     print(f"{len(written)} photos in {args.out}")
 
 

@@ -104,14 +104,14 @@ def test_the_score_is_deterministic_and_does_not_depend_on_the_input_size(builti
 
 
 def test_a_minority_of_foreign_content_passes_a_majority_does_not(builtin):
-    """A photo pasted over a world scene: a large anomaly (a third of the image) stays in the world,
-    the same photo over four fifths of it is out."""
+    """A photo pasted over a world scene: over a quarter of the image (a large anomaly) it stays in
+    the world, over four fifths of it it is out. (Not so for every photo: docs/domain.md, Limits.)"""
     scene = resize(load_image(EXAMPLES[1]), (256, 320))
-    cat = resize(photo("chelsea"), (256, 320))
-    third, most = scene.clone(), scene.clone()
-    third[:, 128:, 80:240] = cat[:, 128:, 80:240]  # half the height, half the width: 25 % of the pixels
-    most[:, 40:, :] = cat[:, 40:, :]
-    assert check_domain(third, *builtin).in_domain is True
+    coffee = resize(photo("coffee"), (256, 320))
+    quarter, most = scene.clone(), scene.clone()
+    quarter[:, 128:, 80:240] = coffee[:, 128:, 80:240]  # half the height, half the width: 25 % of the pixels
+    most[:, 40:, :] = coffee[:, 40:, :]  # 84 % of the pixels
+    assert check_domain(quarter, *builtin).in_domain is True
     assert check_domain(most, *builtin).in_domain is False
 
 
@@ -205,6 +205,7 @@ def test_a_broken_or_old_calibration_is_one_clear_error(tmp_path):
 
 def test_calibration_round_trip(builtin, tmp_path):
     calibration = builtin[1]
+    tmp_path = tmp_path / "new-model"  # save makes the folder
     again = load_domain_calibration(calibration.save(tmp_path / "domain.json"))
     assert again.threshold == calibration.threshold and np.allclose(again.ratio_std, calibration.ratio_std)
     assert again.timesteps == calibration.timesteps and again.image_size == calibration.image_size

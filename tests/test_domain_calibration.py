@@ -31,8 +31,7 @@ def test_a_toy_calibration_writes_a_check_that_loads(tiny_model_dir, tmp_path):
     rng = np.random.default_rng(0)
     for k in range(2):  # stand-in "photos": coloured noise at two sizes
         Image.fromarray(rng.integers(0, 256, (60 + 20 * k, 90, 3), dtype=np.uint8)).save(photos / f"noise{k}.png")
-    out = tmp_path / "calibration"
-    out.mkdir()
+    out = tmp_path / "calibration"  # made by the script
     command = [sys.executable, str(ROOT / "experiments" / "domain_calibration.py"), "--model", str(tiny_model_dir),
                "--tune", str(tmp_path / "tune"), "--calibrate", str(tmp_path / "calibrate"),
                "--test", str(tmp_path / "test"), "--test-photos", str(photos), "--validation-photos", str(photos),
@@ -50,6 +49,17 @@ def test_a_toy_calibration_writes_a_check_that_loads(tiny_model_dir, tmp_path):
     assert figures["test"]["photos out"]["n"] == 4 and figures["calibrate"]["photos out"]["n"] == 4
     assert figures["photos"]["test"] == ["noise0", "noise1"]
     assert set(figures["calibrate by the nets' share"]) == {"0.0", "0.3", "0.5", "0.7", "1.0"}
+    # experiments/domain_compare.py rebuilds the same test part and scores it alike
+    compare = [sys.executable, str(ROOT / "experiments" / "domain_compare.py"), "--model", str(tiny_model_dir),
+               "--test", str(tmp_path / "test"), "--test-photos", str(photos), "--variants", "2",
+               "--calibration", str(out), "--report", str(tmp_path / "compare.json")]
+    done = subprocess.run(compare, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    again = json.loads((tmp_path / "compare.json").read_text())[str(out)]
+    rates = [k for k, v in figures["test"].items() if isinstance(v, dict) and "rate" in v]
+    assert len(rates) >= 4 and "world scenes flagged (large anomalies aside)" in rates
+    assert {k: again[k] for k in rates} == {k: figures["test"][k] for k in rates}
+    assert again["threshold"] == calibration.threshold
     report = check_domain(torch.rand(3, 48, 60), load_model(str(tiny_model_dir)), calibration)
     # the report's two log-odds are rounded to 4 places, the toy's weights are large
     assert report.score == pytest.approx(calibration.score(report.features_logit, report.net_logit), rel=1e-2)
