@@ -49,8 +49,8 @@ class RangeHandler(SimpleHTTPRequestHandler):
             self.send_response(200)
         self.send_header("Content-Length", str(len(data) - start))
         self.end_headers()
+        self.server.bytes_sent += len(data) - start  # before the write: the client may return as soon as it has them
         self.wfile.write(data[start:])
-        self.server.bytes_sent += len(data) - start
 
     def do_HEAD(self):  # noqa: N802 (what huggingface_hub asks before a download)
         path = Path(self.translate_path(self.path))
