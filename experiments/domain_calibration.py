@@ -257,12 +257,45 @@ def net_photos(sources: dict, size: tuple[int, int], n: int, faded: int, seed: i
     return np.stack(out)
 
 
-def train_net(world: np.ndarray, photos: np.ndarray, epochs: int, seed: int, keep: float,
+def composites(world: torch.Tensor, photos: torch.Tensor, n: int, generator: torch.Generator
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``n`` composites of a random world scene and photo (images ``(N, 3, h, w)`` in [0, 1]): a
+    random rectangle (a quarter to all of each side) of one pasted over the other, and its mask
+    ``(n, 1, h, w)``, 1 where the photo shows."""
+    h, w = world.shape[-2:]
+    scenes = world[torch.randint(len(world), (n,), generator=generator)]
+    pictures = photos[torch.randint(len(photos), (n,), generator=generator)]
+    mask = torch.zeros(n, 1, h, w)
+    for k in range(n):
+        rh, rw = (int(torch.randint(max(1, side // 4), side + 1, (1,), generator=generator)) for side in (h, w))
+        top = int(torch.randint(0, h - rh + 1, (1,), generator=generator))
+        left = int(torch.randint(0, w - rw + 1, (1,), generator=generator))
+        mask[k, :, top:top + rh, left:left + rw] = 1
+        if torch.rand(1, generator=generator) < 0.5:  # the world pasted over the photo
+            mask[k] = 1 - mask[k]
+    return mask * pictures + (1 - mask) * scenes, mask
+
+
+def cell_loss(net: DomainNet, images: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The per-location loss on composites: each grid cell that is mostly photo (share above 3/4)
+    or mostly world (below 1/4) labelled so; the cells between are left out."""
+    cells = net.location_logits(to_model_range(images))
+    share = torch.nn.functional.adaptive_avg_pool2d(mask, cells.shape[-2:])[:, 0]
+    clear = (share < 0.25) | (share > 0.75)
+    return torch.nn.functional.binary_cross_entropy_with_logits(cells[clear], (share[clear] > 0.5).float())
+
+
+def train_net(world: np.ndarray, photos: np.ndarray, epochs: int, seed: int, keep: float, composite: float = 0.5,
               batch: int = 64, rate: float = 2e-3) -> DomainNet:
     """A domain net fitted on uint8 model-size images ``(N, 3, h, w)``, world scenes against photos
-    (the classes weighted equal; each image mirrored at random)."""
+    (the classes weighted equal; each image mirrored at random). With ``composite`` > 0, each batch
+    also holds that share of composites (a photo over part of a scene, or a scene over part of a
+    photo) whose grid cells are labelled one by one, so that a cell judges what it sees rather
+    than its surroundings."""
     torch.manual_seed(seed)
-    x = torch.from_numpy(np.concatenate([world, photos])).float() / 255
+    generator = torch.Generator().manual_seed(seed)
+    world_x, photo_x = torch.from_numpy(world).float() / 255, torch.from_numpy(photos).float() / 255
+    x = torch.cat([world_x, photo_x])
     y = torch.cat([torch.zeros(len(world)), torch.ones(len(photos))])
     net = DomainNet(keep=keep)
     optimiser = torch.optim.AdamW(net.parameters(), rate, weight_decay=1e-3)
@@ -278,6 +311,9 @@ def train_net(world: np.ndarray, photos: np.ndarray, epochs: int, seed: int, kee
             mirrored = torch.rand(len(chosen)) < 0.5
             images[mirrored] = images[mirrored].flip(-1)
             loss = loss_of(net(to_model_range(images)), y[chosen])
+            if composite > 0:
+                loss = loss + cell_loss(net, *composites(world_x, photo_x, max(1, round(composite * len(chosen))),
+                                                         generator))
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
@@ -362,7 +398,8 @@ def main() -> None:
     parser.add_argument("--calibrate", nargs="+", required=True,
                         help="world roots that set the score's weights and the threshold")
     parser.add_argument("--calibrate-novel", nargs="*", default=[], help="novel-anomaly roots of the calibrate part")
-    parser.add_argument("--validation-photos", type=Path, help="a folder of photos scored with the calibrate part")
+    parser.add_argument("--validation-photos", nargs="*", type=Path, default=[],
+                        help="folders of photos scored with the calibrate part (none fitted)")
     parser.add_argument("--test", nargs="*", default=[], help="world roots of the test part")
     parser.add_argument("--novel", nargs="*", default=[], help="novel-anomaly roots of the test part")
     parser.add_argument("--test-photos", type=Path, help="a folder of photos for the test part")
@@ -377,6 +414,8 @@ def main() -> None:
     parser.add_argument("--net-epochs", type=int, default=16)
     parser.add_argument("--net-keep", type=float, default=0.75,
                         help="a net's score: the mean of this share of its lowest location log-odds")
+    parser.add_argument("--net-composites", type=float, default=0.5,
+                        help="composites per batch (a share of its images) whose cells the net learns one by one")
     parser.add_argument("--nets", type=int, default=3, help="nets averaged (fitted alike, seeds seed, seed + 1, ...)")
     parser.add_argument("--net-share", type=float, default=0.7, help="the nets' share of the score")
     parser.add_argument("--seed", type=int, default=0)
@@ -414,8 +453,8 @@ def main() -> None:
                                     args.patch_quantile))
     torch.set_num_threads(max(1, args.workers * args.threads))
     photos = net_photos(tune_photos, size, args.net_variants, args.net_faded, args.seed)
-    net = DomainNets([train_net(tune["small"][source != "photo"], photos, args.net_epochs, args.seed + k, args.net_keep)
-                      for k in range(args.nets)])
+    net = DomainNets([train_net(tune["small"][source != "photo"], photos, args.net_epochs, args.seed + k, args.net_keep,
+                                args.net_composites) for k in range(args.nets)])
     calibration = domain.DomainCalibration(domain.DEFAULT_TIMESTEPS, mean, std, 0.0, fit.coef_[0],
                                            float(fit.intercept_[0]), scaler.mean_, scaler.scale_, patch_limit,
                                            gray_limit=args.gray_limit, model=args.model, image_size=size,
@@ -426,7 +465,7 @@ def main() -> None:
         return calibration.logit(features_of(measured, mean, std)), net_logits(net, measured["small"])
 
     # calibrate: the weights of the two log-odds and the threshold
-    validation = folder_photos(args.validation_photos)
+    validation = folder_photos(*args.validation_photos)
     held_items = world_scenes(args.calibrate, args.calibrate_novel, args.limit)
     held = measure(held_items + list(photo_items(validation, args.variants, args.seed + 1)), args.model, args.workers,
                    args.threads)

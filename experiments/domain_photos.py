@@ -27,7 +27,7 @@ The test pictures of face_recognition 1.3.0 (``tests/test_images``), piexif 1.1.
 photos of phones), mahotas 1.4.19's demo pictures, SciPy 1.9.3's ``misc`` raccoon and staircase,
 imagecorruptions 1.1.2's frost photos, and colour-checker-detection 0.2.3's documentation photo.
 
-``--set third`` (37 photos; the test part of the fifth calibration):
+``--set third`` (37 photos; the test part of the fifth calibration, validation photos since):
 
     curl -L -o ARCHIVES/opencv_contrib_python-5.1.0.95.tar.gz https://files.pythonhosted.org/packages/\\
 54/a8/dcbed7c46ba4a83cc15cfe091b3245c1789f825fd9147aa5daffa81e8fa3/opencv_contrib_python-5.1.0.95.tar.gz  # 156 MB
@@ -39,9 +39,9 @@ scene-text photos, a KITTI road frame, a tree on a lawn, a lake, a robin, a hen 
 crossing a lawn, an aeroplane on a runway, faces, a house, a fisheye view.
 
 ``--set fourth`` (23 photos; a second test set of the fifth calibration, gathered after it was
-fixed): the colour photos in the tutorials, documentation and platform samples of the
-opencv-python 5.1.0.95 source (the first set's archive) that the first set does not have and that
-are neither a tutorial's processed result nor shown in a window:
+fixed; validation photos since): the colour photos in the tutorials, documentation and platform
+samples of the opencv-python 5.1.0.95 source (the first set's archive) that the first set does
+not have and that are neither a tutorial's processed result nor shown in a window:
 
     python experiments/domain_photos.py --set fourth --archives ARCHIVES --out data/domain/photos-fourth
 

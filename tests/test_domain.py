@@ -105,14 +105,15 @@ def test_the_score_is_deterministic_and_does_not_depend_on_the_input_size(builti
 
 def test_a_minority_of_foreign_content_passes_a_majority_does_not(builtin):
     """A photo pasted over a world scene: over a quarter of the image (a large anomaly) it stays in
-    the world, over four fifths of it it is out. (Not so for every photo: docs/domain.md, Limits.)"""
+    the world, over the lower 84 % of it (a strip of the world's sky above) it is out."""
     scene = resize(load_image(EXAMPLES[1]), (256, 320))
-    coffee = resize(photo("coffee"), (256, 320))
-    quarter, most = scene.clone(), scene.clone()
-    quarter[:, 128:, 80:240] = coffee[:, 128:, 80:240]  # half the height, half the width: 25 % of the pixels
-    most[:, 40:, :] = coffee[:, 40:, :]  # 84 % of the pixels
-    assert check_domain(quarter, *builtin).in_domain is True
-    assert check_domain(most, *builtin).in_domain is False
+    for name in ("chelsea", "coffee", "astronaut"):
+        picture = resize(photo(name), (256, 320))
+        quarter, most = scene.clone(), scene.clone()
+        quarter[:, 128:, 80:240] = picture[:, 128:, 80:240]  # half the height, half the width: 25 % of the pixels
+        most[:, 40:, :] = picture[:, 40:, :]
+        assert check_domain(quarter, *builtin).in_domain is True, name
+        assert check_domain(most, *builtin).in_domain is False, name
 
 
 def test_patch_statistics_by_hand():

@@ -57,3 +57,33 @@ def test_power_fit_recovers_a_power_law():
     # where that law reaches an error: 0.3 * c^-0.4 = 0.075 at c = 4^(1/0.4) = 32
     assert probe.cpu_minutes_to(a, k, 0.075) == pytest.approx(32.0, rel=1e-3)
     assert probe.cpu_minutes_to(0.3, 0.0, 0.075) == float("inf")  # a flat curve never gets there
+
+
+def test_domain_composites_and_their_cell_labels():
+    """The domain nets' composites: each image is the photo where its mask is 1 and the scene where
+    it is 0; the cell loss labels only the cells that are mostly one or the other."""
+    import sys
+
+    import torch
+
+    sys.path.insert(0, str(ROOT / "experiments"))  # domain_calibration's own imports
+    calibration = _script("domain_calibration")
+    from anomsynth.domain_net import DomainNet
+
+    world, photos = torch.zeros(5, 3, 64, 80), torch.ones(4, 3, 64, 80)
+    images, mask = calibration.composites(world, photos, 32, torch.Generator().manual_seed(0))
+    assert images.shape == (32, 3, 64, 80) and mask.shape == (32, 1, 64, 80)
+    assert torch.equal(images, mask.expand_as(images))  # photo (1) where the mask is 1, scene (0) elsewhere
+    shares = mask.mean(dim=(1, 2, 3))
+    assert shares.min() > 0 and shares.max() < 1 and (shares > 0.5).any() and (shares < 0.5).any()
+    net = DomainNet()
+    loss = calibration.cell_loss(net, images, mask)
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    with torch.no_grad():  # a net that reads the cells right has a small loss, one that reads them wrong a large one
+        for p in net.parameters():
+            p.zero_()
+        net.head.bias.fill_(-20.0)  # "world" everywhere
+        wrong = calibration.cell_loss(net, images, mask)
+        only_world = torch.zeros_like(mask)
+        right = calibration.cell_loss(net, torch.zeros_like(images), only_world)
+    assert right < 1e-6 < 1.0 < wrong
