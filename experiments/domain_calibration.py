@@ -8,7 +8,9 @@ Three parts, nothing shared between them:
   timestep are measured on a share of the tune roots' ``world-val`` scenes; the logistic model of
   the image summaries and the domain net (anomsynth/domain_net.py) are fitted here, photo against
   world scene. The net sees each photo in ``--net-variants`` random variants and
-  ``--net-faded`` dark, faded or colourless ones.
+  ``--net-faded`` dark, faded or colourless ones, and ``--net-composites`` of each batch are
+  composites (a photo over part of a scene, or a scene over part of a photo) whose grid cells it
+  learns one by one.
 * **calibrate**: world scenes of ``--calibrate`` roots and novel-anomaly scenes of
   ``--calibrate-novel`` roots, which neither model is fitted on. The weights of the two log-odds
   in the score (``--net-share`` of it from the net, each divided by its spread on these scenes)
