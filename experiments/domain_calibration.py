@@ -391,9 +391,31 @@ def report(out: np.ndarray, scores: np.ndarray, records: list[dict]) -> dict:
     return figures
 
 
+def add_test_part_arguments(parser: argparse.ArgumentParser) -> None:
+    """The arguments that build and measure the test part (:func:`items_of_test_part`), shared with
+    ``experiments/domain_compare.py``: the same values give the same items."""
+    parser.add_argument("--model", default="default")
+    parser.add_argument("--test", nargs="*", default=[], help="world roots of the test part")
+    parser.add_argument("--novel", nargs="*", default=[], help="novel-anomaly roots of the test part")
+    parser.add_argument("--test-photos", type=Path, help="a folder of photos for the test part")
+    parser.add_argument("--variants", type=int, default=6, help="uses of each photo (itself and random variants)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--limit", type=int, default=None, help="at most this many scenes of each world root")
+    parser.add_argument("--workers", type=int, default=1, help="processes measuring the images")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
+
+
+def verdicts(calibration: domain.DomainCalibration, measured: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The out-of-domain verdicts and scores ``(N,)`` of measured items under ``calibration``."""
+    features = features_of(measured, calibration.ratio_mean, calibration.ratio_std)
+    nets = net_logits(calibration.net, measured["small"]) if calibration.net is not None else 0.0
+    scores = calibration.score(calibration.logit(features), nets)
+    return (scores > calibration.threshold) | (measured["gray"] > calibration.gray_limit), scores
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", default="default")
+    add_test_part_arguments(parser)
     parser.add_argument("--tune", nargs="+", required=True, help="world roots the two models are fitted on")
     parser.add_argument("--tune-novel", nargs="*", default=[], help="novel-anomaly roots of the tune part")
     parser.add_argument("--tune-photos", nargs="*", type=Path, default=[], help="folders of more tune photos")
@@ -402,12 +424,8 @@ def main() -> None:
     parser.add_argument("--calibrate-novel", nargs="*", default=[], help="novel-anomaly roots of the calibrate part")
     parser.add_argument("--validation-photos", nargs="*", type=Path, default=[],
                         help="folders of photos scored with the calibrate part (none fitted)")
-    parser.add_argument("--test", nargs="*", default=[], help="world roots of the test part")
-    parser.add_argument("--novel", nargs="*", default=[], help="novel-anomaly roots of the test part")
-    parser.add_argument("--test-photos", type=Path, help="a folder of photos for the test part")
     parser.add_argument("--backgrounds", type=Path, default=Path("/usr/share/backgrounds"))
     parser.add_argument("--wallpapers", type=Path, default=Path("/usr/share/wallpapers"))
-    parser.add_argument("--variants", type=int, default=6, help="uses of each photo (itself and random variants)")
     parser.add_argument("--fit-share", type=float, default=0.6, help="share of the tune world-val scenes "
                                                                      "whose patches give the ratios' moments")
     parser.add_argument("--C", type=float, default=0.1, help="the logistic model's inverse regularisation")
@@ -420,18 +438,14 @@ def main() -> None:
                         help="composites per batch (a share of its images) whose cells the net learns one by one")
     parser.add_argument("--nets", type=int, default=3, help="nets averaged (fitted alike, seeds seed, seed + 1, ...)")
     parser.add_argument("--net-share", type=float, default=0.7, help="the nets' share of the score")
-    parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threshold-quantile", type=float, default=0.998,
                         help="threshold: this quantile of the scores of the calibrate scenes without anomalies")
     parser.add_argument("--patch-quantile", type=float, default=0.99,
                         help="a patch is unlike the world above this quantile of the tune clean scenes' patches")
     parser.add_argument("--gray-limit", type=float, default=0.5,
                         help="out of domain where more than this share of the pixels has no colour")
-    parser.add_argument("--limit", type=int, default=None, help="at most this many scenes of each world root")
     parser.add_argument("--out", type=Path, help="write the calibration here (domain.json; the net beside it)")
     parser.add_argument("--report", type=Path, help="write the figures here (JSON)")
-    parser.add_argument("--workers", type=int, default=1, help="processes measuring the images")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
     args = parser.parse_args()
     started = time.perf_counter()
     size = tuple(load_model(args.model).image_size)
@@ -497,9 +511,7 @@ def main() -> None:
     items, test_photos = items_of_test_part(args.test, args.novel, args.test_photos, args.variants, args.seed,
                                             args.limit)
     test = measure(items, args.model, args.workers, args.threads)
-    test_scores = calibration.score(*scored(test))
-    figures["test"] = report((test_scores > threshold) | (test["gray"] > args.gray_limit), test_scores,
-                             test["records"])
+    figures["test"] = report(*verdicts(calibration, test), test["records"])
     figures["photos"] = {"tune": sorted(tune_photos), "validation": sorted(validation), "test": sorted(test_photos)}
     figures["seconds"] = round(time.perf_counter() - started, 1)
     summary = {part: {k: v for k, v in figures[part].items() if isinstance(v, dict) and "rate" in v}

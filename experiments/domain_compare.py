@@ -24,33 +24,16 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
-from domain_calibration import features_of, items_of_test_part, measure, net_logits, report  # noqa: E402
+from domain_calibration import add_test_part_arguments, items_of_test_part, measure, report, verdicts  # noqa: E402
 
-from anomsynth.domain import DomainCalibration, load_domain_calibration  # noqa: E402
-
-
-def verdicts(calibration: DomainCalibration, measured: dict) -> tuple[np.ndarray, np.ndarray]:
-    """The out-of-domain verdicts and scores ``(N,)`` of measured items under ``calibration``."""
-    features = features_of(measured, calibration.ratio_mean, calibration.ratio_std)
-    nets = net_logits(calibration.net, measured["small"]) if calibration.net is not None else 0.0
-    scores = calibration.score(calibration.logit(features), nets)
-    return (scores > calibration.threshold) | (measured["gray"] > calibration.gray_limit), scores
+from anomsynth.domain import load_domain_calibration  # noqa: E402
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--calibration", nargs="+", type=Path, required=True,
                         help="folders with a domain.json (and its nets)")
-    parser.add_argument("--model", default="default")
-    parser.add_argument("--test", nargs="*", default=[], help="world roots of the test part")
-    parser.add_argument("--novel", nargs="*", default=[], help="novel-anomaly roots of the test part")
-    parser.add_argument("--test-photos", type=Path, help="a folder of photos for the test part")
-    parser.add_argument("--variants", type=int, default=6, help="uses of each photo (itself and random variants)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--limit", type=int, default=None, help="at most this many scenes of each world root")
-    parser.add_argument("--workers", type=int, default=1)
-    parser.add_argument("--threads", type=int, default=1)
+    add_test_part_arguments(parser)
     parser.add_argument("--report", type=Path, help="write the figures here (JSON)")
     args = parser.parse_args()
     calibrations = {str(folder): load_domain_calibration(folder) for folder in args.calibration}
