@@ -87,3 +87,68 @@ def test_domain_composites_and_their_cell_labels():
         only_world = torch.zeros_like(mask)
         right = calibration.cell_loss(net, torch.zeros_like(images), only_world)
     assert right < 1e-6 < 1.0 < wrong
+
+
+def test_domain_threshold_is_the_higher_of_the_clean_quantile_and_the_world_rate():
+    """Worked by hand: ten clean scenes scoring 0..9 and ten anomalous ones scoring 10..19."""
+    import sys
+
+    import numpy as np
+
+    sys.path.insert(0, str(ROOT / "experiments"))
+    calibration = _script("domain_calibration")
+    scores = np.arange(20.0)
+    clean = np.arange(20) < 10
+    world = np.ones(20, bool)
+    # the clean quantile 0.5 is 4.5; 10 % of all twenty (two) lie above 17.1, the 0.9 quantile
+    assert calibration.threshold_of(scores, clean, world, 0.5, 0.1) == pytest.approx(17.1)
+    # a world rate of a half: the median of all (9.5) binds, above the clean quantiles 0.5 (4.5) and 1.0 (9.0)
+    assert calibration.threshold_of(scores, clean, world, 0.5, 0.5) == pytest.approx(9.5)
+    assert calibration.threshold_of(scores, clean, world, 1.0, 0.5) == pytest.approx(9.5)
+    # only the clean quantile binds where the world rate is loose
+    assert calibration.threshold_of(scores, clean, world, 1.0, 1.0) == pytest.approx(9.0)
+    # photos among the items do not count as world
+    world[15:] = False
+    assert calibration.threshold_of(scores, clean, world, 0.5, 0.2) == pytest.approx(np.quantile(np.arange(15.0), 0.8))
+
+
+def test_the_fifth_photo_set_flattens_cut_outs_and_converts_bitmaps(tmp_path, monkeypatch):
+    """gather_fifth on a stand-in source archive: a JPEG is copied as it is, a BMP becomes PNG and
+    a cut-out with transparency is flattened on white, as anomsynth reads it."""
+    import io
+    import tarfile
+
+    import numpy as np
+    from PIL import Image
+
+    photos = _script("domain_photos")
+
+    def encoded(image: Image.Image, kind: str) -> bytes:
+        buffer = io.BytesIO()
+        image.save(buffer, kind)
+        return buffer.getvalue()
+
+    cut_out = np.zeros((12, 10, 4), np.uint8)
+    cut_out[..., 0] = 200
+    cut_out[:6, :, 3] = 255  # the top half opaque red, the bottom half transparent
+    files = {"inputs/a.jpg": encoded(Image.new("RGB", (10, 12), (10, 200, 30)), "JPEG"),
+             "inputs/b.bmp": encoded(Image.new("RGB", (10, 12), (40, 50, 60)), "BMP"),
+             "inputs/c-alpha.png": encoded(Image.fromarray(cut_out, "RGBA"), "PNG")}
+    archives = tmp_path / "archives"
+    archives.mkdir()
+    with tarfile.open(archives / "thing-1.0.tar.gz", "w:gz") as tar:
+        for name, data in files.items():
+            info = tarfile.TarInfo(f"thing-1.0/{name}")
+            info.size = len(data)
+            tar.addfile(info, io.BytesIO(data))
+    monkeypatch.setattr(photos, "FIFTH", {"thing": ("thing-*.tar.gz", "inputs/", ("a.jpg", "b.bmp", "c-alpha.png"))})
+    written = {}
+    photos.gather_fifth(archives, lambda name, data: written.__setitem__(name, data))
+    assert sorted(written) == ["thing-a.jpg", "thing-b.png", "thing-c-alpha.png"]
+    assert written["thing-a.jpg"] == files["inputs/a.jpg"]
+    bitmap = np.asarray(Image.open(io.BytesIO(written["thing-b.png"])))
+    assert bitmap.shape == (12, 10, 3) and (bitmap == (40, 50, 60)).all()
+    flat = Image.open(io.BytesIO(written["thing-c-alpha.png"]))
+    assert flat.mode == "RGB"
+    flat = np.asarray(flat)
+    assert (flat[:6] == (200, 0, 0)).all() and (flat[6:] == 255).all()  # transparent: white, not black
