@@ -16,8 +16,8 @@ Three parts, nothing shared between them:
   in the score (``--net-share`` of it from the net, each divided by its spread on these scenes)
   and the threshold are set here: the higher of the ``--threshold-quantile`` of the scores of
   these scenes without anomalies and the score above which ``--world-rate`` of all of them
-  (anomalous and novel-anomaly scenes too) lie. Photos of ``--validation-photos`` (none fitted) are scored here too:
-  the figure a choice of settings is judged by.
+  (anomalous and novel-anomaly scenes too) lie. Photos of ``--validation-photos`` (none fitted)
+  are scored here too: the figure a choice of settings is judged by.
 * **test**: world scenes of ``--test`` roots (fresh seeds, sizes 64x80 to 512x640), novel-anomaly
   scenes of ``--novel`` roots (``python -m anomsynth novel``), the bundled examples, and the
   photos in ``--test-photos`` (a folder of photos no choice was made on). Reported: photos out,
