@@ -14,10 +14,10 @@ Three parts, nothing shared between them:
 * **calibrate**: world scenes of ``--calibrate`` roots and novel-anomaly scenes of
   ``--calibrate-novel`` roots, which neither model is fitted on. The weights of the two log-odds
   in the score (``--net-share`` of it from the net, each divided by its spread on these scenes)
-  and the threshold are set here: the higher of the ``--threshold-quantile`` of the scores of
-  these scenes without anomalies and the score above which ``--world-rate`` of all of them
-  (anomalous and novel-anomaly scenes too) lie. Photos of ``--validation-photos`` (none fitted)
-  are scored here too: the figure a choice of settings is judged by.
+  and the threshold (the ``--threshold-quantile`` of the scores of these scenes without
+  anomalies; with ``--world-rate``, at least the score above which that share of all of them,
+  anomalous and novel-anomaly scenes too, lie) are set here. Photos of ``--validation-photos``
+  (none fitted) are scored here too: the figure a choice of settings is judged by.
 * **test**: world scenes of ``--test`` roots (fresh seeds, sizes 64x80 to 512x640), novel-anomaly
   scenes of ``--novel`` roots (``python -m anomsynth novel``), the bundled examples, and the
   photos in ``--test-photos`` (a folder of photos no choice was made on). Reported: photos out,
@@ -441,8 +441,9 @@ def main() -> None:
     parser.add_argument("--net-share", type=float, default=0.7, help="the nets' share of the score")
     parser.add_argument("--threshold-quantile", type=float, default=0.998,
                         help="threshold: this quantile of the scores of the calibrate scenes without anomalies")
-    parser.add_argument("--world-rate", type=float, default=0.005,
-                        help="threshold: at least the score above which this share of all calibrate world scenes lie")
+    parser.add_argument("--world-rate", type=float, default=None,
+                        help="threshold: at least the score above which this share of all calibrate world scenes lie "
+                             "(by default not used)")
     parser.add_argument("--patch-quantile", type=float, default=0.99,
                         help="a patch is unlike the world above this quantile of the tune clean scenes' patches")
     parser.add_argument("--gray-limit", type=float, default=0.5,
@@ -531,19 +532,24 @@ def main() -> None:
                                    f"model (C {args.C}) and domain net: {int((source != 'photo').sum())} tune scenes "
                                    f"against {len(tune_photos)} photos ({int(foreign.sum())} uses; the net "
                                    f"{len(photos)} variants)",
-                            "threshold": f"the higher of the {args.threshold_quantile} quantile of the scores of "
-                                         f"{int(held_clean.sum())} calibrate scenes without anomalies and the score "
-                                         f"above which {args.world_rate} of all {int(held_world.sum())} lie; the net's "
-                                         f"share of the score {args.net_share}",
+                            "threshold": f"{args.threshold_quantile} quantile of the scores of "
+                                         f"{int(held_clean.sum())} calibrate scenes without anomalies"
+                                         + (f", at least the score above which {args.world_rate} of all "
+                                            f"{int(held_world.sum())} lie" if args.world_rate is not None else "")
+                                         + f"; the net's share of the score {args.net_share}",
                             "test": summary["test"]}
         print("wrote", calibration.save(args.out), "and", args.out.parent / NET_NAME)
 
 
 def threshold_of(scores: np.ndarray, clean: np.ndarray, world: np.ndarray, quantile: float,
-                 world_rate: float) -> float:
-    """The threshold on ``scores`` (N,): the higher of their ``quantile`` over the ``clean`` items
-    and the score above which a share ``world_rate`` of the ``world`` items lie (masks (N,))."""
-    return float(max(np.quantile(scores[clean], quantile), np.quantile(scores[world], 1 - world_rate)))
+                 world_rate: float | None = None) -> float:
+    """The threshold on ``scores`` (N,): their ``quantile`` over the ``clean`` items, or, given a
+    ``world_rate``, the higher of that and the score above which that share of the ``world`` items
+    lie (masks (N,))."""
+    threshold = float(np.quantile(scores[clean], quantile))
+    if world_rate is None:
+        return threshold
+    return max(threshold, float(np.quantile(scores[world], 1 - world_rate)))
 
 
 def world_scenes(roots, novel_roots, limit: int | None) -> list:

@@ -89,7 +89,7 @@ def test_domain_composites_and_their_cell_labels():
     assert right < 1e-6 < 1.0 < wrong
 
 
-def test_domain_threshold_is_the_higher_of_the_clean_quantile_and_the_world_rate():
+def test_domain_threshold_is_the_clean_quantile_or_the_higher_of_it_and_the_world_rate():
     """Worked by hand: ten clean scenes scoring 0..9 and ten anomalous ones scoring 10..19."""
     import sys
 
@@ -107,6 +107,8 @@ def test_domain_threshold_is_the_higher_of_the_clean_quantile_and_the_world_rate
     assert calibration.threshold_of(scores, clean, world, 1.0, 0.5) == pytest.approx(9.5)
     # only the clean quantile binds where the world rate is loose
     assert calibration.threshold_of(scores, clean, world, 1.0, 1.0) == pytest.approx(9.0)
+    # without a world rate, the clean quantile alone
+    assert calibration.threshold_of(scores, clean, world, 0.5) == pytest.approx(4.5)
     # photos among the items do not count as world
     world[15:] = False
     assert calibration.threshold_of(scores, clean, world, 0.5, 0.2) == pytest.approx(np.quantile(np.arange(15.0), 0.8))
@@ -152,3 +154,26 @@ def test_the_fifth_photo_set_flattens_cut_outs_and_converts_bitmaps(tmp_path, mo
     assert flat.mode == "RGB"
     flat = np.asarray(flat)
     assert (flat[:6] == (200, 0, 0)).all() and (flat[6:] == 255).all()  # transparent: white, not black
+
+
+def test_the_sixth_photo_set_reads_the_landscapes_on_white_and_names_a_missing_one(tmp_path, monkeypatch):
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    photos = _script("domain_photos")
+    tile = np.zeros((10, 16, 4), np.uint8)
+    tile[5:, :, 1] = 180
+    tile[5:, :, 3] = 255  # the ground opaque green, the sky above it cut out
+    (tmp_path / "landscapes" / "meadow").mkdir(parents=True)
+    Image.fromarray(tile, "RGBA").save(tmp_path / "landscapes" / "meadow" / "meadow1.png")
+    monkeypatch.setattr(photos, "SIXTH", ("meadow/meadow1.png",))
+    written = {}
+    photos.gather_sixth(tmp_path, lambda name, data: written.__setitem__(name, data))
+    assert list(written) == ["stellarium-meadow1.png"]
+    flat = np.asarray(Image.open(io.BytesIO(written["stellarium-meadow1.png"])))
+    assert flat.shape == (10, 16, 3) and (flat[:5] == 255).all() and (flat[5:] == (0, 180, 0)).all()
+    monkeypatch.setattr(photos, "SIXTH", ("meadow/meadow2.png",))
+    with pytest.raises(SystemExit, match="meadow2.png .*apt-get install --no-install-recommends stellarium-data"):
+        photos.gather_sixth(tmp_path, lambda name, data: None)

@@ -267,13 +267,15 @@ each patch's colour is measured too. Two small models, both fitted on world scen
 photos, judge from that: a logistic model of the lower three quarters of the patches' errors and
 the colours' spread, and small convolutional nets that read the 64×80 image; the image is out
 when their weighted verdict says "not the world", or when the image has no colour. An anomaly
-covers a minority of a scene, so most scenes with a large object in them pass (nine in ten in the
-held-out test; fewer as the object covers more of the picture).
+covers a minority of a scene, so most scenes with a large object in them pass (nearly nine in ten
+in the held-out test; fewer as the object covers more of the picture).
 
 What it is not: a detector of real off-road scenes, or a promise that a map of a passing image is
-good. What to do with a real photo: pick one of the examples to see the method at work, or run the
-paper's configuration (real CLIP, SAM and the authors' RUGD checkpoint; on this page under
-**Configuration** where the server has the weights, and on the command line with
+good. A real photo of grass or a field can pass (9 of 156 tries on outdoor landscape photos in our
+checks, all of them meadows or farmland), so a pass on a real outdoor photo is no proof that the
+map means anything. What to do with a real photo: pick one of the examples to see the method at
+work, or run the paper's configuration (real CLIP, SAM and the authors' RUGD checkpoint; on this
+page under **Configuration** where the server has the weights, and on the command line with
 `python -m anomsynth weights --fetch paper --dir DIR`). The check alone, for many files:
 `python -m anomsynth domain FILE... --json`."""
 
