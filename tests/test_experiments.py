@@ -1,4 +1,5 @@
-"""The pure parts of the research scripts: the frontier's table and Pareto set, the probe's power law."""
+"""The pure parts of the research scripts: the frontier's table and Pareto set, the probe's power law, the domain
+check's composites, threshold and photo sets."""
 
 import importlib.util
 from pathlib import Path
