@@ -233,6 +233,16 @@ def as_png(data: bytes) -> bytes:
     return buffer.getvalue()
 
 
+def as_read_png(source: bytes | Path) -> bytes:
+    """A picture as anomsynth reads it (``anomsynth.imageio.load_image``: transparency on white,
+    16 bits to 8), as RGB PNG bytes."""
+    from anomsynth.imageio import load_image, tensor_to_uint8
+
+    buffer = io.BytesIO()
+    Image.fromarray(tensor_to_uint8(load_image(source))).save(buffer, "PNG")
+    return buffer.getvalue()
+
+
 def gather_first(archives: Path, wallpapers: Path, write) -> None:
     for source, (pattern, folder, names) in FIRST.items():
         for name, data in archive_files(one(archives, pattern), folder, names).items():
@@ -291,29 +301,21 @@ def gather_fourth(archives: Path, write) -> None:
 
 
 def gather_fifth(archives: Path, write) -> None:
-    from anomsynth.imageio import load_image, tensor_to_uint8
-
     for source, (pattern, folder, names) in FIFTH.items():
         for name, data in archive_files(one(archives, pattern), folder, names).items():
             stem = f"{source}-{name.replace('/', '_').rsplit('.', 1)[0]}"  # the path names it: two are "rgb.jpg"
-            if name.endswith((".bmp", "-alpha.png", "_alpha_16bit.png")):  # as anomsynth reads it, as 8-bit RGB PNG
-                buffer = io.BytesIO()
-                Image.fromarray(tensor_to_uint8(load_image(data))).save(buffer, "PNG")
-                write(f"{stem}.png", buffer.getvalue())
+            if name.endswith((".bmp", "-alpha.png", "_alpha_16bit.png")):
+                write(f"{stem}.png", as_read_png(data))
             else:
                 write(f"{stem}{Path(name).suffix}", data)
 
 
 def gather_sixth(stellarium: Path, write) -> None:
-    from anomsynth.imageio import load_image, tensor_to_uint8
-
     for name in SIXTH:
         path = stellarium / "landscapes" / name
         if not path.is_file():
             raise SystemExit(f"no {path} (apt-get install --no-install-recommends stellarium-data)")
-        buffer = io.BytesIO()
-        Image.fromarray(tensor_to_uint8(load_image(path))).save(buffer, "PNG")  # the cut-out sky on white
-        write(f"stellarium-{path.stem}.png", buffer.getvalue())
+        write(f"stellarium-{path.stem}.png", as_read_png(path))  # the cut-out sky on white
 
 
 def main() -> None:
