@@ -178,3 +178,100 @@ def test_the_sixth_photo_set_reads_the_landscapes_on_white_and_names_a_missing_o
     monkeypatch.setattr(photos, "SIXTH", ("meadow/meadow2.png",))
     with pytest.raises(SystemExit, match="meadow2.png .*apt-get install --no-install-recommends stellarium-data"):
         photos.gather_sixth(tmp_path, lambda name, data: None)
+
+
+def test_the_seventh_photo_set_reads_debian_packages_and_qt_resources(tmp_path, monkeypatch):
+    """gather_seventh on stand-in Debian packages (ar archives around a data.tar.xz): a JPEG is
+    copied as it is, a cut-out flattened on white, and the WebP photos inside a compiled Qt resource
+    file (one zlib-compressed, one stored, in a subfolder) become PNG with the same pixels."""
+    import io
+    import struct
+    import tarfile
+    import zlib
+
+    import numpy as np
+    from PIL import Image
+
+    photos = _script("domain_photos")
+
+    def encoded(image: Image.Image, kind: str, **options) -> bytes:
+        buffer = io.BytesIO()
+        image.save(buffer, kind, **options)
+        return buffer.getvalue()
+
+    def deb(path, files: dict) -> None:
+        data = io.BytesIO()
+        with tarfile.open(fileobj=data, mode="w:xz") as tar:
+            for name, blob in files.items():
+                info = tarfile.TarInfo(f"./{name}")
+                info.size = len(blob)
+                tar.addfile(info, io.BytesIO(blob))
+        out = b"!<arch>\n"
+        for member, blob in (("debian-binary", b"2.0\n"), ("data.tar.xz", data.getvalue())):
+            out += f"{member + '/':<16}{0:<12}{0:<6}{0:<6}{100644:<8}{len(blob):<10}`\n".encode() + blob
+            out += b"\n" * (len(blob) % 2)
+        path.write_bytes(out)
+
+    def rcc(files: dict) -> bytes:
+        """A Qt resource file (version 2) of ``{path: (bytes, compressed)}``; folders breadth first, so
+        that each folder's children have consecutive indices."""
+        root: dict = {}
+        for path, blob in files.items():
+            *folders, leaf = path.split("/")
+            node = root
+            for folder in folders:
+                node = node.setdefault(folder, {})
+            node[leaf] = blob
+        order, tree, names, payloads = [("", root)], b"", b"", b""
+        for name, item in order:  # grows while it is read
+            name_offset = len(names)
+            names += struct.pack(">HI", len(name), 0) + name.encode("utf-16-be")
+            if isinstance(item, dict):
+                tree += struct.pack(">IHII", name_offset, 2, len(item), len(order)) + bytes(8)
+                order += list(item.items())
+            else:
+                blob, compressed = item
+                stored = struct.pack(">I", len(blob)) + zlib.compress(blob) if compressed else blob
+                tree += struct.pack(">IHHHI", name_offset, int(compressed), 0, 0, len(payloads)) + bytes(8)
+                payloads += struct.pack(">I", len(stored)) + stored
+        header = 20
+        return (b"qres" + struct.pack(">IIII", 2, header + len(payloads) + len(names), header, header + len(payloads))
+                + payloads + names + tree)
+
+    meadow = np.zeros((16, 20, 3), np.uint8)
+    meadow[8:, :, 1] = 170  # green below
+    meadow[:8, :, 2] = 230  # blue above
+    hen = np.full((12, 14, 3), (150, 80, 20), np.uint8)
+    cow, hen_webp = encoded(Image.fromarray(meadow), "WEBP", lossless=True), encoded(Image.fromarray(hen), "WEBP",
+                                                                                     lossless=True)
+    cut_out = np.zeros((10, 8, 4), np.uint8)
+    cut_out[..., 2] = 120
+    cut_out[:5, :, 3] = 255  # the top half opaque blue, the bottom half transparent
+    jpeg = encoded(Image.new("RGB", (10, 12), (10, 200, 30)), "JPEG")
+    archives = tmp_path / "archives"
+    archives.mkdir()
+    deb(archives / "views_1.0_all.deb", {"usr/share/views/field.jpg": jpeg,
+                                         "usr/share/views/hills.png": encoded(Image.fromarray(cut_out, "RGBA"), "PNG")})
+    deb(archives / "game-data_2.0_all.deb", {
+        "usr/share/game/rcc/zoo.rcc": rcc({"res/cow.webp": (cow, True), "res/sub/hen.webp": (hen_webp, False),
+                                           "res/logo.svg": (b"<svg/>", True)})})
+    monkeypatch.setattr(photos, "SEVENTH", {"views": ("views_*.deb", "usr/share/views/", ("field.jpg", "hills.png"))})
+    monkeypatch.setattr(photos, "SEVENTH_ALPHA", ("hills.png",))
+    monkeypatch.setattr(photos, "SEVENTH_GCOMPRIS", ("game-data_*.deb", "usr/share/game/rcc/",
+                                                     {"zoo": ("res/", ("cow.webp", "sub/hen.webp"))}))
+    written = {}
+    photos.gather_seventh(archives, lambda name, data: written.__setitem__(name, data))
+    assert sorted(written) == ["gcompris-zoo-cow.png", "gcompris-zoo-sub_hen.png", "views-field.jpg",
+                               "views-hills.png"]
+    assert written["views-field.jpg"] == jpeg
+    flat = Image.open(io.BytesIO(written["views-hills.png"]))
+    assert flat.mode == "RGB"
+    flat = np.asarray(flat)
+    assert (flat[:5] == (0, 0, 120)).all() and (flat[5:] == 255).all()  # transparent: white, not black
+    for name, pixels in (("gcompris-zoo-cow.png", meadow), ("gcompris-zoo-sub_hen.png", hen)):
+        png = Image.open(io.BytesIO(written[name]))
+        assert png.format == "PNG" and png.mode == "RGB" and (np.asarray(png) == pixels).all()
+    monkeypatch.setattr(photos, "SEVENTH_GCOMPRIS", ("game-data_*.deb", "usr/share/game/rcc/",
+                                                     {"zoo": ("res/", ("pig.webp",))}))
+    with pytest.raises(SystemExit, match="no res/pig.webp in zoo.rcc"):
+        photos.gather_seventh(archives, lambda name, data: None)
