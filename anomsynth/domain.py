@@ -22,12 +22,13 @@ The statistic (chosen on a tuning set of world scenes and photos, reported on a 
 4. The image's summary (:func:`image_features`): the lower and middle quantiles of its patch
    ratios (per t and averaged; the top quarter, where an anomaly sits, is left out), its colours'
    mean, spread and extremes over the patches, and its share of colourless pixels.
-5. Two log-odds that the image is not the world: a logistic model of that summary
-   (:func:`foreign_logit`) and small convolutional nets that read the model-size image
-   (:mod:`anomsynth.domain_net`), both fitted on world scenes against photos. The score is their
-   weighted sum; out of domain above the threshold (a high quantile of the scores of world scenes
-   neither was fitted on). A grayscale image (most pixels without colour) is out as well: the
-   world renders in colour.
+5. Three log-odds that the image is not the world: a logistic model of that summary
+   (:func:`foreign_logit`), small convolutional nets that read the model-size image, and detail
+   nets that read it at its own resolution, where the world's renderer and a camera leave
+   different fine textures (:mod:`anomsynth.domain_net`); all three fitted on world scenes against
+   photos. The score is their weighted sum; out of domain above the threshold (a high quantile of
+   the scores of world scenes none was fitted on). A grayscale image (most pixels without colour)
+   is out as well: the world renders in colour.
 
 The model's ``domain.json`` stores every choice; :class:`DomainReport` is the verdict.
 """
@@ -43,13 +44,14 @@ import torch
 import torch.nn.functional as F
 from torchvision.transforms.functional import gaussian_blur
 
-from anomsynth.domain_net import DomainNets, load_domain_net, net_logit, save_domain_net
+from anomsynth.domain_net import DomainNets, detail_input, load_domain_net, net_logit, save_domain_net
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import resize, to_model_range
 
 CALIBRATION_NAME = "domain.json"
 FORMAT = "anomsynth-domain"
-VERSION = 4
+VERSION = 5
+READS = (4, 5)  # version 4: no detail nets
 DEFAULT_TIMESTEPS = (49, 99, 199, 399)  # code indices i = t - 1 of the denoising probes
 DEFAULT_SIGMAS = (0.5, 1.0, 1.5, 2.5, 4.0)  # the generic denoiser's blur widths (pixels at the model's size)
 DEFAULT_NOISE_SEED = 1234
@@ -62,13 +64,13 @@ GUIDE = "docs/domain.md"  # what the verdict means and what to do (in the app: i
 
 @dataclass(frozen=True)
 class DomainReport:
-    """The verdict on one input: ``score`` (a weighted sum of two log-odds that it is not the
+    """The verdict on one input: ``score`` (a weighted sum of log-odds that it is not the
     model's world) above ``threshold``, or a grayscale image, means out of domain.
 
     ``unlike`` is the share of the image's patches whose denoising ratio lies above the world's
     usual range (where it differs from the world), ``gray`` the share of its pixels without
-    colour, ``patch_scores`` the patches' ratio scores ``(rows, cols)``; ``features_logit`` and
-    ``net_logit`` are the two log-odds the score sums (each times its weight).
+    colour, ``patch_scores`` the patches' ratio scores ``(rows, cols)``; ``features_logit``,
+    ``net_logit`` and ``detail_logit`` are the log-odds the score sums (each times its weight).
     """
 
     in_domain: bool
@@ -81,11 +83,13 @@ class DomainReport:
     patch_scores: np.ndarray | None = field(default=None, compare=False, repr=False)
     features_logit: float = 0.0
     net_logit: float = 0.0
+    detail_logit: float = 0.0
 
     def to_dict(self) -> dict:
         return {"in_domain": self.in_domain, "score": self.score, "threshold": self.threshold,
                 "unlike": self.unlike, "gray": self.gray, "features_logit": self.features_logit,
-                "net_logit": self.net_logit, "model": self.model, "message": self.message}
+                "net_logit": self.net_logit, "detail_logit": self.detail_logit, "model": self.model,
+                "message": self.message}
 
 
 def feature_count(timesteps: int, quantiles: int = len(FEATURE_QUANTILES)) -> int:
@@ -104,8 +108,9 @@ class DomainCalibration:
     """What a model's ``domain.json`` holds: the statistic's settings, the world's patch ratio mean
     and spread per timestep ``(T,)``, the logistic model of the image summary (its standardisation
     ``feature_centre`` / ``feature_scale`` and ``weights`` ``(F,)``, ``bias``; None: all zero) and
-    the domain nets (``net_file`` beside ``domain.json``, loaded into ``net``; None: no nets) and the
-    threshold on the score ``feature_weight * logistic log-odds + net_weight * net log-odds``.
+    the domain nets (``net_file`` beside ``domain.json``, loaded into ``net``; None: no nets), the
+    detail nets (``detail_file``, loaded into ``detail``) and the threshold on the score
+    ``feature_weight * logistic log-odds + net_weight * net log-odds + detail_weight * detail log-odds``.
     ``patch_limit`` is the patch score above which a patch counts as unlike the world (the
     report's ``unlike``)."""
 
@@ -130,6 +135,9 @@ class DomainCalibration:
     net_weight: float = 0.0
     net_file: str | None = None  # the domain net's file name, beside domain.json
     net: DomainNets | None = field(default=None, compare=False, repr=False)
+    detail_weight: float = 0.0
+    detail_file: str | None = None  # the detail nets' file name, beside domain.json
+    detail: DomainNets | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self):
         n = feature_count(len(self.timesteps))
@@ -153,9 +161,13 @@ class DomainCalibration:
         """The domain nets' log-odds of a model-size image (3, h, w) in [0, 1]; 0 without nets."""
         return net_logit(self.net, image) if self.net is not None else 0.0
 
-    def score(self, features_logit: float, net: float) -> float:
-        """The verdict's score from the two log-odds."""
-        return self.feature_weight * features_logit + self.net_weight * net
+    def detail_logit(self, image: torch.Tensor) -> float:
+        """The detail nets' log-odds of an image (3, H, W) in [0, 1] at its own size; 0 without them."""
+        return net_logit(self.detail, detail_input(image)) if self.detail is not None else 0.0
+
+    def score(self, features_logit: float, net: float, detail: float = 0.0) -> float:
+        """The verdict's score from the log-odds."""
+        return self.feature_weight * features_logit + self.net_weight * net + self.detail_weight * detail
 
     def to_json(self) -> dict:
         return {"format": FORMAT, "version": VERSION, "model": self.model,
@@ -167,6 +179,7 @@ class DomainCalibration:
                 "feature_centre": self.feature_centre.tolist(), "feature_scale": self.feature_scale.tolist(),
                 "weights": self.weights.tolist(), "bias": self.bias, "feature_weight": self.feature_weight,
                 "net": {"file": self.net_file, "weight": self.net_weight} if self.net_file else None,
+                "detail": {"file": self.detail_file, "weight": self.detail_weight} if self.detail_file else None,
                 "threshold": self.threshold,
                 "patch_limit": self.patch_limit, "gray_limit": self.gray_limit, "preblur": self.preblur,
                 "info": self.info}
@@ -175,9 +188,10 @@ class DomainCalibration:
     def from_json(cls, data: dict, source: str = "domain.json") -> DomainCalibration:
         if data.get("format") != FORMAT:
             raise AnomsynthError(f"{source} is not a domain calibration (format {data.get('format')!r})")
-        if data.get("version") != VERSION:
+        if data.get("version") not in READS:
             raise AnomsynthError(f"{source} is a version {data.get('version')} domain calibration; this anomsynth "
-                                 f"reads version {VERSION} (remake it with experiments/domain_calibration.py)")
+                                 f"reads versions {' and '.join(map(str, READS))} (remake it with "
+                                 f"experiments/domain_calibration.py)")
         if (tuple(data.get("feature_quantiles", FEATURE_QUANTILES)) != FEATURE_QUANTILES
                 or tuple(data.get("colour_quantiles", COLOUR_QUANTILES)) != COLOUR_QUANTILES):
             raise AnomsynthError(f"{source} summarises images by other quantiles than this anomsynth "
@@ -187,7 +201,7 @@ class DomainCalibration:
         if mean.shape != (len(timesteps),) or std.shape != mean.shape or not (std > 0).all():
             raise AnomsynthError(f"{source}: ratio_mean / ratio_std need one value per timestep ({len(timesteps)}), "
                                  f"the spreads above 0")
-        net = data.get("net") or {}
+        net, detail = data.get("net") or {}, data.get("detail") or {}
         return cls(timesteps, mean, std, float(data["threshold"]), data.get("weights"), float(data.get("bias", 0.0)),
                    data.get("feature_centre"), data.get("feature_scale"), float(data.get("patch_limit", 1.0)),
                    tuple(float(x) for x in data.get("sigmas", DEFAULT_SIGMAS)), int(data.get("patch", DEFAULT_PATCH)),
@@ -195,15 +209,18 @@ class DomainCalibration:
                    str(data.get("model", "default")),
                    int(data.get("noise_seed", DEFAULT_NOISE_SEED)),
                    tuple(data["image_size"]) if data.get("image_size") else None, dict(data.get("info", {})),
-                   float(data.get("feature_weight", 1.0)), float(net.get("weight", 0.0)), net.get("file"))
+                   float(data.get("feature_weight", 1.0)), float(net.get("weight", 0.0)), net.get("file"),
+                   detail_weight=float(detail.get("weight", 0.0)), detail_file=detail.get("file"))
 
     def save(self, path: str | Path) -> Path:
-        """Write ``domain.json`` to ``path`` (its folder made if missing) and the net, if any, beside it."""
+        """Write ``domain.json`` to ``path`` (its folder made if missing) and the nets, if any, beside it."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(self.to_json(), indent=1) + "\n")
         if self.net is not None and self.net_file:
             save_domain_net(self.net, path.parent / self.net_file)
+        if self.detail is not None and self.detail_file:
+            save_domain_net(self.detail, path.parent / self.detail_file)
         return path
 
 
@@ -236,6 +253,8 @@ def load_domain_calibration(model_dir: str | Path | None) -> DomainCalibration |
     calibration = DomainCalibration.from_json(data, str(path))
     if calibration.net_file:
         calibration.net = load_domain_net(path.parent / calibration.net_file)
+    if calibration.detail_file:
+        calibration.detail = load_domain_net(path.parent / calibration.detail_file)
     return calibration
 
 
@@ -383,7 +402,8 @@ def check_domain(image: torch.Tensor, denoiser, calibration: DomainCalibration) 
     scores = patch_scores(ratios, calibration.ratio_mean, calibration.ratio_std)
     features = image_features(ratios, colours, gray, calibration.ratio_mean, calibration.ratio_std)
     features_logit, net = float(calibration.logit(features)), calibration.net_logit(small)
-    score = calibration.score(features_logit, net)
+    detail = calibration.detail_logit(image.float().clamp(0, 1))
+    score = calibration.score(features_logit, net, detail)
     unlike = float((scores > calibration.patch_limit).mean())
     grayscale = gray > calibration.gray_limit
     inside = bool(score <= calibration.threshold and not grayscale)
@@ -395,4 +415,4 @@ def check_domain(image: torch.Tensor, denoiser, calibration: DomainCalibration) 
         message = out_of_domain_message(calibration.model, size, grayscale and score <= calibration.threshold)
     return DomainReport(inside, round(score, 4), round(float(calibration.threshold), 4), calibration.model, message,
                         round(unlike, 4), round(gray, 4), scores.astype(np.float32), round(features_logit, 4),
-                        round(net, 4))
+                        round(net, 4), round(detail, 4))

@@ -1,29 +1,45 @@
-"""The domain check's second cue: small convolutional nets that tell the model's world from photos.
+"""The domain check's second and third cues: small convolutional nets that tell the model's world from photos.
 
-A net reads the input at the model's size (3 x 64 x 80 for the built-in model, values in
-[-1, 1]), gives a log-odds "not the world" per location of a coarse grid (an 8 x 10 grid at
-64x80) and averages the lowest ``keep`` share of them: like the patch statistics, a verdict of
-the image as a whole, which an anomaly covering a minority of a scene moves little. A few such
-nets, fitted alike from different seeds, are averaged (:class:`DomainNets`). They are fitted on
-world scenes against photos by ``experiments/domain_calibration.py`` and stored beside the model
-as safetensors (``domain-net.safetensors``); ``domain.json`` names the file and its weight in the
-score.
+A net gives a log-odds "not the world" per location of a coarse grid and averages the lowest
+``keep`` share of them: like the patch statistics, a verdict of the image as a whole, which an
+anomaly covering a minority of a scene moves little. A few such nets, fitted alike from different
+seeds, are averaged (:class:`DomainNets`). Two kinds read the input:
+
+- the **domain nets** read it at the model's size (3 x 64 x 80 for the built-in model; an 8 x 10
+  grid): the layout, colours and coarse texture of a scene;
+- the **detail nets** read it at its own resolution (:func:`detail_input`: at most ``DETAIL_AREA``
+  pixels; a grid of a quarter of its side): the fine texture of how an image was made, the world's
+  renderer or a camera. An anomaly of the world is rendered like the rest of its scene, so a scene
+  that a large anomaly covers still reads as the world here, and a photo of a meadow, whose
+  colours and layout the world has, does not.
+
+Values in [-1, 1]. They are fitted on world scenes against photos by
+``experiments/domain_calibration.py`` and stored beside the model as safetensors
+(``domain-net.safetensors``, ``domain-detail-net.safetensors``); ``domain.json`` names the files
+and their weights in the score.
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import to_model_range
 
 NET_NAME = "domain-net.safetensors"
+DETAIL_NAME = "domain-detail-net.safetensors"
 NET_FORMAT = "anomsynth-domain-net"
 DEFAULT_CHANNELS = (16, 32, 64, 64, 64)  # the first layer keeps the full size, the next three halve it
 STRIDES = (1, 2, 2, 2, 1)
+DETAIL_CHANNELS = (32, 32, 64, 64)  # the detail net: a receptive field of 17 pixels, a grid of 1/4 the side
+DETAIL_STRIDES = (1, 2, 2, 1)
+DETAIL_AREA = 512 * 640  # a larger input is read scaled down to this many pixels
+DETAIL_SIDE = 48  # a smaller side is padded to this (the side of the detail nets' training crops)
 
 
 def conv_block(inputs: int, outputs: int, stride: int) -> list[nn.Module]:
@@ -32,18 +48,20 @@ def conv_block(inputs: int, outputs: int, stride: int) -> list[nn.Module]:
 
 class DomainNet(nn.Module):
     """(B, 3, h, w) in [-1, 1] -> (B,) log-odds that each image is not the model's world: the mean of
-    the lowest ``keep`` share of a per-location log-odds map ``(B, h / 8, w / 8)``
-    (:meth:`location_logits`)."""
+    the lowest ``keep`` share of a per-location log-odds map ``(B, h / s, w / s)``, s the product of
+    the ``strides`` (:meth:`location_logits`)."""
 
-    def __init__(self, channels: tuple[int, ...] = DEFAULT_CHANNELS, keep: float = 1.0):
+    def __init__(self, channels: tuple[int, ...] = DEFAULT_CHANNELS, keep: float = 1.0,
+                 strides: tuple[int, ...] = STRIDES):
         super().__init__()
-        if len(channels) != len(STRIDES):
-            raise AnomsynthError(f"the domain net has {len(STRIDES)} convolution layers, got channels {channels}")
+        if len(channels) != len(strides):
+            raise AnomsynthError(f"the domain net has {len(strides)} convolution layers, got channels {channels}")
         if not 0 < keep <= 1:
             raise AnomsynthError(f"the domain net's keep share is in (0, 1], got {keep}")
         self.channels, self.keep = tuple(int(c) for c in channels), float(keep)
+        self.strides = tuple(int(s) for s in strides)
         layers, inputs = [], 3
-        for outputs, stride in zip(self.channels, STRIDES):
+        for outputs, stride in zip(self.channels, self.strides):
             layers += conv_block(inputs, outputs, stride)
             inputs = outputs
         self.features = nn.Sequential(*layers)
@@ -63,7 +81,7 @@ class DomainNets(nn.Module):
 
     def __init__(self, members: list[DomainNet]):
         super().__init__()
-        if not members or len({(m.channels, m.keep) for m in members}) != 1:
+        if not members or len({(m.channels, m.keep, m.strides) for m in members}) != 1:
             raise AnomsynthError("domain nets are averaged in groups of one or more nets of one shape")
         self.members = nn.ModuleList(members)
 
@@ -75,15 +93,35 @@ class DomainNets(nn.Module):
     def keep(self) -> float:
         return self.members[0].keep
 
+    @property
+    def strides(self) -> tuple[int, ...]:
+        return self.members[0].strides
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.stack([m(x) for m in self.members]).mean(dim=0)
 
 
 @torch.no_grad()
 def net_logit(nets: nn.Module, image: torch.Tensor) -> float:
-    """The nets' log-odds for one image (3, h, w) in [0, 1] at the model's size."""
+    """The nets' log-odds for one image (3, h, w) in [0, 1]: at the model's size for the domain
+    nets, :func:`detail_input` for the detail nets."""
     nets.eval()
     return float(nets(to_model_range(image.float())[None])[0])
+
+
+def detail_input(image: torch.Tensor, area: int = DETAIL_AREA, side: int = DETAIL_SIDE) -> torch.Tensor:
+    """(3, H, W) in [0, 1] -> what the detail nets read: the image at its own resolution, scaled
+    down (antialiased, aspect kept) where it has more than ``area`` pixels, its sides padded to at
+    least ``side`` by repeating the edge."""
+    h, w = image.shape[-2:]
+    scale = min(1.0, math.sqrt(area / (h * w)))
+    if scale < 1:
+        image = F.interpolate(image[None].float(), size=(max(1, round(h * scale)), max(1, round(w * scale))),
+                              mode="bilinear", antialias=True, align_corners=False)[0].clamp(0, 1)
+    h, w = image.shape[-2:]
+    if h < side or w < side:
+        image = F.pad(image[None].float(), (0, max(0, side - w), 0, max(0, side - h)), mode="replicate")[0]
+    return image
 
 
 def save_domain_net(nets: DomainNets, path: str | Path) -> Path:
@@ -92,7 +130,7 @@ def save_domain_net(nets: DomainNets, path: str | Path) -> Path:
     path = Path(path)
     save_file({k: v.contiguous() for k, v in nets.state_dict().items()}, str(path),
               metadata={"format": NET_FORMAT, "channels": ",".join(map(str, nets.channels)), "keep": repr(nets.keep),
-                        "members": str(len(nets.members))})
+                        "strides": ",".join(map(str, nets.strides)), "members": str(len(nets.members))})
     return path
 
 
@@ -113,7 +151,8 @@ def load_domain_net(path: str | Path) -> DomainNets:
     if metadata.get("format") != NET_FORMAT:
         raise AnomsynthError(f"{path} is not an anomsynth domain net")
     channels = tuple(int(c) for c in metadata["channels"].split(","))
-    nets = DomainNets([DomainNet(channels, float(metadata["keep"])) for _ in range(int(metadata["members"]))])
+    strides = tuple(int(s) for s in metadata["strides"].split(",")) if "strides" in metadata else STRIDES
+    nets = DomainNets([DomainNet(channels, float(metadata["keep"]), strides) for _ in range(int(metadata["members"]))])
     try:
         nets.load_state_dict(state)
     except RuntimeError as error:

@@ -4,8 +4,9 @@
 
 Times :func:`anomsynth.domain.check_domain` with the built-in model on a bundled example and on a
 photo scikit-image ships, each at its own size and upscaled: the resize to the model's 64x80, one
-network call on four noisy copies, five blurs, the patch colours, the logistic model and the domain net. Reading
-the file is not included. Median and minimum over the repeats after one warm-up (on a loaded
+network call on four noisy copies, five blurs, the patch colours, the logistic model, the domain
+nets and the detail net (at the input's own size, at most 512x640 pixels). Reading the file is not
+included. Median and minimum over the repeats after one warm-up (on a loaded
 shared machine the minimum CPU time is the figure least touched by the others' load).
 """
 

@@ -10,16 +10,21 @@ Three parts, nothing shared between them:
   world scene. The net sees each photo in ``--net-variants`` random variants and
   ``--net-faded`` dark, faded or colourless ones, and ``--net-composites`` of each batch are
   composites (a photo over part of a scene, or a scene over part of a photo) whose grid cells it
-  learns one by one.
+  learns one by one. The detail net learns on ``--detail-crops`` random crops of each tune scene
+  (as rendered, and resized to a random size) and of each of ``--detail-variants`` random and
+  ``--detail-faded`` faded variants of each tune photo, read as it reads an input
+  (:func:`anomsynth.domain_net.detail_input`), every location of a crop labelled as its image.
 * **calibrate**: world scenes of ``--calibrate`` roots and novel-anomaly scenes of
-  ``--calibrate-novel`` roots, which neither model is fitted on. The weights of the two log-odds
-  in the score (``--net-share`` of it from the net, each divided by its spread on these scenes)
-  and the threshold (the ``--threshold-quantile`` of the scores of these scenes without
-  anomalies; with ``--world-rate``, at least the score above which that share of all of them,
+  ``--calibrate-novel`` roots, which no model is fitted on. The weights of the three log-odds
+  in the score (of the logistic model's and the net's sum, ``--net-share`` from the net; of that
+  and the detail net's, ``--detail-share`` from the detail net; each divided by its spread on
+  these scenes) and the threshold (the ``--threshold-quantile`` of the scores of these scenes
+  without anomalies; with ``--world-rate``, at least the score above which that share of all of them,
   anomalous and novel-anomaly scenes too, lie) are set here. Photos of ``--validation-photos``
   (none fitted) are scored here too: the figure a choice of settings is judged by.
 * **test**: world scenes of ``--test`` roots (fresh seeds, sizes 64x80 to 512x640), novel-anomaly
-  scenes of ``--novel`` roots (``python -m anomsynth novel``), the bundled examples, and the
+  scenes of ``--novel`` roots (``python -m anomsynth novel``), the bundled examples (as they are
+  and resized to six other sizes, 64x80 to 512x640), and the
   photos in ``--test-photos`` (a folder of photos no choice was made on). Reported: photos out,
   world scenes flagged (by kind and size; scenes whose anomalies cover more than 10 % of the
   pixels apart), examples flagged, each with its Wilson 95 % interval.
@@ -56,8 +61,18 @@ from PIL import Image, ImageFilter  # noqa: E402
 
 from anomsynth import domain  # noqa: E402
 from anomsynth.diffusion.loaders import load_model  # noqa: E402
-from anomsynth.domain_net import NET_NAME, DomainNet, DomainNets  # noqa: E402
-from anomsynth.imageio import load_image, to_model_range  # noqa: E402
+from anomsynth.domain_net import (  # noqa: E402
+    DETAIL_CHANNELS,
+    DETAIL_NAME,
+    DETAIL_SIDE,
+    DETAIL_STRIDES,
+    NET_NAME,
+    DomainNet,
+    DomainNets,
+    detail_input,
+    net_logit,
+)
+from anomsynth.imageio import load_image, resize, to_model_range  # noqa: E402
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "assets" / "examples"
 SKIMAGE = ("astronaut", "brick", "camera", "cell", "chelsea", "clock", "coffee", "coins", "grass", "gravel",
@@ -72,6 +87,8 @@ MATE = ("Aqua", "Blinds", "Dune", "FreshFlower", "Garden", "GreenMeadow", "LadyB
 PLASMA = ("BytheWater", "ColdRipple", "EveningGlow", "FallenLeaf", "Kite", "MilkyWay", "OneStandsOut", "Path",
           "Canopee")
 LARGE = 0.10  # an anomaly covering more than this share of the pixels is "large"
+SIDES = (80, 120, 200, 320, 512, 720, 1024)  # the long sides of the photos' random variants
+EXAMPLE_SIZES = ((64, 80), (96, 120), (128, 160), (192, 240), (384, 480), (512, 640))  # the 256x320 examples resized
 
 
 # --- the photos --------------------------------------------------------------------------------
@@ -125,7 +142,7 @@ def variants(picture: Image.Image, rng: np.random.Generator, n: int) -> list[Ima
         cw, ch = int(width * share), int(min(height, width * share * rng.uniform(0.6, 1.0)))
         x, y = int(rng.integers(0, width - cw + 1)), int(rng.integers(0, height - ch + 1))
         v = picture.crop((x, y, x + cw, y + ch))
-        scale = int(rng.choice([80, 120, 200, 320, 512, 720, 1024])) / max(v.size)
+        scale = int(rng.choice(SIDES)) / max(v.size)
         v = v.resize((max(8, int(v.width * scale)), max(8, int(v.height * scale))), Image.BICUBIC)
         if rng.random() < 0.3:
             v = v.filter(ImageFilter.GaussianBlur(rng.uniform(0.5, 2.0)))
@@ -216,8 +233,8 @@ SETTINGS = domain.DomainCalibration(domain.DEFAULT_TIMESTEPS, np.zeros(len(domai
 
 def measure(items, model: str, workers: int, threads: int) -> dict:
     """Each ``(loader, record)`` item's ``ratios`` (N, T, R, C), ``colours`` (N, 6, R, C), ``gray``
-    (N,), ``small`` (N, 3, h, w) uint8 (the model-size image) and ``records``, measured by
-    ``workers`` processes."""
+    (N,), ``small`` (N, 3, h, w) uint8 (the model-size image), ``records`` and ``images`` (the
+    loaders: a path or a (3, H, W) tensor), measured by ``workers`` processes."""
     items = list(items)
     if workers > 1:
         import multiprocessing
@@ -229,7 +246,7 @@ def measure(items, model: str, workers: int, threads: int) -> dict:
         rows = [_measure(item) for item in items]
     ratios, colours, gray, small, records = zip(*rows)
     return {"ratios": np.stack(ratios), "colours": np.stack(colours), "gray": np.array(gray), "small": np.stack(small),
-            "records": list(records)}
+            "records": list(records), "images": [load for load, _ in items]}
 
 
 def photo_items(sources: dict, n: int, seed: int):
@@ -333,6 +350,88 @@ def net_logits(net: torch.nn.Module, small: np.ndarray) -> np.ndarray:
     return torch.cat([net(x[i:i + 256]) for i in range(0, len(x), 256)]).double().numpy()
 
 
+# --- the detail net ----------------------------------------------------------------------------
+
+
+def detail_crops(image: torch.Tensor, n: int, rng: np.random.Generator, side: int = DETAIL_SIDE) -> torch.Tensor:
+    """``n`` random ``side x side`` crops, uint8 ``(n, 3, side, side)``, of what the detail net reads
+    of a (3, H, W) image in [0, 1]."""
+    x = detail_input(image, side=side)
+    h, w = x.shape[-2:]
+    tops, lefts = rng.integers(0, h - side + 1, n), rng.integers(0, w - side + 1, n)
+    return torch.stack([torch.from_numpy(as_bytes(x[:, t:t + side, left:left + side])) for t, left in zip(tops, lefts)])
+
+
+def rescaled(image: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+    """A (3, H, W) image in [0, 1] resized to a random long side of SIDES (aspect kept), by PIL's
+    bicubic or an antialiased bilinear at random: how a user's tool may have resized a scene."""
+    scale = int(rng.choice(SIDES)) / max(image.shape[-2:])
+    size = (max(8, round(image.shape[-2] * scale)), max(8, round(image.shape[-1] * scale)))
+    if rng.random() < 0.5:
+        return resize(image, size)
+    picture = Image.fromarray(as_bytes(image).transpose(1, 2, 0)).resize(size[::-1], Image.BICUBIC)
+    return as_tensor(picture)
+
+
+def detail_training_crops(scenes: list[Path], sources: dict, crops: int, n: int, faded: int, seed: int
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The detail net's samples, uint8 ``(N, 3, s, s)``: ``crops`` crops of each world scene as it
+    is rendered and as many of it :func:`rescaled` (a world scene is the world at any size, however
+    it was resized), and ``crops // 2`` of each of the ``n`` random and ``faded`` faded variants of
+    each photo of ``sources``."""
+    rng, picked = np.random.default_rng(seed), np.random.default_rng(seed + 1)
+    world = []
+    for path in scenes:
+        image = load_image(path)
+        world += [detail_crops(image, crops, picked), detail_crops(rescaled(image, rng), crops, picked)]
+    world = torch.cat(world)
+    photos = []
+    for name in sorted(sources):
+        picture = sources[name]()
+        photos += [detail_crops(as_tensor(v), max(1, crops // 2), picked)
+                   for v in variants(picture, rng, n) + faded_variants(picture, rng, faded)]
+    return world, torch.cat(photos)
+
+
+def train_detail_net(world: torch.Tensor, photos: torch.Tensor, epochs: int, seed: int, keep: float,
+                     batch: int = 128, rate: float = 2e-3) -> DomainNet:
+    """A detail net fitted on uint8 crops ``(N, 3, s, s)``, every location of a crop labelled as its
+    image (world 0, photo 1; the classes weighted equal; each crop mirrored at random)."""
+    torch.manual_seed(seed)
+    x, y = torch.cat([world, photos]), torch.cat([torch.zeros(len(world)), torch.ones(len(photos))])
+    net = DomainNet(DETAIL_CHANNELS, keep, DETAIL_STRIDES)
+    optimiser = torch.optim.AdamW(net.parameters(), rate, weight_decay=1e-3)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, rate, total_steps=epochs * math.ceil(len(x) / batch))
+    balance = torch.tensor(len(world) / len(photos))
+    for epoch in range(epochs):
+        net.train()
+        order, total = torch.randperm(len(x)), 0.0
+        for start in range(0, len(x), batch):
+            chosen = order[start:start + batch]
+            images = x[chosen].float() / 255
+            mirrored = torch.rand(len(chosen)) < 0.5
+            images[mirrored] = images[mirrored].flip(-1)
+            cells = net.location_logits(to_model_range(images))
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(
+                cells, y[chosen][:, None, None].expand_as(cells), pos_weight=balance)
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            schedule.step()
+            total += loss.item() * len(chosen)
+        print(f"detail net epoch {epoch + 1}/{epochs}: loss {total / len(x):.4f}", flush=True)
+    return net.eval()
+
+
+def detail_logits(nets: torch.nn.Module | None, images: list) -> np.ndarray:
+    """The detail nets' log-odds ``(N,)`` of images (paths or (3, H, W) tensors in [0, 1]); zeros
+    without nets."""
+    if nets is None:
+        return np.zeros(len(images))
+    return np.array([net_logit(nets, detail_input(load_image(i) if isinstance(i, Path) else i))
+                     for i in images])
+
+
 def features_of(measured: dict, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
     """The image summaries ``(N, F)`` of measured items."""
     return np.stack([domain.image_features(r, c, g, mean, std)
@@ -379,7 +478,8 @@ def report(out: np.ndarray, scores: np.ndarray, records: list[dict]) -> dict:
               "clean scenes flagged": world & (kind == "clean"), "clean twins flagged": world & (kind == "twin"),
               "anomalous scenes flagged (anomaly <= 10 %)": world & (kind == "anomalous") & (share <= LARGE),
               "large-anomaly scenes flagged (> 10 %)": large,
-              "novel-anomaly scenes flagged": world & (kind == "novel"), "examples flagged": source == "example"}
+              "novel-anomaly scenes flagged": world & (kind == "novel"), "examples flagged": source == "example",
+              "examples resized flagged": source == "example-resized"}
     figures = {name: rate(out[m]) for name, m in groups.items() if m.any()}
     figures["world flagged by size"] = {s: rate(out[world & (size == s)])
                                         for s in sorted(set(size[world]), key=lambda s: int(s.split("x")[0]))}
@@ -410,7 +510,7 @@ def verdicts(calibration: domain.DomainCalibration, measured: dict) -> tuple[np.
     """The out-of-domain verdicts and scores ``(N,)`` of measured items under ``calibration``."""
     features = features_of(measured, calibration.ratio_mean, calibration.ratio_std)
     nets = net_logits(calibration.net, measured["small"]) if calibration.net is not None else 0.0
-    scores = calibration.score(calibration.logit(features), nets)
+    scores = calibration.score(calibration.logit(features), nets, detail_logits(calibration.detail, measured["images"]))
     return (scores > calibration.threshold) | (measured["gray"] > calibration.gray_limit), scores
 
 
@@ -438,7 +538,14 @@ def main() -> None:
     parser.add_argument("--net-composites", type=float, default=0.5,
                         help="composites per batch (a share of its images) whose cells the net learns one by one")
     parser.add_argument("--nets", type=int, default=3, help="nets averaged (fitted alike, seeds seed, seed + 1, ...)")
-    parser.add_argument("--net-share", type=float, default=0.7, help="the nets' share of the score")
+    parser.add_argument("--net-share", type=float, default=0.7,
+                        help="the nets' share of their and the logistic model's part of the score")
+    parser.add_argument("--detail-share", type=float, default=0.5, help="the detail nets' share of the score (0: none)")
+    parser.add_argument("--detail-crops", type=int, default=16,
+                        help="crops of each tune scene for the detail net (half as many of each photo variant)")
+    parser.add_argument("--detail-variants", type=int, default=20, help="random variants of each tune photo for it")
+    parser.add_argument("--detail-faded", type=int, default=6, help="dark, faded or colourless variants for it")
+    parser.add_argument("--detail-epochs", type=int, default=6)
     parser.add_argument("--threshold-quantile", type=float, default=0.998,
                         help="threshold: this quantile of the scores of the calibrate scenes without anomalies")
     parser.add_argument("--world-rate", type=float, default=None,
@@ -475,43 +582,51 @@ def main() -> None:
     photos = net_photos(tune_photos, size, args.net_variants, args.net_faded, args.seed)
     net = DomainNets([train_net(tune["small"][source != "photo"], photos, args.net_epochs, args.seed + k, args.net_keep,
                                 args.net_composites) for k in range(args.nets)])
+    detail, crops = None, (torch.zeros(0), torch.zeros(0))
+    if args.detail_share > 0:
+        crops = detail_training_crops([path for path, _ in tune_items], tune_photos, args.detail_crops,
+                                      args.detail_variants, args.detail_faded, args.seed)
+        detail = DomainNets([train_detail_net(*crops, args.detail_epochs, args.seed, args.net_keep)])
     calibration = domain.DomainCalibration(domain.DEFAULT_TIMESTEPS, mean, std, 0.0, fit.coef_[0],
                                            float(fit.intercept_[0]), scaler.mean_, scaler.scale_, patch_limit,
                                            gray_limit=args.gray_limit, model=args.model, image_size=size,
-                                           net_file=NET_NAME, net=net)
+                                           net_file=NET_NAME, net=net, detail_file=DETAIL_NAME if detail else None,
+                                           detail=detail)
 
-    def scored(measured: dict) -> tuple[np.ndarray, np.ndarray]:
-        """The two log-odds ``(N,)`` each of measured items."""
-        return calibration.logit(features_of(measured, mean, std)), net_logits(net, measured["small"])
-
-    # calibrate: the weights of the two log-odds and the threshold
+    # calibrate: the weights of the three log-odds and the threshold
     validation = folder_photos(*args.validation_photos)
     held_items = world_scenes(args.calibrate, args.calibrate_novel, args.limit)
     held = measure(held_items + list(photo_items(validation, args.variants, args.seed + 1)), args.model, args.workers,
                    args.threads)
-    features_logit, net_logit = scored(held)
+    cues = np.stack([calibration.logit(features_of(held, mean, std)), net_logits(net, held["small"]),
+                     detail_logits(detail, held["images"])])  # (3, N)
     held_clean = np.array([r["kind"] in ("clean", "twin") for r in held["records"]])
     held_world = np.array([r["source"] in ("world", "novel") for r in held["records"]])
     held_gray = held["gray"] > args.gray_limit
+    detail_share = args.detail_share if detail is not None else 0.0
 
-    def weighed(share: float) -> tuple[float, float, float, np.ndarray]:
-        """The weights, threshold and scores of the calibrate part with the nets' ``share``."""
-        weights = ((1 - share) / features_logit[held_clean].std(), share / net_logit[held_clean].std())
-        scores = weights[0] * features_logit + weights[1] * net_logit
-        return (*weights, threshold_of(scores, held_clean, held_world, args.threshold_quantile, args.world_rate),
-                scores)
+    def weighed(share: float, detail_share: float) -> tuple[np.ndarray, float, np.ndarray]:
+        """The weights (3,), threshold and scores of the calibrate part with these shares."""
+        weights = cue_weights(cues, held_clean, share, detail_share)
+        scores = weights @ cues
+        return weights, threshold_of(scores, held_clean, held_world, args.threshold_quantile, args.world_rate), scores
 
-    calibration.feature_weight, calibration.net_weight, threshold, held_scores = weighed(args.net_share)
+    def rates(share: float, detail_share: float) -> dict:
+        *_, limit, scores = weighed(share, detail_share)  # each with its own threshold: how the cues combine
+        return {k: v for k, v in report((scores > limit) | held_gray, scores, held["records"]).items()
+                if isinstance(v, dict) and "rate" in v}
+
+    weights, threshold, held_scores = weighed(args.net_share, detail_share)
+    calibration.feature_weight, calibration.net_weight, calibration.detail_weight = map(float, weights)
     calibration.threshold = threshold
     figures = {"threshold": threshold, "feature_weight": calibration.feature_weight,
-               "net_weight": calibration.net_weight, "patch_limit": patch_limit,
+               "net_weight": calibration.net_weight, "detail_weight": calibration.detail_weight,
+               "patch_limit": patch_limit,
                "calibrate": report((held_scores > threshold) | held_gray, held_scores, held["records"])}
-    figures["calibrate by the nets' share"] = {}
-    for share in (0.0, 0.3, 0.5, 0.7, 1.0):  # each with its own threshold: how the two cues combine
-        *_, limit, scores = weighed(share)
-        figures["calibrate by the nets' share"][str(share)] = {
-            k: v for k, v in report((scores > limit) | held_gray, scores, held["records"]).items()
-            if isinstance(v, dict) and "rate" in v}
+    shares = (0.0, 0.3, 0.5, 0.7, 1.0)
+    figures["calibrate by the nets' share"] = {str(share): rates(share, detail_share) for share in shares}
+    if detail is not None:
+        figures["calibrate by the detail share"] = {str(d): rates(args.net_share, d) for d in shares}
 
     # test
     items, test_photos = items_of_test_part(args.test, args.novel, args.test_photos, args.variants, args.seed,
@@ -531,14 +646,29 @@ def main() -> None:
                             "fit": f"ratio moments: {int(fitted.sum())} world-val scenes of the tune roots; logistic "
                                    f"model (C {args.C}) and domain net: {int((source != 'photo').sum())} tune scenes "
                                    f"against {len(tune_photos)} photos ({int(foreign.sum())} uses; the net "
-                                   f"{len(photos)} variants)",
+                                   f"{len(photos)} variants)"
+                                   + (f"; detail net: {len(crops[0])} crops of the scenes against {len(crops[1])} "
+                                      f"of photo variants" if detail is not None else ""),
                             "threshold": f"{args.threshold_quantile} quantile of the scores of "
                                          f"{int(held_clean.sum())} calibrate scenes without anomalies"
                                          + (f", at least the score above which {args.world_rate} of all "
                                             f"{int(held_world.sum())} lie" if args.world_rate is not None else "")
-                                         + f"; the net's share of the score {args.net_share}",
+                                         + f"; the net's share of the score {args.net_share}, the detail "
+                                           f"net's {detail_share}",
                             "test": summary["test"]}
-        print("wrote", calibration.save(args.out), "and", args.out.parent / NET_NAME)
+        print("wrote", calibration.save(args.out), "and the nets beside it")
+
+
+def cue_weights(cues: np.ndarray, clean: np.ndarray, net_share: float, detail_share: float) -> np.ndarray:
+    """The weights ``(3,)`` of the three log-odds ``cues`` ``(3, N)`` (logistic model, nets, detail
+    nets): the logistic model's and the nets' sum takes ``net_share`` from the nets, then that sum and
+    the detail nets take ``detail_share`` from the detail nets, each part divided by its spread over
+    the ``clean`` items (mask (N,)), so that a share is a share of the score's spread."""
+    first = np.array([(1 - net_share) / cues[0, clean].std(), net_share / cues[1, clean].std(), 0.0])
+    if detail_share == 0:
+        return first
+    both = (first @ cues)[clean].std()
+    return np.array([*((1 - detail_share) * first[:2] / both), detail_share / cues[2, clean].std()])
 
 
 def threshold_of(scores: np.ndarray, clean: np.ndarray, world: np.ndarray, quantile: float,
@@ -560,12 +690,16 @@ def world_scenes(roots, novel_roots, limit: int | None) -> list:
 
 def items_of_test_part(roots, novel_roots, photo_folder: Path | None, uses: int, seed: int,
                        limit: int | None) -> tuple[list, dict]:
-    """The test part's items (world and novel scenes, the bundled examples, ``uses`` uses of each
-    photo in ``photo_folder``) and those photos."""
+    """The test part's items (world and novel scenes, the bundled examples as they are and resized
+    to the other sizes of EXAMPLE_SIZES, ``uses`` uses of each photo in ``photo_folder``) and those
+    photos."""
     items = world_scenes(roots, novel_roots, limit)
+    examples = [p for p in sorted(EXAMPLES.glob("world-*.png")) if not p.stem.endswith(("_mask", "_twin"))]
     items += [(p, {"source": "example", "kind": "example", "scene": p.stem, "size": "", "share": 0.0,
-                   "path": p.name})
-              for p in sorted(EXAMPLES.glob("world-*.png")) if not p.stem.endswith(("_mask", "_twin"))]
+                   "path": p.name}) for p in examples]
+    items += [(resize(load_image(p), size), {"source": "example-resized", "kind": "example", "scene": p.stem,
+                                             "size": "", "share": 0.0, "path": f"{p.name}@{size[0]}x{size[1]}"})
+              for p in examples for size in EXAMPLE_SIZES]
     photos = folder_photos(photo_folder)
     return items + list(photo_items(photos, uses, seed + 2)), photos
 

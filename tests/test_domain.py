@@ -29,7 +29,17 @@ from anomsynth.domain import (
     patch_scores,
     ratio_moments,
 )
-from anomsynth.domain_net import NET_NAME, DomainNet, DomainNets, load_domain_net, save_domain_net
+from anomsynth.domain_net import (
+    DETAIL_AREA,
+    DETAIL_NAME,
+    DETAIL_STRIDES,
+    NET_NAME,
+    DomainNet,
+    DomainNets,
+    detail_input,
+    load_domain_net,
+    save_domain_net,
+)
 from anomsynth.errors import AnomsynthError
 from anomsynth.imageio import load_image, resize
 from anomsynth.pipeline import Detector, DetectorConfig
@@ -37,7 +47,8 @@ from anomsynth.viz import mark
 
 EXAMPLES = sorted(p for p in (Path(__file__).parents[1] / "assets" / "examples").glob("world-*.png")
                   if not p.stem.endswith(("_mask", "_twin")))
-KEYS = {"in_domain", "score", "threshold", "unlike", "gray", "features_logit", "net_logit", "model", "message"}
+KEYS = {"in_domain", "score", "threshold", "unlike", "gray", "features_logit", "net_logit", "detail_logit", "model",
+        "message"}
 
 
 @pytest.fixture(scope="module")
@@ -70,6 +81,8 @@ def test_the_builtin_model_ships_a_calibration(builtin):
     assert np.abs(calibration.weights).sum() > 0 and (calibration.feature_scale > 0).all()
     assert isinstance(calibration.net, DomainNets) and calibration.net_file == NET_NAME
     assert calibration.net_weight > 0 and calibration.feature_weight > 0
+    assert isinstance(calibration.detail, DomainNets) and calibration.detail_file == DETAIL_NAME
+    assert calibration.detail.strides == DETAIL_STRIDES and calibration.detail_weight > 0
     assert "experiments/domain_calibration.py" in calibration.info["made_by"]
 
 
@@ -81,9 +94,10 @@ def test_real_photos_are_out_of_domain(builtin, name):
     assert "synthetic 64x80 off-road world" in report.message and "Try one of the examples" in report.message
     assert set(report.to_dict()) == KEYS and report.to_dict()["model"] == "default"
     assert report.patch_scores.shape == (8, 10)
-    calibration = builtin[1]  # the score weighs the logistic model's and the nets' log-odds
-    assert report.score == pytest.approx(calibration.score(report.features_logit, report.net_logit), abs=1e-3)
-    assert report.net_logit > 0  # the nets alone say "not the world" too
+    calibration = builtin[1]  # the score weighs the logistic model's, the nets' and the detail nets' log-odds
+    assert report.score == pytest.approx(calibration.score(report.features_logit, report.net_logit,
+                                                           report.detail_logit), abs=1e-3)
+    assert report.detail_logit > 0  # the detail nets alone say "not the world" too
 
 
 @pytest.mark.parametrize("path", EXAMPLES, ids=[p.stem for p in EXAMPLES])
@@ -93,14 +107,17 @@ def test_every_bundled_example_is_in_domain(builtin, path):
     assert report.message.startswith("In the default model's domain")
 
 
-def test_the_score_is_deterministic_and_does_not_depend_on_the_input_size(builtin):
+def test_the_score_is_deterministic_and_the_verdict_does_not_depend_on_the_input_size(builtin):
+    """The same image twice gives the same report; resized (down to the model's size, up twice), an
+    example stays in. The detail nets read the resampled texture, so the score moves with the size,
+    by less than the example's margin."""
     image = load_image(EXAMPLES[0])
     first, again = check_domain(image, *builtin), check_domain(image, *builtin)
     assert first == again
-    for size in ((64, 80), (384, 480), (512, 640)):  # the model's size, and two upscaled copies
+    for size in ((64, 80), (128, 160), (384, 480), (512, 640)):
         other = check_domain(resize(image, size), *builtin)
         margin = first.threshold - first.score  # how far inside the world the example is
-        assert abs(other.score - first.score) < 0.05 * margin, (size, other.score, first.score)
+        assert other.in_domain and abs(other.score - first.score) < 0.7 * margin, (size, other.score, first.score)
 
 
 def test_a_minority_of_foreign_content_passes_a_majority_does_not(builtin):
@@ -198,7 +215,7 @@ def test_a_broken_or_old_calibration_is_one_clear_error(tmp_path):
     with pytest.raises(AnomsynthError, match="not a domain calibration"):
         load_domain_calibration(tmp_path)
     (tmp_path / "domain.json").write_text(json.dumps({"format": "anomsynth-domain", "version": 2}))
-    with pytest.raises(AnomsynthError, match="version 2 domain calibration; this anomsynth reads version 4"):
+    with pytest.raises(AnomsynthError, match="version 2 domain calibration; this anomsynth reads versions 4 and 5"):
         load_domain_calibration(tmp_path)
     with pytest.raises(AnomsynthError, match="needs 39 weights"):
         DomainCalibration((49, 99, 199, 399), np.zeros(4), np.ones(4), 0.0, weights=np.zeros(5))
@@ -215,12 +232,47 @@ def test_calibration_round_trip(builtin, tmp_path):
     assert np.array_equal(again.feature_centre, calibration.feature_centre)
     assert np.array_equal(again.feature_scale, calibration.feature_scale)
     assert (again.net_weight, again.feature_weight) == (calibration.net_weight, calibration.feature_weight)
-    assert (tmp_path / NET_NAME).is_file()
+    assert again.detail_weight == calibration.detail_weight
+    assert (tmp_path / NET_NAME).is_file() and (tmp_path / DETAIL_NAME).is_file()
     image = photo("coffee")[:, :64, :80]
     assert again.net_logit(image) == calibration.net_logit(image) != 0
+    assert again.detail_logit(photo("coffee")) == calibration.detail_logit(photo("coffee")) != 0
+    (tmp_path / DETAIL_NAME).unlink()
+    with pytest.raises(AnomsynthError, match=f"names a net {DETAIL_NAME} that is not in"):
+        load_domain_calibration(tmp_path)
     (tmp_path / NET_NAME).unlink()
     with pytest.raises(AnomsynthError, match=f"names a net {NET_NAME} that is not in"):
         load_domain_calibration(tmp_path)
+
+
+def test_a_version_4_calibration_without_detail_nets_still_reads(builtin, tmp_path):
+    """domain.json version 4 (before the detail nets): read, scored by its two cues alone."""
+    data = builtin[1].to_json()
+    data["version"] = 4
+    del data["detail"]
+    (tmp_path / "domain.json").write_text(json.dumps(data))
+    save_domain_net(builtin[1].net, tmp_path / NET_NAME)
+    old = load_domain_calibration(tmp_path)
+    assert old.detail is None and old.detail_file is None and old.detail_weight == 0
+    assert old.detail_logit(photo("coffee")) == 0.0
+    report = check_domain(photo("coffee"), builtin[0], old)
+    assert report.detail_logit == 0 and report.score == pytest.approx(
+        old.feature_weight * report.features_logit + old.net_weight * report.net_logit, abs=1e-3)
+
+
+def test_the_detail_nets_read_the_image_at_its_own_size_within_an_area():
+    """detail_input: an image up to DETAIL_AREA pixels as it is, a larger one scaled down to that
+    many (aspect kept), a side under 48 padded by repeating the edge."""
+    image = torch.rand(3, 256, 320)
+    assert torch.equal(detail_input(image), image)
+    big = detail_input(torch.rand(3, 1200, 1600))
+    assert big.shape == (3, 496, 661) and abs(big.shape[1] * big.shape[2] - DETAIL_AREA) < 1000
+    assert 0 <= big.min() and big.max() <= 1
+    small = torch.arange(20 * 30, dtype=torch.float32).reshape(1, 20, 30).expand(3, -1, -1) / 600
+    padded = detail_input(small)
+    assert padded.shape == (3, 48, 48) and torch.equal(padded[:, :20, :30], small)
+    assert torch.equal(padded[:, 30, :30], small[:, 19])  # the last row repeated below
+    assert torch.equal(padded[:, :20, 40], small[:, :, 29])  # the last column to the right
 
 
 def test_a_net_keeps_its_lowest_location_log_odds_and_nets_average(tmp_path):
@@ -238,6 +290,13 @@ def test_a_net_keeps_its_lowest_location_log_odds_and_nets_average(tmp_path):
     assert again.keep == 0.25 and again.channels == first.channels and len(again.members) == 2
     with torch.no_grad():
         torch.testing.assert_close(again(x), nets(x))
+    detail = DomainNets([DomainNet((8, 8, 16, 16), 0.75, DETAIL_STRIDES)]).eval()  # a grid of a quarter of the side
+    with torch.no_grad():
+        assert detail.members[0].location_logits(x).shape == (2, 16, 20)
+    again = load_domain_net(save_domain_net(detail, tmp_path / "detail.safetensors"))
+    assert again.strides == DETAIL_STRIDES and again.channels == (8, 8, 16, 16) and again.keep == 0.75
+    with torch.no_grad():
+        torch.testing.assert_close(again(x), detail(x))
     with pytest.raises(AnomsynthError, match="keep share"):
         DomainNet(keep=0.0)
     with pytest.raises(AnomsynthError, match="one or more nets of one shape"):

@@ -16,7 +16,7 @@ from PIL import Image
 from anomsynth.cli import main
 from anomsynth.diffusion.loaders import load_model
 from anomsynth.domain import check_domain, load_domain_calibration
-from anomsynth.domain_net import NET_NAME, DomainNets
+from anomsynth.domain_net import DETAIL_NAME, DETAIL_STRIDES, NET_NAME, DomainNets
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -37,18 +37,21 @@ def test_a_toy_calibration_writes_a_check_that_loads(tiny_model_dir, tmp_path):
                "--test", str(tmp_path / "test"), "--test-photos", str(photos), "--validation-photos", str(photos),
                "--backgrounds", str(tmp_path / "none"), "--wallpapers", str(tmp_path / "none"),
                "--variants", "2", "--net-variants", "2", "--net-faded", "1", "--net-epochs", "1", "--nets", "2",
+               "--detail-variants", "2", "--detail-faded", "1", "--detail-crops", "4", "--detail-epochs", "1",
                "--out", str(out / "domain.json"), "--report", str(tmp_path / "report.json")]
     done = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     calibration = load_domain_calibration(out)
     assert (out / NET_NAME).is_file() and isinstance(calibration.net, DomainNets) and len(calibration.net.members) == 2
     assert calibration.image_size == (16, 20) and np.isfinite(calibration.threshold)
-    assert calibration.feature_weight > 0 and calibration.net_weight > 0
+    assert calibration.feature_weight > 0 and calibration.net_weight > 0 and calibration.detail_weight > 0
+    assert (out / DETAIL_NAME).is_file() and calibration.detail.strides == DETAIL_STRIDES
     assert "experiments/domain_calibration.py" in calibration.info["made_by"]
     figures = json.loads((tmp_path / "report.json").read_text())
     assert figures["test"]["photos out"]["n"] == 4 and figures["calibrate"]["photos out"]["n"] == 4
     assert figures["photos"]["test"] == ["noise0", "noise1"]
     assert set(figures["calibrate by the nets' share"]) == {"0.0", "0.3", "0.5", "0.7", "1.0"}
+    assert set(figures["calibrate by the detail share"]) == {"0.0", "0.3", "0.5", "0.7", "1.0"}
     # experiments/domain_compare.py rebuilds the same test part and scores it alike
     compare = [sys.executable, str(ROOT / "experiments" / "domain_compare.py"), "--model", str(tiny_model_dir),
                "--test", str(tmp_path / "test"), "--test-photos", str(photos), "--variants", "2",
@@ -61,6 +64,7 @@ def test_a_toy_calibration_writes_a_check_that_loads(tiny_model_dir, tmp_path):
     assert {k: again[k] for k in rates} == {k: figures["test"][k] for k in rates}
     assert again["threshold"] == calibration.threshold
     report = check_domain(torch.rand(3, 48, 60), load_model(str(tiny_model_dir)), calibration)
-    # the report's two log-odds are rounded to 4 places, the toy's weights are large
-    assert report.score == pytest.approx(calibration.score(report.features_logit, report.net_logit), rel=1e-2)
+    # the report's log-odds are rounded to 4 places, the toy's weights are large
+    assert report.score == pytest.approx(calibration.score(report.features_logit, report.net_logit,
+                                                           report.detail_logit), rel=1e-2)
     assert report.in_domain == (report.score <= calibration.threshold and report.gray <= calibration.gray_limit)

@@ -275,3 +275,55 @@ def test_the_seventh_photo_set_reads_debian_packages_and_qt_resources(tmp_path, 
                                                      {"zoo": ("res/", ("pig.webp",))}))
     with pytest.raises(SystemExit, match="no res/pig.webp in zoo.rcc"):
         photos.gather_seventh(archives, lambda name, data: None)
+
+
+def test_domain_cue_weights_give_each_cue_its_share_of_the_spread():
+    """Worked by hand: on the clean items the three log-odds spread 2, 4 and 0.5 (population sd)."""
+    import sys
+
+    import numpy as np
+
+    sys.path.insert(0, str(ROOT / "experiments"))
+    calibration = _script("domain_calibration")
+    clean = np.array([True, True, False])
+    cues = np.array([[-1.0, 3.0, 50.0], [0.0, 8.0, -9.0], [2.0, 3.0, 7.0]])  # sds over the clean two: 2, 4, 0.5
+    # the first two alone: 0.3 / 2 and 0.7 / 4, the detail nets none
+    assert calibration.cue_weights(cues, clean, 0.7, 0.0) == pytest.approx([0.15, 0.175, 0.0])
+    # their sum spreads |0.15 * 4 + 0.175 * 8| / 2 = 1.0 over the clean two; half of the score to the detail nets
+    assert calibration.cue_weights(cues, clean, 0.7, 0.5) == pytest.approx([0.075, 0.0875, 1.0])
+    # all of it to the detail nets
+    assert calibration.cue_weights(cues, clean, 0.7, 1.0) == pytest.approx([0.0, 0.0, 2.0])
+
+
+def test_domain_detail_crops_and_a_detail_net_that_learns_them():
+    """Crops are square pieces of what the detail nets read, scenes are resized as a user's tool
+    might; a detail net fitted on flat "scenes" against noisy "photos" tells the two apart,
+    location by location."""
+    import sys
+
+    import numpy as np
+    import torch
+
+    sys.path.insert(0, str(ROOT / "experiments"))
+    calibration = _script("domain_calibration")
+    from anomsynth.domain_net import DETAIL_STRIDES
+
+    rng = np.random.default_rng(0)
+    image = torch.linspace(0, 1, 60 * 70).reshape(1, 60, 70).expand(3, -1, -1).contiguous()
+    crops = calibration.detail_crops(image, 5, rng, side=16)
+    assert crops.shape == (5, 3, 16, 16) and crops.dtype == torch.uint8
+    whole = (image * 255).round().to(torch.uint8)
+    assert all(any(torch.equal(c, whole[:, t:t + 16, x:x + 16]) for t in range(45) for x in range(55)) for c in crops)
+    assert calibration.detail_crops(torch.rand(3, 20, 30), 2, rng).shape == (2, 3, 48, 48)  # padded to 48 first
+    for _ in range(6):  # a scene resized to a random long side of SIDES, its aspect kept, by either resampler
+        resized = calibration.rescaled(image, rng)
+        assert max(resized.shape[-2:]) in calibration.SIDES and 0 <= resized.min() and resized.max() <= 1
+        assert abs(resized.shape[-1] / resized.shape[-2] - 70 / 60) < 0.05
+    generator = torch.Generator().manual_seed(0)
+    flat = (torch.rand(64, 3, 1, 1, generator=generator) * 255).expand(-1, -1, 16, 16).to(torch.uint8)
+    noisy = (torch.rand(64, 3, 16, 16, generator=generator) * 255).to(torch.uint8)
+    net = calibration.train_detail_net(flat, noisy, 5, 0, 0.75, batch=16)
+    assert net.strides == DETAIL_STRIDES
+    with torch.no_grad():
+        world, photo = net(flat[:8].float() / 127.5 - 1), net(noisy[:8].float() / 127.5 - 1)
+    assert world.max() < 0 < photo.min()

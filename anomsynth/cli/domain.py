@@ -3,10 +3,10 @@
 The domain check alone (:mod:`anomsynth.domain`), without editing anything: one line per file
 (``in`` or ``OUT``, the score against the threshold, the share of the image's patches the model
 denoises unlike the world's), or with ``--json`` a list of objects with ``path``, ``in_domain``,
-``score``, ``threshold``, ``unlike``, ``gray``, ``features_logit``, ``net_logit``, ``model`` and
-``message``. A file that cannot be read gets a one-line error (on
-stderr; in the JSON an object with ``path`` and ``error``) and the others go on; the exit code is
-0 once every readable file has its verdict.
+``score``, ``threshold``, ``unlike``, ``gray``, ``features_logit``, ``net_logit``, ``detail_logit``,
+``model`` and ``message``. A file that cannot be read gets a one-line error (on stderr; in the JSON
+an object with ``path`` and ``error``) and the others go on; the exit code is 0 once every
+readable file has its verdict.
 """
 
 from __future__ import annotations

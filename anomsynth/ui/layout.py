@@ -263,19 +263,21 @@ screenshot, a painting) it changes everything, so its map says nothing about ano
 The domain check asks, before Run, whether the image **as a whole** looks like that world: the image
 is noised and denoised by the model and by a plain blur, and in each of its 80 patches the model's
 error is compared with the blur's (content the model knows, it denoises better than a blur does);
-each patch's colour is measured too. Two small models, both fitted on world scenes against real
-photos, judge from that: a logistic model of the lower three quarters of the patches' errors and
-the colours' spread, and small convolutional nets that read the 64×80 image; the image is out
-when their weighted verdict says "not the world", or when the image has no colour. An anomaly
-covers a minority of a scene, so most scenes with a large object in them pass (nearly nine in ten
-in the held-out test; fewer as the object covers more of the picture).
+each patch's colour is measured too. Three kinds of small model, all fitted on world scenes against
+real photos, judge: a logistic model of the lower three quarters of the patches' errors and the
+colours' spread, small convolutional nets that read the 64×80 image, and a net that reads the
+image at its own resolution, where the world's renderer and a camera leave different fine
+textures. The image is out when their weighted verdict says "not the world", or when it has no
+colour. An anomaly covers a minority of a scene and is rendered like the rest of it, so most
+scenes with a large object in them pass (59 of 64 in the held-out test).
 
 What it is not: a detector of real off-road scenes, or a promise that a map of a passing image is
-good. A real photo of grass or a field can pass (9 of 156 tries on outdoor landscape photos in our
-checks, all of them meadows or farmland), so a pass on a real outdoor photo is no proof that the
-map means anything. What to do with a real photo: pick one of the examples to see the method at
-work, or run the paper's configuration (real CLIP, SAM and the authors' RUGD checkpoint; on this
-page under **Configuration** where the server has the weights, and on the command line with
+good. A real photo of grass or a field is the kind most likely to pass (in earlier versions of the
+check such photos were the ones that passed; none of 714 tries on held-out photos passes now), so
+a pass on a real outdoor photo is no proof that the map means anything. What to do with a real
+photo: pick one of the examples to see the method at work, or run the paper's configuration (real
+CLIP, SAM and the authors' RUGD checkpoint; on this page under **Configuration** where the server
+has the weights, and on the command line with
 `python -m anomsynth weights --fetch paper --dir DIR`). The check alone, for many files:
 `python -m anomsynth domain FILE... --json`."""
 
