@@ -8,7 +8,7 @@ everywhere, in how the model denoises it and in its colours.
 The statistic (chosen on a tuning set of world scenes and photos, reported on a held-out one:
 ``experiments/domain_calibration.py``, docs/domain.md):
 
-1. The input is resized to the model's size (its own resolution does not matter; ``preblur``, off
+1. The input is resized to the model's size (for steps 1-4 its own resolution does not matter; ``preblur``, off
    in the shipped calibration, would blur it to a fixed sharpness first), noised with fixed noise
    at a few timesteps t, and denoised twice: by the model (its clean-image estimate
    mu0(x_t)) and by a Gaussian blur of x_t / sqrt(alpha_bar_t) (the blur width that does best on
