@@ -8,10 +8,11 @@ the repository's history:
 
     mkdir -p OLD && git show REV:assets/default-model/domain.json > OLD/domain.json
     git show REV:assets/default-model/domain-net.safetensors > OLD/domain-net.safetensors
+    git show REV:assets/default-model/domain-detail-net.safetensors > OLD/domain-detail-net.safetensors  # version 5
     python experiments/domain_compare.py --test DIR... --novel DIR... --test-photos DIR \\
         --calibration OLD assets/default-model --report docs/experiments/domain-check-compare.json
 
-Only calibrations this anomsynth reads (``domain.json`` version 4) can be compared.
+Only calibrations this anomsynth reads (``domain.json`` versions 4 and 5) can be compared.
 """
 
 from __future__ import annotations
