@@ -305,6 +305,36 @@ def cell_loss(net: DomainNet, images: torch.Tensor, mask: torch.Tensor) -> torch
     return torch.nn.functional.binary_cross_entropy_with_logits(cells[clear], (share[clear] > 0.5).float())
 
 
+def fit(net: DomainNet, x: torch.Tensor, y: torch.Tensor, epochs: int, batch: int, rate: float, batch_loss,
+        name: str) -> DomainNet:
+    """Fit ``net`` on uint8 images ``x`` ``(N, 3, h, w)`` with labels ``y`` ``(N,)`` (world 0, photo
+    1): AdamW with a one-cycle rate, shuffled batches, each image mirrored at random;
+    ``batch_loss(net, images in [0, 1], labels)`` gives a batch's loss."""
+    optimiser = torch.optim.AdamW(net.parameters(), rate, weight_decay=1e-3)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, rate, total_steps=epochs * math.ceil(len(x) / batch))
+    for epoch in range(epochs):
+        net.train()
+        order, total = torch.randperm(len(x)), 0.0
+        for start in range(0, len(x), batch):
+            chosen = order[start:start + batch]
+            images = x[chosen].float() / 255
+            mirrored = torch.rand(len(chosen)) < 0.5
+            images[mirrored] = images[mirrored].flip(-1)
+            loss = batch_loss(net, images, y[chosen])
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            schedule.step()
+            total += loss.item() * len(chosen)
+        print(f"{name} epoch {epoch + 1}/{epochs}: loss {total / len(x):.4f}", flush=True)
+    return net.eval()
+
+
+def labels(world: int, photos: int) -> torch.Tensor:
+    """``world`` zeros, then ``photos`` ones."""
+    return torch.cat([torch.zeros(world), torch.ones(photos)])
+
+
 def train_net(world: np.ndarray, photos: np.ndarray, epochs: int, seed: int, keep: float, composite: float = 0.5,
               batch: int = 64, rate: float = 2e-3) -> DomainNet:
     """A domain net fitted on uint8 model-size images ``(N, 3, h, w)``, world scenes against photos
@@ -315,32 +345,16 @@ def train_net(world: np.ndarray, photos: np.ndarray, epochs: int, seed: int, kee
     torch.manual_seed(seed)
     generator = torch.Generator().manual_seed(seed)
     world_x, photo_x = torch.from_numpy(world).float() / 255, torch.from_numpy(photos).float() / 255
-    x = torch.cat([world_x, photo_x])
-    y = torch.cat([torch.zeros(len(world)), torch.ones(len(photos))])
-    net = DomainNet(keep=keep)
-    optimiser = torch.optim.AdamW(net.parameters(), rate, weight_decay=1e-3)
-    steps = epochs * math.ceil(len(x) / batch)
-    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, rate, total_steps=steps)
     loss_of = torch.nn.BCEWithLogitsLoss(pos_weight=torch.tensor(len(world) / len(photos)))
-    for epoch in range(epochs):
-        net.train()
-        order, total = torch.randperm(len(x)), 0.0
-        for start in range(0, len(x), batch):
-            chosen = order[start:start + batch]
-            images = x[chosen].clone()
-            mirrored = torch.rand(len(chosen)) < 0.5
-            images[mirrored] = images[mirrored].flip(-1)
-            loss = loss_of(net(to_model_range(images)), y[chosen])
-            if composite > 0:
-                loss = loss + cell_loss(net, *composites(world_x, photo_x, max(1, round(composite * len(chosen))),
-                                                         generator))
-            optimiser.zero_grad()
-            loss.backward()
-            optimiser.step()
-            schedule.step()
-            total += loss.item() * len(chosen)
-        print(f"domain net epoch {epoch + 1}/{epochs}: loss {total / len(x):.4f}", flush=True)
-    return net.eval()
+
+    def batch_loss(net: DomainNet, images: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        loss = loss_of(net(to_model_range(images)), y)
+        if composite > 0:
+            loss = loss + cell_loss(net, *composites(world_x, photo_x, max(1, round(composite * len(y))), generator))
+        return loss
+
+    return fit(DomainNet(keep=keep), torch.cat([torch.from_numpy(world), torch.from_numpy(photos)]),
+               labels(len(world), len(photos)), epochs, batch, rate, batch_loss, "domain net")
 
 
 @torch.no_grad()
@@ -398,29 +412,15 @@ def train_detail_net(world: torch.Tensor, photos: torch.Tensor, epochs: int, see
     """A detail net fitted on uint8 crops ``(N, 3, s, s)``, every location of a crop labelled as its
     image (world 0, photo 1; the classes weighted equal; each crop mirrored at random)."""
     torch.manual_seed(seed)
-    x, y = torch.cat([world, photos]), torch.cat([torch.zeros(len(world)), torch.ones(len(photos))])
-    net = DomainNet(DETAIL_CHANNELS, keep, DETAIL_STRIDES)
-    optimiser = torch.optim.AdamW(net.parameters(), rate, weight_decay=1e-3)
-    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, rate, total_steps=epochs * math.ceil(len(x) / batch))
     balance = torch.tensor(len(world) / len(photos))
-    for epoch in range(epochs):
-        net.train()
-        order, total = torch.randperm(len(x)), 0.0
-        for start in range(0, len(x), batch):
-            chosen = order[start:start + batch]
-            images = x[chosen].float() / 255
-            mirrored = torch.rand(len(chosen)) < 0.5
-            images[mirrored] = images[mirrored].flip(-1)
-            cells = net.location_logits(to_model_range(images))
-            loss = torch.nn.functional.binary_cross_entropy_with_logits(
-                cells, y[chosen][:, None, None].expand_as(cells), pos_weight=balance)
-            optimiser.zero_grad()
-            loss.backward()
-            optimiser.step()
-            schedule.step()
-            total += loss.item() * len(chosen)
-        print(f"detail net epoch {epoch + 1}/{epochs}: loss {total / len(x):.4f}", flush=True)
-    return net.eval()
+
+    def batch_loss(net: DomainNet, images: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        cells = net.location_logits(to_model_range(images))
+        return torch.nn.functional.binary_cross_entropy_with_logits(cells, y[:, None, None].expand_as(cells),
+                                                                    pos_weight=balance)
+
+    return fit(DomainNet(DETAIL_CHANNELS, keep, DETAIL_STRIDES), torch.cat([world, photos]),
+               labels(len(world), len(photos)), epochs, batch, rate, batch_loss, "detail net")
 
 
 def detail_logits(nets: torch.nn.Module | None, images: list) -> np.ndarray:
